@@ -1,0 +1,117 @@
+"""Detector geometry: modules (sensor planes), pure scatterers, alignables.
+
+Frames follow the data contract (shared spec/formats.md): a module's local axes
+u, v, w are the columns of its rotation R (w is the sensor normal, the plane is
+w = 0); orientation [a, b, c] means R = Rz(c) @ Ry(b) @ Rx(a).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+MEASUREMENTS = ("pixel", "strip", "radial", "azimuthal")
+#: measured coordinates per measurement type
+MEAS_DIM = {"pixel": 2, "strip": 1, "radial": 1, "azimuthal": 1}
+DOFS = ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(b: float) -> np.ndarray:
+    c, s = np.cos(b), np.sin(b)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(c_: float) -> np.ndarray:
+    c, s = np.cos(c_), np.sin(c_)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rotation_from_orientation(a: float, b: float, c: float) -> np.ndarray:
+    """R = Rz(c) @ Ry(b) @ Rx(a): active rotations about the global axes."""
+    return rot_z(c) @ rot_y(b) @ rot_x(a)
+
+
+@dataclass
+class Module:
+    """One sensor plane."""
+
+    id: int
+    position: np.ndarray  # (3,) global mm
+    rotation: np.ndarray  # (3, 3), columns: local u, v, w in global coordinates
+    measurement: str  # pixel | strip | radial | azimuthal
+    resolution: np.ndarray  # (MEAS_DIM,) mm, or rad for azimuthal
+    x_over_x0: float = 0.0
+    bounds: Optional[dict] = None  # {"u": (lo, hi), "v": (lo, hi)} or {"r": (lo, hi), "phi": (lo, hi)}
+    name: Optional[str] = None
+
+    @property
+    def normal(self) -> np.ndarray:
+        return self.rotation[:, 2]
+
+    @property
+    def dim(self) -> int:
+        return MEAS_DIM[self.measurement]
+
+
+@dataclass
+class Scatterer:
+    """A material plane without measurement."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    x_over_x0: float
+    bounds: Optional[dict] = None
+
+
+@dataclass
+class Alignable:
+    """A set of modules moved rigidly by delta = (Tx, Ty, Tz, Rx, Ry, Rz) in its frame."""
+
+    name: str
+    modules: list
+    dofs: list = field(default_factory=lambda: list(DOFS))
+    frame: str = "local"  # local: frame of its first module; global: mean position, global axes
+
+
+@dataclass
+class Geometry:
+    name: str
+    modules: list
+    field: Optional[np.ndarray] = None  # (3,) tesla; None: no field
+    scatterers: list = field(default_factory=list)
+    alignables: list = field(default_factory=list)
+    constraints: dict = field(default_factory=dict)
+    source: Optional[str] = None  # file it was read from, for messages
+
+    def __post_init__(self):
+        if not self.alignables:
+            self.alignables = default_alignables(self.modules)
+
+    def module_index(self) -> dict:
+        """Module id -> index in self.modules."""
+        return {m.id: i for i, m in enumerate(self.modules)}
+
+    def module(self, module_id: int) -> Module:
+        return self.modules[self.module_index()[module_id]]
+
+    @property
+    def state_dim(self) -> int:
+        """4 (x, y, tx, ty) without field, 5 (with q/p) in a field."""
+        return 4 if self.field is None else 5
+
+    def alignable(self, name: str) -> Alignable:
+        for a in self.alignables:
+            if a.name == name:
+                return a
+        raise KeyError(name)
+
+
+def default_alignables(modules) -> list:
+    """The contract's default: every module is an alignable with all six dofs, local frame."""
+    return [Alignable(name=m.name or f"mod{m.id:02d}", modules=[m.id]) for m in modules]
