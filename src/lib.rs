@@ -1,1 +1,16 @@
-pub fn _x(){}
+//! kfalign core: Kalman-filter track fit with the global covariance matrix
+//! (W. D. Hulsbergen, NIM A 600 (2009) 471) and the pieces of a closed-form
+//! alignment built on it.
+//!
+//! - `geometry`: planes, frames, measurement models
+//! - `propagation`: transport (straight line, RK4 in a constant field), multiple scattering
+//! - `kalman`: filter, smoother, global covariance, H C H^T
+//! - `fit`: the track fit on a detector (seeding, material, iterations)
+
+pub mod fit;
+pub mod geometry;
+pub mod kalman;
+pub mod propagation;
+
+#[cfg(feature = "python")]
+mod python;

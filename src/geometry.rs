@@ -1,0 +1,247 @@
+//! Detector planes and the contract's measurement models.
+//!
+//! A plane has origin `o` and rotation `R` whose columns are the local axes
+//! u, v, w (w the normal; the sensor is w = 0). A track state at a site is
+//! (x, y, tx, ty[, q/p]) at some z; the measured coordinates are those of the
+//! point where the state's tangent line crosses the plane. With the site z
+//! chosen as the reference crossing (see `fit`), this is exact at the solution
+//! also in a field.
+
+use nalgebra::{Matrix3, Vector3};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MeasKind {
+    Pixel,
+    Strip,
+    Radial,
+    Azimuthal,
+}
+
+impl MeasKind {
+    pub fn from_code(code: i32) -> Option<Option<MeasKind>> {
+        match code {
+            -1 => Some(None),
+            0 => Some(Some(MeasKind::Pixel)),
+            1 => Some(Some(MeasKind::Strip)),
+            2 => Some(Some(MeasKind::Radial)),
+            3 => Some(Some(MeasKind::Azimuthal)),
+            _ => None,
+        }
+    }
+    /// Number of measured coordinates.
+    pub fn dim(self) -> usize {
+        match self {
+            MeasKind::Pixel => 2,
+            _ => 1,
+        }
+    }
+}
+
+/// Acceptance of a plane in its local frame.
+#[derive(Clone, Copy, Debug)]
+pub enum Bounds {
+    None,
+    /// u in [u0, u1], v in [v0, v1] (infinite where not given)
+    Box { u: [f64; 2], v: [f64; 2] },
+    /// r in [r0, r1], phi in [p0, p1]
+    Polar { r: [f64; 2], phi: [f64; 2] },
+}
+
+impl Bounds {
+    pub fn contains(&self, u: f64, v: f64) -> bool {
+        match *self {
+            Bounds::None => true,
+            Bounds::Box { u: bu, v: bv } => u >= bu[0] && u <= bu[1] && v >= bv[0] && v <= bv[1],
+            Bounds::Polar { r: br, phi: bp } => {
+                let r = u.hypot(v);
+                let phi = v.atan2(u);
+                r >= br[0] && r <= br[1] && phi_in(phi, bp)
+            }
+        }
+    }
+}
+
+/// phi in [p0, p1] modulo 2 pi.
+fn phi_in(phi: f64, p: [f64; 2]) -> bool {
+    let two_pi = std::f64::consts::TAU;
+    if p[1] - p[0] >= two_pi {
+        return true;
+    }
+    let d = (phi - p[0]).rem_euclid(two_pi);
+    d <= p[1] - p[0]
+}
+
+#[derive(Clone, Debug)]
+pub struct Plane {
+    pub origin: Vector3<f64>,
+    /// columns: local u, v, w in global coordinates
+    pub rot: Matrix3<f64>,
+    /// None: a pure scatterer
+    pub kind: Option<MeasKind>,
+    pub sigma: [f64; 2],
+    pub x_over_x0: f64,
+    pub bounds: Bounds,
+}
+
+impl Plane {
+    pub fn normal(&self) -> Vector3<f64> {
+        self.rot.column(2).into_owned()
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Detector {
+    pub planes: Vec<Plane>,
+    /// constant field in tesla; None: no field (straight tracks, 4-parameter states)
+    pub field: Option<Vector3<f64>>,
+}
+
+/// Where the tangent line of a state crosses a plane, with derivatives.
+#[derive(Clone, Copy, Debug)]
+pub struct Crossing {
+    /// global crossing point
+    pub point: Vector3<f64>,
+    /// local (u, v) of the crossing
+    pub uv: [f64; 2],
+    /// d(u, v)/d(x, y, tx, ty) (rows u and v)
+    pub duv: [[f64; 4]; 2],
+    /// path parameter: z_cross - z_state
+    pub dz: f64,
+    /// |cos| of the angle between the track direction and the plane normal
+    pub cos_incidence: f64,
+}
+
+/// Intersect the line p + s d, p = (x, y, z), d = (tx, ty, 1), with the plane.
+/// Returns None if the line runs (almost) parallel to the plane.
+pub fn cross(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<Crossing> {
+    let n = plane.normal();
+    let p = Vector3::new(x, y, z);
+    let d = Vector3::new(tx, ty, 1.0);
+    let nd = n.dot(&d);
+    let dnorm = d.norm();
+    if nd.abs() < 1e-9 * dnorm {
+        return None;
+    }
+    let s = n.dot(&(plane.origin - p)) / nd;
+    let q = p + d * s;
+    let l = plane.rot.transpose() * (q - plane.origin);
+    // dq/dp = P = I - d n^T / (n.d) on the x, y directions; dq/dd = s P on tx, ty.
+    // d(u,v) = first two rows of R^T dq.
+    let mut duv = [[0.0; 4]; 2];
+    for (c, e) in [Vector3::x(), Vector3::y()].iter().enumerate() {
+        let pe = e - d * (n.dot(e) / nd);
+        let dl = plane.rot.transpose() * pe;
+        for r in 0..2 {
+            duv[r][c] = dl[r];
+            duv[r][c + 2] = s * dl[r];
+        }
+    }
+    Some(Crossing { point: q, uv: [l[0], l[1]], duv, dz: s, cos_incidence: nd.abs() / dnorm })
+}
+
+/// Measured value(s) of a crossing and their derivatives d h / d(x, y, tx, ty).
+/// Returns the number of coordinates (1 or 2).
+pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4]; 2]) -> usize {
+    let (u, v) = (c.uv[0], c.uv[1]);
+    match kind {
+        MeasKind::Pixel => {
+            *h = [u, v];
+            *dh = c.duv;
+            2
+        }
+        MeasKind::Strip => {
+            h[0] = u;
+            dh[0] = c.duv[0];
+            1
+        }
+        MeasKind::Radial => {
+            let r = u.hypot(v).max(1e-12);
+            h[0] = r;
+            for i in 0..4 {
+                dh[0][i] = (u * c.duv[0][i] + v * c.duv[1][i]) / r;
+            }
+            1
+        }
+        MeasKind::Azimuthal => {
+            let r2 = (u * u + v * v).max(1e-24);
+            h[0] = v.atan2(u);
+            for i in 0..4 {
+                dh[0][i] = (u * c.duv[1][i] - v * c.duv[0][i]) / r2;
+            }
+            1
+        }
+    }
+}
+
+/// Wrap an angle difference into (-pi, pi].
+pub fn wrap_angle(a: f64) -> f64 {
+    let two_pi = std::f64::consts::TAU;
+    let mut d = a.rem_euclid(two_pi);
+    if d > std::f64::consts::PI {
+        d -= two_pi;
+    }
+    d
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tilted_plane(kind: MeasKind) -> Plane {
+        let rot = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.7).into_inner();
+        Plane {
+            origin: Vector3::new(1.0, -2.0, 50.0),
+            rot,
+            kind: Some(kind),
+            sigma: [0.01, 0.01],
+            x_over_x0: 0.0,
+            bounds: Bounds::None,
+        }
+    }
+
+    #[test]
+    fn crossing_lies_on_plane_and_line() {
+        let pl = tilted_plane(MeasKind::Pixel);
+        let c = cross(&pl, 3.0, 4.0, 40.0, 0.1, -0.05).unwrap();
+        assert!(pl.normal().dot(&(c.point - pl.origin)).abs() < 1e-12);
+        let expect = Vector3::new(3.0 + 0.1 * c.dz, 4.0 - 0.05 * c.dz, 40.0 + c.dz);
+        assert!((c.point - expect).norm() < 1e-12);
+    }
+
+    #[test]
+    fn measurement_derivatives_match_finite_differences() {
+        for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
+            let pl = tilted_plane(kind);
+            let s0 = [13.0, 8.0, 0.12, -0.07];
+            let eval = |s: &[f64; 4]| {
+                let c = cross(&pl, s[0], s[1], 42.0, s[2], s[3]).unwrap();
+                let mut h = [0.0; 2];
+                let mut dh = [[0.0; 4]; 2];
+                let n = measure(kind, &c, &mut h, &mut dh);
+                (h, dh, n)
+            };
+            let (_, dh, n) = eval(&s0);
+            for i in 0..4 {
+                let eps = 1e-6;
+                let mut sp = s0;
+                sp[i] += eps;
+                let mut sm = s0;
+                sm[i] -= eps;
+                let (hp, _, _) = eval(&sp);
+                let (hm, _, _) = eval(&sm);
+                for r in 0..n {
+                    let fd = (hp[r] - hm[r]) / (2.0 * eps);
+                    assert!((fd - dh[r][i]).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} r{r} i{i}: {fd} vs {}", dh[r][i]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn polar_bounds_wrap() {
+        let b = Bounds::Polar { r: [8.2, 42.0], phi: [std::f64::consts::FRAC_PI_2, 3.0 * std::f64::consts::FRAC_PI_2] };
+        assert!(b.contains(-20.0, 0.0)); // phi = pi
+        assert!(!b.contains(20.0, 0.0));
+        assert!(!b.contains(-5.0, 0.0)); // r too small
+    }
+}

@@ -1,0 +1,409 @@
+//! Kalman filter, RTS smoother and the global covariance matrix of the
+//! smoothed states (Hulsbergen, NIM A 600 (2009) 471, theory.md sections 2-3).
+//!
+//! The model is affine: x_{s+1} = F_s x_s + b_s + w_s, cov(w_s) = Q_s (may be
+//! singular), and each site carries zero or more scalar measurement rows
+//! m = h . x + e, var(e) = v (a correlated k-dim measurement is whitened into
+//! rows by the caller). The prior x0, C0 acts on site 0.
+
+use nalgebra::{Cholesky, SMatrix, SVector};
+
+pub type Vecd<const D: usize> = SVector<f64, D>;
+pub type Matd<const D: usize> = SMatrix<f64, D, D>;
+
+#[derive(Clone, Copy, Debug)]
+pub struct Row<const D: usize> {
+    pub h: Vecd<D>,
+    pub v: f64,
+    pub m: f64,
+}
+
+/// The linear(ised) model of one track.
+#[derive(Clone, Debug)]
+pub struct Chain<const D: usize> {
+    /// per site: range into `rows`
+    pub site_rows: Vec<(u32, u32)>,
+    pub rows: Vec<Row<D>>,
+    /// transports s -> s+1 (n - 1 of each)
+    pub f: Vec<Matd<D>>,
+    pub b: Vec<Vecd<D>>,
+    pub q: Vec<Matd<D>>,
+    pub x0: Vecd<D>,
+    pub c0: Matd<D>,
+}
+
+impl<const D: usize> Default for Chain<D> {
+    fn default() -> Self {
+        Chain {
+            site_rows: Vec::new(),
+            rows: Vec::new(),
+            f: Vec::new(),
+            b: Vec::new(),
+            q: Vec::new(),
+            x0: Vecd::<D>::zeros(),
+            c0: Matd::<D>::identity(),
+        }
+    }
+}
+
+impl<const D: usize> Chain<D> {
+    pub fn clear(&mut self) {
+        self.site_rows.clear();
+        self.rows.clear();
+        self.f.clear();
+        self.b.clear();
+        self.q.clear();
+    }
+    pub fn n_sites(&self) -> usize {
+        self.site_rows.len()
+    }
+    pub fn rows_of(&self, s: usize) -> &[Row<D>] {
+        let (a, b) = self.site_rows[s];
+        &self.rows[a as usize..b as usize]
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum KalmanError {
+    /// a predicted or filtered covariance lost positive definiteness at this site
+    NotPositiveDefinite(usize),
+    /// the model has no sites
+    Empty,
+}
+
+/// Filter and smoother results; buffers are reused between tracks.
+#[derive(Clone, Debug, Default)]
+pub struct Smoothed<const D: usize> {
+    pub x_pred: Vec<Vecd<D>>,
+    pub c_pred: Vec<Matd<D>>,
+    pub x_filt: Vec<Vecd<D>>,
+    pub c_filt: Vec<Matd<D>>,
+    pub x: Vec<Vecd<D>>,
+    pub c: Vec<Matd<D>>,
+    /// smoother gains A_s = C_s F_s^T (C_{s+1}^s)^-1
+    pub a: Vec<Matd<D>>,
+    pub chi2: f64,
+    pub n_rows: usize,
+}
+
+fn symmetrise<const D: usize>(m: &mut Matd<D>) {
+    for i in 0..D {
+        for j in 0..i {
+            let a = 0.5 * (m[(i, j)] + m[(j, i)]);
+            m[(i, j)] = a;
+            m[(j, i)] = a;
+        }
+    }
+}
+
+/// Run the filter and the RTS smoother.
+pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    if n == 0 {
+        return Err(KalmanError::Empty);
+    }
+    let resize = |v: &mut Vec<Vecd<D>>| v.resize(n, Vecd::<D>::zeros());
+    let resizem = |v: &mut Vec<Matd<D>>| v.resize(n, Matd::<D>::zeros());
+    resize(&mut out.x_pred);
+    resize(&mut out.x_filt);
+    resize(&mut out.x);
+    resizem(&mut out.c_pred);
+    resizem(&mut out.c_filt);
+    resizem(&mut out.c);
+    out.a.resize(n.saturating_sub(1), Matd::<D>::zeros());
+    out.chi2 = 0.0;
+    out.n_rows = ch.rows.len();
+
+    // Filter.
+    for s in 0..n {
+        let (mut x, mut c) = if s == 0 {
+            (ch.x0, ch.c0)
+        } else {
+            let f = &ch.f[s - 1];
+            let xp = f * out.x_filt[s - 1] + ch.b[s - 1];
+            let mut cp = f * out.c_filt[s - 1] * f.transpose() + ch.q[s - 1];
+            symmetrise(&mut cp);
+            (xp, cp)
+        };
+        out.x_pred[s] = x;
+        out.c_pred[s] = c;
+        // Sequential scalar updates: for uncorrelated rows identical to the joint update.
+        for row in ch.rows_of(s) {
+            let ch_ = c * row.h;
+            let sres = row.v + row.h.dot(&ch_);
+            if !(sres > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(s));
+            }
+            let r = row.m - row.h.dot(&x);
+            let k = ch_ / sres;
+            x += k * r;
+            c -= k * ch_.transpose();
+            symmetrise(&mut c);
+            out.chi2 += r * r / sres;
+        }
+        for i in 0..D {
+            if !(c[(i, i)] > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(s));
+            }
+        }
+        out.x_filt[s] = x;
+        out.c_filt[s] = c;
+    }
+
+    // Smoother.
+    out.x[n - 1] = out.x_filt[n - 1];
+    out.c[n - 1] = out.c_filt[n - 1];
+    for s in (0..n - 1).rev() {
+        let chol = Cholesky::new(out.c_pred[s + 1]).ok_or(KalmanError::NotPositiveDefinite(s + 1))?;
+        // A = C F^T P^-1  <=>  A^T = P^-1 F C
+        let fc = ch.f[s] * out.c_filt[s];
+        let a = chol.solve(&fc).transpose();
+        let x = out.x_filt[s] + a * (out.x[s + 1] - out.x_pred[s + 1]);
+        let mut c = out.c_filt[s] + a * (out.c[s + 1] - out.c_pred[s + 1]) * a.transpose();
+        symmetrise(&mut c);
+        out.a[s] = a;
+        out.x[s] = x;
+        out.c[s] = c;
+    }
+    Ok(())
+}
+
+impl<const D: usize> Smoothed<D> {
+    /// cov(x_i, x_j) = A_i ... A_{j-1} C_j^n for i <= j (transpose for i > j).
+    pub fn cross_covariance(&self, i: usize, j: usize) -> Matd<D> {
+        if i > j {
+            return self.cross_covariance(j, i).transpose();
+        }
+        let mut m = self.c[j];
+        for s in (i..j).rev() {
+            m = self.a[s] * m;
+        }
+        m
+    }
+}
+
+/// H C H^T over all measurement rows (row-major, n_rows x n_rows) from the
+/// global covariance, O(n_rows * n_sites * D^2): for each row a at site i the
+/// row vector g = h_a A_i A_{i+1} ... is carried forward, and
+/// (HCH)_ab = g . (C_j^n h_b) for each row b at site j > i.
+pub fn hch<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, ch_buf: &mut Vec<Vecd<D>>) {
+    let nr = ch.rows.len();
+    out.clear();
+    out.resize(nr * nr, 0.0);
+    // C_j^n h_b for every row b
+    ch_buf.clear();
+    for s in 0..ch.n_sites() {
+        for row in ch.rows_of(s) {
+            ch_buf.push(sm.c[s] * row.h);
+        }
+    }
+    let n = ch.n_sites();
+    for i in 0..n {
+        let (ra, rb) = ch.site_rows[i];
+        for a in ra as usize..rb as usize {
+            // same site
+            for b in a..rb as usize {
+                let val = ch.rows[a].h.dot(&ch_buf[b]);
+                out[a * nr + b] = val;
+                out[b * nr + a] = val;
+            }
+            let mut g = ch.rows[a].h.transpose();
+            for j in i + 1..n {
+                g = g * sm.a[j - 1];
+                let (ja, jb) = ch.site_rows[j];
+                for b in ja as usize..jb as usize {
+                    let val = g.dot(&ch_buf[b].transpose());
+                    out[a * nr + b] = val;
+                    out[b * nr + a] = val;
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{DMatrix, DVector, SymmetricEigen};
+    use rand::{Rng, SeedableRng};
+    use rand_distr::StandardNormal;
+
+    type R = rand::rngs::StdRng;
+
+    fn rnd<const A: usize, const B: usize>(rng: &mut R, s: f64) -> SMatrix<f64, A, B> {
+        SMatrix::<f64, A, B>::from_fn(|_, _| s * rng.sample::<f64, _>(StandardNormal))
+    }
+
+    fn spd<const D: usize>(rng: &mut R, scale: f64, rank: usize) -> Matd<D> {
+        let mut m = Matd::<D>::zeros();
+        for _ in 0..rank {
+            let v: Vecd<D> = rnd(rng, 1.0);
+            m += v * v.transpose();
+        }
+        m * scale
+    }
+
+    /// A random model: F = near-identity with drift, random rows, some sites unmeasured.
+    fn model<const D: usize>(rng: &mut R, n: usize, qrank: usize) -> Chain<D> {
+        let mut ch = Chain::<D>::default();
+        for s in 0..n {
+            let a = ch.rows.len() as u32;
+            let k = if s % 5 == 3 { 0 } else { 1 + (s % 2) };
+            for _ in 0..k {
+                ch.rows.push(Row { h: rnd(rng, 1.0), v: 0.1 + rng.random::<f64>(), m: rng.sample(StandardNormal) });
+            }
+            ch.site_rows.push((a, ch.rows.len() as u32));
+            if s + 1 < n {
+                // straight-line-like transport (drift in the upper off-diagonal) plus a perturbation
+                let mut f = Matd::<D>::identity() + rnd::<D, D>(rng, 0.05);
+                for i in 0..D / 2 {
+                    f[(i, i + D / 2)] += 0.5;
+                }
+                ch.f.push(f);
+                ch.b.push(rnd(rng, 0.3));
+                ch.q.push(spd(rng, 0.05, qrank));
+            }
+        }
+        ch.x0 = rnd(rng, 1.0);
+        ch.c0 = spd::<D>(rng, 1.0, D) + Matd::<D>::identity();
+        ch
+    }
+
+    /// Dense least squares over (x0, whitened process-noise terms): posterior of all states.
+    fn dense<const D: usize>(ch: &Chain<D>) -> (DVector<f64>, DMatrix<f64>, f64) {
+        let n = ch.n_sites();
+        // noise parametrisation w_s = L_s z_s, L_s from the non-zero eigenvalues of Q_s
+        let mut ls: Vec<DMatrix<f64>> = Vec::new();
+        for q in &ch.q {
+            let e = SymmetricEigen::new(DMatrix::from_column_slice(D, D, q.as_slice()));
+            let cols: Vec<usize> = (0..D).filter(|&i| e.eigenvalues[i] > 1e-12 * e.eigenvalues.amax()).collect();
+            let mut l = DMatrix::zeros(D, cols.len());
+            for (c, &i) in cols.iter().enumerate() {
+                l.set_column(c, &(e.eigenvectors.column(i) * e.eigenvalues[i].sqrt()));
+            }
+            ls.push(l);
+        }
+        let np = D + ls.iter().map(|l| l.ncols()).sum::<usize>();
+        // x_s = T_s p + c_s (affine in the parameters)
+        let mut t = vec![DMatrix::<f64>::zeros(D, np); n];
+        let mut c = vec![DVector::<f64>::zeros(D); n];
+        for i in 0..D {
+            t[0][(i, i)] = 1.0;
+        }
+        let mut off = D;
+        for s in 0..n - 1 {
+            let f = DMatrix::from_column_slice(D, D, ch.f[s].as_slice());
+            let mut tn = &f * &t[s];
+            let l = &ls[s];
+            tn.view_mut((0, off), (D, l.ncols())).copy_from(l);
+            off += l.ncols();
+            c[s + 1] = &f * &c[s] + DVector::from_column_slice(ch.b[s].as_slice());
+            t[s + 1] = tn;
+        }
+        // Whitened design matrix: prior rows C0^{-1/2}, unit rows for z, measurement rows / sqrt(v).
+        // Solved by QR (better conditioned than the normal equations).
+        let nrow = D + (np - D) + ch.rows.len();
+        let mut a = DMatrix::<f64>::zeros(nrow, np);
+        let mut y = DVector::<f64>::zeros(nrow);
+        let c0 = DMatrix::from_column_slice(D, D, ch.c0.as_slice());
+        let l0 = c0.clone().cholesky().unwrap().l();
+        let l0i = l0.try_inverse().unwrap();
+        let x0 = DVector::from_column_slice(ch.x0.as_slice());
+        a.view_mut((0, 0), (D, D)).copy_from(&l0i);
+        y.rows_mut(0, D).copy_from(&(&l0i * &x0));
+        for i in D..np {
+            a[(i, i)] = 1.0;
+        }
+        let mut k = np;
+        for s in 0..n {
+            for row in ch.rows_of(s) {
+                let h = DVector::from_column_slice(row.h.as_slice());
+                let hp = t[s].transpose() * &h; // d m / d p
+                let w = 1.0 / row.v.sqrt();
+                a.row_mut(k).copy_from(&(hp.transpose() * w));
+                y[k] = (row.m - h.dot(&c[s])) * w;
+                k += 1;
+            }
+        }
+        let qr = a.clone().qr();
+        let rr = qr.r();
+        let qty = qr.q().transpose() * &y;
+        let p = rr.solve_upper_triangular(&qty).unwrap();
+        let rinv = rr.solve_upper_triangular(&DMatrix::identity(np, np)).unwrap();
+        let cov = &rinv * rinv.transpose();
+        let chi2 = (&a * &p - &y).norm_squared();
+        let mut xs = DVector::<f64>::zeros(n * D);
+        let mut big_t = DMatrix::<f64>::zeros(n * D, np);
+        for s in 0..n {
+            let xsv = &t[s] * &p + &c[s];
+            xs.rows_mut(s * D, D).copy_from(&xsv);
+            big_t.view_mut((s * D, 0), (D, np)).copy_from(&t[s]);
+        }
+        let gc = &big_t * cov * big_t.transpose();
+        (xs, gc, chi2)
+    }
+
+    fn check<const D: usize>(seed: u64, n: usize, qrank: usize) {
+        let mut rng = R::seed_from_u64(seed);
+        let ch = model::<D>(&mut rng, n, qrank);
+        let mut sm = Smoothed::<D>::default();
+        smooth(&ch, &mut sm).unwrap();
+        let (xs, gc, chi2) = dense(&ch);
+        let tol = 1e-9;
+        let gmax = gc.amax();
+        for i in 0..n {
+            for k in 0..D {
+                assert!((sm.x[i][k] - xs[i * D + k]).abs() <= tol * xs.amax(), "D={D} n={n} q={qrank} state {i} {k}: {} vs {} (max {})", sm.x[i][k], xs[i * D + k], xs.amax());
+            }
+            for j in 0..n {
+                let cij = sm.cross_covariance(i, j);
+                for r in 0..D {
+                    for c in 0..D {
+                        let d = (cij[(r, c)] - gc[(i * D + r, j * D + c)]).abs();
+                        assert!(d <= tol * gmax, "D={D} n={n} q={qrank} C[{i},{j}]({r},{c}): {} vs {}", cij[(r, c)], gc[(i * D + r, j * D + c)]);
+                    }
+                }
+            }
+        }
+        assert!((sm.chi2 - chi2).abs() <= tol * chi2.abs().max(1.0), "chi2 {} vs {chi2}", sm.chi2);
+        // H C H^T from the row recursion against the dense global covariance
+        let mut hchv = Vec::new();
+        let mut buf = Vec::new();
+        hch(&ch, &sm, &mut hchv, &mut buf);
+        let nr = ch.rows.len();
+        let mut site_of = Vec::new();
+        for s in 0..n {
+            for _ in ch.rows_of(s) {
+                site_of.push(s);
+            }
+        }
+        let mut hmax: f64 = 0.0;
+        let mut dense_hch = vec![0.0; nr * nr];
+        for a in 0..nr {
+            for b in 0..nr {
+                let (si, sj) = (site_of[a], site_of[b]);
+                let blk = gc.view((si * D, sj * D), (D, D));
+                let ha = DVector::from_column_slice(ch.rows[a].h.as_slice());
+                let hb = DVector::from_column_slice(ch.rows[b].h.as_slice());
+                dense_hch[a * nr + b] = ha.dot(&(blk * hb));
+                hmax = hmax.max(dense_hch[a * nr + b].abs());
+            }
+        }
+        for k in 0..nr * nr {
+            assert!((hchv[k] - dense_hch[k]).abs() <= tol * hmax, "HCH {k}");
+        }
+    }
+
+    #[test]
+    fn smoother_equals_dense_least_squares() {
+        for (seed, n) in [(1u64, 2usize), (2, 3), (3, 7), (4, 20), (5, 50)] {
+            check::<2>(seed, n, 2);
+            check::<2>(seed + 100, n, 1);
+            check::<4>(seed, n, 4);
+            check::<4>(seed + 200, n, 2);
+            check::<4>(seed + 300, n, 0);
+            check::<5>(seed, n, 5);
+            check::<5>(seed + 400, n, 2);
+        }
+    }
+}

@@ -1,0 +1,184 @@
+//! Transport of track states between z positions, and multiple-scattering noise.
+//!
+//! States are (x, y, tx, ty) without field and (x, y, tx, ty, q/p) in a field,
+//! with z the independent variable. In a constant field the equations of
+//! motion are integrated with Runge-Kutta 4; the Jacobian is obtained by
+//! integrating the variational equations with the same stages, which gives the
+//! exact derivative of the numerical map (not an approximation of it).
+
+use nalgebra::{SMatrix, SVector, Vector3};
+
+/// c in GeV / (T mm): curvature radius [mm] = p [GeV] / (KAPPA B [T])
+pub const KAPPA: f64 = 0.299792458e-3;
+/// Longest single RK4 step [mm]; error per step ~ (h/R)^5 R.
+pub const MAX_STEP: f64 = 50.0;
+
+pub type Vecd<const D: usize> = SVector<f64, D>;
+pub type Matd<const D: usize> = SMatrix<f64, D, D>;
+
+/// Propagate state `x` from z0 to z1. Returns the state at z1 and the Jacobian.
+/// D = 4: straight line (field ignored). D = 5: q/p in slot 4, field `b` in tesla.
+pub fn propagate<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vector3<f64>>) -> (Vecd<D>, Matd<D>) {
+    let dz = z1 - z0;
+    match b {
+        Some(b) if D == 5 && dz != 0.0 => {
+            let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
+            let h = dz / nsteps as f64;
+            let mut s = [x[0], x[1], x[2], x[3], x[4]];
+            let mut j = SMatrix::<f64, 5, 5>::identity();
+            for _ in 0..nsteps {
+                rk4_step(&mut s, &mut j, h, b);
+            }
+            let mut out = Vecd::<D>::zeros();
+            let mut jac = Matd::<D>::zeros();
+            for r in 0..5 {
+                out[r] = s[r];
+                for c in 0..5 {
+                    jac[(r, c)] = j[(r, c)];
+                }
+            }
+            (out, jac)
+        }
+        _ => straight(x, dz),
+    }
+}
+
+/// Straight-line transport over dz: x += tx dz, y += ty dz.
+pub fn straight<const D: usize>(x: &Vecd<D>, dz: f64) -> (Vecd<D>, Matd<D>) {
+    let mut out = *x;
+    out[0] += x[2] * dz;
+    out[1] += x[3] * dz;
+    let mut f = Matd::<D>::identity();
+    f[(0, 2)] = dz;
+    f[(1, 3)] = dz;
+    (out, f)
+}
+
+/// Right-hand side ds/dz of the equations of motion and its Jacobian.
+fn rhs(s: &[f64; 5], b: &Vector3<f64>) -> ([f64; 5], SMatrix<f64, 5, 5>) {
+    let (tx, ty, qop) = (s[2], s[3], s[4]);
+    let n = (1.0 + tx * tx + ty * ty).sqrt();
+    let a0 = tx * ty * b[0] - (1.0 + tx * tx) * b[1] + ty * b[2];
+    let b0 = (1.0 + ty * ty) * b[0] - tx * ty * b[1] - tx * b[2];
+    let (a, bb) = (n * a0, n * b0);
+    let k = KAPPA * qop;
+    let f = [tx, ty, k * a, k * bb, 0.0];
+    let da_dtx = tx / n * a0 + n * (ty * b[0] - 2.0 * tx * b[1]);
+    let da_dty = ty / n * a0 + n * (tx * b[0] + b[2]);
+    let db_dtx = tx / n * b0 + n * (-ty * b[1] - b[2]);
+    let db_dty = ty / n * b0 + n * (2.0 * ty * b[0] - tx * b[1]);
+    let mut df = SMatrix::<f64, 5, 5>::zeros();
+    df[(0, 2)] = 1.0;
+    df[(1, 3)] = 1.0;
+    df[(2, 2)] = k * da_dtx;
+    df[(2, 3)] = k * da_dty;
+    df[(2, 4)] = KAPPA * a;
+    df[(3, 2)] = k * db_dtx;
+    df[(3, 3)] = k * db_dty;
+    df[(3, 4)] = KAPPA * bb;
+    (f, df)
+}
+
+fn rk4_step(s: &mut [f64; 5], j: &mut SMatrix<f64, 5, 5>, h: f64, b: &Vector3<f64>) {
+    let add = |s: &[f64; 5], k: &[f64; 5], c: f64| -> [f64; 5] {
+        let mut o = *s;
+        for i in 0..5 {
+            o[i] += c * k[i];
+        }
+        o
+    };
+    let (k1, d1) = rhs(s, b);
+    let j1 = d1 * *j;
+    let s2 = add(s, &k1, 0.5 * h);
+    let (k2, d2) = rhs(&s2, b);
+    let j2 = d2 * (*j + j1 * (0.5 * h));
+    let s3 = add(s, &k2, 0.5 * h);
+    let (k3, d3) = rhs(&s3, b);
+    let j3 = d3 * (*j + j2 * (0.5 * h));
+    let s4 = add(s, &k3, h);
+    let (k4, d4) = rhs(&s4, b);
+    let j4 = d4 * (*j + j3 * h);
+    for i in 0..5 {
+        s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+    *j += (j1 + j2 * 2.0 + j3 * 2.0 + j4) * (h / 6.0);
+}
+
+/// Highland: the width of the projected scattering angle [rad].
+/// `x` is the path through the material in radiation lengths.
+pub fn highland_theta0(p: f64, mass: f64, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 0.0;
+    }
+    let beta = p / (p * p + mass * mass).sqrt();
+    13.6e-3 / (beta * p) * x.sqrt() * (1.0 + 0.038 * x.ln())
+}
+
+/// Covariance of the slopes (tx, ty) from a thin scatterer with projected width theta0.
+pub fn slope_noise(tx: f64, ty: f64, theta0: f64) -> [[f64; 2]; 2] {
+    let t2 = theta0 * theta0;
+    let n2 = 1.0 + tx * tx + ty * ty;
+    [[t2 * (1.0 + tx * tx) * n2, t2 * tx * ty * n2], [t2 * tx * ty * n2, t2 * (1.0 + ty * ty) * n2]]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// RK4 in a field along y against an independent integration of the Lorentz force.
+    #[test]
+    fn rk4_matches_helix_in_uniform_field() {
+        let by = 1.1;
+        let b = Vector3::new(0.0, by, 0.0);
+        let (p, q) = (1.5, 1.0);
+        let x0 = SVector::<f64, 5>::new(1.0, 2.0, 0.05, 0.02, q / p);
+        let (x1, _) = propagate(&x0, 0.0, 800.0, Some(&b));
+        // Independent check: integrate the Lorentz force in the path length with a tiny
+        // midpoint step (not the z-parametrised equations the propagator uses).
+        let dir = Vector3::new(0.05, 0.02, 1.0).normalize();
+        let mut pos = Vector3::new(1.0, 2.0, 0.0);
+        let mut d = dir;
+        let ds = 0.001;
+        let kq = KAPPA * q / p;
+        while pos.z < 800.0 {
+            let step = if pos.z + d.z * ds > 800.0 { (800.0 - pos.z) / d.z } else { ds };
+            // midpoint rule on the Lorentz force dd/ds = kq d x B
+            let dm = d + d.cross(&b) * (kq * step * 0.5);
+            pos += dm * step;
+            d += dm.cross(&b) * (kq * step);
+            d /= d.norm();
+        }
+        assert!((x1[0] - pos.x).abs() < 1e-5, "{} {}", x1[0], pos.x);
+        assert!((x1[1] - pos.y).abs() < 1e-5);
+        assert!((x1[2] - d.x / d.z).abs() < 1e-7);
+        assert!((x1[3] - d.y / d.z).abs() < 1e-7);
+    }
+
+    #[test]
+    fn rk4_jacobian_matches_finite_differences() {
+        let b = Vector3::new(0.2, -0.4, 1.1);
+        let x0 = SVector::<f64, 5>::new(1.0, -2.0, 0.2, -0.15, -0.7);
+        let (_, jac) = propagate(&x0, 10.0, 230.0, Some(&b));
+        for c in 0..5 {
+            let eps = 1e-6;
+            let mut xp = x0;
+            xp[c] += eps;
+            let mut xm = x0;
+            xm[c] -= eps;
+            let (fp, _) = propagate(&xp, 10.0, 230.0, Some(&b));
+            let (fm, _) = propagate(&xm, 10.0, 230.0, Some(&b));
+            for r in 0..5 {
+                let fd = (fp[r] - fm[r]) / (2.0 * eps);
+                assert!((fd - jac[(r, c)]).abs() < 1e-6 * (1.0 + fd.abs()), "J[{r},{c}] {fd} vs {}", jac[(r, c)]);
+            }
+        }
+    }
+
+    #[test]
+    fn highland_reference_value() {
+        // 1 GeV/c, beta ~ 1 (mass 0), 1% X0: 13.6e-3 * 0.1 * (1 - 0.038 * 4.605) = 1.1220e-3
+        let t = highland_theta0(1.0, 0.0, 0.01);
+        assert!((t - 13.6e-3 * 0.1 * (1.0 + 0.038 * (0.01f64).ln())).abs() < 1e-15);
+        assert!((t - 1.1220e-3).abs() < 1e-6);
+    }
+}
