@@ -1,1 +1,480 @@
+//! The track fit on a detector: seed, sites (hits and material), iterated
+//! Kalman fit around a reference trajectory, residuals and their covariance.
+//!
+//! Sites are ordered along z. The state at a site is on the lower-z side of the
+//! plane's material: the kink of plane s enters the transport s -> s+1, so
+//! Q_s = F_s G Q_theta G^T F_s^T with G the slope columns. Each iteration
+//! linearises transport and measurement around the previous smoothed states
+//! (Gauss-Newton on the full chi2 of hits and kinks) and moves every site to
+//! the z where the reference crosses its plane.
 
+use crate::geometry::{cross, measure, wrap_angle, Detector, MeasKind};
+use crate::kalman::{hch, smooth, Chain, Matd, Row, Smoothed, Vecd};
+use crate::propagation::{highland_theta0, propagate, slope_noise};
+
+#[derive(Clone, Debug)]
+pub struct FitConfig {
+    /// mass hypothesis for beta in Highland [GeV]
+    pub mass: f64,
+    /// momentum used for the scattering when a track has none [GeV]
+    pub default_p: f64,
+    pub max_iter: usize,
+    /// converged when the chi2 changes by less than this between iterations
+    pub tol_chi2: f64,
+    /// prior widths of the seed: position [mm], slope, q/p [1/GeV]
+    pub seed_sigma: [f64; 3],
+    pub material: bool,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        FitConfig { mass: 0.13957, default_p: 10.0, max_iter: 10, tol_chi2: 1e-3, seed_sigma: [10.0, 0.1, 1.0], material: true }
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Hit {
+    pub plane: usize,
+    pub m: [f64; 2],
+    pub sigma: [f64; 2],
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(i32)]
+pub enum Status {
+    Ok = 0,
+    TooFewMeasurements = 1,
+    NotConverged = 2,
+    Numerical = 3,
+    SeedFailed = 4,
+    ParallelPlane = 5,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct Site {
+    pub plane: usize,
+    pub z: f64,
+    /// index of the hit in the track's hit slice, or -1 for a material site
+    pub hit: i32,
+    /// whether this site carries its plane's material (once per plane)
+    pub material: bool,
+}
+
+#[derive(Clone, Debug, Default)]
+pub struct Workspace<const D: usize> {
+    pub sites: Vec<Site>,
+    pub chain: Chain<D>,
+    pub sm: Smoothed<D>,
+    pub xref: Vec<Vecd<D>>,
+    pub hch: Vec<f64>,
+    hch_buf: Vec<Vecd<D>>,
+    /// first chain row of each hit (in hit order), -1 if the hit is not in the fit
+    pub hit_row: Vec<i32>,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct TrackResult {
+    pub status: Status,
+    pub chi2: f64,
+    pub ndf: i32,
+    pub niter: u32,
+}
+
+/// Straight-line seed (x, y, tx, ty at z_ref) by Gauss-Newton on the hits.
+fn seed_line(det: &Detector, hits: &[Hit], zref: f64) -> Option<[f64; 4]> {
+    // Start: a line through the space points we can form (pixels; radial + azimuthal pairs).
+    let mut pts: Vec<(f64, f64, f64)> = Vec::with_capacity(hits.len());
+    for h in hits {
+        let pl = &det.planes[h.plane];
+        match pl.kind {
+            Some(MeasKind::Pixel) => {
+                let g = pl.origin + pl.rot.column(0) * h.m[0] + pl.rot.column(1) * h.m[1];
+                pts.push((g.x, g.y, g.z));
+            }
+            Some(MeasKind::Azimuthal) => {
+                // pair with the radial hit nearest in z
+                let mut best: Option<(f64, f64)> = None;
+                for o in hits {
+                    let po = &det.planes[o.plane];
+                    if po.kind == Some(MeasKind::Radial) {
+                        let d = (po.origin.z - pl.origin.z).abs();
+                        if best.map_or(true, |b| d < b.0) {
+                            best = Some((d, o.m[0]));
+                        }
+                    }
+                }
+                if let Some((_, r)) = best {
+                    let (s, c) = h.m[0].sin_cos();
+                    let g = pl.origin + pl.rot.column(0) * (r * c) + pl.rot.column(1) * (r * s);
+                    pts.push((g.x, g.y, g.z));
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut par = [0.0; 4];
+    if pts.len() >= 2 {
+        // least squares x = a + t (z - zref) in x and y separately
+        let n = pts.len() as f64;
+        let (mut sz, mut szz, mut sx, mut sxz, mut sy, mut syz) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0);
+        for &(x, y, z) in &pts {
+            let dz = z - zref;
+            sz += dz;
+            szz += dz * dz;
+            sx += x;
+            sxz += x * dz;
+            sy += y;
+            syz += y * dz;
+        }
+        let det_ = n * szz - sz * sz;
+        if det_.abs() > 1e-9 * n * szz.max(1.0) {
+            par = [(sx * szz - sz * sxz) / det_, (sy * szz - sz * syz) / det_, (n * sxz - sz * sx) / det_, (n * syz - sz * sy) / det_];
+        } else {
+            par = [sx / n, sy / n, 0.0, 0.0];
+        }
+    } else if pts.len() == 1 {
+        par = [pts[0].0, pts[0].1, 0.0, 0.0];
+    }
+    // Gauss-Newton on the measurement model itself.
+    for _ in 0..10 {
+        let mut a = nalgebra::Matrix4::<f64>::zeros();
+        let mut g = nalgebra::Vector4::<f64>::zeros();
+        for hit in hits {
+            let pl = &det.planes[hit.plane];
+            let kind = pl.kind?;
+            let c = cross(pl, par[0], par[1], zref, par[2], par[3])?;
+            let mut hv = [0.0; 2];
+            let mut dh = [[0.0; 4]; 2];
+            let k = measure(kind, &c, &mut hv, &mut dh);
+            for r in 0..k {
+                let mut res = hit.m[r] - hv[r];
+                if kind == MeasKind::Azimuthal {
+                    res = wrap_angle(res);
+                }
+                let w = 1.0 / (hit.sigma[r] * hit.sigma[r]);
+                let d = nalgebra::Vector4::new(dh[r][0], dh[r][1], dh[r][2], dh[r][3]);
+                a += d * d.transpose() * w;
+                g += d * (res * w);
+            }
+        }
+        let step = a.cholesky()?.solve(&g);
+        for i in 0..4 {
+            par[i] += step[i];
+        }
+        if step.iter().all(|s| s.abs() < 1e-9) {
+            break;
+        }
+    }
+    if par.iter().all(|p| p.is_finite()) {
+        Some(par)
+    } else {
+        None
+    }
+}
+
+fn momentum_of<const D: usize>(x: &Vecd<D>, p_track: f64, cfg: &FitConfig) -> f64 {
+    if D == 5 {
+        let qop = x[4].abs();
+        if qop > 1e-6 {
+            return (1.0 / qop).clamp(0.01, 1e5);
+        }
+        return if p_track.is_finite() && p_track > 0.0 { p_track } else { cfg.default_p };
+    }
+    if p_track.is_finite() && p_track > 0.0 {
+        p_track
+    } else {
+        cfg.default_p
+    }
+}
+
+/// Fit one track. `p` [GeV] (NaN: unknown) and `q` (0: unknown) seed the
+/// momentum; without field p sets the multiple scattering.
+pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, cfg: &FitConfig, ws: &mut Workspace<D>) -> TrackResult {
+    let fail = |status| TrackResult { status, chi2: 0.0, ndf: 0, niter: 0 };
+    ws.hit_row.clear();
+    ws.hit_row.resize(hits.len(), -1);
+    let nmeas: usize = hits.iter().map(|h| det.planes[h.plane].kind.map_or(0, |k| k.dim())).sum();
+    if nmeas < D + 1 {
+        return fail(Status::TooFewMeasurements);
+    }
+    let zref = hits.iter().map(|h| det.planes[h.plane].origin.z).fold(f64::INFINITY, f64::min);
+    let Some(line) = seed_line(det, hits, zref) else {
+        return fail(Status::SeedFailed);
+    };
+    let qop0 = if D == 5 && q != 0.0 && p.is_finite() && p > 0.0 { q / p } else { 0.0 };
+    let seed_at = |z: f64| -> Vecd<D> {
+        let mut x = Vecd::<D>::zeros();
+        x[0] = line[0] + line[2] * (z - zref);
+        x[1] = line[1] + line[3] * (z - zref);
+        x[2] = line[2];
+        x[3] = line[3];
+        if D == 5 {
+            x[4] = qop0;
+        }
+        x
+    };
+    let crossing_z = |plane: usize| -> Option<(f64, [f64; 2], f64)> {
+        let c = cross(&det.planes[plane], line[0], line[1], zref, line[2], line[3])?;
+        Some((zref + c.dz, c.uv, c.cos_incidence))
+    };
+
+    // Sites: every hit, plus material planes between the first and last hit that the seed crosses.
+    ws.sites.clear();
+    let mut used_planes: Vec<usize> = Vec::with_capacity(hits.len());
+    for (i, h) in hits.iter().enumerate() {
+        let Some((z, _, _)) = crossing_z(h.plane) else {
+            return fail(Status::ParallelPlane);
+        };
+        let first = !used_planes.contains(&h.plane);
+        used_planes.push(h.plane);
+        ws.sites.push(Site { plane: h.plane, z, hit: i as i32, material: first });
+    }
+    let (zlo, zhi) = ws.sites.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| (a.min(s.z), b.max(s.z)));
+    if cfg.material {
+        for (ip, pl) in det.planes.iter().enumerate() {
+            if pl.x_over_x0 > 0.0 && !used_planes.contains(&ip) {
+                if let Some((z, uv, _)) = crossing_z(ip) {
+                    if z > zlo && z < zhi && pl.bounds.contains(uv[0], uv[1]) {
+                        ws.sites.push(Site { plane: ip, z, hit: -1, material: true });
+                    }
+                }
+            }
+        }
+    }
+    ws.sites.sort_by(|a, b| a.z.partial_cmp(&b.z).unwrap_or(std::cmp::Ordering::Equal));
+    let n = ws.sites.len();
+
+    // A straight track through planes perpendicular to z measuring u, v is linear: one pass.
+    let linear = D == 4
+        && ws.sites.iter().all(|s| {
+            let pl = &det.planes[s.plane];
+            let nrm = pl.normal();
+            nrm.x.abs() < 1e-14 && nrm.y.abs() < 1e-14 && matches!(pl.kind, None | Some(MeasKind::Pixel) | Some(MeasKind::Strip))
+        });
+
+    ws.xref.clear();
+    for s in &ws.sites {
+        ws.xref.push(seed_at(s.z));
+    }
+    let field = det.field.as_ref();
+    let mut c0 = Matd::<D>::zeros();
+    let ss = cfg.seed_sigma;
+    for i in 0..D {
+        let s = if i < 2 { ss[0] } else if i < 4 { ss[1] } else { ss[2] };
+        c0[(i, i)] = s * s;
+    }
+
+    let mut prev_chi2 = f64::INFINITY;
+    let mut niter = 0u32;
+    let mut converged = false;
+    for it in 0..cfg.max_iter.max(1) {
+        niter = it as u32 + 1;
+        // Linearise around the reference.
+        let ch = &mut ws.chain;
+        ch.clear();
+        for (si, s) in ws.sites.iter().enumerate() {
+            let xr = &ws.xref[si];
+            let pl = &det.planes[s.plane];
+            let start = ch.rows.len() as u32;
+            if s.hit >= 0 {
+                let hit = &hits[s.hit as usize];
+                let kind = pl.kind.expect("hit on a measuring plane");
+                let Some(c) = cross(pl, xr[0], xr[1], s.z, xr[2], xr[3]) else {
+                    return fail(Status::ParallelPlane);
+                };
+                let mut hv = [0.0; 2];
+                let mut dh = [[0.0; 4]; 2];
+                let k = measure(kind, &c, &mut hv, &mut dh);
+                ws.hit_row[s.hit as usize] = start as i32;
+                for r in 0..k {
+                    let mut h = Vecd::<D>::zeros();
+                    for i in 0..4 {
+                        h[i] = dh[r][i];
+                    }
+                    let mut res = hit.m[r] - hv[r];
+                    if kind == MeasKind::Azimuthal {
+                        res = wrap_angle(res);
+                    }
+                    ch.rows.push(Row { h, v: hit.sigma[r] * hit.sigma[r], m: res + h.dot(xr) });
+                }
+            }
+            ch.site_rows.push((start, ch.rows.len() as u32));
+            if si + 1 < n {
+                let z1 = ws.sites[si + 1].z;
+                let (xp, f) = propagate(xr, s.z, z1, field);
+                ch.b.push(xp - f * xr);
+                let mut q = Matd::<D>::zeros();
+                if cfg.material && s.material && pl.x_over_x0 > 0.0 {
+                    let cosi = {
+                        let nrm = pl.normal();
+                        let d = nalgebra::Vector3::new(xr[2], xr[3], 1.0);
+                        nrm.dot(&d).abs() / d.norm()
+                    };
+                    let theta0 = highland_theta0(momentum_of(xr, p, cfg), cfg.mass, pl.x_over_x0 / cosi.max(1e-6));
+                    let qt = slope_noise(xr[2], xr[3], theta0);
+                    // Q = (F G) Q_theta (F G)^T, G the slope columns
+                    for r in 0..D {
+                        for c in 0..D {
+                            let mut acc = 0.0;
+                            for a in 0..2 {
+                                for b in 0..2 {
+                                    acc += f[(r, 2 + a)] * qt[a][b] * f[(c, 2 + b)];
+                                }
+                            }
+                            q[(r, c)] = acc;
+                        }
+                    }
+                }
+                ch.f.push(f);
+                ch.q.push(q);
+            }
+        }
+        ch.x0 = ws.xref[0];
+        ch.c0 = c0;
+        if smooth(&ws.chain, &mut ws.sm).is_err() {
+            return fail(Status::Numerical);
+        }
+        let chi2 = ws.sm.chi2;
+        if !chi2.is_finite() {
+            return fail(Status::Numerical);
+        }
+        if linear || (it > 0 && (chi2 - prev_chi2).abs() < cfg.tol_chi2) {
+            converged = true;
+            break;
+        }
+        prev_chi2 = chi2;
+        if it + 1 == cfg.max_iter.max(1) {
+            break;
+        }
+        // New reference: the smoothed states, moved to where they cross their planes.
+        for (si, s) in ws.sites.iter_mut().enumerate() {
+            let x = ws.sm.x[si];
+            let pl = &det.planes[s.plane];
+            match cross(pl, x[0], x[1], s.z, x[2], x[3]) {
+                Some(c) if c.dz.is_finite() => {
+                    let (xn, _) = propagate(&x, s.z, s.z + c.dz, field);
+                    ws.xref[si] = xn;
+                    s.z += c.dz;
+                }
+                _ => return fail(Status::ParallelPlane),
+            }
+        }
+    }
+    let ndf = ws.chain.rows.len() as i32 - D as i32;
+    TrackResult { status: if converged { Status::Ok } else { Status::NotConverged }, chi2: ws.sm.chi2, ndf, niter }
+}
+
+impl<const D: usize> Workspace<D> {
+    /// Residual r = m - h(x^n) and R_kk = V - H C^n H^T of one chain row.
+    pub fn residual(&self, row: usize, site: usize) -> (f64, f64) {
+        let r = &self.chain.rows[row];
+        let x = &self.sm.x[site];
+        let res = r.m - r.h.dot(x);
+        let rkk = r.v - r.h.dot(&(self.sm.c[site] * r.h));
+        (res, rkk)
+    }
+
+    /// The site of every chain row.
+    pub fn row_sites(&self) -> Vec<usize> {
+        let mut out = vec![0; self.chain.rows.len()];
+        for (s, &(a, b)) in self.chain.site_rows.iter().enumerate() {
+            for r in a..b {
+                out[r as usize] = s;
+            }
+        }
+        out
+    }
+
+    /// H C H^T over all rows from the global covariance (into self.hch).
+    pub fn compute_hch(&mut self) {
+        hch(&self.chain, &self.sm, &mut self.hch, &mut self.hch_buf);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{Bounds, Plane};
+    use nalgebra::Vector3;
+
+    fn telescope(n: usize, kind: MeasKind, tilt: f64) -> Detector {
+        let planes = (0..n)
+            .map(|i| {
+                let rz = if kind == MeasKind::Strip { (i % 2) as f64 * std::f64::consts::FRAC_PI_2 } else { 0.0 };
+                let rot = nalgebra::Rotation3::from_euler_angles(tilt, 0.5 * tilt, rz).into_inner();
+                Plane { origin: Vector3::new(0.0, 0.0, 20.0 * i as f64), rot, kind: Some(kind), sigma: [0.004, 0.004], x_over_x0: 0.003, bounds: Bounds::None }
+            })
+            .collect();
+        Detector { planes, field: None }
+    }
+
+    fn hits_of(det: &Detector, line: [f64; 4]) -> Vec<Hit> {
+        det.planes
+            .iter()
+            .enumerate()
+            .map(|(i, pl)| {
+                let c = cross(pl, line[0], line[1], 0.0, line[2], line[3]).unwrap();
+                let mut h = [0.0; 2];
+                let mut dh = [[0.0; 4]; 2];
+                measure(pl.kind.unwrap(), &c, &mut h, &mut dh);
+                Hit { plane: i, m: h, sigma: pl.sigma }
+            })
+            .collect()
+    }
+
+    /// Noise-free hits of a straight line are fitted exactly (chi2 ~ 0, state = truth) for
+    /// tilted planes of every kind (non-linear models need the iterations).
+    #[test]
+    fn exact_line_recovered() {
+        let line = [1.5, -2.0, 0.01, 0.02];
+        for kind in [MeasKind::Pixel, MeasKind::Strip] {
+            for tilt in [0.0, 0.2] {
+                let det = telescope(8, kind, tilt);
+                let hits = hits_of(&det, line);
+                let mut ws = Workspace::<4>::default();
+                let r = fit_track(&det, &hits, 5.0, 1.0, &FitConfig::default(), &mut ws);
+                assert_eq!(r.status, Status::Ok, "{kind:?} {tilt}");
+                assert!(r.chi2 < 1e-12, "{kind:?} {tilt}: chi2 {}", r.chi2);
+                let x = ws.sm.x[0];
+                let z0 = ws.sites[0].z;
+                assert!((x[0] - (line[0] + line[2] * z0)).abs() < 1e-9);
+                assert!((x[3] - line[3]).abs() < 1e-10);
+            }
+        }
+    }
+
+    #[test]
+    fn too_few_measurements() {
+        let det = telescope(2, MeasKind::Pixel, 0.0);
+        let hits = hits_of(&det, [0.0, 0.0, 0.0, 0.0]);
+        let mut ws = Workspace::<4>::default();
+        let r = fit_track(&det, &hits, 5.0, 1.0, &FitConfig::default(), &mut ws);
+        assert_eq!(r.status, Status::TooFewMeasurements);
+    }
+
+    #[test]
+    fn field_track_recovered() {
+        let mut det = telescope(10, MeasKind::Pixel, 0.1);
+        det.field = Some(Vector3::new(0.0, 1.0, 0.2));
+        // truth: propagate a state with RK4 through the planes (noise-free, no scattering)
+        let x0 = Vecd::<5>::new(1.0, 2.0, 0.02, -0.01, 1.0 / 2.0);
+        let mut hits = Vec::new();
+        for (i, pl) in det.planes.iter().enumerate() {
+            // iterate to the crossing z
+            let mut z = pl.origin.z;
+            let mut x = x0;
+            for _ in 0..20 {
+                x = propagate(&x0, 0.0, z, det.field.as_ref()).0;
+                let c = cross(pl, x[0], x[1], z, x[2], x[3]).unwrap();
+                z += c.dz;
+            }
+            let c = cross(pl, x[0], x[1], z, x[2], x[3]).unwrap();
+            hits.push(Hit { plane: i, m: c.uv, sigma: pl.sigma });
+        }
+        let mut ws = Workspace::<5>::default();
+        let r = fit_track(&det, &hits, f64::NAN, 0.0, &FitConfig::default(), &mut ws);
+        assert_eq!(r.status, Status::Ok);
+        assert!(r.chi2 < 1e-8, "chi2 {}", r.chi2);
+        assert!((ws.sm.x[0][4] - 0.5).abs() < 1e-6, "qop {}", ws.sm.x[0][4]);
+    }
+}
