@@ -1,0 +1,404 @@
+"""Track fits on a detector: Kalman filter + smoother with the global covariance.
+
+``fit(geometry, hits)`` groups the hits table by (event, track), fits every
+track in Rust in parallel (GIL released) and returns per-track and per-hit
+arrays. Bad input rows fail their own track with a reason naming the row
+(or raise with ``on_bad="raise"``); all other tracks are fitted.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import Geometry
+from .io import Hits, check_hits
+
+KIND_CODE = {"pixel": 0, "strip": 1, "radial": 2, "azimuthal": 3}
+STATUS_OK = "ok"
+
+
+def _core():
+    try:
+        from . import _core as core
+    except ImportError as e:  # pragma: no cover - only without a build
+        raise ImportError("kfalign's Rust extension is not built: run `make test` or `pip install .`") from e
+    return core
+
+
+def _bounds_row(b: Optional[dict]):
+    if not b:
+        return 0, [0.0, 0.0, 0.0, 0.0]
+    if "r" in b or "phi" in b:
+        r = b.get("r", (0.0, np.inf))
+        ph = b.get("phi", (-np.pi, np.pi))
+        if "phi" not in b:
+            ph = (-4.0, 4.0)  # > 2 pi wide: every azimuth
+        return 2, [float(r[0]), float(r[1]), float(ph[0]), float(ph[1])]
+    u = b.get("u", (-np.inf, np.inf))
+    v = b.get("v", (-np.inf, np.inf))
+    return 1, [float(u[0]), float(u[1]), float(v[0]), float(v[1])]
+
+
+def build_detector(geometry: Geometry):
+    """The Rust detector: modules (plane index = position in geometry.modules), then scatterers."""
+    planes = list(geometry.modules) + list(geometry.scatterers)
+    n = len(planes)
+    origin = np.zeros((n, 3))
+    rot = np.zeros((n, 3, 3))
+    kind = np.full(n, -1, np.int32)
+    sigma = np.ones((n, 2))
+    xx0 = np.zeros(n)
+    bkind = np.zeros(n, np.int32)
+    bounds = np.zeros((n, 4))
+    for i, p in enumerate(planes):
+        origin[i] = p.position
+        rot[i] = p.rotation
+        xx0[i] = p.x_over_x0
+        bkind[i], bounds[i] = _bounds_row(p.bounds)
+        if i < len(geometry.modules):
+            kind[i] = KIND_CODE[p.measurement]
+            res = np.asarray(p.resolution, float).ravel()
+            sigma[i, : len(res)] = res
+    fld = None if geometry.field is None else np.asarray(geometry.field, float)
+    return _core().Detector(origin, rot, kind, sigma, xx0, bkind, bounds, fld)
+
+
+@dataclass
+class FitOptions:
+    """Settings of the track fit."""
+
+    momentum: float = 10.0  # GeV, for the scattering of tracks without a p column (and the start in a field)
+    mass: float = 0.13957  # GeV, mass hypothesis for beta in Highland
+    max_iterations: int = 10
+    tol_chi2: float = 1e-3  # converged when the chi2 changes less than this
+    seed_sigma: tuple = (10.0, 0.1, 1.0)  # prior widths: position mm, slope, q/p 1/GeV
+    material: bool = True
+
+    def core_kwargs(self) -> dict:
+        if not (np.isfinite(self.momentum) and self.momentum > 0):
+            raise InputError(f"fit options: momentum must be > 0 GeV, got {self.momentum}")
+        if not (np.isfinite(self.mass) and self.mass >= 0):
+            raise InputError(f"fit options: mass must be >= 0 GeV, got {self.mass}")
+        if int(self.max_iterations) < 1:
+            raise InputError(f"fit options: max_iterations must be >= 1, got {self.max_iterations}")
+        return dict(mass=float(self.mass), default_p=float(self.momentum), max_iter=int(self.max_iterations),
+                    tol_chi2=float(self.tol_chi2), seed_sigma=tuple(float(s) for s in self.seed_sigma),
+                    material=bool(self.material))
+
+
+@dataclass
+class PreparedHits:
+    """The hits grouped by track, in the arrays the core takes."""
+
+    order: np.ndarray  # row of the hits table for each sorted hit
+    offsets: np.ndarray  # (T+1,) into the sorted hits
+    event: np.ndarray
+    track: np.ndarray
+    plane: np.ndarray
+    m: np.ndarray
+    sigma: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    bad: list  # per track: None or the reason it cannot be fitted
+    n_meas: np.ndarray  # measured coordinates per track
+
+
+def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "fail") -> PreparedHits:
+    """Validate and group the hits (one entry per track, ordered by event and track)."""
+    if on_bad not in ("fail", "raise"):
+        raise ValueError("on_bad must be 'fail' or 'raise'")
+    src = hits.source or "hits"
+    problems = check_hits(hits, geometry)
+    if problems and on_bad == "raise":
+        raise InputError(f"{src}: {problems[0][1]}" + (f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""))
+    order = np.lexsort((hits.track, hits.event))
+    ev, tr = hits.event[order], hits.track[order]
+    n = len(order)
+    if n:
+        new = np.ones(n, bool)
+        new[1:] = (ev[1:] != ev[:-1]) | (tr[1:] != tr[:-1])
+        starts = np.flatnonzero(new)
+    else:
+        starts = np.zeros(0, np.int64)
+    offsets = np.append(starts, n).astype(np.int64)
+    nt = len(starts)
+    # plane index of each hit (unknown modules map to 0; their tracks are marked bad)
+    ids = np.array([m.id for m in geometry.modules], np.int64)
+    sort_ids = np.argsort(ids)
+    mod = hits.module[order].astype(np.int64)
+    pos = np.clip(np.searchsorted(ids[sort_ids], mod), 0, len(ids) - 1)
+    known = ids[sort_ids][pos] == mod
+    plane = np.where(known, sort_ids[pos], 0).astype(np.int64)
+    res = np.ones((len(ids), 2))
+    dims = np.zeros(len(ids), np.int64)
+    for i, mdl in enumerate(geometry.modules):
+        r = np.asarray(mdl.resolution, float).ravel()
+        res[i, : len(r)] = r
+        dims[i] = mdl.dim
+    su, sv = hits.sigma_u[order], hits.sigma_v[order]
+    sigma = np.stack([np.where(np.isfinite(su), su, res[plane, 0]), np.where(np.isfinite(sv), sv, res[plane, 1])], axis=1)
+    u, v = hits.u[order], hits.v[order]
+    m = np.stack([np.nan_to_num(u), np.where(dims[plane] == 2, np.nan_to_num(v), 0.0)], axis=1)
+    dim_hit = np.where(known, dims[plane], 0)
+    n_meas = np.add.reduceat(dim_hit, starts) if nt else np.zeros(0, np.int64)
+
+    bad: list = [None] * nt
+    if problems:
+        inv = np.empty(n, np.int64)
+        inv[order] = np.arange(n)
+        track_of_sorted = np.repeat(np.arange(nt), np.diff(offsets))
+        for row, reason in problems:
+            t = track_of_sorted[inv[row]]
+            if bad[t] is None:
+                bad[t] = f"bad input: {src}: {reason}"
+    # per-track momentum and charge: the contract repeats them on every hit of a track
+    pr, qr = hits.p[order], hits.q[order].astype(np.float64)
+    p = pr[starts] if nt else np.zeros(0)
+    q = qr[starts] if nt else np.zeros(0)
+    if nt:
+        t_of = np.repeat(np.arange(nt), np.diff(offsets))
+        p_first = np.repeat(p, np.diff(offsets))
+        q_first = np.repeat(q, np.diff(offsets))
+        incons_p = ~((pr == p_first) | (np.isnan(pr) & np.isnan(p_first)))
+        incons_q = qr != q_first
+        for name, mask in (("p", incons_p), ("q", incons_q)):
+            for k in np.flatnonzero(mask)[:1000]:
+                t = t_of[k]
+                if bad[t] is None:
+                    msg = (f"bad input: {src}: row {int(order[k])} (event {int(ev[k])}, track {int(tr[k])}): "
+                           f"{name} differs between the hits of the track")
+                    if on_bad == "raise":
+                        raise InputError(msg[len("bad input: "):])
+                    bad[t] = msg
+    d = geometry.state_dim
+    for t in np.flatnonzero(n_meas < d + 1):
+        if bad[t] is None:
+            msg = (f"too few measurements: {src}: event {int(ev[starts[t]])}, track {int(tr[starts[t]])} has "
+                   f"{int(n_meas[t])} measured coordinates, a {d}-parameter state needs at least {d + 1}")
+            if on_bad == "raise":
+                raise InputError(msg[len("too few measurements: "):])
+            bad[t] = msg
+    return PreparedHits(order=order, offsets=offsets, event=ev[starts], track=tr[starts], plane=plane, m=m,
+                        sigma=sigma, p=p, q=q, bad=bad, n_meas=n_meas)
+
+
+@dataclass
+class ResidualCovariance:
+    """The full residual covariance of one track over its measured coordinates."""
+
+    R: np.ndarray  # (n_rows, n_rows) = V - H C H^T
+    rows: np.ndarray  # row of the hits table of each R row
+    coords: np.ndarray  # 0: u, 1: v
+    residuals: np.ndarray  # smoothed residuals r = m - h(x)
+    V: np.ndarray  # measurement variances of the rows
+    site_z: np.ndarray
+    site_states: np.ndarray
+    chi2: float
+    ndf: int
+
+
+@dataclass
+class FitResult:
+    """Per-track arrays (`tracks`) and per-hit arrays in the hits table's row order (`hits`)."""
+
+    tracks: dict
+    hits: dict
+    geometry: Geometry = field(repr=False)
+    options: FitOptions = field(repr=False)
+    _hits_in: Hits = field(repr=False, default=None)
+    _prep: PreparedHits = field(repr=False, default=None)
+
+    @property
+    def ok(self) -> np.ndarray:
+        return self.tracks["status"] == STATUS_OK
+
+    def summary(self) -> dict:
+        """Tracks fitted and failed (by reason), mean chi2/ndf, pull rms per measurement type."""
+        ok = self.ok
+        st = self.tracks["status"]
+        reasons: dict = {}
+        for s in st[~ok]:
+            key = s.split(":")[0]
+            reasons[key] = reasons.get(key, 0) + 1
+        ndf = self.tracks["ndf"][ok]
+        chi2 = self.tracks["chi2"][ok]
+        out = {
+            "tracks": int(len(st)),
+            "fitted": int(ok.sum()),
+            "failed": int((~ok).sum()),
+            "failures": reasons,
+            "mean_chi2_ndf": float(np.sum(chi2) / np.sum(ndf)) if ok.any() and np.sum(ndf) > 0 else float("nan"),
+            "pull_rms": {},
+        }
+        kinds = np.array([m.measurement for m in self.geometry.modules])
+        idx = self.geometry.module_index()
+        mod = self.hits["module"]
+        known = np.array([x in idx for x in np.unique(mod)])
+        if len(mod) and known.all():
+            lut = {k: kinds[v] for k, v in idx.items()}
+            mk = np.vectorize(lut.get, otypes=[object])(mod) if len(mod) else np.zeros(0, object)
+            for kind in np.unique(kinds):
+                sel = mk == kind
+                pu = self.hits["pull_u"][sel]
+                pv = self.hits["pull_v"][sel]
+                vals = np.concatenate([pu[np.isfinite(pu)], pv[np.isfinite(pv)]])
+                if len(vals):
+                    out["pull_rms"][str(kind)] = float(np.sqrt(np.mean(vals**2)))
+        return out
+
+    def residual_covariance(self, event: int, track: int) -> ResidualCovariance:
+        """Refit one track and return its full R = V - H C H^T (theory section 3)."""
+        prep = self._prep
+        sel = np.flatnonzero((prep.event == event) & (prep.track == track))
+        if not len(sel):
+            raise KeyError(f"no track (event {event}, track {track})")
+        t = int(sel[0])
+        if prep.bad[t] is not None:
+            raise InputError(prep.bad[t])
+        a, b = prep.offsets[t], prep.offsets[t + 1]
+        det = build_detector(self.geometry)
+        out = det.track_covariance(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], float(prep.p[t]), float(prep.q[t]),
+                                   **self.options.core_kwargs())
+        if "R" not in out:
+            raise RuntimeError(f"track (event {event}, track {track}) failed: {_core().STATUS_NAMES[out['status']]}")
+        rh = out["row_hit"]
+        sig = prep.sigma[a:b]
+        return ResidualCovariance(R=out["R"], rows=prep.order[a:b][rh], coords=out["row_coord"], residuals=out["residual"],
+                                  V=sig[rh, out["row_coord"]] ** 2, site_z=out["site_z"], site_states=out["site_states"],
+                                  chi2=float(out["chi2"]), ndf=int(out["ndf"]))
+
+    def write(self, outdir) -> None:
+        """DIR/tracks.parquet and DIR/residuals.parquet."""
+        import os
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        os.makedirs(outdir, exist_ok=True)
+        t = self.tracks
+        d = t["state"].shape[1]
+        names = ["x", "y", "tx", "ty", "qop"][:d]
+        cols = {
+            "event": pa.array(t["event"], pa.int64()),
+            "track": pa.array(t["track"], pa.int64()),
+            "chi2": pa.array(t["chi2"]),
+            "ndf": pa.array(t["ndf"], pa.int32()),
+            "status": pa.array(list(t["status"]), pa.string()),
+            "z": pa.array(t["z"]),
+        }
+        for i, nme in enumerate(names):
+            cols[nme] = pa.array(t["state"][:, i])
+        for i, nme in enumerate(names):
+            cols[f"err_{nme}"] = pa.array(np.sqrt(np.abs(t["covariance"][:, i, i])))
+        _write_atomic(pa.table(cols), os.path.join(outdir, "tracks.parquet"), pq)
+        h = self.hits
+        rcols = {
+            "event": pa.array(h["event"], pa.int64()),
+            "track": pa.array(h["track"], pa.int64()),
+            "module": pa.array(h["module"], pa.int32()),
+            "res_u": pa.array(h["res_u"]),
+            "res_v": pa.array(h["res_v"]),
+            "pull_u": pa.array(h["pull_u"]),
+            "pull_v": pa.array(h["pull_v"]),
+        }
+        _write_atomic(pa.table(rcols), os.path.join(outdir, "residuals.parquet"), pq)
+
+
+def _write_atomic(table, path, pq) -> None:
+    import os
+
+    tmp = f"{path}.tmp{os.getpid()}"
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: Optional[FitOptions] = None,
+        on_bad: str = "fail", progress: bool = False, chunk_tracks: int = 100_000, **kwargs) -> FitResult:
+    """Fit every track of `hits` on `geometry`.
+
+    threads: worker threads (None: all cores). options / kwargs: FitOptions fields
+    (momentum, mass, max_iterations, tol_chi2, seed_sigma, material).
+    on_bad: "fail" (a track with bad input gets a failed status naming the row) or
+    "raise" (InputError at the first bad row).
+    """
+    options = options or FitOptions()
+    for k, v in kwargs.items():
+        if not hasattr(options, k):
+            raise TypeError(f"fit() got an unexpected keyword argument {k!r}")
+        setattr(options, k, v)
+    core_kw = options.core_kwargs()
+    prep = prepare(geometry, hits, options, on_bad)
+    det = build_detector(geometry)
+    nt = len(prep.event)
+    d = geometry.state_dim
+    good = np.array([b is None for b in prep.bad], bool)
+    gidx = np.flatnonzero(good)
+    chi2 = np.zeros(nt)
+    ndf = np.zeros(nt, np.int32)
+    niter = np.zeros(nt, np.int32)
+    z = np.full(nt, np.nan)
+    state = np.full((nt, d), np.nan)
+    cov = np.full((nt, d, d), np.nan)
+    codes = np.full(nt, -1, np.int32)
+    nh = len(prep.order)
+    res = np.full((nh, 2), np.nan)
+    pull = np.full((nh, 2), np.nan)
+    names = _core().STATUS_NAMES
+    chunks = [gidx[i : i + chunk_tracks] for i in range(0, len(gidx), chunk_tracks)] or []
+    bar = None
+    if progress and len(chunks) > 1:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(gidx), unit="track", desc="fit")
+    for ch in chunks:
+        lens = prep.offsets[ch + 1] - prep.offsets[ch]
+        rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in ch]) if len(ch) < 64 else \
+            _ranges(prep.offsets[ch], lens)
+        off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+        out = det.fit(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[ch], prep.q[ch],
+                      threads=int(threads or 0), **core_kw)
+        codes[ch] = out["status"]
+        chi2[ch] = out["chi2"]
+        ndf[ch] = out["ndf"]
+        niter[ch] = out["niter"]
+        z[ch] = out["z"]
+        state[ch] = out["state"]
+        cov[ch] = out["covariance"]
+        res[rows] = out["residual"]
+        pull[rows] = out["pull"]
+        if bar is not None:
+            bar.update(len(ch))
+    if bar is not None:
+        bar.close()
+    status = np.empty(nt, dtype=object)
+    for t in range(nt):
+        status[t] = prep.bad[t] if prep.bad[t] is not None else names[codes[t]]
+    failed = codes > 0
+    chi2[~good | failed] = np.nan
+    # per-hit arrays back in the input row order
+    inv = np.empty(nh, np.int64)
+    inv[prep.order] = np.arange(nh)
+    hit_out = {
+        "event": hits.event,
+        "track": hits.track,
+        "module": hits.module,
+        "res_u": res[inv, 0],
+        "res_v": res[inv, 1],
+        "pull_u": pull[inv, 0],
+        "pull_v": pull[inv, 1],
+    }
+    tracks = {"event": prep.event, "track": prep.track, "chi2": chi2, "ndf": ndf, "status": status, "niter": niter,
+              "z": z, "state": state, "covariance": cov, "n_hits": np.diff(prep.offsets)}
+    return FitResult(tracks=tracks, hits=hit_out, geometry=geometry, options=options, _hits_in=hits, _prep=prep)
+
+
+def _ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(s, s + l) for each (s, l), vectorised."""
+    total = int(lens.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    base = np.repeat(starts - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
+    return base + np.arange(total)

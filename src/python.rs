@@ -1,0 +1,362 @@
+//! PyO3 bindings: a `Detector` built from arrays, batch fits over tracks in
+//! parallel (GIL released), and the full residual covariance of one track.
+//! Validation of user input happens in the Python layer, which names files and
+//! rows; here we only check shapes and guard against panics.
+
+use nalgebra::{Matrix3, Vector3};
+use numpy::ndarray::{Array1, Array2, Array3};
+use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
+use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::PyDict;
+use rayon::prelude::*;
+
+use crate::fit::{fit_track, FitConfig, Hit, Status, TrackResult, Workspace};
+use crate::geometry::{Bounds, Detector, MeasKind, Plane};
+
+#[pyclass(frozen, name = "Detector", module = "kfalign._core")]
+pub struct PyDetector {
+    det: Detector,
+}
+
+fn shape_err(what: &str, got: &[usize], want: &str) -> PyErr {
+    PyValueError::new_err(format!("{what}: shape {got:?}, expected {want}"))
+}
+
+#[pymethods]
+impl PyDetector {
+    #[new]
+    #[pyo3(signature = (origin, rotation, kind, sigma, x_over_x0, bounds_kind, bounds, field=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        origin: PyReadonlyArray2<f64>,
+        rotation: PyReadonlyArray3<f64>,
+        kind: PyReadonlyArray1<i32>,
+        sigma: PyReadonlyArray2<f64>,
+        x_over_x0: PyReadonlyArray1<f64>,
+        bounds_kind: PyReadonlyArray1<i32>,
+        bounds: PyReadonlyArray2<f64>,
+        field: Option<PyReadonlyArray1<f64>>,
+    ) -> PyResult<Self> {
+        let (o, r, k, s, x, bk, b) = (origin.as_array(), rotation.as_array(), kind.as_array(), sigma.as_array(), x_over_x0.as_array(), bounds_kind.as_array(), bounds.as_array());
+        let n = o.shape()[0];
+        if o.shape() != [n, 3] {
+            return Err(shape_err("origin", o.shape(), "(P, 3)"));
+        }
+        if r.shape() != [n, 3, 3] {
+            return Err(shape_err("rotation", r.shape(), "(P, 3, 3)"));
+        }
+        if k.len() != n || x.len() != n || bk.len() != n {
+            return Err(PyValueError::new_err("kind, x_over_x0, bounds_kind: length must equal the number of planes"));
+        }
+        if s.shape() != [n, 2] || b.shape() != [n, 4] {
+            return Err(PyValueError::new_err("sigma and bounds must have shapes (P, 2) and (P, 4)"));
+        }
+        let mut planes = Vec::with_capacity(n);
+        for i in 0..n {
+            let kind = MeasKind::from_code(k[i]).ok_or_else(|| PyValueError::new_err(format!("plane {i}: unknown measurement code {}", k[i])))?;
+            let bounds = match bk[i] {
+                0 => Bounds::None,
+                1 => Bounds::Box { u: [b[[i, 0]], b[[i, 1]]], v: [b[[i, 2]], b[[i, 3]]] },
+                2 => Bounds::Polar { r: [b[[i, 0]], b[[i, 1]]], phi: [b[[i, 2]], b[[i, 3]]] },
+                c => return Err(PyValueError::new_err(format!("plane {i}: unknown bounds code {c}"))),
+            };
+            planes.push(Plane {
+                origin: Vector3::new(o[[i, 0]], o[[i, 1]], o[[i, 2]]),
+                rot: Matrix3::from_fn(|a, c| r[[i, a, c]]),
+                kind,
+                sigma: [s[[i, 0]], s[[i, 1]]],
+                x_over_x0: x[i],
+                bounds,
+            });
+        }
+        let field = match field {
+            Some(f) => {
+                let f = f.as_array();
+                if f.len() != 3 {
+                    return Err(shape_err("field", f.shape(), "(3,)"));
+                }
+                Some(Vector3::new(f[0], f[1], f[2]))
+            }
+            None => None,
+        };
+        Ok(PyDetector { det: Detector { planes, field } })
+    }
+
+    #[getter]
+    fn state_dim(&self) -> usize {
+        if self.det.field.is_some() {
+            5
+        } else {
+            4
+        }
+    }
+
+    #[getter]
+    fn n_planes(&self) -> usize {
+        self.det.planes.len()
+    }
+
+    /// Fit many tracks. Hits of track t are rows offsets[t]..offsets[t+1].
+    /// Returns a dict of numpy arrays (see kfalign.fit).
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0, global_cov=false))]
+    #[allow(clippy::too_many_arguments)]
+    fn fit<'py>(
+        &self,
+        py: Python<'py>,
+        plane: PyReadonlyArray1<i64>,
+        m: PyReadonlyArray2<f64>,
+        sigma: PyReadonlyArray2<f64>,
+        offsets: PyReadonlyArray1<i64>,
+        p: PyReadonlyArray1<f64>,
+        q: PyReadonlyArray1<f64>,
+        mass: f64,
+        default_p: f64,
+        max_iter: usize,
+        tol_chi2: f64,
+        seed_sigma: (f64, f64, f64),
+        material: bool,
+        threads: usize,
+        global_cov: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let hits = self.hits(&plane, &m, &sigma)?;
+        let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
+        let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
+        let nt = off.len().saturating_sub(1);
+        if off.first().copied().unwrap_or(0) != 0 || off.last().copied().unwrap_or(0) != hits.len() || off.windows(2).any(|w| w[0] > w[1]) {
+            return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
+        }
+        if p.len() != nt || q.len() != nt {
+            return Err(PyValueError::new_err("p and q need one entry per track"));
+        }
+        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let det = &self.det;
+        let out = py.detach(|| -> Result<Vec<TrackOut>, String> {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
+            Ok(pool.install(|| {
+                if det.field.is_some() {
+                    run_fit::<5>(det, &hits, &off, &p, &q, &cfg, global_cov)
+                } else {
+                    run_fit::<4>(det, &hits, &off, &p, &q, &cfg, global_cov)
+                }
+            }))
+        });
+        let out = out.map_err(PyRuntimeError::new_err)?;
+        let d = self.state_dim();
+        let nh = hits.len();
+        let mut status = Array1::<i32>::zeros(nt);
+        let mut chi2 = Array1::<f64>::zeros(nt);
+        let mut ndf = Array1::<i32>::zeros(nt);
+        let mut niter = Array1::<i32>::zeros(nt);
+        let mut z = Array1::<f64>::zeros(nt);
+        let mut state = Array2::<f64>::zeros((nt, d));
+        let mut cov = Array3::<f64>::zeros((nt, d, d));
+        let mut hchk = Array1::<f64>::zeros(nt);
+        let mut res = Array2::<f64>::from_elem((nh, 2), f64::NAN);
+        let mut pull = Array2::<f64>::from_elem((nh, 2), f64::NAN);
+        let mut rdiag = Array2::<f64>::from_elem((nh, 2), f64::NAN);
+        for (t, o) in out.iter().enumerate() {
+            status[t] = o.res.status as i32;
+            chi2[t] = o.res.chi2;
+            ndf[t] = o.res.ndf;
+            niter[t] = o.res.niter as i32;
+            z[t] = o.z;
+            hchk[t] = o.hch_check;
+            for i in 0..d {
+                state[[t, i]] = o.state[i];
+                for j in 0..d {
+                    cov[[t, i, j]] = o.cov[i * d + j];
+                }
+            }
+            for (k, h) in o.hits.iter().enumerate() {
+                let row = off[t] + k;
+                for c in 0..2 {
+                    res[[row, c]] = h[c];
+                    pull[[row, c]] = h[2 + c];
+                    rdiag[[row, c]] = h[4 + c];
+                }
+            }
+        }
+        let dict = PyDict::new(py);
+        dict.set_item("status", status.into_pyarray(py))?;
+        dict.set_item("chi2", chi2.into_pyarray(py))?;
+        dict.set_item("ndf", ndf.into_pyarray(py))?;
+        dict.set_item("niter", niter.into_pyarray(py))?;
+        dict.set_item("z", z.into_pyarray(py))?;
+        dict.set_item("state", state.into_pyarray(py))?;
+        dict.set_item("covariance", cov.into_pyarray(py))?;
+        dict.set_item("residual", res.into_pyarray(py))?;
+        dict.set_item("pull", pull.into_pyarray(py))?;
+        dict.set_item("r_diag", rdiag.into_pyarray(py))?;
+        if global_cov {
+            dict.set_item("hch_trace", hchk.into_pyarray(py))?;
+        }
+        Ok(dict)
+    }
+
+    /// Fit one track and return its full residual covariance R = V - H C H^T over the
+    /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
+    /// the residuals, and the smoothed states and z of all sites.
+    #[pyo3(signature = (plane, m, sigma, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[allow(clippy::too_many_arguments)]
+    fn track_covariance<'py>(
+        &self,
+        py: Python<'py>,
+        plane: PyReadonlyArray1<i64>,
+        m: PyReadonlyArray2<f64>,
+        sigma: PyReadonlyArray2<f64>,
+        p: f64,
+        q: f64,
+        mass: f64,
+        default_p: f64,
+        max_iter: usize,
+        tol_chi2: f64,
+        seed_sigma: (f64, f64, f64),
+        material: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let hits = self.hits(&plane, &m, &sigma)?;
+        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let dict = PyDict::new(py);
+        if self.det.field.is_some() {
+            single::<5>(py, &self.det, &hits, p, q, &cfg, &dict)?;
+        } else {
+            single::<4>(py, &self.det, &hits, p, q, &cfg, &dict)?;
+        }
+        Ok(dict)
+    }
+}
+
+impl PyDetector {
+    fn hits(&self, plane: &PyReadonlyArray1<i64>, m: &PyReadonlyArray2<f64>, sigma: &PyReadonlyArray2<f64>) -> PyResult<Vec<Hit>> {
+        let (pl, m, s) = (plane.as_array(), m.as_array(), sigma.as_array());
+        let n = pl.len();
+        if m.shape() != [n, 2] || s.shape() != [n, 2] {
+            return Err(PyValueError::new_err("m and sigma must have shape (N, 2)"));
+        }
+        let np = self.det.planes.len() as i64;
+        let mut out = Vec::with_capacity(n);
+        for i in 0..n {
+            if pl[i] < 0 || pl[i] >= np || self.det.planes[pl[i] as usize].kind.is_none() {
+                return Err(PyValueError::new_err(format!("hit {i}: plane index {} is not a measuring plane", pl[i])));
+            }
+            out.push(Hit { plane: pl[i] as usize, m: [m[[i, 0]], m[[i, 1]]], sigma: [s[[i, 0]], s[[i, 1]]] });
+        }
+        Ok(out)
+    }
+}
+
+struct TrackOut {
+    res: TrackResult,
+    z: f64,
+    state: [f64; 5],
+    cov: [f64; 25],
+    /// per hit: residual u, v; pull u, v; R_kk u, v (NaN where not measured)
+    hits: Vec<[f64; 6]>,
+    hch_check: f64,
+}
+
+/// Residuals, pulls and R_kk of every hit of the fitted track in `ws`.
+fn hit_outputs<const D: usize>(ws: &Workspace<D>, nhits: usize) -> Vec<[f64; 6]> {
+    let mut out = vec![[f64::NAN; 6]; nhits];
+    for (s, site) in ws.sites.iter().enumerate() {
+        if site.hit < 0 {
+            continue;
+        }
+        let (a, b) = ws.chain.site_rows[s];
+        for (c, row) in (a..b).enumerate() {
+            let (r, rkk) = ws.residual(row as usize, s);
+            let v = ws.chain.rows[row as usize].v;
+            let o = &mut out[site.hit as usize];
+            o[c] = r;
+            // a coordinate that the track alone determines has R_kk ~ 0 and no pull
+            o[2 + c] = if rkk > 1e-12 * v { r / rkk.sqrt() } else { 0.0 };
+            o[4 + c] = rkk.max(0.0);
+        }
+    }
+    out
+}
+
+fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, global: bool) -> Vec<TrackOut> {
+    (0..off.len() - 1)
+        .into_par_iter()
+        .map_init(Workspace::<D>::default, |ws, t| {
+            let th = &hits[off[t]..off[t + 1]];
+            let res = fit_track::<D>(det, th, p[t], q[t], cfg, ws);
+            let mut o = TrackOut { res, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hits: vec![[f64::NAN; 6]; th.len()], hch_check: f64::NAN };
+            if matches!(res.status, Status::Ok | Status::NotConverged) {
+                o.z = ws.sites[0].z;
+                for i in 0..D {
+                    o.state[i] = ws.sm.x[0][i];
+                    for j in 0..D {
+                        o.cov[i * D + j] = ws.sm.c[0][(i, j)];
+                    }
+                }
+                o.hits = hit_outputs(ws, th.len());
+                if global {
+                    ws.compute_hch();
+                    let nr = ws.chain.rows.len();
+                    o.hch_check = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
+                }
+            }
+            o
+        })
+        .collect()
+}
+
+fn single<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, q: f64, cfg: &FitConfig, dict: &Bound<'_, PyDict>) -> PyResult<()> {
+    let mut ws = Workspace::<D>::default();
+    let res = fit_track::<D>(det, hits, p, q, cfg, &mut ws);
+    dict.set_item("status", res.status as i32)?;
+    dict.set_item("chi2", res.chi2)?;
+    dict.set_item("ndf", res.ndf)?;
+    if !matches!(res.status, Status::Ok | Status::NotConverged) {
+        return Ok(());
+    }
+    ws.compute_hch();
+    let nr = ws.chain.rows.len();
+    let mut r = Array2::<f64>::zeros((nr, nr));
+    let mut row_hit = Array1::<i64>::from_elem(nr, -1);
+    let mut row_coord = Array1::<i64>::zeros(nr);
+    let mut resid = Array1::<f64>::zeros(nr);
+    let sites = ws.row_sites();
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (a, b) = ws.chain.site_rows[s];
+        for (c, row) in (a..b).enumerate() {
+            row_hit[row as usize] = site.hit as i64;
+            row_coord[row as usize] = c as i64;
+        }
+    }
+    for a in 0..nr {
+        resid[a] = ws.residual(a, sites[a]).0;
+        for b in 0..nr {
+            let v = if a == b { ws.chain.rows[a].v } else { 0.0 };
+            r[[a, b]] = v - ws.hch[a * nr + b];
+        }
+    }
+    let n = ws.sites.len();
+    let mut states = Array2::<f64>::zeros((n, D));
+    let mut z = Array1::<f64>::zeros(n);
+    let mut plane = Array1::<i64>::zeros(n);
+    for s in 0..n {
+        z[s] = ws.sites[s].z;
+        plane[s] = ws.sites[s].plane as i64;
+        for i in 0..D {
+            states[[s, i]] = ws.sm.x[s][i];
+        }
+    }
+    dict.set_item("R", r.into_pyarray(py))?;
+    dict.set_item("row_hit", row_hit.into_pyarray(py))?;
+    dict.set_item("row_coord", row_coord.into_pyarray(py))?;
+    dict.set_item("residual", resid.into_pyarray(py))?;
+    dict.set_item("site_states", states.into_pyarray(py))?;
+    dict.set_item("site_z", z.into_pyarray(py))?;
+    dict.set_item("site_plane", plane.into_pyarray(py))?;
+    Ok(())
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PyDetector>()?;
+    m.add("STATUS_NAMES", vec!["ok", "too few measurements", "not converged", "numerical failure", "seed failed", "track parallel to a plane"])?;
+    Ok(())
+}
