@@ -6,6 +6,7 @@ w = 0); orientation [a, b, c] means R = Rz(c) @ Ry(b) @ Rx(a).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -84,9 +85,10 @@ class Geometry:
     name: str
     modules: list
     field: Optional[np.ndarray] = None  # (3,) tesla; None: no field
-    scatterers: list = field(default_factory=list)
-    alignables: list = field(default_factory=list)
-    constraints: dict = field(default_factory=dict)
+    # dataclasses.field: the attribute `field` above shadows the name inside this class body
+    scatterers: list = dataclasses.field(default_factory=list)
+    alignables: list = dataclasses.field(default_factory=list)
+    constraints: dict = dataclasses.field(default_factory=dict)
     source: Optional[str] = None  # file it was read from, for messages
 
     def __post_init__(self):

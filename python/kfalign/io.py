@@ -1,10 +1,61 @@
-"""Reading and writing the contract's files: geometry (YAML/JSON), hits (Parquet), constants (JSON)."""
+"""Reading and writing the contract's files: geometry (YAML/JSON), hits (Parquet), constants (JSON).
+
+The contract is ``spec/formats.md``. Readers accept exactly it (extra keys and
+columns are ignored); every problem with user input is an :class:`InputError`
+whose message starts with the file path and names the module, row, column or
+alignable concerned, e.g.::
+
+    geom.yaml: modules[3] (id 7): resolution must be > 0, got -0.01
+    hits.parquet: row 17 (event 3, track 1, module 5): sigma_u must be > 0, got -0.002
+
+Writers produce files that their reader reads back exactly (floats are written
+with ``repr`` precision) and replace the target atomically.
+"""
 from __future__ import annotations
 
+import json
+import math
+import os
+import re
+import secrets
 from dataclasses import dataclass
-from typing import Optional
+from pathlib import Path
+from typing import Callable, Optional
 
 import numpy as np
+import yaml
+
+from .errors import InputError
+from .geometry import (
+    DOFS,
+    MEAS_DIM,
+    MEASUREMENTS,
+    Alignable,
+    Geometry,
+    Module,
+    Scatterer,
+    rotation_from_orientation,
+)
+
+__all__ = [
+    "Hits",
+    "read_geometry",
+    "write_geometry",
+    "geometry_to_dict",
+    "read_hits",
+    "write_hits",
+    "check_hits",
+    "bad_hits_mask",
+    "read_constants",
+    "write_constants",
+    "CONSTANTS_FORMAT",
+]
+
+CONSTANTS_FORMAT = "alignment-constants/1"
+FIELD_TYPES = ("none", "constant")
+FRAMES = ("local", "global")
+ROTATION_TOL = 1e-6
+_INT32 = np.iinfo(np.int32)
 
 
 @dataclass
@@ -47,3 +98,978 @@ class Hits:
 
     def __len__(self) -> int:
         return len(self.event)
+
+    COLUMNS = ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex")
+
+    def columns(self) -> dict:
+        """The ten contract columns by name."""
+        return {c: getattr(self, c) for c in self.COLUMNS}
+
+
+# --------------------------------------------------------------------------
+# small helpers
+
+
+def _short(x, limit: int = 60) -> str:
+    s = repr(x)
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _typename(x) -> str:
+    return {dict: "mapping", list: "list", str: "string", bool: "boolean", type(None): "null"}.get(
+        type(x), type(x).__name__
+    )
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _is_int(x) -> bool:
+    return isinstance(x, int) and not isinstance(x, bool)
+
+
+def _fmt(x) -> str:
+    """A number as it appears in messages: full precision, ints without '.0'."""
+    if isinstance(x, (bool, np.bool_)):
+        return str(bool(x))
+    if isinstance(x, (int, np.integer)):
+        return str(int(x))
+    return repr(float(x))
+
+
+def _list_names(names, limit: int = 12) -> str:
+    names = list(names)
+    s = ", ".join(str(n) for n in names[:limit])
+    return s + (f", ... ({len(names)} in all)" if len(names) > limit else "")
+
+
+def _is_scalar(x) -> bool:
+    return x is None or isinstance(x, (str, int, float, bool))
+
+
+def _json_pretty(x, indent: int = 0) -> str:
+    """JSON with one entry per line, but lists of numbers and flat mappings inline (matrix: a row per line)."""
+    pad, inner = " " * indent, " " * (indent + 2)
+    if isinstance(x, dict):
+        if not x or all(_is_scalar(v) for v in x.values()):
+            return json.dumps(x, allow_nan=False)
+        items = [f"{inner}{json.dumps(str(k))}: {_json_pretty(v, indent + 2)}" for k, v in x.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(x, (list, tuple)):
+        if all(_is_scalar(v) for v in x):
+            return json.dumps(list(x), allow_nan=False)
+        return "[\n" + ",\n".join(inner + _json_pretty(v, indent + 2) for v in x) + "\n" + pad + "]"
+    return json.dumps(x, allow_nan=False)
+
+
+def _read_text(path) -> str:
+    src = str(path)
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{src}: file not found") from None
+    except IsADirectoryError:
+        raise InputError(f"{src}: is a directory, not a file") from None
+    except OSError as e:
+        raise InputError(f"{src}: cannot read file: {e.strerror or e}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        line = data[: e.start].count(b"\n") + 1
+        raise InputError(f"{src}: not UTF-8 text (bad byte at line {line})") from None
+
+
+def _atomic_write(path, write: Callable) -> None:
+    """Write via ``write(binary_file)`` to a temporary file next to ``path``, then os.replace it."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    base = os.path.basename(path)
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
+    while True:
+        tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
+        try:
+            fd = os.open(tmp, flags, 0o666)  # the umask applies, as for an ordinary file
+            break
+        except FileExistsError:
+            continue
+        except OSError as e:
+            raise InputError(f"{path}: cannot write: {e.strerror or e}") from None
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        if isinstance(e, OSError):
+            raise InputError(f"{path}: cannot write: {e.strerror or e}") from None
+        raise
+
+
+# --------------------------------------------------------------------------
+# YAML / JSON parsing
+#
+# PyYAML implements YAML 1.1, where `4e-3` is a *string*, `010` is octal 8 and
+# `yes`/`no`/`on`/`off` are booleans. The loader below uses the YAML 1.2 core
+# schema rules for numbers and booleans instead (JSON compatible), and rejects
+# duplicate mapping keys (which YAML forbids and PyYAML silently drops).
+
+_FLOAT_RE = re.compile(
+    r"""^(?:[-+]?[0-9][0-9_]*\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?[0-9][0-9_]*[eE][-+]?[0-9]+
+    |[-+]?\.[0-9][0-9_]*(?:[eE][-+]?[0-9]+)?
+    |[-+]?\.(?:inf|Inf|INF)
+    |\.(?:nan|NaN|NAN))$""",
+    re.X,
+)
+_INT_RE = re.compile(r"^(?:[-+]?[0-9][0-9_]*|[-+]?0x[0-9a-fA-F_]+|[-+]?0o[0-7_]+)$")
+_BOOL_RE = re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$")
+_REPLACED = {"tag:yaml.org,2002:float", "tag:yaml.org,2002:int", "tag:yaml.org,2002:bool"}
+_NEW_RESOLVERS = [
+    ("tag:yaml.org,2002:bool", _BOOL_RE, list("tTfF")),
+    ("tag:yaml.org,2002:int", _INT_RE, list("-+0123456789")),
+    ("tag:yaml.org,2002:float", _FLOAT_RE, list("-+0123456789.")),
+]
+
+
+class _Loader(yaml.SafeLoader):
+    pass
+
+
+_Loader.yaml_implicit_resolvers = {
+    k: [r for r in v if r[0] not in _REPLACED] for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+for _tag, _re, _first in _NEW_RESOLVERS:
+    _Loader.add_implicit_resolver(_tag, _re, _first)
+
+
+def _construct_int(loader, node):
+    s = loader.construct_scalar(node).replace("_", "")
+    sign = -1 if s.startswith("-") else 1
+    s = s.lstrip("+-")
+    if s.startswith("0x"):
+        return sign * int(s[2:], 16)
+    if s.startswith("0o"):
+        return sign * int(s[2:], 8)
+    return sign * int(s, 10)
+
+
+def _construct_map(loader, node):
+    seen = set()
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            dup = key in seen
+        except TypeError:  # unhashable: construct_mapping reports it
+            continue
+        if dup:
+            raise yaml.constructor.ConstructorError(
+                "while constructing a mapping", node.start_mark, f"found duplicate key {key!r}", key_node.start_mark
+            )
+        seen.add(key)
+    return loader.construct_mapping(node, deep=True)
+
+
+_Loader.add_constructor("tag:yaml.org,2002:int", _construct_int)
+_Loader.add_constructor("tag:yaml.org,2002:map", _construct_map)
+
+
+class _Dumper(yaml.SafeDumper):
+    """Quotes every string that either YAML 1.1 or our loader would read as something else."""
+
+
+for _tag, _re, _first in _NEW_RESOLVERS:
+    _Dumper.add_implicit_resolver(_tag, _re, _first)
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _json_pairs(pairs):
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+def _parse_json(src: str, text: str):
+    try:
+        return json.loads(text, object_pairs_hook=_json_pairs)
+    except _DuplicateKey as e:
+        raise InputError(f"{src}: malformed JSON: duplicate key {e.args[0]!r}") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{src}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+
+
+def _parse_yaml(src: str, text: str):
+    try:
+        return yaml.load(text, Loader=_Loader)
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        what = "; ".join(s for s in (e.context, e.problem) if s) or str(e)
+        raise InputError(f"{src}: malformed YAML{where}: {what}") from None
+    except yaml.YAMLError as e:
+        raise InputError(f"{src}: malformed YAML: {e}") from None
+
+
+def _load_document(path):
+    """YAML, or JSON for a .json file (YAML is a superset; JSON is also tried for '{...}' files)."""
+    src = str(path)
+    text = _read_text(path)
+    if src.lower().endswith(".json"):
+        return _parse_json(src, text)
+    try:
+        return _parse_yaml(src, text)
+    except InputError:
+        if text.lstrip().startswith("{"):
+            try:
+                return json.loads(text, object_pairs_hook=_json_pairs)
+            except ValueError:
+                pass
+        raise
+
+
+# --------------------------------------------------------------------------
+# geometry
+
+
+class _GeometryReader:
+    def __init__(self, src: str):
+        self.src = src
+
+    def fail(self, where: str, msg: str):
+        raise InputError(f"{self.src}: {where}: {msg}" if where else f"{self.src}: {msg}")
+
+    # -- scalars and vectors
+    def mapping(self, where, x, what="an entry"):
+        if not isinstance(x, dict):
+            self.fail(where, f"must be a mapping (key: value), got {_typename(x)} {_short(x)}")
+        return x
+
+    def required(self, where, d, key):
+        if d.get(key) is None:
+            self.fail(where, f"missing required key '{key}'")
+        return d[key]
+
+    def number(self, where, key, x):
+        if not _is_number(x):
+            self.fail(where, f"{key} must be a number, got {_typename(x)} {_short(x)}")
+        x = float(x)
+        if not math.isfinite(x):
+            self.fail(where, f"{key} must be finite, got {x!r}")
+        return x
+
+    def vector(self, where, key, x, n):
+        if not isinstance(x, (list, tuple)) or len(x) != n:
+            got = f"{len(x)} values" if isinstance(x, (list, tuple)) else f"{_typename(x)} {_short(x)}"
+            self.fail(where, f"{key} must be a list of {n} numbers, got {got}")
+        return np.array([self.number(where, f"{key}[{k}]", v) for k, v in enumerate(x)], dtype=np.float64)
+
+    def string(self, where, key, x):
+        if not isinstance(x, str):
+            self.fail(where, f"{key} must be a string, got {_typename(x)} {_short(x)} (quote it)")
+        return x
+
+    def choice(self, where, key, x, valid):
+        if not isinstance(x, str) or x not in valid:
+            self.fail(where, f"unknown {key} {_short(x)}; valid: {', '.join(valid)}")
+        return x
+
+    # -- pieces
+    def rotation(self, where, d):
+        has_o, has_r = d.get("orientation") is not None, d.get("rotation") is not None
+        if has_o and has_r:
+            self.fail(where, "give either 'orientation' or 'rotation', not both")
+        if not has_o and not has_r:
+            self.fail(where, "missing required key 'orientation' or 'rotation' (exactly one of them)")
+        if has_o:
+            a, b, c = self.vector(where, "orientation", d["orientation"], 3)
+            return rotation_from_orientation(a, b, c)
+        rows = d["rotation"]
+        if not isinstance(rows, (list, tuple)) or len(rows) != 3:
+            got = f"{len(rows)} rows" if isinstance(rows, (list, tuple)) else f"{_typename(rows)} {_short(rows)}"
+            self.fail(where, f"rotation must be a 3x3 matrix (a list of 3 rows of 3 numbers), got {got}")
+        R = np.array([self.vector(where, f"rotation[{k}]", r, 3) for k, r in enumerate(rows)])
+        ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        if ortho > ROTATION_TOL:
+            self.fail(where, f"rotation is not orthonormal (max |R^T R - 1| = {ortho:.3g} > {ROTATION_TOL:g})")
+        det = float(np.linalg.det(R))
+        if abs(det - 1.0) > ROTATION_TOL:
+            self.fail(where, f"rotation must have determinant +1 (a proper rotation), got {det:.9g}")
+        return R
+
+    def bounds(self, where, b):
+        if b is None:
+            return None
+        hint = "{u: [lo, hi], v: [lo, hi]} or {r: [lo, hi], phi: [lo, hi]} (either key alone allowed)"
+        if not isinstance(b, dict):
+            self.fail(where, f"bounds must be a mapping {hint}, got {_typename(b)} {_short(b)}")
+        if not b:
+            return None
+        cart = [k for k in ("u", "v") if k in b]
+        polar = [k for k in ("r", "phi") if k in b]
+        if cart and polar:
+            self.fail(where, f"bounds mixes u/v with r/phi; use {hint}")
+        if not cart and not polar:
+            self.fail(where, f"bounds has none of the keys u, v, r, phi (found: {_list_names(b)}); use {hint}")
+        out = {}
+        for k in cart or polar:
+            lo, hi = self.vector(where, f"bounds.{k}", b[k], 2)
+            if not lo < hi:
+                self.fail(where, f"bounds.{k} must be [lo, hi] with lo < hi, got [{_fmt(lo)}, {_fmt(hi)}]")
+            if k == "r" and lo < 0:
+                self.fail(where, f"bounds.r lower edge must be >= 0, got {_fmt(lo)}")
+            out[k] = (float(lo), float(hi))
+        return out
+
+    def x_over_x0(self, where, d, required=False):
+        if required:
+            self.required(where, d, "x_over_x0")
+        x = d.get("x_over_x0")
+        if x is None:
+            return 0.0
+        x = self.number(where, "x_over_x0", x)
+        if x < 0:
+            self.fail(where, f"x_over_x0 must be >= 0, got {x!r}")
+        return x
+
+    def resolution(self, where, res, meas):
+        k = MEAS_DIM[meas]
+        want = f"{k} number{'s' if k > 1 else ''}"
+        if isinstance(res, (list, tuple)):
+            if len(res) != k:
+                self.fail(where, f"resolution must have {want} for a {meas} module, got {len(res)}")
+            values, keys = list(res), [f"resolution[{j}]" for j in range(k)]
+        elif k == 1 and not isinstance(res, dict):
+            values, keys = [res], ["resolution"]  # a scalar for a 1-D measurement
+        else:
+            self.fail(where, f"resolution must be a list of {want} for a {meas} module, got {_typename(res)} {_short(res)}")
+        out = np.array([self.number(where, key, v) for key, v in zip(keys, values)], dtype=np.float64)
+        for key, v in zip(keys, out):
+            if not v > 0:
+                self.fail(where, f"{key} must be > 0, got {_fmt(v)}")
+        return out
+
+    def module(self, i, m) -> Module:
+        where = f"modules[{i}]"
+        self.mapping(where, m)
+        mid = self.required(where, m, "id")
+        if not _is_int(mid):
+            self.fail(where, f"id must be an integer, got {_typename(mid)} {_short(mid)}")
+        if not _INT32.min <= mid <= _INT32.max:
+            self.fail(where, f"id {mid} does not fit the hits table's int32 module column")
+        where = f"modules[{i}] (id {mid})"
+        position = self.vector(where, "position", self.required(where, m, "position"), 3)
+        rotation = self.rotation(where, m)
+        meas = self.choice(where, "measurement type", self.required(where, m, "measurement"), MEASUREMENTS)
+        resolution = self.resolution(where, self.required(where, m, "resolution"), meas)
+        x0 = self.x_over_x0(where, m)
+        bounds = self.bounds(where, m.get("bounds"))
+        name = m.get("name")
+        if name is not None:
+            name = self.string(where, "name", name)
+        return Module(
+            id=int(mid), position=position, rotation=rotation, measurement=meas, resolution=resolution,
+            x_over_x0=x0, bounds=bounds, name=name,
+        )  # fmt: skip
+
+    def scatterer(self, i, s) -> Scatterer:
+        where = f"scatterers[{i}]"
+        self.mapping(where, s)
+        position = self.vector(where, "position", self.required(where, s, "position"), 3)
+        rotation = self.rotation(where, s)
+        x0 = self.x_over_x0(where, s, required=True)
+        return Scatterer(position=position, rotation=rotation, x_over_x0=x0, bounds=self.bounds(where, s.get("bounds")))
+
+    def field(self, f):
+        if f is None:
+            return None
+        self.mapping("field", f)
+        ftype = self.choice("field", "field type", self.required("field", f, "type"), FIELD_TYPES)
+        if ftype == "none":
+            return None
+        return self.vector("field", "B", self.required("field", f, "B"), 3)
+
+    def alignable(self, i, a, module_ids: dict) -> Alignable:
+        where = f"alignables[{i}]"
+        self.mapping(where, a)
+        name = self.string(where, "name", self.required(where, a, "name"))
+        if not name:
+            self.fail(where, "name must not be empty")
+        where = f"alignables[{i}] (name {name!r})"
+        mods = self.required(where, a, "modules")
+        if not isinstance(mods, (list, tuple)) or not mods:
+            self.fail(where, f"modules must be a non-empty list of module ids, got {_typename(mods)} {_short(mods)}")
+        seen = set()
+        for k, mid in enumerate(mods):
+            if not _is_int(mid):
+                self.fail(where, f"modules[{k}] must be an integer module id, got {_typename(mid)} {_short(mid)}")
+            if mid not in module_ids:
+                self.fail(where, f"modules[{k}]: unknown module id {mid} (known: {_list_names(sorted(module_ids))})")
+            if mid in seen:
+                self.fail(where, f"modules[{k}]: module id {mid} listed twice")
+            seen.add(mid)
+        dofs = a.get("dofs")
+        if dofs is None:
+            dofs = list(DOFS)
+        else:
+            if not isinstance(dofs, (list, tuple)):
+                self.fail(where, f"dofs must be a list of dof names ({', '.join(DOFS)}), got {_short(dofs)}")
+            for k, d in enumerate(dofs):
+                if not isinstance(d, str) or d not in DOFS:
+                    self.fail(where, f"dofs[{k}]: unknown dof {_short(d)}; valid: {', '.join(DOFS)}")
+            dup = [d for d in DOFS if list(dofs).count(d) > 1]
+            if dup:
+                self.fail(where, f"dof {dup[0]} listed twice")
+            dofs = [d for d in DOFS if d in dofs]  # canonical order
+        frame = a.get("frame")
+        frame = "local" if frame is None else self.choice(where, "frame", frame, FRAMES)
+        return Alignable(name=name, modules=[int(m) for m in mods], dofs=dofs, frame=frame)
+
+    def read(self, doc, default_name: str) -> Geometry:
+        if doc is None:
+            self.fail("", "empty document; the top level must be a mapping with at least 'modules'")
+        if not isinstance(doc, dict):
+            self.fail("", f"the top level must be a mapping (name, field, modules, ...), got {_typename(doc)}")
+        name = doc.get("name")
+        name = default_name if name is None else self.string("", "name", name)
+        field = self.field(doc.get("field"))
+
+        mods = doc.get("modules")
+        if mods is None:
+            self.fail("", "missing required key 'modules'")
+        if not isinstance(mods, list):
+            self.fail("modules", f"must be a list of modules, got {_typename(mods)}")
+        if not mods:
+            self.fail("modules", "the list is empty; a geometry needs at least one module")
+        modules, index = [], {}
+        for i, m in enumerate(mods):
+            mod = self.module(i, m)
+            if mod.id in index:
+                self.fail(f"modules[{i}] (id {mod.id})", f"duplicate module id, also modules[{index[mod.id]}]")
+            index[mod.id] = i
+            modules.append(mod)
+
+        scat = doc.get("scatterers")
+        if scat is None:
+            scat = []
+        if not isinstance(scat, list):
+            self.fail("scatterers", f"must be a list, got {_typename(scat)}")
+        scatterers = [self.scatterer(i, s) for i, s in enumerate(scat)]
+
+        al = doc.get("alignables")
+        alignables, names = [], {}
+        if al is None:  # the contract's default: every module its own alignable, all six dofs
+            for i, mod in enumerate(modules):
+                a = Alignable(name=mod.name or f"mod{mod.id:02d}", modules=[mod.id])
+                if a.name in names:
+                    j = names[a.name]
+                    self.fail(
+                        f"modules[{i}] (id {mod.id})",
+                        f"default alignable name {a.name!r} is also that of modules[{j}] (id {modules[j].id}); "
+                        "rename a module or list the alignables explicitly",
+                    )
+                names[a.name] = i
+                alignables.append(a)
+        else:
+            if not isinstance(al, list):
+                self.fail("alignables", f"must be a list, got {_typename(al)}")
+            if not al:
+                self.fail("alignables", "the list is empty (omit the key for the default: every module its own alignable)")
+            for i, a in enumerate(al):
+                a = self.alignable(i, a, index)
+                if a.name in names:
+                    self.fail(f"alignables[{i}] (name {a.name!r})", f"duplicate alignable name, also alignables[{names[a.name]}]")
+                names[a.name] = i
+                alignables.append(a)
+
+        cons = doc.get("constraints")
+        cons = {} if cons is None else dict(self.mapping("constraints", cons))
+        if "fix" in cons:
+            fix = cons["fix"]
+            fix = [] if fix is None else fix
+            if not isinstance(fix, list):
+                self.fail("constraints.fix", f"must be a list of alignable names, got {_typename(fix)} {_short(fix)}")
+            for k, n in enumerate(fix):
+                if not isinstance(n, str):
+                    self.fail(f"constraints.fix[{k}]", f"must be an alignable name (string), got {_typename(n)} {_short(n)}")
+                if n not in names:
+                    self.fail(f"constraints.fix[{k}]", f"unknown alignable {n!r} (known: {_list_names(names)})")
+            cons["fix"] = list(fix)
+        return Geometry(
+            name=name, modules=modules, field=field, scatterers=scatterers, alignables=alignables,
+            constraints=cons, source=self.src,
+        )  # fmt: skip
+
+
+def read_geometry(path) -> Geometry:
+    """Read a geometry file (YAML, or JSON for ``.json``) and validate it against the contract."""
+    src = str(path)
+    doc = _load_document(path)
+    return _GeometryReader(src).read(doc, default_name=Path(src).stem)
+
+
+def _vec(a) -> list:
+    return [float(x) for x in np.asarray(a, dtype=np.float64).ravel()]
+
+
+def _bounds_to_dict(b):
+    return None if b is None else {k: [float(v[0]), float(v[1])] for k, v in b.items()}
+
+
+def geometry_to_dict(g: Geometry) -> dict:
+    """The geometry as plain YAML/JSON data (rotations written as row-major matrices)."""
+    modules = []
+    for m in g.modules:
+        d = {"id": int(m.id)}
+        if m.name is not None:
+            d["name"] = str(m.name)
+        d["position"] = _vec(m.position)
+        d["rotation"] = [_vec(r) for r in np.asarray(m.rotation, dtype=np.float64)]
+        d["measurement"] = m.measurement
+        d["resolution"] = _vec(m.resolution)
+        d["x_over_x0"] = float(m.x_over_x0)
+        if m.bounds:
+            d["bounds"] = _bounds_to_dict(m.bounds)
+        modules.append(d)
+    out = {
+        "name": g.name,
+        "field": {"type": "none"} if g.field is None else {"type": "constant", "B": _vec(g.field)},
+        "modules": modules,
+    }
+    if g.scatterers:
+        scat = []
+        for s in g.scatterers:
+            d = {
+                "position": _vec(s.position),
+                "rotation": [_vec(r) for r in np.asarray(s.rotation, dtype=np.float64)],
+                "x_over_x0": float(s.x_over_x0),
+            }
+            if s.bounds:
+                d["bounds"] = _bounds_to_dict(s.bounds)
+            scat.append(d)
+        out["scatterers"] = scat
+    out["alignables"] = [
+        {"name": a.name, "modules": [int(m) for m in a.modules], "dofs": list(a.dofs), "frame": a.frame}
+        for a in g.alignables
+    ]
+    if g.constraints:
+        out["constraints"] = g.constraints
+    return out
+
+
+def write_geometry(geometry: Geometry, path) -> None:
+    """Write YAML (or JSON for a ``.json`` path) that read_geometry reads back exactly."""
+    d = geometry_to_dict(geometry)
+    if str(path).lower().endswith(".json"):
+        text = _json_pretty(d) + "\n"
+    else:
+        text = yaml.dump(d, Dumper=_Dumper, sort_keys=False, default_flow_style=None, allow_unicode=True, width=100)
+    _atomic_write(path, lambda f: f.write(text.encode("utf-8")))
+
+
+# --------------------------------------------------------------------------
+# hits
+
+_REQUIRED_COLUMNS = ("event", "track", "module", "u", "v")
+_INT_COLUMNS = {"event": np.int64, "track": np.int64, "module": np.int32, "q": np.int8, "vertex": np.int64}
+_INT_DEFAULT = {"q": 0, "vertex": -1}
+_FLOAT_COLUMNS = ("u", "v", "sigma_u", "sigma_v", "p")
+
+
+def _int_column(src, name, col, pa, pc):
+    """An integer contract column -> numpy of the contract's dtype (None: absent)."""
+    target = _INT_COLUMNS[name]
+    t = col.type
+    if pa.types.is_null(t) and name not in _REQUIRED_COLUMNS:
+        return None
+    if not pa.types.is_integer(t):
+        raise InputError(
+            f"{src}: column '{name}' must have an integer type (the contract's {np.dtype(target).name}), found {t}"
+        )
+    valid = None
+    if col.null_count:
+        if name in _REQUIRED_COLUMNS:
+            row = int(np.argmax(col.is_null().to_numpy(zero_copy_only=False)))
+            raise InputError(f"{src}: column '{name}': null at row {row} ({col.null_count} null(s) in all)")
+        valid = col.is_valid().to_numpy(zero_copy_only=False)
+        col = pc.fill_null(col, 0)
+    arr = col.to_numpy()
+    src_info, tgt = np.iinfo(arr.dtype), np.iinfo(target)
+    bad = np.zeros(len(arr), bool)
+    if src_info.min < tgt.min:
+        bad |= arr < tgt.min
+    if src_info.max > tgt.max:
+        bad |= arr > tgt.max
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise InputError(
+            f"{src}: column '{name}': value {int(arr[row])} at row {row} does not fit {tgt.dtype.name} "
+            f"({int(bad.sum())} such row(s))"
+        )
+    arr = arr.astype(target, copy=False)
+    if valid is not None:
+        arr = arr.copy()
+        arr[~valid] = _INT_DEFAULT[name]
+    return arr
+
+
+def _float_column(src, name, col, pa, pc):
+    """A float contract column -> float64 numpy, nulls -> NaN."""
+    t = col.type
+    if pa.types.is_null(t):
+        return np.full(len(col), np.nan)
+    if not (pa.types.is_floating(t) or pa.types.is_integer(t)):
+        raise InputError(f"{src}: column '{name}' must have a floating-point (float64) or integer type, found {t}")
+    if t != pa.float64():
+        col = pc.cast(col, pa.float64(), safe=False)
+    if col.null_count:
+        col = pc.fill_null(col, np.nan)
+    return np.asarray(col.to_numpy(), dtype=np.float64)
+
+
+def read_hits(path, geometry: Optional[Geometry] = None, strict: bool = False) -> Hits:
+    """Read a hits table (Parquet). Types are checked here; values by check_hits.
+
+    With ``strict`` the values are checked too (against ``geometry`` if given:
+    module ids and 2-D measurements) and the first bad row raises InputError.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    src = str(path)
+    if not os.path.exists(path):
+        raise InputError(f"{src}: file not found")
+    if os.path.isdir(path):
+        raise InputError(f"{src}: is a directory, not a Parquet file")
+    try:
+        with pq.ParquetFile(path) as pf:
+            schema = pf.schema_arrow
+            names = list(schema.names)
+            missing = [c for c in _REQUIRED_COLUMNS if c not in names]
+            if missing:
+                raise InputError(
+                    f"{src}: missing required column{'s' if len(missing) > 1 else ''} "
+                    f"{', '.join(repr(c) for c in missing)}; columns present: {', '.join(names) or '(none)'}"
+                )
+            present = [c for c in Hits.COLUMNS if c in names]
+            for c in present:
+                if names.count(c) > 1:
+                    raise InputError(f"{src}: column '{c}' appears {names.count(c)} times")
+            # check the declared types before reading any data
+            for c in present:
+                t = schema.field(c).type
+                if pa.types.is_dictionary(t):
+                    t = t.value_type
+                ok = (
+                    pa.types.is_integer(t) or (pa.types.is_null(t) and c not in _REQUIRED_COLUMNS)
+                    if c in _INT_COLUMNS
+                    else pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_null(t)
+                )
+                if not ok:
+                    want = (
+                        f"an integer type (the contract's {np.dtype(_INT_COLUMNS[c]).name})"
+                        if c in _INT_COLUMNS
+                        else "a floating-point (float64) or integer type"
+                    )
+                    raise InputError(f"{src}: column '{c}' must have {want}, found {schema.field(c).type}")
+            table = pf.read(columns=present)
+    except InputError:
+        raise
+    except (OSError, pa.ArrowException, ValueError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"{src}: not a readable Parquet file ({msg})") from None
+
+    cols = {}
+    for c in present:
+        col = table.column(c)
+        if pa.types.is_dictionary(col.type):
+            col = col.cast(col.type.value_type)
+        cols[c] = (_int_column if c in _INT_COLUMNS else _float_column)(src, c, col, pa, pc)
+    hits = Hits(**{c: cols.get(c) for c in Hits.COLUMNS}, source=src)
+    if strict:
+        _raise_first_problem(hits, geometry, src)
+    return hits
+
+
+def _hit_checks(hits: Hits, geometry: Optional[Geometry]):
+    """The value checks as (bad-row mask, reason(row) -> str) pairs, all vectorised."""
+    checks = []
+    dim = None
+    if geometry is not None:
+        ids = np.array(sorted(m.id for m in geometry.modules), dtype=np.int64)
+        dims_by_id = {m.id: m.dim for m in geometry.modules}
+        dims = np.array([dims_by_id[i] for i in ids], dtype=np.int8)
+        mod = hits.module.astype(np.int64)
+        pos = np.searchsorted(ids, mod)
+        pos_c = np.minimum(pos, len(ids) - 1)
+        known = ids[pos_c] == mod
+        dim = np.where(known, dims[pos_c], 0)
+        checks.append((~known, lambda i: f"module {int(hits.module[i])} is not in the geometry"))
+    u, v = hits.u, hits.v
+    checks.append((~np.isfinite(u), lambda i: f"u must be finite, got {_fmt(u[i])}"))
+    if dim is not None:
+        checks.append(((dim == 2) & ~np.isfinite(v), lambda i: f"v must be finite for a pixel module, got {_fmt(v[i])}"))
+    for name in ("sigma_u", "sigma_v", "p"):
+        x = getattr(hits, name)
+        checks.append((x <= 0, lambda i, x=x, name=name: f"{name} must be > 0, got {_fmt(x[i])}"))
+        checks.append((np.isposinf(x), lambda i, x=x, name=name: f"{name} must be finite, got {_fmt(x[i])}"))
+    q = hits.q
+    checks.append(((q != -1) & (q != 0) & (q != 1), lambda i: f"q must be -1, 0 or 1, got {int(q[i])}"))
+    vx = hits.vertex
+    checks.append((vx < -1, lambda i: f"vertex must be >= 0 or -1 (none), got {int(vx[i])}"))
+    return checks
+
+
+def _row_label(hits: Hits, i: int) -> str:
+    return f"row {i} (event {int(hits.event[i])}, track {int(hits.track[i])}, module {int(hits.module[i])})"
+
+
+def check_hits(hits: Hits, geometry: Optional[Geometry] = None, limit: Optional[int] = None) -> list:
+    """Value checks of a hits table: a list of (row index, reason), ordered by row.
+
+    A row may appear more than once (one entry per problem). Without a geometry
+    the module ids and the 2-D-ness of measurements are not checked. ``limit``
+    caps the number of entries built (the checks themselves are vectorised).
+    """
+    rows, kinds = [], []
+    checks = _hit_checks(hits, geometry)
+    for k, (mask, _) in enumerate(checks):
+        r = np.flatnonzero(mask)
+        if len(r):
+            rows.append(r)
+            kinds.append(np.full(len(r), k, np.int32))
+    if not rows:
+        return []
+    rows, kinds = np.concatenate(rows), np.concatenate(kinds)
+    order = np.lexsort((kinds, rows))
+    if limit is not None:
+        order = order[:limit]
+    return [(int(rows[o]), f"{_row_label(hits, rows[o])}: {checks[kinds[o]][1](rows[o])}") for o in order]
+
+
+def bad_hits_mask(hits: Hits, geometry: Optional[Geometry] = None) -> np.ndarray:
+    """Boolean mask of the rows check_hits would report (vectorised; builds no messages)."""
+    bad = np.zeros(len(hits), bool)
+    for mask, _ in _hit_checks(hits, geometry):
+        bad |= mask
+    return bad
+
+
+def _raise_first_problem(hits: Hits, geometry: Optional[Geometry], src: str) -> None:
+    n_bad = int(bad_hits_mask(hits, geometry).sum())
+    if not n_bad:
+        return
+    _, reason = check_hits(hits, geometry, limit=1)[0]
+    more = f" (and {n_bad - 1} more bad row{'s' if n_bad > 2 else ''})" if n_bad > 1 else ""
+    raise InputError(f"{src}: {reason}{more}")
+
+
+def write_hits(hits: Hits, path) -> None:
+    """Write the hits table as Parquet with the contract's types.
+
+    Optional columns are written only when they carry information (sigma_u,
+    sigma_v, p: any value not NaN; q: any nonzero; vertex: any not -1).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols = {
+        "event": pa.array(np.asarray(hits.event, np.int64), pa.int64()),
+        "track": pa.array(np.asarray(hits.track, np.int64), pa.int64()),
+        "module": pa.array(np.asarray(hits.module, np.int32), pa.int32()),
+        "u": pa.array(np.asarray(hits.u, np.float64), pa.float64()),
+        "v": pa.array(np.asarray(hits.v, np.float64), pa.float64()),
+    }
+    for name in ("sigma_u", "sigma_v", "p"):
+        x = np.asarray(getattr(hits, name), np.float64)
+        if (~np.isnan(x)).any():
+            cols[name] = pa.array(x, pa.float64())
+    if (hits.q != 0).any():
+        cols["q"] = pa.array(np.asarray(hits.q, np.int8), pa.int8())
+    if (hits.vertex != -1).any():
+        cols["vertex"] = pa.array(np.asarray(hits.vertex, np.int64), pa.int64())
+    table = pa.table(cols)
+    _atomic_write(path, lambda f: pq.write_table(table, f))
+
+
+# --------------------------------------------------------------------------
+# alignment constants
+
+
+class _ConstantsChecker:
+    def __init__(self, src):
+        self.src = src
+
+    def fail(self, where, msg):
+        raise InputError(f"{self.src}: {where}: {msg}" if where else f"{self.src}: {msg}")
+
+    def number(self, where, x):
+        if not _is_number(x):
+            self.fail(where, f"must be a number, got {_typename(x)} {_short(x)}")
+        x = float(x)
+        if not math.isfinite(x):
+            self.fail(where, f"must be finite, got {x!r}")
+        return x
+
+    def dofs(self, where, d, nonneg=False) -> dict:
+        if not isinstance(d, dict):
+            self.fail(where, f"must be a mapping dof -> value ({', '.join(DOFS)}), got {_typename(d)} {_short(d)}")
+        for k in d:
+            if k not in DOFS:
+                self.fail(where, f"unknown dof {_short(k)}; valid: {', '.join(DOFS)}")
+        out = {}
+        for dof in DOFS:
+            x = self.number(f"{where}.{dof}", d[dof]) if d.get(dof) is not None else 0.0
+            if nonneg and x < 0:
+                self.fail(f"{where}.{dof}", f"an error must be >= 0, got {x!r}")
+            out[dof] = x
+        return out
+
+    def check(self, doc) -> dict:
+        if not isinstance(doc, dict):
+            self.fail("", f"the top level must be a mapping, got {_typename(doc)}")
+        fmt = doc.get("format")
+        if fmt is None:
+            self.fail("", f"missing required key 'format' (expected {CONSTANTS_FORMAT!r})")
+        if fmt != CONSTANTS_FORMAT:
+            self.fail("format", f"unsupported format {_short(fmt)} (expected {CONSTANTS_FORMAT!r})")
+        al = doc.get("alignables")
+        if al is None:
+            self.fail("", "missing required key 'alignables'")
+        if not isinstance(al, dict):
+            self.fail("alignables", f"must be a mapping name -> {{delta, error}}, got {_typename(al)}")
+        alignables = {}
+        for name, entry in al.items():
+            where = f"alignables.{name}"
+            if not isinstance(entry, dict):
+                self.fail(where, f"must be a mapping with 'delta' (and optionally 'error'), got {_typename(entry)}")
+            if entry.get("delta") is None:
+                self.fail(where, "missing required key 'delta'")
+            delta = self.dofs(f"{where}.delta", entry["delta"])
+            err = entry.get("error")
+            err = None if err is None else self.dofs(f"{where}.error", err, nonneg=True)
+            alignables[name] = {"delta": delta, "error": err}
+
+        params = doc.get("parameters")
+        params = [] if params is None else params
+        if not isinstance(params, list):
+            self.fail("parameters", f"must be a list of 'alignable.dof' names, got {_typename(params)}")
+        seen = {}
+        for k, p in enumerate(params):
+            where = f"parameters[{k}]"
+            if not isinstance(p, str) or "." not in p:
+                self.fail(where, f"must be a string 'alignable.dof', got {_short(p)}")
+            name, dof = p.rsplit(".", 1)
+            if dof not in DOFS:
+                self.fail(where, f"unknown dof {dof!r} in {p!r}; valid: {', '.join(DOFS)}")
+            if name not in alignables:
+                self.fail(where, f"unknown alignable {name!r} in {p!r} (not under 'alignables')")
+            if p in seen:
+                self.fail(where, f"{p!r} listed twice, also parameters[{seen[p]}]")
+            seen[p] = k
+
+        cov = doc.get("covariance")
+        if cov is not None:
+            if doc.get("parameters") is None:
+                self.fail("covariance", "is given but 'parameters' (the names of its rows) is missing")
+            n = len(params)
+            if not isinstance(cov, list) or len(cov) != n:
+                got = f"{len(cov)} rows" if isinstance(cov, list) else _typename(cov)
+                self.fail("covariance", f"must be a {n}x{n} matrix (one row per parameter), got {got}")
+            rows = []
+            for i, row in enumerate(cov):
+                if not isinstance(row, list) or len(row) != n:
+                    got = f"{len(row)} values" if isinstance(row, list) else _typename(row)
+                    self.fail(f"covariance[{i}]", f"must be a row of {n} numbers (one per parameter), got {got}")
+                rows.append([self.number(f"covariance[{i}][{j}]", x) for j, x in enumerate(row)])
+            cov = np.array(rows, dtype=np.float64).reshape(n, n)
+            asym = np.abs(cov - cov.T)
+            scale = float(np.max(np.abs(cov))) if n else 0.0
+            if n and float(asym.max()) > 1e-9 * scale:
+                i, j = np.unravel_index(int(np.argmax(asym)), asym.shape)
+                self.fail(
+                    "covariance",
+                    f"is not symmetric: [{i}][{j}] = {_fmt(cov[i, j])} but [{j}][{i}] = {_fmt(cov[j, i])} "
+                    f"({params[i]} / {params[j]})",
+                )
+            for i in range(n):
+                if cov[i, i] < 0:
+                    self.fail(f"covariance[{i}][{i}]", f"variance of {params[i]} must be >= 0, got {_fmt(cov[i, i])}")
+        return {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov}
+
+
+def read_constants(path) -> dict:
+    """Read alignment constants (JSON).
+
+    Returns ``{"format", "alignables": {name: {"delta": {dof: float}, "error":
+    {dof: float} or None}}, "parameters": [str], "covariance": ndarray or None}``.
+    All six dofs are present in delta (missing ones read as 0) and in error
+    when the file has one (missing ones read as 0); error is None when the file
+    omits it (a file that only describes a misalignment).
+    """
+    src = str(path)
+    doc = _parse_json(src, _read_text(path))
+    return _ConstantsChecker(src).check(doc)
+
+
+def _dof_values(where, x, path):
+    """Accept {dof: value} or a sequence of 6 values in the order Tx..Rz."""
+    if x is None:
+        return None
+    if isinstance(x, dict):
+        return {k: (float(v) if _is_number(v) or isinstance(v, np.number) else v) for k, v in x.items()}
+    arr = np.asarray(x, dtype=np.float64).ravel()
+    if arr.shape != (len(DOFS),):
+        raise InputError(f"{path}: {where}: expected {len(DOFS)} values ({', '.join(DOFS)}), got {arr.size}")
+    return dict(zip(DOFS, (float(v) for v in arr)))
+
+
+def write_constants(path, alignables: dict, parameters=None, covariance=None) -> None:
+    """Write alignment constants (JSON), atomically (temporary file + os.replace).
+
+    ``alignables``: {name: {"delta": {dof: value} or 6 values, "error": likewise
+    or None/absent}}. The data are validated as read_constants would, so what is
+    written can be read back; every dof is written (missing ones as 0).
+    """
+    src = str(path)
+    al = {}
+    for name, entry in alignables.items():
+        if not isinstance(entry, dict):
+            raise InputError(f"{src}: alignables.{name}: expected a mapping with 'delta' and 'error'")
+        d = {"delta": _dof_values(f"alignables.{name}.delta", entry.get("delta"), src)}
+        err = _dof_values(f"alignables.{name}.error", entry.get("error"), src)
+        if err is not None:
+            d["error"] = err
+        al[str(name)] = d
+    doc = {"format": CONSTANTS_FORMAT, "alignables": al}
+    if parameters is not None:
+        doc["parameters"] = [str(p) for p in parameters]
+    if covariance is not None:
+        doc["covariance"] = np.asarray(covariance, dtype=np.float64).tolist()
+    checked = _ConstantsChecker(src).check(doc)
+    out = {
+        "format": CONSTANTS_FORMAT,
+        "alignables": {
+            n: ({"delta": e["delta"]} if e["error"] is None else {"delta": e["delta"], "error": e["error"]})
+            for n, e in checked["alignables"].items()
+        },
+    }
+    if parameters is not None:
+        out["parameters"] = checked["parameters"]
+    if checked["covariance"] is not None:
+        out["covariance"] = checked["covariance"].tolist()
+    text = _json_pretty(out) + "\n"
+    _atomic_write(path, lambda f: f.write(text.encode("utf-8")))
