@@ -81,10 +81,12 @@ pub struct TrackResult {
 }
 
 /// Straight-line seed (x, y, tx, ty at z_ref) by Gauss-Newton on the hits.
-fn seed_line(det: &Detector, hits: &[Hit], zref: f64) -> Option<[f64; 4]> {
+/// `linear`: the hits measure linear functions of the line (untilted pixel/strip
+/// planes), so one Gauss-Newton step from anywhere is the exact solution.
+fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f64; 4]> {
     // Start: a line through the space points we can form (pixels; radial + azimuthal pairs).
-    let mut pts: Vec<(f64, f64, f64)> = Vec::with_capacity(hits.len());
-    for h in hits {
+    let mut pts: Vec<(f64, f64, f64)> = Vec::with_capacity(if linear { 0 } else { hits.len() });
+    for h in hits.iter().filter(|_| !linear) {
         let pl = &det.planes[h.plane];
         match pl.kind {
             Some(MeasKind::Pixel) => {
@@ -161,7 +163,7 @@ fn seed_line(det: &Detector, hits: &[Hit], zref: f64) -> Option<[f64; 4]> {
         for i in 0..4 {
             par[i] += step[i];
         }
-        if step.iter().all(|s| s.abs() < 1e-9) {
+        if linear || step.iter().all(|s| s.abs() < 1e-9) {
             break;
         }
     }
@@ -198,7 +200,13 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
         return fail(Status::TooFewMeasurements);
     }
     let zref = hits.iter().map(|h| det.planes[h.plane].origin.z).fold(f64::INFINITY, f64::min);
-    let Some(line) = seed_line(det, hits, zref) else {
+    let untilted_linear = |plane: usize| {
+        let pl = &det.planes[plane];
+        let nrm = pl.normal();
+        nrm.x.abs() < 1e-14 && nrm.y.abs() < 1e-14 && matches!(pl.kind, None | Some(MeasKind::Pixel) | Some(MeasKind::Strip))
+    };
+    let linear_hits = D == 4 && hits.iter().all(|h| untilted_linear(h.plane));
+    let Some(line) = seed_line(det, hits, zref, linear_hits) else {
         return fail(Status::SeedFailed);
     };
     let qop0 = if D == 5 && q != 0.0 && p.is_finite() && p > 0.0 { q / p } else { 0.0 };
@@ -245,12 +253,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     let n = ws.sites.len();
 
     // A straight track through planes perpendicular to z measuring u, v is linear: one pass.
-    let linear = D == 4
-        && ws.sites.iter().all(|s| {
-            let pl = &det.planes[s.plane];
-            let nrm = pl.normal();
-            nrm.x.abs() < 1e-14 && nrm.y.abs() < 1e-14 && matches!(pl.kind, None | Some(MeasKind::Pixel) | Some(MeasKind::Strip))
-        });
+    let linear = linear_hits && ws.sites.iter().all(|s| untilted_linear(s.plane));
 
     ws.xref.clear();
     for s in &ws.sites {
@@ -303,6 +306,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
                 let z1 = ws.sites[si + 1].z;
                 let (xp, f) = propagate(xr, s.z, z1, field);
                 ch.b.push(xp - f * xr);
+                ch.straight_dz.push(if field.is_none() { z1 - s.z } else { f64::NAN });
                 let mut q = Matd::<D>::zeros();
                 if cfg.material && s.material && pl.x_over_x0 > 0.0 {
                     let cosi = {

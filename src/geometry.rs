@@ -84,6 +84,10 @@ pub struct Plane {
 }
 
 impl Plane {
+    pub fn new(origin: Vector3<f64>, rot: Matrix3<f64>, kind: Option<MeasKind>, sigma: [f64; 2], x_over_x0: f64, bounds: Bounds) -> Plane {
+        Plane { origin, rot, kind, sigma, x_over_x0, bounds }
+    }
+    #[inline]
     pub fn normal(&self) -> Vector3<f64> {
         self.rot.column(2).into_owned()
     }
@@ -114,29 +118,30 @@ pub struct Crossing {
 /// Intersect the line p + s d, p = (x, y, z), d = (tx, ty, 1), with the plane.
 /// Returns None if the line runs (almost) parallel to the plane.
 pub fn cross(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<Crossing> {
-    let n = plane.normal();
-    let p = Vector3::new(x, y, z);
-    let d = Vector3::new(tx, ty, 1.0);
-    let nd = n.dot(&d);
-    let dnorm = d.norm();
+    let r = &plane.rot;
+    let n = Vector3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]);
+    let nd = n.x * tx + n.y * ty + n.z;
+    let dnorm = (1.0 + tx * tx + ty * ty).sqrt();
     if nd.abs() < 1e-9 * dnorm {
         return None;
     }
-    let s = n.dot(&(plane.origin - p)) / nd;
-    let q = p + d * s;
-    let l = plane.rot.transpose() * (q - plane.origin);
-    // dq/dp = P = I - d n^T / (n.d) on the x, y directions; dq/dd = s P on tx, ty.
-    // d(u,v) = first two rows of R^T dq.
+    let rel = Vector3::new(x, y, z) - plane.origin;
+    let s = -n.dot(&rel) / nd;
+    let q = rel + Vector3::new(tx, ty, 1.0) * s; // crossing point relative to the origin
+    let (u, v) = (r[(0, 0)] * q.x + r[(1, 0)] * q.y + r[(2, 0)] * q.z, r[(0, 1)] * q.x + r[(1, 1)] * q.y + r[(2, 1)] * q.z);
+    // dq/d(x, y) = P e_{x,y}, P = I - d n^T / (n.d); dq/d(tx, ty) = s P e_{x,y}.
+    // d(u, v) = first two rows of R^T dq.
+    let du_dd = [r[(0, 0)] * tx + r[(1, 0)] * ty + r[(2, 0)], r[(0, 1)] * tx + r[(1, 1)] * ty + r[(2, 1)]]; // R^T d
     let mut duv = [[0.0; 4]; 2];
-    for (c, e) in [Vector3::x(), Vector3::y()].iter().enumerate() {
-        let pe = e - d * (n.dot(e) / nd);
-        let dl = plane.rot.transpose() * pe;
-        for r in 0..2 {
-            duv[r][c] = dl[r];
-            duv[r][c + 2] = s * dl[r];
+    for c in 0..2 {
+        let nc = n[c] / nd;
+        for row in 0..2 {
+            let val = r[(c, row)] - du_dd[row] * nc;
+            duv[row][c] = val;
+            duv[row][c + 2] = s * val;
         }
     }
-    Some(Crossing { point: q, uv: [l[0], l[1]], duv, dz: s, cos_incidence: nd.abs() / dnorm })
+    Some(Crossing { point: plane.origin + q, uv: [u, v], duv, dz: s, cos_incidence: nd.abs() / dnorm })
 }
 
 /// Measured value(s) of a crossing and their derivatives d h / d(x, y, tx, ty).

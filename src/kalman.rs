@@ -6,7 +6,7 @@
 //! m = h . x + e, var(e) = v (a correlated k-dim measurement is whitened into
 //! rows by the caller). The prior x0, C0 acts on site 0.
 
-use nalgebra::{Cholesky, SMatrix, SVector};
+use nalgebra::{SMatrix, SVector};
 
 pub type Vecd<const D: usize> = SVector<f64, D>;
 pub type Matd<const D: usize> = SMatrix<f64, D, D>;
@@ -28,6 +28,9 @@ pub struct Chain<const D: usize> {
     pub f: Vec<Matd<D>>,
     pub b: Vec<Vecd<D>>,
     pub q: Vec<Matd<D>>,
+    /// per transport: dz if F is the straight-line transport (x += tx dz, y += ty dz),
+    /// NaN for a general F. Lets the filter use the sparse form (a few adds, not 128 FMAs).
+    pub straight_dz: Vec<f64>,
     pub x0: Vecd<D>,
     pub c0: Matd<D>,
 }
@@ -40,6 +43,7 @@ impl<const D: usize> Default for Chain<D> {
             f: Vec::new(),
             b: Vec::new(),
             q: Vec::new(),
+            straight_dz: Vec::new(),
             x0: Vecd::<D>::zeros(),
             c0: Matd::<D>::identity(),
         }
@@ -53,6 +57,37 @@ impl<const D: usize> Chain<D> {
         self.f.clear();
         self.b.clear();
         self.q.clear();
+        self.straight_dz.clear();
+    }
+
+    /// F_s M (M square), using the straight-line form where known.
+    #[inline]
+    fn f_times(&self, s: usize, m: &Matd<D>) -> Matd<D> {
+        let dz = self.straight_dz.get(s).copied().unwrap_or(f64::NAN);
+        if dz.is_nan() {
+            return self.f[s] * m;
+        }
+        let mut o = *m;
+        for c in 0..D {
+            o[(0, c)] += dz * m[(2, c)];
+            o[(1, c)] += dz * m[(3, c)];
+        }
+        o
+    }
+
+    /// F_s C F_s^T for symmetric C.
+    #[inline]
+    fn f_c_ft(&self, s: usize, c: &Matd<D>) -> Matd<D> {
+        let dz = self.straight_dz.get(s).copied().unwrap_or(f64::NAN);
+        if dz.is_nan() {
+            return self.f[s] * c * self.f[s].transpose();
+        }
+        let mut o = self.f_times(s, c);
+        for r in 0..D {
+            o[(r, 0)] += dz * o[(r, 2)];
+            o[(r, 1)] += dz * o[(r, 3)];
+        }
+        o
     }
     pub fn n_sites(&self) -> usize {
         self.site_rows.len()
@@ -119,9 +154,8 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
         let (mut x, mut c) = if s == 0 {
             (ch.x0, ch.c0)
         } else {
-            let f = &ch.f[s - 1];
-            let xp = f * out.x_filt[s - 1] + ch.b[s - 1];
-            let mut cp = f * out.c_filt[s - 1] * f.transpose() + ch.q[s - 1];
+            let xp = ch.f[s - 1] * out.x_filt[s - 1] + ch.b[s - 1];
+            let mut cp = ch.f_c_ft(s - 1, &out.c_filt[s - 1]) + ch.q[s - 1];
             symmetrise(&mut cp);
             (xp, cp)
         };
@@ -154,10 +188,9 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
     out.x[n - 1] = out.x_filt[n - 1];
     out.c[n - 1] = out.c_filt[n - 1];
     for s in (0..n - 1).rev() {
-        let chol = Cholesky::new(out.c_pred[s + 1]).ok_or(KalmanError::NotPositiveDefinite(s + 1))?;
         // A = C F^T P^-1  <=>  A^T = P^-1 F C
-        let fc = ch.f[s] * out.c_filt[s];
-        let a = chol.solve(&fc).transpose();
+        let fc = ch.f_times(s, &out.c_filt[s]);
+        let a = spd_solve(&out.c_pred[s + 1], &fc).ok_or(KalmanError::NotPositiveDefinite(s + 1))?.transpose();
         let x = out.x_filt[s] + a * (out.x[s + 1] - out.x_pred[s + 1]);
         let mut c = out.c_filt[s] + a * (out.c[s + 1] - out.c_pred[s + 1]) * a.transpose();
         symmetrise(&mut c);
@@ -166,6 +199,53 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
         out.c[s] = c;
     }
     Ok(())
+}
+
+/// Solve P X = B for symmetric positive-definite P (Cholesky, fixed size so the
+/// loops unroll; nalgebra's generic decomposition is several times slower here).
+#[inline]
+pub fn spd_solve<const D: usize>(p: &Matd<D>, b: &Matd<D>) -> Option<Matd<D>> {
+    let mut l = [[0.0f64; D]; D];
+    let mut inv_diag = [0.0f64; D];
+    for j in 0..D {
+        let mut d = p[(j, j)];
+        for k in 0..j {
+            d -= l[j][k] * l[j][k];
+        }
+        if !(d > 0.0) {
+            return None;
+        }
+        let ljj = d.sqrt();
+        l[j][j] = ljj;
+        inv_diag[j] = 1.0 / ljj;
+        for i in j + 1..D {
+            let mut s = p[(i, j)];
+            for k in 0..j {
+                s -= l[i][k] * l[j][k];
+            }
+            l[i][j] = s * inv_diag[j];
+        }
+    }
+    let mut x = *b;
+    for c in 0..D {
+        // forward: L y = b
+        for i in 0..D {
+            let mut s = x[(i, c)];
+            for k in 0..i {
+                s -= l[i][k] * x[(k, c)];
+            }
+            x[(i, c)] = s * inv_diag[i];
+        }
+        // backward: L^T x = y
+        for i in (0..D).rev() {
+            let mut s = x[(i, c)];
+            for k in i + 1..D {
+                s -= l[k][i] * x[(k, c)];
+            }
+            x[(i, c)] = s * inv_diag[i];
+        }
+    }
+    Some(x)
 }
 
 impl<const D: usize> Smoothed<D> {
@@ -207,12 +287,29 @@ pub fn hch<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, 
                 out[a * nr + b] = val;
                 out[b * nr + a] = val;
             }
-            let mut g = ch.rows[a].h.transpose();
+            let mut g = [0.0f64; D];
+            for k in 0..D {
+                g[k] = ch.rows[a].h[k];
+            }
             for j in i + 1..n {
-                g = g * sm.a[j - 1];
+                // g <- g A_{j-1}
+                let am = &sm.a[j - 1];
+                let mut gn = [0.0f64; D];
+                for c in 0..D {
+                    let mut acc = 0.0;
+                    for k in 0..D {
+                        acc += g[k] * am[(k, c)];
+                    }
+                    gn[c] = acc;
+                }
+                g = gn;
                 let (ja, jb) = ch.site_rows[j];
                 for b in ja as usize..jb as usize {
-                    let val = g.dot(&ch_buf[b].transpose());
+                    let cb = &ch_buf[b];
+                    let mut val = 0.0;
+                    for k in 0..D {
+                        val += g[k] * cb[k];
+                    }
                     out[a * nr + b] = val;
                     out[b * nr + a] = val;
                 }
