@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import Geometry
-from .io import Hits, check_hits
+from .io import Hits, bad_hits_mask, hit_problem
 
 KIND_CODE = {"pixel": 0, "strip": 1, "radial": 2, "azimuthal": 3}
 STATUS_OK = "ok"
@@ -111,9 +111,10 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
     if on_bad not in ("fail", "raise"):
         raise ValueError("on_bad must be 'fail' or 'raise'")
     src = hits.source or "hits"
-    problems = check_hits(hits, geometry)
-    if problems and on_bad == "raise":
-        raise InputError(f"{src}: {problems[0][1]}" + (f" (and {len(problems) - 1} more problems)" if len(problems) > 1 else ""))
+    bad_rows = np.flatnonzero(bad_hits_mask(hits, geometry))
+    if len(bad_rows) and on_bad == "raise":
+        more = f" (and {len(bad_rows) - 1} more bad rows)" if len(bad_rows) > 1 else ""
+        raise InputError(f"{src}: {hit_problem(hits, geometry, int(bad_rows[0]))}{more}")
     order = np.lexsort((hits.track, hits.event))
     ev, tr = hits.event[order], hits.track[order]
     n = len(order)
@@ -146,14 +147,15 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
     n_meas = np.add.reduceat(dim_hit, starts) if nt else np.zeros(0, np.int64)
 
     bad: list = [None] * nt
-    if problems:
+    if len(bad_rows):
+        # one message per affected track: its first bad row (messages cost microseconds each)
         inv = np.empty(n, np.int64)
         inv[order] = np.arange(n)
         track_of_sorted = np.repeat(np.arange(nt), np.diff(offsets))
-        for row, reason in problems:
-            t = track_of_sorted[inv[row]]
-            if bad[t] is None:
-                bad[t] = f"bad input: {src}: {reason}"
+        t_bad = track_of_sorted[inv[bad_rows]]
+        _, first = np.unique(t_bad, return_index=True)
+        for row, t in zip(bad_rows[first], t_bad[first]):
+            bad[t] = f"bad input: {src}: {hit_problem(hits, geometry, int(row))}"
     # per-track momentum and charge: the contract repeats them on every hit of a track
     pr, qr = hits.p[order], hits.q[order].astype(np.float64)
     p = pr[starts] if nt else np.zeros(0)

@@ -46,6 +46,8 @@ __all__ = [
     "write_hits",
     "check_hits",
     "bad_hits_mask",
+    "hit_problem",
+    "bad_hits_mask",
     "read_constants",
     "write_constants",
     "CONSTANTS_FORMAT",
@@ -866,6 +868,14 @@ def bad_hits_mask(hits: Hits, geometry: Optional[Geometry] = None) -> np.ndarray
     for mask, _ in _hit_checks(hits, geometry):
         bad |= mask
     return bad
+
+
+def hit_problem(hits: Hits, geometry: Optional[Geometry], row: int) -> Optional[str]:
+    """The first problem of one row (as check_hits words it), or None."""
+    for mask, reason in _hit_checks(hits, geometry):
+        if mask[row]:
+            return f"{_row_label(hits, row)}: {reason(row)}"
+    return None
 
 
 def _raise_first_problem(hits: Hits, geometry: Optional[Geometry], src: str) -> None:

@@ -1,0 +1,112 @@
+"""Command line: `kfalign fit`, `kfalign simulate`."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from .errors import InputError
+
+
+def _print_fit_summary(s: dict, seconds: float, out=None) -> None:
+    out = out or sys.stdout
+    print(f"tracks: {s['tracks']}  fitted: {s['fitted']}  failed: {s['failed']}", file=out)
+    for reason, n in sorted(s["failures"].items()):
+        print(f"  failed ({reason}): {n}", file=out)
+    print(f"mean chi2/ndf: {s['mean_chi2_ndf']:.4f}", file=out)
+    for kind, rms in sorted(s["pull_rms"].items()):
+        print(f"pull rms ({kind}): {rms:.4f}", file=out)
+    if s["tracks"]:
+        print(f"time: {seconds:.2f} s ({1e6 * seconds / s['tracks']:.1f} us/track)", file=out)
+
+
+def cmd_fit(a) -> int:
+    from .fit import fit
+    from .io import read_geometry, read_hits
+
+    geo = read_geometry(a.geometry)
+    hits = read_hits(a.hits, geometry=geo, strict=a.strict)
+    t0 = time.perf_counter()
+    res = fit(geo, hits, threads=a.threads, momentum=a.momentum, on_bad="raise" if a.strict else "fail",
+              progress=not a.no_progress)
+    dt = time.perf_counter() - t0
+    res.write(a.out)
+    s = res.summary()
+    _print_fit_summary(s, dt)
+    bad = [st for st in res.tracks["status"] if st.startswith("bad input")]
+    for st in bad[:5]:
+        print(f"  {st}", file=sys.stderr)
+    if len(bad) > 5:
+        print(f"  ... and {len(bad) - 5} more tracks with bad input", file=sys.stderr)
+    print(f"wrote {os.path.join(a.out, 'tracks.parquet')} and {os.path.join(a.out, 'residuals.parquet')}")
+    return 0
+
+
+def cmd_simulate(a) -> int:
+    from . import simulate as sim
+    from .io import read_geometry, write_geometry, write_hits
+
+    field = None if a.field is None else [0.0, float(a.field), 0.0]
+    if a.geometry:
+        geo = read_geometry(a.geometry)
+        kind = a.kind or "beam"
+    elif a.detector == "telescope":
+        geo = sim.telescope(n_planes=a.planes, field=field)
+        kind = a.kind or "beam"
+    elif a.detector == "velo":
+        geo = sim.velo()
+        kind = a.kind or "vertex"
+    elif a.detector == "velo-pixel":
+        geo = sim.velo_pixel()
+        kind = a.kind or "vertex"
+    else:
+        raise InputError(f"unknown detector {a.detector!r}: telescope, velo or velo-pixel")
+    t0 = time.perf_counter()
+    hits, truth = sim.simulate_tracks(geo, a.tracks, seed=a.seed, kind=kind)
+    dt = time.perf_counter() - t0
+    os.makedirs(a.out, exist_ok=True)
+    write_geometry(geo, os.path.join(a.out, "geometry.yaml"))
+    write_hits(hits, os.path.join(a.out, "hits.parquet"))
+    print(f"simulated {truth.n_tracks} tracks ({len(hits)} hits) through {geo.name} in {dt:.2f} s -> {a.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="kfalign", description="Kalman-filter track fit and detector alignment")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fit", help="fit the tracks of a hits table")
+    f.add_argument("--geometry", required=True, help="geometry file (YAML or JSON)")
+    f.add_argument("--hits", required=True, help="hits table (Parquet)")
+    f.add_argument("--out", required=True, help="output folder: tracks.parquet, residuals.parquet")
+    f.add_argument("--threads", type=int, default=None, help="worker threads (default: all cores)")
+    f.add_argument("--momentum", type=float, default=10.0, help="GeV, for tracks without a p column (default 10)")
+    f.add_argument("--strict", action="store_true", help="stop at the first bad input row instead of failing its track")
+    f.add_argument("--no-progress", action="store_true", help="no progress bar")
+    f.set_defaults(func=cmd_fit)
+
+    s = sub.add_parser("simulate", help="simulate tracks through a built-in detector or a geometry file")
+    s.add_argument("--detector", default="telescope", help="telescope | velo | velo-pixel")
+    s.add_argument("--geometry", default=None, help="a geometry file instead of a built-in detector")
+    s.add_argument("--tracks", type=int, default=10000)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--planes", type=int, default=12, help="telescope planes")
+    s.add_argument("--field", type=float, default=None, help="constant field By in tesla (telescope)")
+    s.add_argument("--kind", default=None, help="beam | vertex (default by detector)")
+    s.add_argument("--out", required=True, help="output folder: geometry.yaml, hits.parquet")
+    s.set_defaults(func=cmd_simulate)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except InputError as e:
+        print(f"kfalign: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,248 @@
+"""The track fit on a detector, against the simulation's truth and the numpy reference smoother."""
+import numpy as np
+import pytest
+from scipy import stats
+
+import kfalign
+from kfalign import simulate as S
+from kfalign.errors import InputError
+from kfalign.fit import build_detector, fit
+from kfalign.io import Hits
+from kfalign.kalman import smooth
+
+
+def _first_site_truth(truth):
+    """Index of each track's lowest-z hit (the fit's first site)."""
+    order = np.lexsort((truth.z, truth.hit_track))
+    first = np.ones(len(order), bool)
+    first[1:] = truth.hit_track[order][1:] != truth.hit_track[order][:-1]
+    return order[first]
+
+
+def _param_pulls(res, truth):
+    first = _first_site_truth(truth)
+    st, cv, zf = res.tracks["state"], res.tracks["covariance"], res.tracks["z"]
+    d = st.shape[1]
+    dz = truth.z[first] - zf
+    fitted = st.copy()
+    fitted[:, 0] += st[:, 2] * dz
+    fitted[:, 1] += st[:, 3] * dz
+    true = truth.state[first][:, :d]
+    return (fitted - true) / np.sqrt(np.einsum("nii->ni", cv))
+
+
+CASES = {
+    "pixel": (lambda: S.telescope(), dict(), 4000),
+    "strip-tilted": (lambda: S.telescope(measurement="strip", tilt=(0.25, -0.15)), dict(), 4000),
+    "velo-rphi": (lambda: S.velo(), dict(kind="vertex"), 4000),
+    "pixel-field": (lambda: S.telescope(field=[0.0, 1.0, 0.3]), dict(momentum=(1.0, 5.0)), 4000),
+    "velo-field": (lambda: S.velo(field=[0.0, 0.5, 0.0]), dict(kind="vertex", backward_fraction=0.0), 4000),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(CASES))
+def fitted(request):
+    make, kw, n = CASES[request.param]
+    geo = make()
+    hits, truth = S.simulate_tracks(geo, n, seed=7, **kw)
+    return request.param, geo, hits, truth, fit(geo, hits)
+
+
+def test_all_tracks_fitted(fitted):
+    name, geo, hits, truth, res = fitted
+    assert res.ok.all(), set(res.tracks["status"])
+    assert len(res.tracks["event"]) == truth.n_tracks
+
+
+def test_residual_pulls_unit_width_per_measurement_type(fitted):
+    name, geo, hits, truth, res = fitted
+    s = res.summary()
+    assert s["pull_rms"], s
+    for kind, rms in s["pull_rms"].items():
+        assert abs(rms - 1) < 0.05, (name, kind, rms)
+    for col in ("pull_u", "pull_v"):
+        p = res.hits[col][np.isfinite(res.hits[col])]
+        if len(p):
+            assert abs(np.mean(p)) < 0.05, (name, col, np.mean(p))
+
+
+def test_parameter_pulls_against_truth(fitted):
+    name, geo, hits, truth, res = fitted
+    pulls = _param_pulls(res, truth)
+    for i in range(pulls.shape[1]):
+        assert abs(np.std(pulls[:, i]) - 1) < 0.05, (name, i, np.std(pulls[:, i]))
+        assert abs(np.mean(pulls[:, i])) < 0.1, (name, i, np.mean(pulls[:, i]))
+
+
+def test_chi2_probability_flat(fitted):
+    name, geo, hits, truth, res = fitted
+    prob = stats.chi2.sf(res.tracks["chi2"], res.tracks["ndf"])
+    assert stats.kstest(prob, "uniform").pvalue > 1e-3, name
+    assert abs(res.summary()["mean_chi2_ndf"] - 1) < 0.03
+
+
+def test_results_independent_of_threads():
+    geo = S.velo()
+    hits, _ = S.simulate_tracks(geo, 1500, seed=3, kind="vertex")
+    a, b = fit(geo, hits, threads=1), fit(geo, hits, threads=2)
+    np.testing.assert_array_equal(a.tracks["state"], b.tracks["state"])
+    np.testing.assert_array_equal(a.hits["pull_u"], b.hits["pull_u"])
+
+
+# --- residual covariance R --------------------------------------------------------------
+
+def test_R_projector_without_scattering():
+    """Q = 0: R V^-1 is idempotent with trace n_meas - n_par, and R V^-1 r = r."""
+    geo = S.velo(x_over_x0=0.0)
+    hits, _ = S.simulate_tracks(geo, 50, seed=5, kind="vertex")
+    res = fit(geo, hits)
+    for t in range(10):
+        rc = res.residual_covariance(res.tracks["event"][t], res.tracks["track"][t])
+        P = rc.R / rc.V[None, :]
+        n = len(rc.V)
+        # the seed prior (10 mm, 0.1) leaves a trace deficit of order V / C0
+        np.testing.assert_allclose(P @ P, P, atol=1e-6)
+        assert abs(np.trace(P) - (n - 4)) < 1e-5
+        np.testing.assert_allclose(P @ rc.residuals, rc.residuals, atol=1e-6 * np.abs(rc.residuals).max())
+
+
+def test_R_bounds_with_scattering():
+    geo = S.velo()
+    hits, _ = S.simulate_tracks(geo, 50, seed=6, kind="vertex")
+    res = fit(geo, hits)
+    for t in range(10):
+        rc = res.residual_covariance(res.tracks["event"][t], res.tracks["track"][t])
+        ratio = 1 - np.diag(rc.R) / rc.V  # (H C H^T)_kk / V_k
+        assert np.all(ratio >= -1e-12) and np.all(ratio <= 1 + 1e-12)
+        assert np.linalg.eigvalsh(rc.R).min() > -1e-10 * rc.V.max()
+        # the batch fit's pulls use the diagonal of the same R
+        rows = rc.rows[rc.coords == 0]
+        np.testing.assert_allclose(res.hits["pull_u"][rows], rc.residuals[rc.coords == 0] / np.sqrt(np.diag(rc.R)[rc.coords == 0]), rtol=1e-9)
+
+
+def test_R_equals_numpy_reference_smoother():
+    """The Rust fit's states and full R with scattering equal the numpy smoother on the same linear model."""
+    geo = S.telescope(n_planes=9)
+    hits, _ = S.simulate_tracks(geo, 5, seed=8, momentum=1.0)
+    res = fit(geo, hits)
+    for t in range(5):
+        ev, tr = res.tracks["event"][t], res.tracks["track"][t]
+        sel = np.flatnonzero((hits.event == ev) & (hits.track == tr))
+        mods = [geo.module(int(m)) for m in hits.module[sel]]
+        order = np.argsort([m.position[2] for m in mods])
+        sel, mods = sel[order], [mods[i] for i in order]
+        z = np.array([m.position[2] for m in mods])
+        u, v = hits.u[sel], hits.v[sel]
+        sig = np.array([m.resolution for m in mods])
+        # the seed: the weighted straight-line fit to the hits, at the first plane
+        A = np.column_stack([np.ones_like(z), z - z[0]])
+        w = 1 / sig[:, 0] ** 2
+        sx = np.linalg.solve(A.T @ (A * w[:, None]), A.T @ (w * u))
+        sy = np.linalg.solve(A.T @ (A * w[:, None]), A.T @ (w * v))
+        tx, ty = sx[1], sy[1]
+        n = len(z)
+        F = np.zeros((n - 1, 4, 4))
+        Q = np.zeros((n - 1, 4, 4))
+        p = hits.p[sel][0]
+        for k in range(n - 1):
+            dz = z[k + 1] - z[k]
+            F[k] = np.eye(4)
+            F[k][0, 2] = F[k][1, 3] = dz
+            x = mods[k].x_over_x0 * np.sqrt(1 + tx**2 + ty**2)
+            th = S.highland_theta0(p, x)
+            n2 = 1 + tx**2 + ty**2
+            qs = th**2 * n2 * np.array([[1 + tx**2, tx * ty], [tx * ty, 1 + ty**2]])
+            G = F[k][:, 2:]
+            Q[k] = G @ qs @ G.T
+        H = np.zeros((n, 2, 4))
+        H[:, 0, 0] = H[:, 1, 1] = 1
+        V = np.array([np.diag(s**2) for s in sig])
+        m = np.column_stack([u, v])
+        x0 = np.array([sx[0], sy[0], tx, ty])
+        C0 = np.diag([100.0, 100.0, 0.01, 0.01])
+        ref = smooth(F, Q, H, V, m, x0, C0)
+        rc = res.residual_covariance(ev, tr)
+        np.testing.assert_allclose(rc.site_states, ref.states, rtol=0, atol=1e-9)
+        Rref = ref.residual_covariance()
+        # rows: Rust orders rows by site then coordinate, like the reference
+        # precision relative to the measurement variances (R = V - HCH^T cancels)
+        np.testing.assert_allclose(rc.R, Rref, rtol=0, atol=1e-9 * rc.V.max())
+        assert abs(rc.chi2 - ref.chi2) < 1e-8 * max(1, ref.chi2)
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+def _small():
+    geo = S.telescope(n_planes=6)
+    hits, _ = S.simulate_tracks(geo, 20, seed=1)
+    return geo, hits
+
+
+def _with(hits, **cols):
+    d = {c: getattr(hits, c).copy() for c in ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex")}
+    for k, f in cols.items():
+        f(d[k])
+    return Hits(**d, source="hits.parquet")
+
+
+@pytest.mark.parametrize("what, edit, needle", [
+    ("unknown module", dict(module=lambda a: a.__setitem__(3, 999)), "module 999 is not in the geometry"),
+    ("nan u", dict(u=lambda a: a.__setitem__(3, np.nan)), "u must be finite"),
+    ("inf v", dict(v=lambda a: a.__setitem__(3, np.inf)), "v must be finite"),
+    ("negative sigma", dict(sigma_u=lambda a: a.__setitem__(3, -0.01)), "sigma_u must be > 0"),
+    ("zero momentum", dict(p=lambda a: a.__setitem__(slice(0, 6), 0.0)), "p must be > 0"),
+])
+def test_bad_rows_fail_their_track_only(what, edit, needle):
+    geo, hits = _small()
+    bad = _with(hits, **edit)
+    res = fit(geo, bad)
+    st = res.tracks["status"]
+    row = "row 0 (event" if what == "zero momentum" else "row 3 (event"
+    assert st[0].startswith("bad input: hits.parquet: " + row) and needle in st[0], st[0]
+    assert (st[1:] == "ok").all()
+    assert np.isnan(res.tracks["chi2"][0]) and np.all(np.isfinite(res.tracks["chi2"][1:]))
+    with pytest.raises(InputError, match=needle):
+        fit(geo, bad, on_bad="raise")
+
+
+def test_inconsistent_momentum_within_track():
+    geo, hits = _small()
+    bad = _with(hits, p=lambda a: a.__setitem__(2, a[2] * 2))
+    res = fit(geo, bad)
+    assert "p differs between the hits of the track" in res.tracks["status"][0]
+    assert (res.tracks["status"][1:] == "ok").all()
+
+
+def test_too_few_measurements():
+    geo, hits = _small()
+    keep = ~((hits.event == hits.event[0]) & (hits.track == hits.track[0])) | (np.arange(len(hits)) < 2)
+    few = Hits(**{c: getattr(hits, c)[keep] for c in ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex")})
+    res = fit(geo, few)
+    assert res.tracks["status"][0].startswith("too few measurements")
+    assert "4 measured coordinates" in res.tracks["status"][0]
+    assert (res.tracks["status"][1:] == "ok").all()
+    with pytest.raises(InputError, match="too few|4 measured"):
+        fit(geo, few, on_bad="raise")
+
+
+def test_bad_options():
+    geo, hits = _small()
+    with pytest.raises(InputError, match="momentum"):
+        fit(geo, hits, momentum=-1.0)
+    with pytest.raises(TypeError):
+        fit(geo, hits, no_such_option=1)
+
+
+def test_empty_hits():
+    geo, hits = _small()
+    empty = Hits(**{c: getattr(hits, c)[:0] for c in ("event", "track", "module", "u", "v")})
+    res = fit(geo, empty)
+    assert len(res.tracks["event"]) == 0
+    assert res.summary()["tracks"] == 0
+
+
+def test_detector_rejects_bad_shapes():
+    from kfalign import _core
+    with pytest.raises(ValueError):
+        _core.Detector(np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros(3, np.int32), np.ones((2, 2)),
+                       np.zeros(2), np.zeros(2, np.int32), np.zeros((2, 4)))
