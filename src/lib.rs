@@ -6,7 +6,9 @@
 //! - `propagation`: transport (straight line, RK4 in a constant field), multiple scattering
 //! - `kalman`: filter, smoother, global covariance, H C H^T
 //! - `fit`: the track fit on a detector (seeding, material, iterations)
+//! - `alignment`: alignment derivatives and the accumulation of the normal equations
 
+pub mod alignment;
 pub mod fit;
 pub mod geometry;
 pub mod kalman;

@@ -11,6 +11,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use rayon::prelude::*;
 
+use crate::alignment::{accumulate_many, AlignSpec, NDOF};
 use crate::fit::{fit_track, FitConfig, Hit, Status, TrackResult, Workspace};
 use crate::geometry::{Bounds, Detector, MeasKind, Plane};
 
@@ -194,6 +195,86 @@ impl PyDetector {
         Ok(dict)
     }
 
+    /// Fit every track and accumulate the alignment normal equations b, M over the
+    /// free parameters (see `alignment`). Tracks with chi2/ndf above `max_chi2_ndf`
+    /// are not accumulated. Deterministic for any number of threads.
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0))]
+    #[allow(clippy::too_many_arguments)]
+    fn accumulate<'py>(
+        &self,
+        py: Python<'py>,
+        plane: PyReadonlyArray1<i64>,
+        m: PyReadonlyArray2<f64>,
+        sigma: PyReadonlyArray2<f64>,
+        offsets: PyReadonlyArray1<i64>,
+        p: PyReadonlyArray1<f64>,
+        q: PyReadonlyArray1<f64>,
+        plane_alignable: PyReadonlyArray1<i32>,
+        frame_origin: PyReadonlyArray2<f64>,
+        frame_axes: PyReadonlyArray3<f64>,
+        par_index: PyReadonlyArray2<i64>,
+        n_par: usize,
+        max_chi2_ndf: f64,
+        local: bool,
+        mass: f64,
+        default_p: f64,
+        max_iter: usize,
+        tol_chi2: f64,
+        seed_sigma: (f64, f64, f64),
+        material: bool,
+        threads: usize,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let hits = self.hits(&plane, &m, &sigma)?;
+        let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
+        let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
+        let nt = off.len().saturating_sub(1);
+        if off.first().copied().unwrap_or(0) != 0 || off.last().copied().unwrap_or(0) != hits.len() || off.windows(2).any(|w| w[0] > w[1]) {
+            return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
+        }
+        if p.len() != nt || q.len() != nt {
+            return Err(PyValueError::new_err("p and q need one entry per track"));
+        }
+        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
+        let nal = fo.shape()[0];
+        if pa.len() != self.det.planes.len() || fo.shape() != [nal, 3] || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
+            return Err(PyValueError::new_err("alignment spec: shapes (P,), (A,3), (A,3,3), (A,6) expected"));
+        }
+        if pa.iter().any(|&a| a >= nal as i32) || pi.iter().any(|&i| i >= n_par as i64) {
+            return Err(PyValueError::new_err("alignment spec: index out of range"));
+        }
+        let spec = AlignSpec {
+            plane_alignable: pa.to_vec(),
+            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
+            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
+            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
+            n_par,
+        };
+        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let det = &self.det;
+        let out = py.detach(|| -> Result<_, String> {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
+            Ok(pool.install(|| {
+                if det.field.is_some() {
+                    accumulate_many::<5>(det, &hits, &off, &p, &q, &cfg, &spec, max_chi2_ndf, local)
+                } else {
+                    accumulate_many::<4>(det, &hits, &off, &p, &q, &cfg, &spec, max_chi2_ndf, local)
+                }
+            }))
+        });
+        let (acc, info) = out.map_err(PyRuntimeError::new_err)?;
+        let dict = PyDict::new(py);
+        dict.set_item("b", Array1::from_vec(acc.b).into_pyarray(py))?;
+        dict.set_item("M", Array2::from_shape_vec((n_par, n_par), acc.m).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))?;
+        dict.set_item("chi2", acc.chi2)?;
+        dict.set_item("ndf", acc.ndf)?;
+        dict.set_item("tracks", acc.tracks)?;
+        dict.set_item("hits", Array1::from_vec(acc.hits).into_pyarray(py))?;
+        dict.set_item("track_status", Array1::from_iter(info.iter().map(|i| i.0)).into_pyarray(py))?;
+        dict.set_item("track_chi2", Array1::from_iter(info.iter().map(|i| i.1)).into_pyarray(py))?;
+        dict.set_item("track_ndf", Array1::from_iter(info.iter().map(|i| i.2)).into_pyarray(py))?;
+        Ok(dict)
+    }
+
     /// Fit one track and return its full residual covariance R = V - H C H^T over the
     /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
     /// the residuals, and the smoothed states and z of all sites.
@@ -357,6 +438,6 @@ fn single<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyDetector>()?;
-    m.add("STATUS_NAMES", vec!["ok", "too few measurements", "not converged", "numerical failure", "seed failed", "track parallel to a plane"])?;
+    m.add("STATUS_NAMES", vec!["ok", "too few measurements", "not converged", "numerical failure", "seed failed", "track parallel to a plane", "outlier", "no derivative"])?;
     Ok(())
 }

@@ -1,0 +1,349 @@
+//! Closed-form alignment: derivatives of the residuals with respect to the
+//! alignment parameters and their accumulation over tracks into the normal
+//! equations (theory.md section 4):
+//!
+//!   b = sum D^T V^-1 r,   M = sum D^T V^-1 R V^-1 D,   R = V - H C H^T,
+//!
+//! where C is the global covariance of the track (so M contains the cross
+//! terms between the planes of a track). The Newton step is M delta = -b.
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::fit::Workspace;
+use crate::geometry::{MeasKind, Plane};
+
+pub const NDOF: usize = 6;
+
+/// What may move: per plane its alignable, per alignable its frame and the
+/// index of each of its six dofs among the free parameters (-1: not free).
+#[derive(Clone, Debug)]
+pub struct AlignSpec {
+    pub plane_alignable: Vec<i32>,
+    pub frame_origin: Vec<Vector3<f64>>,
+    pub frame_axes: Vec<Matrix3<f64>>,
+    pub par_index: Vec<[i32; NDOF]>,
+    pub n_par: usize,
+}
+
+/// d r / d(Tx, Ty, Tz, Rx, Ry, Rz) of the measured coordinate(s) of a plane
+/// crossed by the (fixed) track state (x, y, tx, ty) at z, for a small rigid
+/// move of the plane in the alignable frame (o, Q) per the contract:
+/// p' = o + Q (dR (Q^T (p - o)) + t). The crossing point q moves in the plane's
+/// local frame by -R^T P Delta, with Delta = Q (t + w x Q^T (q - o)) the
+/// displacement of the plane at q and P = I - d n^T / (n.d) the projection
+/// along the track onto the plane; r = m - h, so D = dh/d(u,v) R^T P Delta'.
+pub fn derivative(plane: &Plane, kind: MeasKind, s: [f64; 4], z: f64, o: &Vector3<f64>, q_axes: &Matrix3<f64>, out: &mut [[f64; NDOF]; 2]) -> Option<usize> {
+    let c = crate::geometry::cross(plane, s[0], s[1], z, s[2], s[3])?;
+    let n = plane.normal();
+    let d = Vector3::new(s[2], s[3], 1.0);
+    let nd = n.dot(&d);
+    // rows u, v of R^T P (2 x 3)
+    let rt = plane.rot.transpose();
+    let mut jp = [[0.0; 3]; 2];
+    for r in 0..2 {
+        let rr = rt.row(r);
+        let rd = rr.dot(&d.transpose());
+        for k in 0..3 {
+            jp[r][k] = rr[k] - rd * n[k] / nd;
+        }
+    }
+    // dDelta/d(t, w) = Q [I | -[l]x], l = Q^T (q - o)
+    let l = q_axes.transpose() * (c.point - o);
+    let mut ddelta = [[0.0; NDOF]; 3];
+    for i in 0..3 {
+        for k in 0..3 {
+            ddelta[i][k] = q_axes[(i, k)];
+        }
+        // Q (w x l) = Q [-l]x w ; [-l]x = [[0, l2, -l1], [-l2, 0, l0], [l1, -l0, 0]]
+        let m = [[0.0, l[2], -l[1]], [-l[2], 0.0, l[0]], [l[1], -l[0], 0.0]];
+        for k in 0..3 {
+            let mut acc = 0.0;
+            for j in 0..3 {
+                acc += q_axes[(i, j)] * m[j][k];
+            }
+            ddelta[i][3 + k] = acc;
+        }
+    }
+    // d(u,v)/dalpha = +(R^T P) dDelta/dalpha  (r = m - h and h moves by -R^T P Delta)
+    let mut duv = [[0.0; NDOF]; 2];
+    for r in 0..2 {
+        for k in 0..NDOF {
+            duv[r][k] = (0..3).map(|i| jp[r][i] * ddelta[i][k]).sum();
+        }
+    }
+    let (u, v) = (c.uv[0], c.uv[1]);
+    let nrow = match kind {
+        MeasKind::Pixel => {
+            *out = duv;
+            2
+        }
+        MeasKind::Strip => {
+            out[0] = duv[0];
+            1
+        }
+        MeasKind::Radial => {
+            let rr = u.hypot(v).max(1e-12);
+            for k in 0..NDOF {
+                out[0][k] = (u * duv[0][k] + v * duv[1][k]) / rr;
+            }
+            1
+        }
+        MeasKind::Azimuthal => {
+            let r2 = (u * u + v * v).max(1e-24);
+            for k in 0..NDOF {
+                out[0][k] = (u * duv[1][k] - v * duv[0][k]) / r2;
+            }
+            1
+        }
+    };
+    Some(nrow)
+}
+
+/// Normal equations and bookkeeping summed over tracks.
+#[derive(Clone, Debug)]
+pub struct Accum {
+    pub n: usize,
+    pub b: Vec<f64>,
+    /// full symmetric n x n, row-major
+    pub m: Vec<f64>,
+    pub chi2: f64,
+    pub ndf: i64,
+    pub tracks: u64,
+    pub hits: Vec<u64>,
+}
+
+impl Accum {
+    pub fn new(n: usize, n_alignables: usize) -> Accum {
+        Accum { n, b: vec![0.0; n], m: vec![0.0; n * n], chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
+    }
+    pub fn add(&mut self, o: &Accum) {
+        for (a, b) in self.b.iter_mut().zip(&o.b) {
+            *a += b;
+        }
+        for (a, b) in self.m.iter_mut().zip(&o.m) {
+            *a += b;
+        }
+        self.chi2 += o.chi2;
+        self.ndf += o.ndf;
+        self.tracks += o.tracks;
+        for (a, b) in self.hits.iter_mut().zip(&o.hits) {
+            *a += b;
+        }
+    }
+}
+
+/// Fit and accumulate many tracks. Deterministic for any number of threads: tracks
+/// are summed in fixed chunks (in order) and the chunks are added in order.
+/// Per track: (status, chi2, ndf): status = the fit status, or 6 = outlier
+/// (chi2/ndf above the cut), 7 = no derivative (track parallel to a plane).
+#[allow(clippy::too_many_arguments)]
+pub fn accumulate_many<const D: usize>(
+    det: &crate::geometry::Detector,
+    hits: &[crate::fit::Hit],
+    off: &[usize],
+    p: &[f64],
+    q: &[f64],
+    cfg: &crate::fit::FitConfig,
+    spec: &AlignSpec,
+    max_chi2_ndf: f64,
+    local: bool,
+) -> (Accum, Vec<(i32, f64, i32)>) {
+    use crate::fit::{fit_track, Status};
+    use rayon::prelude::*;
+    let nt = off.len().saturating_sub(1);
+    let n = spec.n_par;
+    let nal = spec.frame_origin.len();
+    let chunk = (n * n / 256).max(1024);
+    let nchunks = nt.div_ceil(chunk);
+    // partial sums alive at once: bounded memory (~1 GB), independent of the thread count
+    let wave = ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16);
+    let mut total = Accum::new(n, nal);
+    let mut info = Vec::with_capacity(nt);
+    let mut c0 = 0;
+    while c0 < nchunks {
+        let c1 = (c0 + wave).min(nchunks);
+        let parts: Vec<(Accum, Vec<(i32, f64, i32)>)> = (c0..c1)
+            .into_par_iter()
+            .map(|c| {
+                let mut acc = Accum::new(n, nal);
+                let mut ws = Workspace::<D>::default();
+                let mut scratch = RowDerivs::default();
+                let (t0, t1) = (c * chunk, ((c + 1) * chunk).min(nt));
+                let mut inf = Vec::with_capacity(t1 - t0);
+                for t in t0..t1 {
+                    let r = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut ws);
+                    let mut status = r.status as i32;
+                    if r.status == Status::Ok {
+                        if r.ndf > 0 && r.chi2 / r.ndf as f64 > max_chi2_ndf {
+                            status = 6;
+                        } else if !accumulate_track(&det.planes, spec, &mut ws, local, &mut scratch, &mut acc) {
+                            status = 7;
+                        }
+                    }
+                    inf.push((status, r.chi2, r.ndf));
+                }
+                (acc, inf)
+            })
+            .collect();
+        for (acc, inf) in parts {
+            total.add(&acc);
+            info.extend(inf);
+        }
+        c0 = c1;
+    }
+    (total, info)
+}
+
+/// Per-row scratch for one track: the free parameters a row depends on.
+#[derive(Clone, Debug, Default)]
+pub struct RowDerivs {
+    /// (start, len) into idx/val per chain row
+    pub span: Vec<(u32, u32)>,
+    pub idx: Vec<u32>,
+    pub val: Vec<f64>,
+    pub site: Vec<u32>,
+}
+
+/// Add one fitted track (in `ws`) to `acc`. `local`: drop the cross terms
+/// between different sites (the 'local' method, for comparison).
+/// Returns false if a derivative could not be formed (track parallel to a plane).
+pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: &mut Workspace<D>, local: bool, scratch: &mut RowDerivs, acc: &mut Accum) -> bool {
+    scratch.span.clear();
+    scratch.idx.clear();
+    scratch.val.clear();
+    scratch.site.clear();
+    let nr = ws.chain.rows.len();
+    let mut any = false;
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (ra, rb) = ws.chain.site_rows[s];
+        if ra == rb {
+            continue;
+        }
+        let al = spec.plane_alignable[site.plane];
+        let mut dd = [[0.0; NDOF]; 2];
+        let mut have = false;
+        if al >= 0 {
+            let pl = &planes[site.plane];
+            let x = ws.sm.x[s];
+            match derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd) {
+                Some(_) => have = true,
+                None => return false,
+            }
+            acc.hits[al as usize] += 1;
+        }
+        for c in 0..(rb - ra) as usize {
+            let start = scratch.idx.len() as u32;
+            if have {
+                for k in 0..NDOF {
+                    let p = spec.par_index[al as usize][k];
+                    if p >= 0 && dd[c][k] != 0.0 {
+                        scratch.idx.push(p as u32);
+                        scratch.val.push(dd[c][k]);
+                        any = true;
+                    }
+                }
+            }
+            scratch.span.push((start, scratch.idx.len() as u32 - start));
+            scratch.site.push(s as u32);
+        }
+    }
+    acc.chi2 += ws.sm.chi2;
+    acc.ndf += nr as i64 - D as i64;
+    acc.tracks += 1;
+    if !any {
+        return true;
+    }
+    let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
+    ws.compute_hch();
+    let n = acc.n;
+    for a in 0..nr {
+        let (sa, la) = scratch.span[a];
+        if la == 0 {
+            continue;
+        }
+        let va = ws.chain.rows[a].v;
+        // b += D_a r_a / v_a
+        for i in sa..sa + la {
+            acc.b[scratch.idx[i as usize] as usize] += scratch.val[i as usize] * res[a] / va;
+        }
+        for bb in a..nr {
+            let (sb, lb) = scratch.span[bb];
+            if lb == 0 || (local && scratch.site[bb] != scratch.site[a]) {
+                continue;
+            }
+            let vb = ws.chain.rows[bb].v;
+            // W_ab = (V^-1 R V^-1)_ab
+            let w = if a == bb { 1.0 / va } else { 0.0 } - ws.hch[a * nr + bb] / (va * vb);
+            for i in sa..sa + la {
+                let pi = scratch.idx[i as usize] as usize;
+                let di = scratch.val[i as usize] * w;
+                for j in sb..sb + lb {
+                    let pj = scratch.idx[j as usize] as usize;
+                    let v = di * scratch.val[j as usize];
+                    acc.m[pi * n + pj] += v;
+                    if bb != a {
+                        acc.m[pj * n + pi] += v;
+                    }
+                }
+            }
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{measure, Bounds};
+
+    fn rot(a: f64, b: f64, c: f64) -> Matrix3<f64> {
+        nalgebra::Rotation3::from_euler_angles(a, b, c).into_inner()
+    }
+
+    /// The contract's move p' = o + Q (dR (Q^T (p - o)) + t) applied to a plane.
+    fn moved(pl: &Plane, o: &Vector3<f64>, q: &Matrix3<f64>, d: &[f64; 6]) -> Plane {
+        let dr = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), d[5]).into_inner()
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), d[4]).into_inner()
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), d[3]).into_inner();
+        let t = Vector3::new(d[0], d[1], d[2]);
+        let mut p = pl.clone();
+        p.origin = o + q * (dr * (q.transpose() * (pl.origin - o)) + t);
+        p.rot = q * dr * q.transpose() * pl.rot;
+        p
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences_of_moved_planes() {
+        let state = [7.0, 11.0, 0.15, 0.22];
+        let z = 98.0;
+        for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
+            let pl = Plane::new(Vector3::new(0.5, -0.3, 100.0), rot(0.1, -0.2, 0.4), Some(kind), [0.01, 0.01], 0.0, Bounds::None);
+            // frames: the plane's own (local), a global frame at another origin, a rotated one
+            let frames = [(pl.origin, pl.rot), (Vector3::new(3.0, 1.0, 80.0), Matrix3::identity()), (Vector3::new(-2.0, 4.0, 120.0), rot(0.3, 0.1, -1.2))];
+            for (o, q) in frames.iter() {
+                let mut dd = [[0.0; NDOF]; 2];
+                let nr = derivative(&pl, kind, state, z, o, q, &mut dd).unwrap();
+                let h = |p: &Plane| {
+                    let c = crate::geometry::cross(p, state[0], state[1], z, state[2], state[3]).unwrap();
+                    let mut hv = [0.0; 2];
+                    let mut dh = [[0.0; 4]; 2];
+                    measure(kind, &c, &mut hv, &mut dh);
+                    hv
+                };
+                for k in 0..NDOF {
+                    let eps = 1e-6;
+                    let mut dp = [0.0; 6];
+                    dp[k] = eps;
+                    let mut dm = [0.0; 6];
+                    dm[k] = -eps;
+                    let (hp, hm) = (h(&moved(&pl, o, q, &dp)), h(&moved(&pl, o, q, &dm)));
+                    for r in 0..nr {
+                        // r = m - h: dr/dalpha = -dh/dalpha
+                        let fd = -(hp[r] - hm[r]) / (2.0 * eps);
+                        assert!((fd - dd[r][k]).abs() < 1e-6 * (1.0 + fd.abs()), "{kind:?} dof {k} row {r}: fd {fd} vs {}", dd[r][k]);
+                    }
+                }
+            }
+        }
+    }
+}
