@@ -60,7 +60,7 @@ pub struct Site {
     pub material: bool,
 }
 
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct Workspace<const D: usize> {
     pub sites: Vec<Site>,
     pub chain: Chain<D>,
@@ -70,6 +70,26 @@ pub struct Workspace<const D: usize> {
     hch_buf: Vec<Vecd<D>>,
     /// first chain row of each hit (in hit order), -1 if the hit is not in the fit
     pub hit_row: Vec<i32>,
+    /// Removal of the seed prior from the covariances (see `remove_prior`):
+    /// per row g_a = C_{0,s} h_a, and K = (C0 - C_00^n)^-1.
+    pub prior_g: Vec<Vecd<D>>,
+    pub prior_k: Matd<D>,
+}
+
+impl<const D: usize> Default for Workspace<D> {
+    fn default() -> Self {
+        Workspace {
+            sites: Vec::new(),
+            chain: Chain::default(),
+            sm: Smoothed::default(),
+            xref: Vec::new(),
+            hch: Vec::new(),
+            hch_buf: Vec::new(),
+            hit_row: Vec::new(),
+            prior_g: Vec::new(),
+            prior_k: Matd::<D>::zeros(),
+        }
+    }
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -364,6 +384,9 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
             }
         }
     }
+    if ws.remove_prior().is_none() {
+        return fail(Status::Numerical);
+    }
     let ndf = ws.chain.rows.len() as i32 - D as i32;
     TrackResult { status: if converged { Status::Ok } else { Status::NotConverged }, chi2: ws.sm.chi2, ndf, niter }
 }
@@ -374,8 +397,56 @@ impl<const D: usize> Workspace<D> {
         let r = &self.chain.rows[row];
         let x = &self.sm.x[site];
         let res = r.m - r.h.dot(x);
-        let rkk = r.v - r.h.dot(&(self.sm.c[site] * r.h));
+        let g = &self.prior_g[row];
+        let rkk = r.v - r.h.dot(&(self.sm.c[site] * r.h)) - g.dot(&(self.prior_k * g));
         (res, rkk)
+    }
+
+    /// The seed prior (x0, C0) at site 0 only starts the filter: its information is
+    /// removed exactly (Woodbury, a rank-D downdate of the global information
+    /// matrix): C'_ij = C_ij + C_i0 K C_0j and x'_i = x_i + C_i0 K (x_0 - x0),
+    /// K = (C0 - C_00)^-1. So states, covariances, R and the alignment derivatives
+    /// are those of the hits and kinks alone (the seed's parameters count out of
+    /// the ndf, and global detector moves are exact zero modes).
+    fn remove_prior(&mut self) -> Option<()> {
+        let n = self.sites.len();
+        let diff = self.chain.c0 - self.sm.c[0];
+        self.prior_k = crate::kalman::spd_solve(&diff, &Matd::<D>::identity())?;
+        let d0 = self.prior_k * (self.sm.x[0] - self.chain.x0);
+        self.prior_g.clear();
+        let mut pi = Matd::<D>::identity(); // A_0 ... A_{s-1}
+        let mut dx = Vec::with_capacity(n);
+        for s in 0..n {
+            if s > 0 {
+                pi *= self.sm.a[s - 1];
+            }
+            let c0s = pi * self.sm.c[s];
+            dx.push(c0s.transpose() * d0);
+            let (a, b) = self.chain.site_rows[s];
+            for r in a..b {
+                self.prior_g.push(c0s * self.chain.rows[r as usize].h);
+            }
+        }
+        for (x, d) in self.sm.x.iter_mut().zip(dx) {
+            *x += d;
+        }
+        // chi2 of the hits and kinks alone: the prior acted as one more measurement of
+        // x_0, which added r^T (C0 + C'_00)^-1 r with r = x'_0 - x0 (x', C' without it)
+        let c00 = self.sm.c[0] + self.sm.c[0] * self.prior_k * self.sm.c[0];
+        let r0 = self.sm.x[0] - self.chain.x0;
+        let w = crate::kalman::spd_solve(&(self.chain.c0 + c00), &Matd::<D>::identity())?;
+        self.sm.chi2 -= r0.dot(&(w * r0));
+        Some(())
+    }
+
+    /// Covariance of the smoothed state at site s, the seed prior removed.
+    pub fn state_covariance(&self, s: usize) -> Matd<D> {
+        let mut pi = Matd::<D>::identity();
+        for k in 0..s {
+            pi *= self.sm.a[k];
+        }
+        let c0s = pi * self.sm.c[s];
+        self.sm.c[s] + c0s.transpose() * self.prior_k * c0s
     }
 
     /// The site of every chain row.
@@ -392,6 +463,17 @@ impl<const D: usize> Workspace<D> {
     /// H C H^T over all rows from the global covariance (into self.hch).
     pub fn compute_hch(&mut self) {
         hch(&self.chain, &self.sm, &mut self.hch, &mut self.hch_buf);
+        let nr = self.chain.rows.len();
+        for a in 0..nr {
+            let kg = self.prior_k * self.prior_g[a];
+            for b in a..nr {
+                let v = self.prior_g[b].dot(&kg);
+                self.hch[a * nr + b] += v;
+                if b != a {
+                    self.hch[b * nr + a] += v;
+                }
+            }
+        }
     }
 }
 

@@ -366,10 +366,11 @@ fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64
             let mut o = TrackOut { res, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hits: vec![[f64::NAN; 6]; th.len()], hch_check: f64::NAN };
             if matches!(res.status, Status::Ok | Status::NotConverged) {
                 o.z = ws.sites[0].z;
+                let c0 = ws.state_covariance(0);
                 for i in 0..D {
                     o.state[i] = ws.sm.x[0][i];
                     for j in 0..D {
-                        o.cov[i * D + j] = ws.sm.c[0][(i, j)];
+                        o.cov[i * D + j] = c0[(i, j)];
                     }
                 }
                 o.hits = hit_outputs(ws, th.len());

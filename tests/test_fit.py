@@ -100,10 +100,10 @@ def test_R_projector_without_scattering():
         rc = res.residual_covariance(res.tracks["event"][t], res.tracks["track"][t])
         P = rc.R / rc.V[None, :]
         n = len(rc.V)
-        # the seed prior (10 mm, 0.1) leaves a trace deficit of order V / C0
-        np.testing.assert_allclose(P @ P, P, atol=1e-6)
-        assert abs(np.trace(P) - (n - 4)) < 1e-5
-        np.testing.assert_allclose(P @ rc.residuals, rc.residuals, atol=1e-6 * np.abs(rc.residuals).max())
+        # the seed prior's information is removed from the covariances: exact projector
+        np.testing.assert_allclose(P @ P, P, atol=1e-8)
+        assert abs(np.trace(P) - (n - 4)) < 1e-8
+        np.testing.assert_allclose(P @ rc.residuals, rc.residuals, atol=1e-7 * np.abs(rc.residuals).max())
 
 
 def test_R_bounds_with_scattering():
@@ -162,12 +162,26 @@ def test_R_equals_numpy_reference_smoother():
         C0 = np.diag([100.0, 100.0, 0.01, 0.01])
         ref = smooth(F, Q, H, V, m, x0, C0)
         rc = res.residual_covariance(ev, tr)
-        np.testing.assert_allclose(rc.site_states, ref.states, rtol=0, atol=1e-9)
-        Rref = ref.residual_covariance()
+        # kfalign removes the seed prior's information (Woodbury on the global covariance):
+        # C' = C + C[:, 0] K C[0, :], x' = x + C[:, 0] K (x_0 - x0), K = (C0 - C_00)^-1
+        Cg = ref.global_covariance()
+        K = np.linalg.inv(C0 - Cg[:4, :4])
+        states = ref.states + (Cg[:, :4] @ K @ (ref.states[0] - x0)).reshape(n, 4)
+        np.testing.assert_allclose(rc.site_states, states, rtol=0, atol=1e-9)
+        Cg = Cg + Cg[:, :4] @ K @ Cg[:4, :]
+        Hg = np.zeros((2 * n, 4 * n))
+        for k in range(n):
+            Hg[2 * k: 2 * k + 2, 4 * k: 4 * k + 4] = H[k]
+        Rref = np.kron(np.eye(n), np.zeros((2, 2))) + np.diag(np.concatenate([np.diag(v) for v in V])) - Hg @ Cg @ Hg.T
         # rows: Rust orders rows by site then coordinate, like the reference
         # precision relative to the measurement variances (R = V - HCH^T cancels)
         np.testing.assert_allclose(rc.R, Rref, rtol=0, atol=1e-9 * rc.V.max())
-        assert abs(rc.chi2 - ref.chi2) < 1e-8 * max(1, ref.chi2)
+        # chi2 of hits and kinks alone at the prior-free solution
+        r = np.concatenate([m[k] - H[k] @ states[k] for k in range(n)])
+        w = np.array([states[k + 1] - F[k] @ states[k] for k in range(n - 1)])
+        chi2 = np.sum(r**2 / np.concatenate([np.diag(v) for v in V]))
+        chi2 += sum(wk @ np.linalg.pinv(Qk, rcond=1e-12) @ wk for wk, Qk in zip(w, Q))
+        assert abs(rc.chi2 - chi2) < 1e-7 * max(1, chi2), (rc.chi2, chi2)
 
 
 # --- bad input ----------------------------------------------------------------------------

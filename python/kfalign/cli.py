@@ -1,4 +1,4 @@
-"""Command line: `kfalign fit`, `kfalign simulate`."""
+"""Command line: `kfalign fit`, `kfalign align`, `kfalign simulate`."""
 from __future__ import annotations
 
 import argparse
@@ -72,6 +72,56 @@ def cmd_simulate(a) -> int:
     return 0
 
 
+def cmd_align(a) -> int:
+    from .align import AlignConfig, align
+    from .io import read_constants, read_geometry, read_hits
+
+    geo = read_geometry(a.geometry)
+    hits = read_hits(a.hits, geometry=geo)
+    cfg = AlignConfig.from_yaml(a.config) if a.config else AlignConfig()
+    if a.local:
+        cfg.local = True
+    start = None
+    if a.start:
+        from .geometry import DOFS
+
+        c = read_constants(a.start)
+        start = {n: [v["delta"].get(d, 0.0) for d in DOFS] for n, v in c["alignables"].items()}
+    bar = None
+    if not a.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=a.iterations or cfg.max_iterations, unit="iteration", desc="align", leave=False)
+
+    def log(line):
+        if bar is not None:
+            bar.update(1 if line.startswith("iteration") else 0)
+            bar.write(line)
+        else:
+            print(line)
+
+    t0 = time.perf_counter()
+    res = align(geo, hits, dofs=a.dofs, config=cfg, threads=a.threads, start=start, out=a.out, resume=a.resume,
+                log=log, iterations=a.iterations)
+    if bar is not None:
+        bar.close()
+    res.write(a.out)
+    if a.aligned_geometry:
+        res.write_geometry(a.aligned_geometry)
+    print(res.summary_table())
+    sol = res.solution
+    print(f"{'converged' if res.converged else 'NOT converged'} after {len(res.history)} iteration(s), "
+          f"{len(res.parameters)} free parameters, {time.perf_counter() - t0:.1f} s")
+    if res.track_status:
+        print("tracks: " + ", ".join(f"{k}: {v}" for k, v in res.track_status.items()))
+    if res.fixed_low_hits:
+        print(f"fixed for too few hits: {', '.join(res.fixed_low_hits)}")
+    for w in sol.weak_modes[:3]:
+        print(f"weak mode: {w}")
+    print(f"wrote {a.out}" + (f" and {a.aligned_geometry}" if a.aligned_geometry else ""))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kfalign", description="Kalman-filter track fit and detector alignment")
     sub = p.add_subparsers(dest="command", required=True)
@@ -85,6 +135,21 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--strict", action="store_true", help="stop at the first bad input row instead of failing its track")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fit)
+
+    al = sub.add_parser("align", help="align the detector with the tracks of a hits table")
+    al.add_argument("--geometry", required=True)
+    al.add_argument("--hits", required=True)
+    al.add_argument("--out", required=True, help="alignment constants (JSON), rewritten after every iteration")
+    al.add_argument("--dofs", default=None, help="restrict the free dofs of every alignable, e.g. Tx,Ty,Rz")
+    al.add_argument("--iterations", type=int, default=None, help="maximum iterations (default 10)")
+    al.add_argument("--config", default=None, help="YAML: alignables, dofs, constraints, cuts, convergence, solver")
+    al.add_argument("--start", default=None, help="constants file to start from")
+    al.add_argument("--resume", action="store_true", help="continue from the constants in --out")
+    al.add_argument("--aligned-geometry", default=None, help="also write the aligned geometry here")
+    al.add_argument("--threads", type=int, default=None)
+    al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
+    al.add_argument("--no-progress", action="store_true")
+    al.set_defaults(func=cmd_align)
 
     s = sub.add_parser("simulate", help="simulate tracks through a built-in detector or a geometry file")
     s.add_argument("--detector", default="telescope", help="telescope | velo | velo-pixel")

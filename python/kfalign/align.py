@@ -1,0 +1,416 @@
+"""Closed-form minimum-chi2 alignment with the Kalman global covariance.
+
+Each iteration refits every track in the current geometry, accumulates the
+normal equations b = sum D^T V^-1 r, M = sum D^T V^-1 R V^-1 D in Rust
+(theory.md section 4), solves M delta = -b with the constraints
+(kfalign.solve), and moves the alignables. Converged when the expected chi2
+decrease per free parameter and the largest single-mode chi2 are small.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from .errors import InputError
+from .fit import FitOptions, build_detector, prepare
+from .geometry import DOFS, Alignable, Geometry
+from .io import Hits, read_constants, write_constants, write_geometry
+from . import moves
+from . import solve as solver
+
+#: status codes of the accumulation beyond the fit's own
+TRACK_STATUS = ["ok", "too few measurements", "not converged", "numerical failure", "seed failed",
+                "track parallel to a plane", "outlier", "no derivative"]
+
+
+@dataclass
+class AlignConfig:
+    """Everything the alignment can be told (the YAML config has the same keys)."""
+
+    dofs: Optional[list] = None  # restrict the dofs of every alignable
+    alignables: Optional[list] = None  # list of Alignable, replaces the geometry's
+    fix: list = field(default_factory=list)  # alignables that do not move (added to the geometry's)
+    lagrange: list = field(default_factory=list)  # [{alignables: spec, modes: [...], value: 0 | {mode: v}}]
+    survey: list = field(default_factory=list)  # [{alignables: spec, dofs: [...], value: 0 | {dof: v}, sigma: s | {dof: s}}]
+    max_iterations: int = 10
+    delta_chi2_per_dof: float = 4.0
+    max_mode_chi2: float = 25.0
+    # tracks above are outliers, not accumulated; None: adaptive, max(10, 5 x the median
+    # chi2/ndf of the previous iteration's tracks) so that a grossly misaligned start keeps its tracks
+    max_chi2_ndf: Optional[float] = None
+    min_hits: int = 10  # alignables with fewer hits are fixed (and reported)
+    eigenvalue_cut: Optional[float] = None
+    precondition: bool = True
+    local: bool = False  # block-diagonal second derivatives (the 'local' method), for comparison only
+    fit: FitOptions = field(default_factory=FitOptions)
+
+    KEYS = ("dofs", "alignables", "constraints", "cuts", "convergence", "solver", "fit")
+
+    @classmethod
+    def from_dict(cls, d: dict, src: str = "config") -> "AlignConfig":
+        if not isinstance(d, dict):
+            raise InputError(f"{src}: the top level must be a mapping")
+        unknown = set(d) - set(cls.KEYS)
+        if unknown:
+            raise InputError(f"{src}: unknown key(s) {sorted(unknown)}; known: {list(cls.KEYS)}")
+        c = cls()
+        if "dofs" in d:
+            c.dofs = _dof_list(d["dofs"], f"{src}: dofs")
+        if "alignables" in d:
+            c.alignables = []
+            for i, a in enumerate(d["alignables"] or []):
+                if not isinstance(a, dict) or "name" not in a or "modules" not in a:
+                    raise InputError(f"{src}: alignables[{i}] needs 'name' and 'modules'")
+                c.alignables.append(Alignable(name=str(a["name"]), modules=[int(m) for m in a["modules"]],
+                                              dofs=_dof_list(a.get("dofs", list(DOFS)), f"{src}: alignables[{i}].dofs"),
+                                              frame=str(a.get("frame", "local"))))
+        sections = {
+            "constraints": {"fix": "fix", "lagrange": "lagrange", "survey": "survey"},
+            "cuts": {"track_chi2_ndf": "max_chi2_ndf", "min_hits": "min_hits"},
+            "convergence": {"max_iterations": "max_iterations", "delta_chi2_per_dof": "delta_chi2_per_dof",
+                            "max_mode_chi2": "max_mode_chi2"},
+            "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local"},
+        }
+        for sec, keys in sections.items():
+            sub = d.get(sec) or {}
+            if not isinstance(sub, dict):
+                raise InputError(f"{src}: {sec} must be a mapping")
+            bad = set(sub) - set(keys)
+            if bad:
+                raise InputError(f"{src}: unknown key(s) {sorted(bad)} in {sec}; known: {sorted(keys)}")
+            for k, attr in keys.items():
+                if k in sub:
+                    setattr(c, attr, sub[k])
+        fit = d.get("fit") or {}
+        for k, v in fit.items():
+            if not hasattr(c.fit, k):
+                raise InputError(f"{src}: unknown key {k!r} in fit")
+            setattr(c.fit, k, v)
+        if int(c.max_iterations) < 1:
+            raise InputError(f"{src}: convergence.max_iterations must be >= 1")
+        return c
+
+    @classmethod
+    def from_yaml(cls, path) -> "AlignConfig":
+        import yaml
+
+        try:
+            with open(path) as f:
+                d = yaml.safe_load(f)
+        except OSError as e:
+            raise InputError(f"{path}: cannot read: {e.strerror}") from None
+        except yaml.YAMLError as e:
+            raise InputError(f"{path}: malformed YAML: {e}") from None
+        return cls.from_dict(d or {}, str(path))
+
+
+def _dof_list(x, where: str) -> list:
+    if isinstance(x, str):
+        x = [s.strip() for s in x.split(",") if s.strip()]
+    bad = [s for s in x if s not in DOFS]
+    if bad:
+        raise InputError(f"{where}: unknown dof(s) {bad}; known: {list(DOFS)}")
+    return [d for d in DOFS if d in x]
+
+
+@dataclass
+class AlignResult:
+    """Alignment constants (total deltas per alignable), their covariance and the history."""
+
+    deltas: dict  # name -> np.ndarray(6), Tx..Rz in the alignable's frame
+    parameters: list  # [(name, dof)] free parameters, the order of `covariance`
+    covariance: np.ndarray
+    history: list  # one dict per iteration
+    solution: object  # the last kfalign.solve.Solution (eigen-analysis)
+    converged: bool
+    fixed_low_hits: list  # alignables fixed for having too few hits
+    geometry: Geometry = field(repr=False)
+    nominal: Geometry = field(repr=False)
+    frames: dict = field(repr=False)
+    track_status: dict = field(default_factory=dict)  # reason -> count in the last iteration
+
+    @property
+    def errors(self) -> np.ndarray:
+        return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
+
+    def constants(self) -> dict:
+        err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
+        out = {}
+        for al in self.geometry.alignables:
+            dv = self.deltas.get(al.name, np.zeros(6))
+            out[al.name] = {"delta": {d: float(dv[i]) for i, d in enumerate(DOFS)},
+                            "error": {d: float(err.get((al.name, d), 0.0)) for d in DOFS}}
+        return out
+
+    def write(self, path) -> None:
+        """The contract's constants JSON (delta, error, parameters, covariance)."""
+        write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance)
+        _write_sidecar(path, self.history, self.converged)
+
+    def aligned_geometry(self) -> Geometry:
+        return moves.apply_deltas(self.nominal, self.deltas, frames=self.frames)
+
+    def write_geometry(self, path) -> None:
+        write_geometry(self.aligned_geometry(), path)
+
+    def summary_table(self) -> str:
+        """Per alignable: the free dofs' delta +- error."""
+        lines = [f"{'alignable':12s} " + " ".join(f"{d:>20s}" for d in DOFS)]
+        err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
+        for al in self.geometry.alignables:
+            dv = self.deltas.get(al.name, np.zeros(6))
+            cells = []
+            for i, d in enumerate(DOFS):
+                if (al.name, d) in err:
+                    scale, unit = (1e3, "um") if i < 3 else (1e3, "mrad")
+                    cells.append(f"{scale * dv[i]:9.2f} +-{scale * err[(al.name, d)]:6.2f}{unit:>4s}")
+                else:
+                    cells.append(f"{'-':>20s}")
+            lines.append(f"{al.name:12s} " + " ".join(cells))
+        return "\n".join(lines)
+
+
+def _sidecar_path(path) -> str:
+    return str(path) + ".history.json"
+
+
+def _write_sidecar(path, history, converged) -> None:
+    tmp = _sidecar_path(path) + f".tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump({"history": history, "converged": converged}, f, indent=1, default=float)
+    os.replace(tmp, _sidecar_path(path))
+
+
+def _alignables(geometry: Geometry, config: AlignConfig) -> list:
+    als = copy.deepcopy(config.alignables if config.alignables is not None else geometry.alignables)
+    ids = {m.id for m in geometry.modules}
+    owner = {}
+    for a in als:
+        bad = [m for m in a.modules if m not in ids]
+        if bad:
+            raise InputError(f"alignable {a.name!r}: unknown module id(s) {bad}")
+        if config.dofs is not None:
+            a.dofs = [d for d in a.dofs if d in config.dofs]
+        if a.dofs:
+            for m in a.modules:
+                if m in owner:
+                    raise InputError(f"module {m} belongs to two alignables with free dofs: {owner[m]!r} and {a.name!r}")
+                owner[m] = a.name
+    return als
+
+
+def _spec_arrays(geometry: Geometry, alignables: list, frames: dict, params: list):
+    idx = geometry.module_index()
+    nplanes = len(geometry.modules) + len(geometry.scatterers)
+    plane_al = np.full(nplanes, -1, np.int32)
+    names = [a.name for a in alignables]
+    fo = np.zeros((len(names), 3))
+    fa = np.zeros((len(names), 3, 3))
+    pi = np.full((len(names), 6), -1, np.int64)
+    pindex = {p: i for i, p in enumerate(params)}
+    for k, a in enumerate(alignables):
+        o, q = frames[a.name]
+        fo[k], fa[k] = o, q
+        for m in a.modules:
+            if any(pindex.get((a.name, d)) is not None for d in DOFS):
+                plane_al[idx[m]] = k
+        for j, d in enumerate(DOFS):
+            if (a.name, d) in pindex:
+                pi[k, j] = pindex[(a.name, d)]
+    return plane_al, fo, fa, pi
+
+
+def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
+    """Lagrange constraints and survey penalties over the free params."""
+    cons = []
+    geo_c = dict(geometry.constraints or {})
+    lag = list(geo_c.get("lagrange", []) or []) + list(config.lagrange or [])
+    for i, spec in enumerate(lag):
+        if not isinstance(spec, dict):
+            raise InputError(f"constraints.lagrange[{i}]: must be a mapping with alignables and modes")
+        names = moves.select_alignables(nominal, spec.get("alignables", "all"))
+        names = [n for n in names if n not in fixed]
+        modes = spec.get("modes", list(moves.ALL_MODES))
+        unknown = [m for m in modes if m not in moves.ALL_MODES]
+        if unknown:
+            raise InputError(f"constraints.lagrange[{i}]: unknown mode(s) {unknown}; known: {list(moves.ALL_MODES)}")
+        mnames, G = moves.mode_constraints(nominal, names, params, modes)
+        val = spec.get("value", 0.0)
+        for mname, row in zip(mnames, G):
+            v = float(val.get(mname, 0.0)) if isinstance(val, dict) else float(val)
+            cons.append(solver.Constraint(name=f"{mname} of {spec.get('alignables', 'all')}", row=row, value=v))
+    surv = []
+    pindex = {p: i for i, p in enumerate(params)}
+    sv = list(geo_c.get("survey", []) or []) + list(config.survey or [])
+    for i, spec in enumerate(sv):
+        names = moves.select_alignables(nominal, spec.get("alignables", spec.get("alignable", "all")))
+        dofs = _dof_list(spec.get("dofs", spec.get("dof", list(DOFS))), f"constraints.survey[{i}].dofs")
+        if "sigma" not in spec:
+            raise InputError(f"constraints.survey[{i}]: needs sigma")
+        for n in names:
+            for d in dofs:
+                if (n, d) not in pindex:
+                    continue
+                val = spec.get("value", 0.0)
+                sig = spec["sigma"]
+                v = float(val.get(d, 0.0)) if isinstance(val, dict) else float(val)
+                s = float(sig.get(d)) if isinstance(sig, dict) else float(sig)
+                surv.append(solver.Survey(param_index=pindex[(n, d)], value=v, sigma=s))
+    return cons, surv
+
+
+def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfig] = None, threads: Optional[int] = None,
+          start: Optional[dict] = None, out: Optional[str] = None, resume: bool = False, progress: bool = False,
+          log: Optional[Callable[[str], None]] = None, iterations: Optional[int] = None) -> AlignResult:
+    """Align `geometry` with the tracks in `hits`.
+
+    dofs: restrict the free dofs of every alignable (e.g. ["Tx", "Ty", "Rz"]).
+    config: AlignConfig (constraints, cuts, convergence, solver, fit options).
+    start: name -> 6-vector of start deltas. out: constants file written atomically
+    after each iteration; resume: continue from it.
+    """
+    config = copy.deepcopy(config) if config is not None else AlignConfig()
+    if dofs is not None:
+        config.dofs = _dof_list(dofs, "dofs")
+    if iterations is not None:
+        config.max_iterations = int(iterations)
+    log = log or (lambda s: None)
+    nominal = geometry
+    alignables = _alignables(geometry, config)
+    geo_al = copy.copy(geometry)
+    geo_al.alignables = alignables
+    names = [a.name for a in alignables]
+    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
+    unknown = [f for f in fix if f not in names]
+    if unknown:
+        raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
+    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
+    deltas = {n: np.zeros(6) for n in names}
+    history: list = []
+    if start:
+        for n, v in start.items():
+            if n not in deltas:
+                raise InputError(f"start constants: unknown alignable {n!r}")
+            deltas[n] = np.asarray(v, float).copy()
+    if resume and out and os.path.exists(out):
+        prev = read_constants(out)
+        for n, a in prev["alignables"].items():
+            if n in deltas:
+                deltas[n] = np.array([a["delta"].get(d, 0.0) for d in DOFS])
+        if os.path.exists(_sidecar_path(out)):
+            with open(_sidecar_path(out)) as f:
+                history = json.load(f).get("history", [])
+        log(f"resuming from {out} after {len(history)} iteration(s)")
+
+    opts = config.fit
+    core_kw = opts.core_kwargs()
+    prep = prepare(geometry, hits, opts, on_bad="fail")
+    good = np.array([b is None for b in prep.bad], bool)
+    gidx = np.flatnonzero(good)
+    lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
+    from .fit import _ranges
+
+    rows = _ranges(prep.offsets[gidx], lens)
+    off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
+    n_bad_input = int((~good).sum())
+
+    fixed = set(fix)
+    fixed_low_hits: list = []
+    median_chi2_ndf = None
+    sol = None
+    converged = False
+    start_it = len(history)
+    for it in range(start_it, start_it + config.max_iterations):
+        t0 = time.perf_counter()
+        params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
+        if not params:
+            raise InputError("nothing to align: every alignable is fixed or has no free dofs")
+        cur = moves.apply_deltas(geo_al, deltas, frames=frames)
+        det = build_detector(cur)
+        if config.max_chi2_ndf is not None:
+            cut = float(config.max_chi2_ndf)
+        else:
+            if median_chi2_ndf is None:  # first iteration: one fit pass for the chi2 distribution
+                f = det.fit(*hit_args, threads=int(threads or 0), **core_kw)
+                ok = (f["status"] == 0) & (f["ndf"] > 0)
+                median_chi2_ndf = float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
+            cut = max(10.0, 5.0 * median_chi2_ndf)
+        plane_al, fo, fa, pi = _spec_arrays(cur, alignables, frames, params)
+        acc = det.accumulate(*hit_args, plane_al, fo, fa, pi, len(params), max_chi2_ndf=cut,
+                             local=bool(config.local), threads=int(threads or 0), **core_kw)
+        # alignables without enough hits cannot be determined: fix them and redo this iteration
+        hits_al = dict(zip(names, acc["hits"]))
+        low = [n for n in names if n not in fixed and hits_al[n] < config.min_hits and any(p[0] == n for p in params)]
+        if low:
+            fixed.update(low)
+            fixed_low_hits.extend(low)
+            log(f"fixed {len(low)} alignable(s) with fewer than {config.min_hits} hits: {', '.join(low)}")
+            params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
+            if not params:
+                raise InputError("nothing to align: every alignable has too few hits")
+            plane_al, fo, fa, pi = _spec_arrays(cur, alignables, frames, params)
+            acc = det.accumulate(*hit_args, plane_al, fo, fa, pi, len(params), max_chi2_ndf=cut,
+                                 local=bool(config.local), threads=int(threads or 0), **core_kw)
+        alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
+        cons, surv = _constraints(geometry, nominal, alignables, params, config, fixed)
+        modev = moves.mode_vectors(nominal, [n for n in names if n not in fixed], params)
+        sol = solver.solve(acc["M"], acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
+                           eigenvalue_cut=config.eigenvalue_cut, precondition=config.precondition, mode_vectors=modev)
+        step = {n: np.zeros(6) for n in names}
+        for (n, d), dv in zip(params, sol.delta):
+            step[n][DOFS.index(d)] = dv
+        for n in names:
+            if np.any(step[n]):
+                deltas[n] = moves.compose(deltas[n], step[n])
+        st = acc["track_status"]
+        okt = ((st == 0) | (st == 6)) & (acc["track_ndf"] > 0)
+        if okt.any():
+            median_chi2_ndf = float(np.median(acc["track_chi2"][okt] / acc["track_ndf"][okt]))
+        counts = {TRACK_STATUS[k]: int(c) for k, c in enumerate(np.bincount(st, minlength=len(TRACK_STATUS))) if c}
+        if n_bad_input:
+            counts["bad input"] = n_bad_input
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pull_step = np.abs(sol.delta) / sol.errors
+        imax = int(np.nanargmax(pull_step)) if len(pull_step) else 0
+        mode_chi2 = float(np.max(sol.mode_chi2)) if len(sol.mode_chi2) else 0.0
+        rec = {
+            "iteration": it + 1,
+            "tracks_used": int(acc["tracks"]),
+            "tracks_rejected": {k: v for k, v in counts.items() if k != "ok"},
+            "chi2": float(acc["chi2"]),
+            "ndf": int(acc["ndf"]),
+            "chi2_ndf": float(acc["chi2"] / acc["ndf"]) if acc["ndf"] else float("nan"),
+            "chi2_ndf_cut": cut,
+            "delta_chi2": float(sol.delta_chi2),
+            "n_free": int(sol.n_free),
+            "max_mode_chi2": mode_chi2,
+            "largest_step": f"{params[imax][0]}.{params[imax][1]}",
+            "largest_step_over_error": float(pull_step[imax]) if len(pull_step) else 0.0,
+            "seconds": time.perf_counter() - t0,
+        }
+        history.append(rec)
+        log(f"iteration {rec['iteration']}: {rec['tracks_used']} tracks, chi2/ndf {rec['chi2_ndf']:.4f}, "
+            f"delta chi2 {rec['delta_chi2']:.2f} ({rec['delta_chi2'] / max(rec['n_free'], 1):.3f}/dof), "
+            f"largest step {rec['largest_step']} = {rec['largest_step_over_error']:.2f} sigma, "
+            f"max mode chi2 {mode_chi2:.2f}, {rec['seconds']:.1f} s")
+        converged = (sol.delta_chi2 / max(sol.n_free, 1) < config.delta_chi2_per_dof
+                     and mode_chi2 < config.max_mode_chi2)
+        result = AlignResult(deltas={n: v.copy() for n, v in deltas.items()}, parameters=params,
+                             covariance=sol.covariance, history=history, solution=sol, converged=converged,
+                             fixed_low_hits=fixed_low_hits, geometry=geo_al, nominal=nominal, frames=frames,
+                             track_status=counts)
+        if out:
+            result.write(out)
+        if converged:
+            break
+    if sol is None:
+        raise InputError("no iteration was run (max_iterations < 1)")
+    return result

@@ -1,0 +1,725 @@
+"""Solve the alignment normal equations: Newton step, constraints, eigen-analysis.
+
+Theory: shared theory.md sections 4-5 (Hulsbergen, NIM A 600 (2009) 471).
+The accumulated half-derivatives of the total chi2 with respect to the free
+alignment parameters alpha (n of them),
+
+    b = sum D^T V^-1 r,      M = sum D^T V^-1 R V^-1 D,
+
+define the quadratic model chi2(alpha0 + delta) = chi2_0 + 2 b.delta + delta^T M delta.
+:func:`solve` minimises it, optionally
+
+- with Lagrange constraints ``row . (alpha0 + delta) = value``: the bordered
+  system [[M, G^T], [G, 0]] [delta; lambda] = [-b; g - G alpha0], whose inverse's
+  top-left n x n block is the covariance of alpha;
+- with survey penalties ((alpha0 + delta)_i - value)^2 / sigma^2 added to chi2;
+- with an eigenvalue cut: modes of the (constrained, preconditioned) matrix
+  below the cut are dropped, delta = -sum_kept z_k (z_k.b) / w_k.
+
+Preconditioning scales the parameters by s = 1/sqrt(diag M) (1 where the
+diagonal is 0): u = delta / s, M_s = S M S, b_s = S b, G_s = G S. The solution is
+mathematically unchanged; the eigen-analysis (and hence the zero-mode test and
+the eigenvalue cut) is done on the preconditioned matrix.
+
+Only numpy.linalg (eigh, solve, qr, lstsq) is used: the runtime dependencies of
+kfalign stay numpy-only.
+"""
+from __future__ import annotations
+
+import functools
+import itertools
+import operator
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "Constraint",
+    "Survey",
+    "Solution",
+    "solve",
+    "UnconstrainedModesError",
+    "SolveError",
+]
+
+#: relative tolerance of the symmetry check of M
+_SYM_RTOL = 1e-8
+#: a unit-normalised constraint row whose distance to the span of the previous
+#: rows is below this is linearly dependent on them
+_DEP_TOL = 1e-9
+#: relative tolerance on the value of a dependent constraint (consistent vs contradictory)
+_VAL_RTOL = 1e-8
+#: relative tolerance on negative diagonal elements of the covariance (rounding)
+_NEG_VAR_RTOL = 1e-9
+#: an eigenvalue below -this * max eigenvalue means M is not positive semi-definite
+_NEG_GROSS_RTOL = 1e-4
+#: the unscaled spectrum is computed only up to this many free parameters
+_UNSCALED_SPECTRUM_MAX_N = 3000
+#: a named global mode (or combination) matches when its overlap reaches this
+_MATCH_GOOD = 0.95
+
+
+# ----------------------------------------------------------------------------
+# public types
+# ----------------------------------------------------------------------------
+
+class UnconstrainedModesError(InputError):
+    """M has (numerically) zero eigenvalues in the subspace allowed by the constraints.
+
+    Attributes: ``modes`` (list of human-readable descriptions, one per mode),
+    ``eigenvalues`` (their eigenvalues, preconditioned scaling), ``vectors``
+    (n x k, unit vectors in parameter space), ``matches`` (per mode the matched
+    named global modes, possibly empty).
+    """
+
+    def __init__(self, message: str, modes: list[str], eigenvalues: np.ndarray,
+                 vectors: np.ndarray, matches: list[list[str]]):
+        super().__init__(message)
+        self.modes = modes
+        self.eigenvalues = eigenvalues
+        self.vectors = vectors
+        self.matches = matches
+
+
+class SolveError(InputError):
+    """The solution could not be computed reliably (non-finite or failed factorisation)."""
+
+
+@dataclass
+class Constraint:
+    """Lagrange constraint ``row . (alpha0 + delta) = value`` on the total alpha."""
+
+    name: str
+    row: np.ndarray
+    value: float = 0.0
+
+
+@dataclass
+class Survey:
+    """Survey penalty ((alpha0 + delta)_i - value)^2 / sigma^2 with i = ``param_index``."""
+
+    param_index: int
+    value: float
+    sigma: float
+
+
+@dataclass
+class Solution:
+    """Result of :func:`solve`.
+
+    delta:        the step (n,); the new parameters are alpha0 + delta
+    covariance:   covariance of alpha (n, n)
+    errors:       sqrt(diag(covariance))
+    delta_chi2:   the expected chi2 decrease chi2(alpha0) - chi2(alpha0 + delta) of the
+                  quadratic model (survey terms included); equals -b.delta when alpha0
+                  satisfies the constraints
+    eigenvalues:  ascending eigenvalues w_k of the constrained-subspace matrix Z^T M Z
+                  (preconditioned scaling when ``precondition``; M itself without
+                  constraints); length n - n_constraints
+    eigenvectors: (n, len(eigenvalues)); column k is mode k as a unit vector in
+                  parameter (delta) space (largest component positive). With
+                  preconditioning the columns are not mutually orthogonal.
+    eigenvalues_unscaled: the same spectrum without preconditioning (None if not
+                  computed: n too large)
+    mode_chi2:    (z_k.b)^2 / w_k per mode, b the reduced gradient (constraint offset
+                  included); 0 where w_k <= 0
+    weak_modes:   descriptions of the lowest modes (``n_weak`` of them)
+    dropped_modes: descriptions of the modes dropped by the eigenvalue cut
+    dropped_mode_indices: their indices into ``eigenvalues``
+    n_free:       n - independent constraints - dropped modes
+    n_constraints: number of independent (kept) constraints
+    lagrange_multipliers: (number of constraints given,) in the order given; 0 for
+                  redundant (dropped) constraints
+    redundant_constraints: names of the constraints dropped as redundant
+    notes:        remarks (redundant constraints, dropped modes, scaling)
+    params:       the parameter names "alignable.dof"
+    """
+
+    delta: np.ndarray
+    covariance: np.ndarray
+    errors: np.ndarray
+    delta_chi2: float
+    eigenvalues: np.ndarray
+    eigenvectors: np.ndarray
+    mode_chi2: np.ndarray
+    weak_modes: list[str]
+    dropped_modes: list[str]
+    dropped_mode_indices: list[int]
+    n_free: int
+    n_constraints: int
+    lagrange_multipliers: np.ndarray
+    redundant_constraints: list[str]
+    notes: list[str] = field(default_factory=list)
+    params: list[str] = field(default_factory=list)
+    eigenvalues_unscaled: np.ndarray | None = None
+
+    @property
+    def max_mode_chi2(self) -> float:
+        """The largest single-mode chi2 (a convergence criterion)."""
+        return float(np.max(self.mode_chi2)) if self.mode_chi2.size else 0.0
+
+
+# ----------------------------------------------------------------------------
+# input validation
+# ----------------------------------------------------------------------------
+
+def _param_names(params, n: int) -> list[str]:
+    try:
+        plist = list(params)
+    except TypeError:
+        raise InputError("params must be a list of (alignable, dof) pairs") from None
+    if len(plist) != n:
+        raise InputError(f"params has {len(plist)} entries but M is {n} x {n}")
+    names = []
+    for i, p in enumerate(plist):
+        if isinstance(p, str) or not hasattr(p, "__len__") or len(p) != 2:
+            raise InputError(f"params[{i}] = {p!r} is not an (alignable, dof) pair")
+        names.append(f"{p[0]}.{p[1]}")
+    seen: dict[str, int] = {}
+    for i, nm in enumerate(names):
+        if nm in seen:
+            raise InputError(f"parameter {nm} appears twice in params (entries {seen[nm]} and {i})")
+        seen[nm] = i
+    return names
+
+
+def _finite_array(x, what: str, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        a = np.array(x, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} is not numeric") from None
+    if a.shape != shape:
+        raise InputError(f"{what} has shape {a.shape}, expected {shape}")
+    if not np.all(np.isfinite(a)):
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise InputError(f"{what} has a non-finite entry at index {tuple(int(i) for i in bad)}")
+    return a
+
+
+def _finite_scalar(x, what: str) -> float:
+    try:
+        v = float(x)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} is not a number: {x!r}") from None
+    if not np.isfinite(v):
+        raise InputError(f"{what} is not finite: {v}")
+    return v
+
+
+def _check_matrix(M) -> np.ndarray:
+    try:
+        M = np.array(M, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("M is not numeric") from None
+    if M.ndim != 2 or M.shape[0] != M.shape[1]:
+        raise InputError(f"M must be a square matrix, got shape {M.shape}")
+    if M.shape[0] == 0:
+        raise InputError("M is empty: there are no alignment parameters to solve for")
+    if not np.all(np.isfinite(M)):
+        i, j = np.argwhere(~np.isfinite(M))[0]
+        raise InputError(f"M has a non-finite entry at ({i}, {j})")
+    scale = np.max(np.abs(M))
+    asym = np.max(np.abs(M - M.T))
+    if asym > _SYM_RTOL * scale:
+        raise InputError(f"M is not symmetric (max |M - M^T| = {asym:.3g}, max |M| = {scale:.3g})")
+    diag = np.diag(M)
+    if np.any(diag < 0):
+        i = int(np.argmin(diag))
+        raise InputError(f"M is not positive semi-definite: diagonal element {i} is {diag[i]:.3g} < 0")
+    return 0.5 * (M + M.T)
+
+
+# ----------------------------------------------------------------------------
+# constraints
+# ----------------------------------------------------------------------------
+
+def _prepare_constraints(constraints, n: int, alpha0: np.ndarray):
+    """Validate constraints; drop consistent redundant ones.
+
+    Returns (G_kept (c, n), g_kept (c,), kept indices into the given order,
+    redundant names, notes, number of constraints given).
+    """
+    clist = list(constraints)
+    rows, values, cnames = [], [], []
+    for k, c in enumerate(clist):
+        cname = getattr(c, "name", None)
+        if cname is None or not hasattr(c, "row"):
+            raise InputError(f"constraint {k} is not a Constraint(name, row, value): {c!r}")
+        cname = str(cname)
+        row = _finite_array(c.row, f"constraint '{cname}' row", (n,))
+        value = _finite_scalar(getattr(c, "value", 0.0), f"constraint '{cname}' value")
+        rows.append(row)
+        values.append(value)
+        cnames.append(cname)
+
+    # zero rows: a constraint on nothing
+    norms = [float(np.linalg.norm(r)) for r in rows]
+    big = max(norms, default=0.0)
+    for k, nrm in enumerate(norms):
+        if nrm == 0.0 or nrm <= 1e-14 * big:
+            raise InputError(
+                f"constraint '{cnames[k]}' has an all-zero row: it constrains none of the "
+                f"{n} free parameters (is its alignable fixed or not in the alignment?)")
+
+    alpha_scale = float(np.max(np.abs(alpha0))) if alpha0.size else 0.0
+    kept: list[int] = []
+    khat: list[np.ndarray] = []   # unit-normalised kept rows
+    kval: list[float] = []        # their normalised values
+    redundant: list[str] = []
+    notes: list[str] = []
+    for k in range(len(rows)):
+        rhat = rows[k] / norms[k]
+        vhat = values[k] / norms[k]
+        if khat:
+            K = np.array(khat)                       # (c, n)
+            coef, *_ = np.linalg.lstsq(K.T, rhat, rcond=None)
+            resid = float(np.linalg.norm(K.T @ coef - rhat))
+            if resid <= _DEP_TOL:
+                implied = float(coef @ np.array(kval))
+                scale = max(abs(vhat), float(np.sum(np.abs(coef * np.array(kval)))), alpha_scale)
+                on = [cnames[kept[j]] for j in range(len(kept)) if abs(coef[j]) > 1e-8]
+                on_txt = ", ".join(f"'{x}'" for x in on)
+                if abs(vhat - implied) > _VAL_RTOL * scale:
+                    # express the implied value in the constraint's own normalisation
+                    raise InputError(
+                        f"contradictory constraints: '{cnames[k]}' (value {values[k]:.6g}) "
+                        f"constrains the same combination of parameters as {on_txt}, which "
+                        f"imply the value {implied * norms[k]:.6g}; remove one or make the "
+                        f"values agree")
+                redundant.append(cnames[k])
+                notes.append(f"constraint '{cnames[k]}' is redundant (a combination of {on_txt} "
+                             f"with a consistent value) and was dropped")
+                continue
+        kept.append(k)
+        khat.append(rhat)
+        kval.append(vhat)
+    if len(kept):
+        G = np.array([rows[k] for k in kept])
+        g = np.array([values[k] for k in kept])
+    else:
+        G = np.zeros((0, n))
+        g = np.zeros(0)
+    return G, g, kept, redundant, notes, len(clist)
+
+
+def _apply_survey(survey, M: np.ndarray, b: np.ndarray, alpha0: np.ndarray, names: list[str]):
+    M = M.copy()
+    b = b.copy()
+    n = M.shape[0]
+    count = 0
+    for k, s in enumerate(survey):
+        if not all(hasattr(s, a) for a in ("param_index", "value", "sigma")):
+            raise InputError(f"survey entry {k} is not a Survey(param_index, value, sigma): {s!r}")
+        try:
+            i = operator.index(s.param_index)
+        except TypeError:
+            raise InputError(f"survey entry {k}: param_index {s.param_index!r} is not an integer") from None
+        if not 0 <= i < n:
+            raise InputError(f"survey entry {k}: param_index {i} is outside 0..{n - 1}")
+        value = _finite_scalar(s.value, f"survey entry {k} ({names[i]}) value")
+        sigma = _finite_scalar(s.sigma, f"survey entry {k} ({names[i]}) sigma")
+        if sigma <= 0:
+            raise InputError(f"survey entry {k} ({names[i]}): sigma must be > 0, got {sigma:g}")
+        w = 1.0 / sigma**2
+        M[i, i] += w
+        b[i] += (alpha0[i] - value) * w
+        count += 1
+    return M, b, count
+
+
+def _check_mode_vectors(mode_vectors, n: int) -> dict[str, np.ndarray]:
+    if mode_vectors is None:
+        return {}
+    if not isinstance(mode_vectors, Mapping):
+        raise InputError("mode_vectors must be a mapping name -> vector of length n")
+    out = {}
+    for name, v in mode_vectors.items():
+        a = _finite_array(v, f"mode vector '{name}'", (n,))
+        nrm = float(np.linalg.norm(a))
+        if nrm == 0.0:
+            raise InputError(f"mode vector '{name}' is zero")
+        out[str(name)] = a / nrm
+    return out
+
+
+# ----------------------------------------------------------------------------
+# mode descriptions
+# ----------------------------------------------------------------------------
+
+class _ModeSet:
+    """The named global modes: unit vectors (columns of V) and their Gram matrix."""
+
+    def __init__(self, mvecs: dict[str, np.ndarray]):
+        self.names = list(mvecs)
+        self.V = np.array([mvecs[k] for k in self.names]).T if mvecs else np.zeros((0, 0))
+        self.gram = self.V.T @ self.V if mvecs else np.zeros((0, 0))
+
+    def __bool__(self) -> bool:
+        return bool(self.names)
+
+    def span_overlaps(self, c: np.ndarray, combos: np.ndarray) -> np.ndarray:
+        """Overlaps |P e| of a unit vector e with the spans of V[:, combo] for each row of
+        ``combos`` (m, k), from c = V^T e: |P e|^2 = c_S^T (V_S^T V_S)^+ c_S."""
+        cs = c[combos]                                          # (m, k)
+        g = self.gram[combos[:, :, None], combos[:, None, :]]   # (m, k, k)
+        ginv = np.linalg.pinv(g, rcond=1e-10, hermitian=True)
+        ov2 = np.einsum("mi,mij,mj->m", cs, ginv, cs)
+        return np.sqrt(np.clip(ov2, 0.0, 1.0))
+
+
+def _match_modes(e: np.ndarray, modes: _ModeSet) -> tuple[str, list[str]]:
+    """Describe the overlap of unit vector e with the named global modes.
+
+    Returns (text, matched names). The smallest set (at most 3) of named vectors
+    whose span overlaps e by >= 0.95 is reported (the best such set of that size;
+    with more than 16 named vectors only sets among the 8 best individual matches
+    are tried); otherwise the best individual overlaps.
+    """
+    if not modes:
+        return "", []
+    c = modes.V.T @ e
+    cos = np.abs(c)
+    order = [int(i) for i in np.argsort(-cos, kind="stable")]
+    pool = order if len(order) <= 16 else order[:8]
+    nm = modes.names
+    for k in range(1, min(3, len(pool)) + 1):
+        if k == 1:
+            best, best_ov = [pool[0]], float(cos[pool[0]])
+        else:
+            combos = np.array(list(itertools.combinations(pool, k)), dtype=int)
+            ov = modes.span_overlaps(c, combos)
+            j = int(np.argmax(ov))
+            best, best_ov = [int(i) for i in combos[j]], float(ov[j])
+        if best_ov >= _MATCH_GOOD:
+            if k == 1:
+                return f"matches {nm[best[0]]} ({best_ov:.2f})", [nm[best[0]]]
+            best.sort(key=lambda i: -cos[i])
+            parts = ", ".join(f"{nm[i]} {cos[i]:.2f}" for i in best)
+            return (f"matches {'+'.join(nm[i] for i in best)} ({best_ov:.2f}; single overlaps "
+                    f"{parts})"), [nm[i] for i in best]
+    top = ", ".join(f"{nm[i]} ({cos[i]:.2f})" for i in order[:3])
+    return f"no named global mode matches well (best overlaps: {top})", []
+
+
+def _describe(e: np.ndarray, names: list[str], w: float, chi2: float | None,
+              mvecs: _ModeSet, index: int, max_terms: int = 5) -> tuple[str, list[str]]:
+    a = np.abs(e)
+    order = np.argsort(-a, kind="stable")
+    amax = a[order[0]]
+    sel = [i for i in order[:max_terms] if a[i] >= 0.1 * amax]
+    more = int(np.sum(a >= 0.1 * amax)) - len(sel)
+    terms = ", ".join(f"{e[i]:+.2f} {names[i]}" for i in sel)
+    if more > 0:
+        terms += f", ... (+{more} more)"
+    head = f"mode {index}: w={w:.3g}"
+    if chi2 is not None:
+        head += f", chi2={chi2:.3g}"
+    text = f"{head}: {terms}"
+    mtext, matched = _match_modes(e, mvecs)
+    if mtext:
+        text += f"; {mtext}"
+    return text, matched
+
+
+def _sign_fix(Y: np.ndarray) -> np.ndarray:
+    """Flip columns so that each column's largest-|.| component is positive."""
+    if Y.size == 0:
+        return Y
+    idx = np.argmax(np.abs(Y), axis=0)
+    sgn = np.sign(Y[idx, np.arange(Y.shape[1])])
+    sgn[sgn == 0] = 1.0
+    return Y * sgn
+
+
+# ----------------------------------------------------------------------------
+# the solver
+# ----------------------------------------------------------------------------
+
+def _quiet_fp(f):
+    """Run f with floating-point warnings off: non-finite results are checked explicitly."""
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return f(*args, **kwargs)
+    return wrapper
+
+
+@_quiet_fp
+def solve(M, b, params: Sequence, *, constraints: Sequence[Constraint] = (),
+          survey: Sequence[Survey] = (), alpha0=None, eigenvalue_cut: float | None = None,
+          precondition: bool = True, mode_vectors: Mapping[str, np.ndarray] | None = None,
+          zero_tol: float = 1e-9, n_weak: int = 5) -> Solution:
+    """Solve M delta = -b for the alignment step, with constraints and eigen-analysis.
+
+    Parameters
+    ----------
+    M, b:   the accumulated half-Hessian (n, n; symmetric PSD) and half-gradient (n,)
+    params: n (alignable, dof) pairs naming the parameters
+    constraints: Lagrange constraints on the total alpha = alpha0 + delta; zero rows
+            and contradictory (dependent rows, other value) constraints raise
+            InputError; consistent redundant ones are dropped with a note
+    survey: penalties ((alpha0 + delta)_i - value)^2 / sigma^2 (sigma > 0)
+    alpha0: current parameter values (default 0)
+    eigenvalue_cut: drop the constrained-subspace modes (eigenvalues in the
+            preconditioned scaling when ``precondition``) below this value
+    precondition: scale by 1/sqrt(diag M) before solving and eigen-analysis
+    mode_vectors: name -> n-vector of named global modes (in parameter space) used to
+            describe weak modes
+    zero_tol: an eigenvalue below zero_tol * max eigenvalue is an unconstrained mode
+            (small negative eigenvalues, rounding in M, included):
+            UnconstrainedModesError without eigenvalue_cut; an eigenvalue below
+            -1e-4 * max means M is not positive semi-definite: InputError. With a
+            cut, the modes it keeps must still be above zero_tol * max (else the cut
+            is too low: UnconstrainedModesError)
+    n_weak: how many of the lowest modes to describe in ``weak_modes``
+
+    Raises InputError (bad input), UnconstrainedModesError, SolveError.
+    """
+    M = _check_matrix(M)
+    n = M.shape[0]
+    b = _finite_array(b, "b", (n,))
+    names = _param_names(params, n)
+    alpha0 = np.zeros(n) if alpha0 is None else _finite_array(alpha0, "alpha0", (n,))
+    zero_tol = _finite_scalar(zero_tol, "zero_tol")
+    if zero_tol < 0:
+        raise InputError(f"zero_tol must be >= 0, got {zero_tol:g}")
+    if eigenvalue_cut is not None:
+        eigenvalue_cut = _finite_scalar(eigenvalue_cut, "eigenvalue_cut")
+        if eigenvalue_cut < 0:
+            raise InputError(f"eigenvalue_cut must be >= 0, got {eigenvalue_cut:g}")
+    try:
+        n_weak = operator.index(n_weak)
+    except TypeError:
+        raise InputError(f"n_weak must be an integer, got {n_weak!r}") from None
+    mvecs = _ModeSet(_check_mode_vectors(mode_vectors, n))
+
+    notes: list[str] = []
+    Mp, bp, n_survey = _apply_survey(survey, M, b, alpha0, names)     # M', b' (unscaled)
+    if n_survey:
+        notes.append(f"{n_survey} survey penalt{'y' if n_survey == 1 else 'ies'} added")
+    G, g, kept, redundant, cnotes, n_given = _prepare_constraints(constraints, n, alpha0)
+    notes.extend(cnotes)
+    c = G.shape[0]
+
+    # --- preconditioning -------------------------------------------------------
+    diag = np.diag(Mp)
+    if precondition:
+        s = np.ones(n)
+        pos = diag > 0
+        s[pos] = 1.0 / np.sqrt(diag[pos])
+        nzero = int(np.sum(~pos))
+        notes.append("preconditioned with 1/sqrt(diag M); eigenvalues are of the scaled matrix")
+        if nzero:
+            notes.append(f"{nzero} parameter(s) have a zero diagonal in M (no track or survey "
+                         f"information): scale 1 used")
+    else:
+        s = np.ones(n)
+    Msc = Mp * s[:, None] * s[None, :]          # S M' S
+    bsc = s * bp                                 # S b'
+    Gsc = G * s[None, :]                         # G S
+    nu = np.linalg.norm(Gsc, axis=1) if c else np.zeros(0)
+    Ghat = Gsc / nu[:, None] if c else Gsc       # unit rows
+    rc = (g - G @ alpha0) / nu if c else np.zeros(0)   # normalised constraint offset
+
+    # --- null space of the constraints and particular solution (scaled space) ---
+    if c:
+        Q, _ = np.linalg.qr(Ghat.T, mode="complete")
+        Z = Q[:, c:]
+        u_p, *_ = np.linalg.lstsq(Ghat, rc, rcond=None)
+    else:
+        Z = np.eye(n)
+        u_p = np.zeros(n)
+
+    # --- eigen-analysis of Z^T M_s Z ------------------------------------------
+    Mr = Z.T @ Msc @ Z
+    Mr = 0.5 * (Mr + Mr.T)
+    br = Z.T @ (bsc + Msc @ u_p)                 # reduced gradient (constraint offset included)
+    if Mr.shape[0]:
+        w, Y = np.linalg.eigh(Mr)
+    else:
+        w, Y = np.zeros(0), np.zeros((0, 0))
+    Y = _sign_fix(Y)
+    Vs = Z @ Y                                    # modes in scaled space (orthonormal)
+    E = s[:, None] * Vs                           # modes in delta space
+    if E.size:
+        E = E / np.linalg.norm(E, axis=0)[None, :]
+        E = _sign_fix(E)
+    proj = Y.T @ br if Y.size else np.zeros(0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mode_chi2 = np.where(w > 0, proj**2 / np.where(w > 0, w, 1.0), 0.0)
+    if np.any(w <= 0):
+        notes.append("mode_chi2 is set to 0 for modes with eigenvalue <= 0")
+
+    eig_unscaled = None
+    if not precondition:
+        eig_unscaled = w.copy()
+    elif n <= _UNSCALED_SPECTRUM_MAX_N:
+        if c:
+            Gu = G / np.linalg.norm(G, axis=1)[:, None]
+            Qu, _ = np.linalg.qr(Gu.T, mode="complete")
+            Zu = Qu[:, c:]
+            Mu = Zu.T @ Mp @ Zu
+        else:
+            Mu = Mp
+        eig_unscaled = np.linalg.eigvalsh(0.5 * (Mu + Mu.T)) if Mu.shape[0] else np.zeros(0)
+
+    def describe(k: int) -> tuple[str, list[str]]:
+        chi2 = float(mode_chi2[k]) if w[k] > 0 else None
+        return _describe(E[:, k], names, float(w[k]), chi2, mvecs, k)
+
+    weak = [describe(k)[0] for k in range(min(max(n_weak, 0), w.size))]
+
+    # --- zero / negative modes and the cut -----------------------------------
+    # w <= zero_tol * max: unconstrained (slightly negative values are rounding in
+    # the accumulation of M and count as such); w < -_NEG_GROSS_RTOL * max cannot
+    # be rounding: M is not positive semi-definite (an accumulation bug), always an error.
+    wmax = float(np.max(w)) if w.size else 0.0
+    thresh = zero_tol * max(wmax, 0.0)
+    if w.size and wmax <= 0:
+        zero = np.ones(w.size, dtype=bool)
+    else:
+        zero = w <= thresh
+    gross = w < -_NEG_GROSS_RTOL * max(wmax, 0.0)
+    if np.any(gross):
+        k = int(np.argmin(w))
+        raise InputError(
+            f"M is not positive semi-definite in the constrained subspace: "
+            f"{int(np.sum(gross))} eigenvalue(s) below -{_NEG_GROSS_RTOL:g} * max, the lowest "
+            f"{w[k]:.3g} (max {wmax:.3g}); check the accumulation of M. {describe(k)[0]}")
+    if eigenvalue_cut is None:
+        dropped = np.zeros(w.size, dtype=bool)
+        bad = zero
+    else:
+        dropped = w < eigenvalue_cut
+        bad = zero & ~dropped
+    if np.any(bad):
+        _raise_unconstrained(np.flatnonzero(bad), w, E, describe, thresh, eigenvalue_cut, names)
+
+    dropped_idx = [int(k) for k in np.flatnonzero(dropped)]
+    dropped_desc = [describe(k)[0] for k in dropped_idx]
+    if dropped_idx:
+        notes.append(f"eigenvalue cut {eigenvalue_cut:.3g} dropped {len(dropped_idx)} mode(s) "
+                     f"(chi2 {float(np.sum(mode_chi2[dropped_idx])):.3g} in total)")
+
+    # --- solve ----------------------------------------------------------------
+    if not dropped_idx:
+        u, Cu, lam_hat = _bordered(Msc, bsc, Ghat, rc)
+    else:
+        keep = ~dropped
+        Yk, wk = Y[:, keep], w[keep]
+        theta = -Yk @ (proj[keep] / wk)
+        u = u_p + Z @ theta
+        Vk = Z @ Yk
+        Cu = (Vk / wk[None, :]) @ Vk.T
+        if c:
+            lam_hat, *_ = np.linalg.lstsq(Ghat.T, -(bsc + Msc @ u), rcond=None)
+        else:
+            lam_hat = np.zeros(0)
+
+    delta = s * u
+    cov = Cu * s[:, None] * s[None, :]
+    cov = 0.5 * (cov + cov.T)
+    lam_kept = lam_hat / nu if c else np.zeros(0)
+    lam = np.zeros(n_given)
+    for j, k in enumerate(kept):
+        lam[k] = lam_kept[j]
+    dchi2 = -float(2.0 * bp @ delta + delta @ Mp @ delta)
+
+    var = np.diag(cov).copy()
+    # rounding scale of a variance: the largest variance, or 1/M_ii (the variance
+    # of parameter i alone), whichever is larger (all variances ~0 when constraints fix all)
+    vscale = float(np.max(np.abs(var))) if var.size else 0.0
+    ref = np.where(diag > 0, 1.0 / np.where(diag > 0, diag, 1.0), 0.0)
+    if np.any(var < -_NEG_VAR_RTOL * np.maximum(vscale, ref)):
+        i = int(np.argmin(var))
+        raise SolveError(f"the covariance has a negative variance {var[i]:.3g} for {names[i]}: "
+                         f"the problem is numerically singular; add constraints or an eigenvalue cut")
+    errors = np.sqrt(np.clip(var, 0.0, None))
+
+    for what, val in (("delta", delta), ("covariance", cov), ("errors", errors),
+                      ("delta_chi2", dchi2), ("lagrange_multipliers", lam),
+                      ("eigenvalues", w), ("mode_chi2", mode_chi2)):
+        if not np.all(np.isfinite(val)):
+            raise SolveError(f"the solution is not finite ({what} has NaN or inf): the system is "
+                             f"numerically singular; add constraints, survey penalties or an "
+                             f"eigenvalue cut")
+
+    return Solution(
+        delta=delta,
+        covariance=cov,
+        errors=errors,
+        delta_chi2=dchi2,
+        eigenvalues=w,
+        eigenvectors=E,
+        mode_chi2=mode_chi2,
+        weak_modes=weak,
+        dropped_modes=dropped_desc,
+        dropped_mode_indices=dropped_idx,
+        n_free=n - c - len(dropped_idx),
+        n_constraints=c,
+        lagrange_multipliers=lam,
+        redundant_constraints=redundant,
+        notes=notes,
+        params=names,
+        eigenvalues_unscaled=eig_unscaled,
+    )
+
+
+def _bordered(Msc: np.ndarray, bsc: np.ndarray, Ghat: np.ndarray, rc: np.ndarray):
+    """Solve [[M, G^T], [G, 0]] [u; lambda] = [-b; rc]; return u, top-left block of the inverse, lambda."""
+    n, c = Msc.shape[0], Ghat.shape[0]
+    K = np.zeros((n + c, n + c))
+    K[:n, :n] = Msc
+    K[:n, n:] = Ghat.T
+    K[n:, :n] = Ghat
+    rhs = np.zeros((n + c, n + 1))
+    rhs[:n, 0] = -bsc
+    rhs[n:, 0] = rc
+    rhs[:n, 1:] = np.eye(n)
+    try:
+        X = np.linalg.solve(K, rhs)
+    except np.linalg.LinAlgError as exc:
+        raise SolveError(f"the bordered system [[M, G^T], [G, 0]] could not be solved ({exc}); "
+                         f"the problem is singular: add constraints or an eigenvalue cut") from None
+    u = X[:n, 0]
+    lam = X[n:, 0]
+    Cu = X[:n, 1:]
+    return u, 0.5 * (Cu + Cu.T), lam
+
+
+def _raise_unconstrained(idx, w, E, describe, thresh, cut, names) -> None:
+    descs, matches = [], []
+    for k in idx:
+        d, m = describe(int(k))
+        descs.append(d)
+        matches.append(m)
+    nm = len(idx)
+    # remedies
+    dominant = []
+    for k in idx:
+        a = names[int(np.argmax(np.abs(E[:, k])))].rsplit(".", 1)[0]
+        if a not in dominant:
+            dominant.append(a)
+    named = []
+    for m in matches:
+        for x in m:
+            if x not in named:
+                named.append(x)
+    if cut is None:
+        head = (f"{nm} unconstrained mode{'s' if nm != 1 else ''} in the alignment "
+                f"(eigenvalue <= zero_tol * max = {thresh:.3g}; M is singular along "
+                f"{'them' if nm != 1 else 'it'}):")
+    else:
+        head = (f"{nm} unconstrained mode{'s' if nm != 1 else ''} with eigenvalue <= zero_tol * max = "
+                f"{thresh:.3g} survive the eigenvalue cut {cut:.3g} (the cut is too low):")
+    lag = f"[{', '.join(named)}]" if named else "[the global modes above]"
+    remedies = (
+        "Remedies: fix alignables (constraints: fix: [" + ", ".join(dominant[:3]) + "]), "
+        f"add Lagrange constraints on the named global modes (constraints: lagrange: {lag}), "
+        "add survey penalties on the parameters involved, or set an eigenvalue cut that drops "
+        "these modes.")
+    msg = head + "\n  " + "\n  ".join(descs) + "\n" + remedies
+    raise UnconstrainedModesError(msg, descs, w[np.asarray(idx)], E[:, np.asarray(idx)], matches)
