@@ -82,7 +82,7 @@ pub fn derivative(plane: &Plane, kind: MeasKind, s: [f64; 4], z: f64, o: &Vector
             1
         }
         MeasKind::Radial => {
-            let rr = u.hypot(v).max(1e-12);
+            let rr = (u * u + v * v).sqrt().max(1e-12);
             for k in 0..NDOF {
                 out[0][k] = (u * duv[0][k] + v * duv[1][k]) / rr;
             }

@@ -183,7 +183,8 @@ fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f
         for i in 0..4 {
             par[i] += step[i];
         }
-        if linear || step.iter().all(|s| s.abs() < 1e-9) {
+        // the seed only has to be close: the Kalman iterations converge from there
+        if linear || step.iter().all(|s| s.abs() < 1e-4) {
             break;
         }
     }
@@ -241,16 +242,16 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
         }
         x
     };
-    let crossing_z = |plane: usize| -> Option<(f64, [f64; 2], f64)> {
-        let c = cross(&det.planes[plane], line[0], line[1], zref, line[2], line[3])?;
-        Some((zref + c.dz, c.uv, c.cos_incidence))
+    let crossing_z = |plane: usize| -> Option<(f64, [f64; 2])> {
+        let (z, u, v) = crate::geometry::cross_uv(&det.planes[plane], line[0], line[1], zref, line[2], line[3])?;
+        Some((z, [u, v]))
     };
 
     // Sites: every hit, plus material planes between the first and last hit that the seed crosses.
     ws.sites.clear();
     let mut used_planes: Vec<usize> = Vec::with_capacity(hits.len());
     for (i, h) in hits.iter().enumerate() {
-        let Some((z, _, _)) = crossing_z(h.plane) else {
+        let Some((z, _)) = crossing_z(h.plane) else {
             return fail(Status::ParallelPlane);
         };
         let first = !used_planes.contains(&h.plane);
@@ -261,7 +262,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     if cfg.material {
         for (ip, pl) in det.planes.iter().enumerate() {
             if pl.x_over_x0 > 0.0 && !used_planes.contains(&ip) {
-                if let Some((z, uv, _)) = crossing_z(ip) {
+                if let Some((z, uv)) = crossing_z(ip) {
                     if z > zlo && z < zhi && pl.bounds.contains(uv[0], uv[1]) {
                         ws.sites.push(Site { plane: ip, z, hit: -1, material: true });
                     }

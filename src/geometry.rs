@@ -53,9 +53,11 @@ impl Bounds {
             Bounds::None => true,
             Bounds::Box { u: bu, v: bv } => u >= bu[0] && u <= bu[1] && v >= bv[0] && v <= bv[1],
             Bounds::Polar { r: br, phi: bp } => {
-                let r = u.hypot(v);
-                let phi = v.atan2(u);
-                r >= br[0] && r <= br[1] && phi_in(phi, bp)
+                let r2 = u * u + v * v;
+                if r2 < br[0] * br[0] || r2 > br[1] * br[1] {
+                    return false;
+                }
+                bp[1] - bp[0] >= std::f64::consts::TAU || phi_in(v.atan2(u), bp)
             }
         }
     }
@@ -144,6 +146,24 @@ pub fn cross(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<
     Some(Crossing { point: plane.origin + q, uv: [u, v], duv, dz: s, cos_incidence: nd.abs() / dnorm })
 }
 
+/// Where the tangent line crosses the plane: (z of the crossing, local u, v),
+/// without derivatives (for acceptance tests).
+#[inline]
+pub fn cross_uv(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<(f64, f64, f64)> {
+    let r = &plane.rot;
+    let (nx, ny, nz) = (r[(0, 2)], r[(1, 2)], r[(2, 2)]);
+    let nd = nx * tx + ny * ty + nz;
+    if nd.abs() < 1e-9 * (1.0 + tx * tx + ty * ty).sqrt() {
+        return None;
+    }
+    let (rx, ry, rz) = (x - plane.origin.x, y - plane.origin.y, z - plane.origin.z);
+    let s = -(nx * rx + ny * ry + nz * rz) / nd;
+    let (qx, qy, qz) = (rx + tx * s, ry + ty * s, rz + s);
+    let u = r[(0, 0)] * qx + r[(1, 0)] * qy + r[(2, 0)] * qz;
+    let v = r[(0, 1)] * qx + r[(1, 1)] * qy + r[(2, 1)] * qz;
+    Some((z + s, u, v))
+}
+
 /// Measured value(s) of a crossing and their derivatives d h / d(x, y, tx, ty).
 /// Returns the number of coordinates (1 or 2).
 pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4]; 2]) -> usize {
@@ -160,7 +180,7 @@ pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4
             1
         }
         MeasKind::Radial => {
-            let r = u.hypot(v).max(1e-12);
+            let r = (u * u + v * v).sqrt().max(1e-12);
             h[0] = r;
             for i in 0..4 {
                 dh[0][i] = (u * c.duv[0][i] + v * c.duv[1][i]) / r;

@@ -1,0 +1,88 @@
+"""Per-track cost of fit + accumulation of the alignment normal equations.
+
+Prints microseconds per track (VELO-like R/phi detector with module alignables
+Tx, Ty, Rz and with all six dofs per sensor; 12-plane pixel telescope, six dofs
+per plane) at 1 thread and all threads, the cost of the fit alone in the same
+run (the ratio is what the accumulation adds), and the time of one iteration
+for 1M VELO tracks extrapolated from a measurement on --tracks (>= 100k).
+
+    python benchmarks/bench_align.py [--tracks 100000]
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import os
+import time
+
+import numpy as np
+
+from kfalign import moves
+from kfalign import simulate as S
+from kfalign.align import AlignConfig, _spec_arrays, align
+from kfalign.fit import FitOptions, build_detector, prepare
+from kfalign.geometry import Alignable
+
+
+def velo_modules(geo):
+    mods = {m.name: m.id for m in geo.modules}
+    als = [Alignable(name=m.name[:-1], modules=[mods[m.name], mods[m.name[:-1] + "Phi"]], frame="global")
+           for m in geo.modules if m.name.endswith("R")]
+    g = copy.copy(geo)
+    g.alignables = als
+    return g
+
+
+def best_of(fn, reps=3):
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return min(ts)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tracks", type=int, default=100_000)
+    a = ap.parse_args()
+    nthreads = os.cpu_count() or 1
+    velo = S.velo()
+    setups = [
+        ("VELO modules Tx,Ty,Rz", velo_modules(velo), ("Tx", "Ty", "Rz"), dict(kind="vertex")),
+        ("VELO sensors 6 dofs", velo, ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz"), dict(kind="vertex")),
+        ("12-plane telescope 6 dofs", S.telescope(n_planes=12), ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz"), dict()),
+    ]
+    print(f"fit + accumulation, us per track (best of 3), {nthreads} cores")
+    hdr = f"{'setup':28s} {'tracks':>7s} {'params':>6s} {'fit 1T':>8s} {'fit+acc 1T':>11s} {'fit+acc {}T'.format(nthreads):>11s} {'acc/fit':>8s}"
+    print(hdr)
+    print("-" * len(hdr))
+    for name, geo, dofs, kw in setups:
+        n = min(a.tracks, 30000)
+        hits, _ = S.simulate_tracks(geo, n, seed=3, **kw)
+        prep = prepare(geo, hits, FitOptions())
+        det = build_detector(geo)
+        frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
+        params = [(al.name, d) for al in geo.alignables for d in dofs]
+        spec = _spec_arrays(geo, geo.alignables, frames, params)
+        args = (prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+        nt = len(prep.event)
+        t_fit = best_of(lambda: det.fit(*args, threads=1)) / nt
+        t1 = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=1)) / nt
+        tn = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=nthreads)) / nt
+        print(f"{name:28s} {nt:7d} {len(params):6d} {1e6 * t_fit:8.2f} {1e6 * t1:11.2f} {1e6 * tn:11.2f} {t1 / t_fit:8.2f}")
+
+    # one full alignment iteration (fit + accumulate + solve), VELO modules, all threads
+    geo = velo_modules(velo)
+    hits, truth = S.simulate_tracks(geo, a.tracks, seed=5, kind="vertex")
+    cfg = AlignConfig(lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Rz", "Szx", "Szy"]}], max_iterations=1)
+    t = time.perf_counter()
+    res = align(geo, hits, dofs=["Tx", "Ty", "Rz"], config=cfg)
+    dt = time.perf_counter() - t
+    nt = res.history[-1]["tracks_used"]
+    print(f"\none alignment iteration, VELO modules (Tx,Ty,Rz), {nt} tracks, {nthreads} threads: {dt:.2f} s "
+          f"(incl. validation and solve) -> {dt / nt * 1e6:.1f} s for 1M tracks")
+
+
+if __name__ == "__main__":
+    main()
