@@ -150,9 +150,13 @@ class AlignResult:
         return out
 
     def write(self, path) -> None:
-        """The contract's constants JSON (delta, error, parameters, covariance)."""
+        """The contract's constants JSON (delta, error, parameters, covariance), and beside it
+        PATH.history.json: the iterations and the last eigen-analysis (for reports and --resume)."""
         write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance)
-        _write_sidecar(path, self.history, self.converged)
+        sol = self.solution
+        eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
+                 "weak_modes": list(sol.weak_modes), "dropped_modes": list(sol.dropped_modes)}
+        _write_sidecar(path, self.history, self.converged, eigen, self.fixed_low_hits)
 
     def aligned_geometry(self) -> Geometry:
         return moves.apply_deltas(self.nominal, self.deltas, frames=self.frames)
@@ -181,10 +185,11 @@ def _sidecar_path(path) -> str:
     return str(path) + ".history.json"
 
 
-def _write_sidecar(path, history, converged) -> None:
+def _write_sidecar(path, history, converged, eigen=None, fixed_low_hits=()) -> None:
     tmp = _sidecar_path(path) + f".tmp{os.getpid()}"
     with open(tmp, "w") as f:
-        json.dump({"history": history, "converged": converged}, f, indent=1, default=float)
+        json.dump({"history": history, "converged": converged, "eigen": eigen or {},
+                   "fixed_low_hits": list(fixed_low_hits)}, f, indent=1, default=float)
     os.replace(tmp, _sidecar_path(path))
 
 
