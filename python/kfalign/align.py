@@ -271,15 +271,48 @@ def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
     return cons, surv
 
 
+class LocalBackend:
+    """Fits and accumulates in this process (Rust, all threads). A backend turns a
+    geometry and an alignment spec into the summed normal equations; see
+    kfalign.distributed for one that spreads the tracks over Dask workers."""
+
+    def __init__(self, geometry: Geometry, hits: Hits, options: FitOptions, threads: Optional[int] = None):
+        self.prep = prepare(geometry, hits, options, on_bad="fail")
+        prep = self.prep
+        good = np.array([b is None for b in prep.bad], bool)
+        gidx = np.flatnonzero(good)
+        lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
+        from .fit import _ranges
+
+        rows = _ranges(prep.offsets[gidx], lens)
+        off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+        self.hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
+        self.n_bad_input = int((~good).sum())
+        self.threads = int(threads or 0)
+        self.core_kw = options.core_kwargs()
+
+    def median_chi2_ndf(self, geometry: Geometry) -> float:
+        f = build_detector(geometry).fit(*self.hit_args, threads=self.threads, **self.core_kw)
+        ok = (f["status"] == 0) & (f["ndf"] > 0)
+        return float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
+
+    def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool) -> dict:
+        det = build_detector(geometry)
+        return det.accumulate(*self.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local,
+                              threads=self.threads, **self.core_kw)
+
+
 def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfig] = None, threads: Optional[int] = None,
           start: Optional[dict] = None, out: Optional[str] = None, resume: bool = False, progress: bool = False,
-          log: Optional[Callable[[str], None]] = None, iterations: Optional[int] = None) -> AlignResult:
+          log: Optional[Callable[[str], None]] = None, iterations: Optional[int] = None,
+          backend=None) -> AlignResult:
     """Align `geometry` with the tracks in `hits`.
 
     dofs: restrict the free dofs of every alignable (e.g. ["Tx", "Ty", "Rz"]).
     config: AlignConfig (constraints, cuts, convergence, solver, fit options).
     start: name -> 6-vector of start deltas. out: constants file written atomically
-    after each iteration; resume: continue from it.
+    after each iteration; resume: continue from it. backend: where tracks are fitted
+    and accumulated (default LocalBackend; `hits` may then be None).
     """
     config = copy.deepcopy(config) if config is not None else AlignConfig()
     if dofs is not None:
@@ -314,18 +347,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                 history = json.load(f).get("history", [])
         log(f"resuming from {out} after {len(history)} iteration(s)")
 
-    opts = config.fit
-    core_kw = opts.core_kwargs()
-    prep = prepare(geometry, hits, opts, on_bad="fail")
-    good = np.array([b is None for b in prep.bad], bool)
-    gidx = np.flatnonzero(good)
-    lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
-    from .fit import _ranges
-
-    rows = _ranges(prep.offsets[gidx], lens)
-    off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-    hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
-    n_bad_input = int((~good).sum())
+    backend = backend or LocalBackend(geometry, hits, config.fit, threads)
+    n_bad_input = backend.n_bad_input
 
     fixed = set(fix)
     fixed_low_hits: list = []
@@ -339,18 +362,14 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         if not params:
             raise InputError("nothing to align: every alignable is fixed or has no free dofs")
         cur = moves.apply_deltas(geo_al, deltas, frames=frames)
-        det = build_detector(cur)
         if config.max_chi2_ndf is not None:
             cut = float(config.max_chi2_ndf)
         else:
             if median_chi2_ndf is None:  # first iteration: one fit pass for the chi2 distribution
-                f = det.fit(*hit_args, threads=int(threads or 0), **core_kw)
-                ok = (f["status"] == 0) & (f["ndf"] > 0)
-                median_chi2_ndf = float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
+                median_chi2_ndf = backend.median_chi2_ndf(cur)
             cut = max(10.0, 5.0 * median_chi2_ndf)
-        plane_al, fo, fa, pi = _spec_arrays(cur, alignables, frames, params)
-        acc = det.accumulate(*hit_args, plane_al, fo, fa, pi, len(params), max_chi2_ndf=cut,
-                             local=bool(config.local), threads=int(threads or 0), **core_kw)
+        spec = _spec_arrays(cur, alignables, frames, params)
+        acc = backend.accumulate(cur, spec, len(params), cut, bool(config.local))
         # alignables without enough hits cannot be determined: fix them and redo this iteration
         hits_al = dict(zip(names, acc["hits"]))
         low = [n for n in names if n not in fixed and hits_al[n] < config.min_hits and any(p[0] == n for p in params)]
@@ -361,9 +380,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
             if not params:
                 raise InputError("nothing to align: every alignable has too few hits")
-            plane_al, fo, fa, pi = _spec_arrays(cur, alignables, frames, params)
-            acc = det.accumulate(*hit_args, plane_al, fo, fa, pi, len(params), max_chi2_ndf=cut,
-                                 local=bool(config.local), threads=int(threads or 0), **core_kw)
+            spec = _spec_arrays(cur, alignables, frames, params)
+            acc = backend.accumulate(cur, spec, len(params), cut, bool(config.local))
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         cons, surv = _constraints(geometry, nominal, alignables, params, config, fixed)
         modev = moves.mode_vectors(nominal, [n for n in names if n not in fixed], params)
