@@ -195,7 +195,7 @@ fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f
     }
 }
 
-fn momentum_of<const D: usize>(x: &Vecd<D>, p_track: f64, cfg: &FitConfig) -> f64 {
+pub(crate) fn momentum_of<const D: usize>(x: &Vecd<D>, p_track: f64, cfg: &FitConfig) -> f64 {
     if D == 5 {
         let qop = x[4].abs();
         if qop > 1e-6 {

@@ -7,12 +7,14 @@
 //! - `kalman`: filter, smoother, global covariance, H C H^T
 //! - `fit`: the track fit on a detector (seeding, material, iterations)
 //! - `alignment`: alignment derivatives and the accumulation of the normal equations
+//! - `vertex`: vertex and mass constraints applied without refitting the tracks
 
 pub mod alignment;
 pub mod fit;
 pub mod geometry;
 pub mod kalman;
 pub mod propagation;
+pub mod vertex;
 
 #[cfg(feature = "python")]
 mod python;

@@ -14,6 +14,7 @@ use rayon::prelude::*;
 use crate::alignment::{accumulate_many, AlignSpec, NDOF};
 use crate::fit::{fit_track, FitConfig, Hit, Status, TrackResult, Workspace};
 use crate::geometry::{Bounds, Detector, MeasKind, Plane};
+use crate::vertex::{constrained, fit_group, BeamSpot, MassHypothesis, VertexConfig};
 
 #[pyclass(frozen, name = "Detector", module = "kfalign._core")]
 pub struct PyDetector {
@@ -275,6 +276,48 @@ impl PyDetector {
         Ok(dict)
     }
 
+    /// Fit the tracks of one vertex (hits of track t: offsets[t]..offsets[t+1]), fit their
+    /// common vertex, and return the constrained residuals and H C H^T over all their rows
+    /// (tracks in order, rows in site order) without refitting the tracks.
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[allow(clippy::too_many_arguments)]
+    fn vertex_fit<'py>(
+        &self,
+        py: Python<'py>,
+        plane: PyReadonlyArray1<i64>,
+        m: PyReadonlyArray2<f64>,
+        sigma: PyReadonlyArray2<f64>,
+        offsets: PyReadonlyArray1<i64>,
+        p: PyReadonlyArray1<f64>,
+        q: PyReadonlyArray1<f64>,
+        beamspot: Option<(f64, f64, f64, f64)>,
+        mother_mass: Option<f64>,
+        daughter_masses: Option<Vec<f64>>,
+        mass: f64,
+        default_p: f64,
+        max_iter: usize,
+        tol_chi2: f64,
+        seed_sigma: (f64, f64, f64),
+        material: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let hits = self.hits(&plane, &m, &sigma)?;
+        let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
+        let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
+        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let vcfg = VertexConfig {
+            beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
+            mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.clone().unwrap_or_default() }),
+            ..VertexConfig::default()
+        };
+        let dict = PyDict::new(py);
+        if self.det.field.is_some() {
+            single_vertex::<5>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &dict)?;
+        } else {
+            single_vertex::<4>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &dict)?;
+        }
+        Ok(dict)
+    }
+
     /// Fit one track and return its full residual covariance R = V - H C H^T over the
     /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
     /// the residuals, and the smoothed states and z of all sites.
@@ -383,6 +426,57 @@ fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64
             o
         })
         .collect()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn single_vertex<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, vcfg: &VertexConfig, dict: &Bound<'_, PyDict>) -> PyResult<()> {
+    let nt = off.len().saturating_sub(1);
+    let mut wss: Vec<Workspace<D>> = Vec::with_capacity(nt);
+    let mut chi2 = Vec::with_capacity(nt);
+    for t in 0..nt {
+        let mut ws = Workspace::<D>::default();
+        let r = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut ws);
+        if r.status != Status::Ok {
+            return Err(PyValueError::new_err(format!("track {t} failed: {:?}", r.status)));
+        }
+        chi2.push(r.chi2);
+        wss.push(ws);
+    }
+    let (vf, refs) = fit_group(det, &wss, p, cfg, vcfg).ok_or_else(|| PyValueError::new_err("vertex fit failed"))?;
+    let (r, h, offs) = constrained(&mut wss, &refs, &vf).ok_or_else(|| PyValueError::new_err("vertex update failed"))?;
+    let nr = r.len();
+    let mut row_track = Vec::with_capacity(nr);
+    let mut row_hit = Vec::with_capacity(nr);
+    let mut row_coord = Vec::with_capacity(nr);
+    let mut var = Vec::with_capacity(nr);
+    for (t, ws) in wss.iter().enumerate() {
+        for (s, site) in ws.sites.iter().enumerate() {
+            let (a, b) = ws.chain.site_rows[s];
+            for (c, row) in (a..b).enumerate() {
+                row_track.push(t as i64);
+                row_hit.push((off[t] + site.hit as usize) as i64);
+                row_coord.push(c as i64);
+                var.push(ws.chain.rows[row as usize].v);
+            }
+        }
+    }
+    let _ = offs;
+    dict.set_item("residual", Array1::from_vec(r).into_pyarray(py))?;
+    dict.set_item("HCH", Array2::from_shape_fn((nr, nr), |(a, b)| h[(a, b)]).into_pyarray(py))?;
+    dict.set_item("V", Array1::from_vec(var).into_pyarray(py))?;
+    dict.set_item("row_track", Array1::from_vec(row_track).into_pyarray(py))?;
+    dict.set_item("row_hit", Array1::from_vec(row_hit).into_pyarray(py))?;
+    dict.set_item("row_coord", Array1::from_vec(row_coord).into_pyarray(py))?;
+    dict.set_item("chi2_tracks", Array1::from_vec(chi2).into_pyarray(py))?;
+    dict.set_item("chi2_vertex", vf.chi2)?;
+    dict.set_item("ndf_vertex", vf.ndf)?;
+    dict.set_item("vertex", Array1::from_vec(vec![vf.theta[0], vf.theta[1], vf.theta[2]]).into_pyarray(py))?;
+    dict.set_item("theta", Array1::from_vec(vf.theta.iter().copied().collect()).into_pyarray(py))?;
+    let m = vf.theta.len();
+    dict.set_item("theta_cov", Array2::from_shape_fn((m, m), |(a, b)| vf.cov[(a, b)]).into_pyarray(py))?;
+    dict.set_item("z0", vf.z0)?;
+    dict.set_item("outer_iterations", vf.outer_iterations)?;
+    Ok(())
 }
 
 fn single<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, q: f64, cfg: &FitConfig, dict: &Bound<'_, PyDict>) -> PyResult<()> {

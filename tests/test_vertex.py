@@ -1,0 +1,114 @@
+"""Vertex constraints without refitting the tracks, against one joint
+least-squares fit of all the vertex's tracks with a common vertex."""
+import numpy as np
+import pytest
+
+from kfalign import simulate as S
+from kfalign.fit import FitOptions, build_detector, prepare
+
+
+def _vertex_event(n_tracks=4, seed=1, x_over_x0=0.0032):
+    geo = S.telescope(n_planes=7, half_size=(40.0, 40.0), x_over_x0=x_over_x0)
+    hits, truth = S.simulate_tracks(geo, n_tracks, seed=seed, kind="vertex", beam_spot_center=(0.5, -0.3, -60.0),
+                                    beam_spot=(0.05, 0.05, 1.0), tracks_per_vertex=(n_tracks, n_tracks),
+                                    eta_range=(2.6, 3.4), backward_fraction=0.0, momentum=(1.0, 3.0))
+    return geo, hits
+
+
+def _joint_fit(geo, hits, prep):
+    """Gauss-Newton fit of vertex (3), per-track slopes at the vertex (2) and kinks
+    (2 per plane with material before the last) to all hits: the independent truth."""
+    z = np.array([m.position[2] for m in geo.modules])
+    npl = len(z)
+    nt = len(prep.event)
+    sig = geo.modules[0].resolution[0]
+    # scattering noise as the fit evaluates it: Highland at the seed line's slopes
+    qinv = []
+    meas = []
+    for t in range(nt):
+        a, b = prep.offsets[t], prep.offsets[t + 1]
+        pl = prep.plane[a:b]
+        order = np.argsort(z[pl])
+        u, v = prep.m[a:b][order, 0], prep.m[a:b][order, 1]
+        zt = z[pl][order]
+        A = np.column_stack([np.ones_like(zt), zt - zt[0]])
+        tx, ty = np.linalg.lstsq(A, u, rcond=None)[0][1], np.linalg.lstsq(A, v, rcond=None)[0][1]
+        n2 = 1 + tx**2 + ty**2
+        th = S.highland_theta0(prep.p[t], geo.modules[0].x_over_x0 * np.sqrt(n2))
+        qs = th**2 * n2 * np.array([[1 + tx**2, tx * ty], [tx * ty, 1 + ty**2]])
+        qinv.append(np.linalg.inv(qs) if th > 0 else None)
+        meas.append((zt, u, v, tx, ty))
+    nk = 2 * (npl - 1) if qinv[0] is not None else 0
+    npar = 3 + nt * (2 + nk)
+
+    def residuals(par):
+        vx, vy, vz = par[:3]
+        res, jac = [], []
+        for t in range(nt):
+            zt, u, v, _, _ = meas[t]
+            o = 3 + t * (2 + nk)
+            tx, ty = par[o], par[o + 1]
+            kinks = par[o + 2: o + 2 + nk].reshape(-1, 2) if nk else np.zeros((0, 2))
+            for k in range(len(zt)):
+                for c, (mv, vv, sl) in enumerate(((u[k], vx, tx), (v[k], vy, ty))):
+                    pred = vv + sl * (zt[k] - vz) + sum(kinks[j, c] * (zt[k] - zt[j]) for j in range(min(k, len(kinks))))
+                    row = np.zeros(npar)
+                    row[c] = 1
+                    row[2] = -sl
+                    row[o + c] = zt[k] - vz
+                    for j in range(min(k, len(kinks))):
+                        row[o + 2 + 2 * j + c] = zt[k] - zt[j]
+                    res.append((mv - pred) / sig)
+                    jac.append(row / sig)
+            if nk:
+                L = np.linalg.cholesky(qinv[t])  # w^T Qinv w = |L^T w|^2
+                for j in range(npl - 1):
+                    for c in range(2):
+                        row = np.zeros(npar)
+                        row[o + 2 + 2 * j: o + 4 + 2 * j] = L[:, c]
+                        res.append(-(L[:, c] @ kinks[j]))
+                        jac.append(row)
+        return np.array(res), np.array(jac)
+
+    par = np.zeros(npar)
+    par[2] = -60.0
+    for t in range(nt):
+        par[3 + t * (2 + nk)] = meas[t][3]
+        par[3 + t * (2 + nk) + 1] = meas[t][4]
+    for _ in range(30):
+        r, J = residuals(par)
+        step = np.linalg.lstsq(J, r, rcond=None)[0]
+        par += step
+        if np.abs(step).max() < 1e-13:
+            break
+    r, J = residuals(par)
+    cov = np.linalg.inv(J.T @ J)
+    nrow_hits = sum(2 * len(m[0]) for m in meas)
+    # the hit rows of J (whitened): H = -J * sig over the hit rows
+    hit_rows = []
+    k = 0
+    for t in range(nt):
+        nh = 2 * len(meas[t][0])
+        hit_rows.extend(range(k, k + nh))
+        k += nh + (2 * (npl - 1) if nk else 0)
+    Hh = J[hit_rows] * sig
+    return r[hit_rows] * sig, Hh @ cov @ Hh.T, float(r @ r), par
+
+
+@pytest.mark.parametrize("x_over_x0", [0.0, 0.0032])
+def test_no_refit_vertex_equals_joint_fit(x_over_x0):
+    geo, hits = _vertex_event(n_tracks=4, seed=3, x_over_x0=x_over_x0)
+    prep = prepare(geo, hits, FitOptions())
+    assert len(prep.event) == 4
+    det = build_detector(geo)
+    out = det.vertex_fit(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+    r_j, hch_j, chi2_j, par = _joint_fit(geo, hits, prep)
+    np.testing.assert_allclose(out["vertex"], par[:3], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(out["residual"], r_j, rtol=0, atol=1e-8 * np.abs(r_j).max())
+    np.testing.assert_allclose(out["HCH"], hch_j, rtol=0, atol=1e-8 * np.abs(hch_j).max())
+    chi2 = out["chi2_tracks"].sum() + out["chi2_vertex"]
+    assert abs(chi2 - chi2_j) < 1e-8 * chi2_j
+    assert out["ndf_vertex"] == 2 * 4 - 3
+    # the blocks between tracks are really there
+    rt = out["row_track"]
+    assert np.abs(out["HCH"][np.ix_(rt == 0, rt == 1)]).max() > 1e-3 * np.abs(out["HCH"]).max()
