@@ -10,6 +10,7 @@
 use nalgebra::{Matrix3, Vector3};
 
 use crate::fit::Workspace;
+use crate::kalman::Vecd;
 use crate::geometry::{MeasKind, Plane};
 
 pub const NDOF: usize = 6;
@@ -132,8 +133,22 @@ impl Accum {
     }
 }
 
-/// Fit and accumulate many tracks. Deterministic for any number of threads: tracks
-/// are summed in fixed chunks (in order) and the chunks are added in order.
+/// Per-vertex outcome: status (0 used, 1 vertex fit failed, 2 above the vertex chi2/ndf
+/// cut, 3 fewer than two good tracks), chi2, ndf, tracks in the fit, position.
+pub type VertexInfo = (i32, f64, i32, i32, [f64; 3]);
+
+/// Vertex options of the accumulation.
+#[derive(Clone, Debug)]
+pub struct VertexOptions {
+    pub fit: crate::vertex::VertexConfig,
+    pub max_chi2_ndf: f64,
+}
+
+/// Fit and accumulate many tracks, grouped: group g is tracks groups[g]..groups[g+1];
+/// a group of one is a single track, a larger one a vertex (with `vtx`) whose tracks
+/// are accumulated together with the vertex constraint; tracks of a rejected vertex
+/// are accumulated alone. Deterministic for any number of threads: groups are summed
+/// in fixed chunks (in order) and the chunks are added in order.
 /// Per track: (status, chi2, ndf): status = the fit status, or 6 = outlier
 /// (chi2/ndf above the cut), 7 = no derivative (track parallel to a plane).
 #[allow(clippy::too_many_arguments)]
@@ -143,55 +158,206 @@ pub fn accumulate_many<const D: usize>(
     off: &[usize],
     p: &[f64],
     q: &[f64],
+    groups: &[usize],
     cfg: &crate::fit::FitConfig,
     spec: &AlignSpec,
     max_chi2_ndf: f64,
     local: bool,
-) -> (Accum, Vec<(i32, f64, i32)>) {
+    vtx: Option<&VertexOptions>,
+) -> (Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>) {
     use crate::fit::{fit_track, Status};
     use rayon::prelude::*;
     let nt = off.len().saturating_sub(1);
+    let ng = groups.len().saturating_sub(1);
     let n = spec.n_par;
     let nal = spec.frame_origin.len();
-    let chunk = (n * n / 256).max(1024);
-    let nchunks = nt.div_ceil(chunk);
+    // groups per chunk: about 1024 tracks' worth, more for large systems (zeroing M)
+    let chunk = ((n * n / 256).max(1024) * ng / nt.max(1)).max(1);
+    let nchunks = ng.div_ceil(chunk);
     // partial sums alive at once: bounded memory (~1 GB), independent of the thread count
     let wave = ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16);
     let mut total = Accum::new(n, nal);
     let mut info = Vec::with_capacity(nt);
+    let mut vinfo = Vec::new();
     let mut c0 = 0;
     while c0 < nchunks {
         let c1 = (c0 + wave).min(nchunks);
-        let parts: Vec<(Accum, Vec<(i32, f64, i32)>)> = (c0..c1)
+        let parts: Vec<(Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>)> = (c0..c1)
             .into_par_iter()
             .map(|c| {
                 let mut acc = Accum::new(n, nal);
-                let mut ws = Workspace::<D>::default();
+                let mut wss: Vec<Workspace<D>> = vec![Workspace::<D>::default()];
                 let mut scratch = RowDerivs::default();
-                let (t0, t1) = (c * chunk, ((c + 1) * chunk).min(nt));
-                let mut inf = Vec::with_capacity(t1 - t0);
-                for t in t0..t1 {
-                    let r = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut ws);
-                    let mut status = r.status as i32;
-                    if r.status == Status::Ok {
-                        if r.ndf > 0 && r.chi2 / r.ndf as f64 > max_chi2_ndf {
-                            status = 6;
-                        } else if !accumulate_track(&det.planes, spec, &mut ws, local, &mut scratch, &mut acc) {
-                            status = 7;
+                let mut slot = vec![-1i32; n];
+                let (g0, g1) = (c * chunk, ((c + 1) * chunk).min(ng));
+                let mut inf = Vec::with_capacity(groups[g1] - groups[g0]);
+                let mut vin = Vec::new();
+                for g in g0..g1 {
+                    let (t0, t1) = (groups[g], groups[g + 1]);
+                    let size = t1 - t0;
+                    while wss.len() < size {
+                        wss.push(Workspace::<D>::default());
+                    }
+                    // fit every track of the group; keep the good ones at the front
+                    let mut good: Vec<usize> = Vec::with_capacity(size);
+                    let first = inf.len();
+                    for (j, t) in (t0..t1).enumerate() {
+                        let r = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut wss[j]);
+                        let mut status = r.status as i32;
+                        if r.status == Status::Ok {
+                            if r.ndf > 0 && r.chi2 / r.ndf as f64 > max_chi2_ndf {
+                                status = 6;
+                            } else {
+                                good.push(j);
+                            }
+                        }
+                        inf.push((status, r.chi2, r.ndf));
+                    }
+                    let mut as_vertex = false;
+                    // wss position -> track index within the group
+                    let mut pos_track: Vec<usize> = (0..size).collect();
+                    if let (Some(vo), true) = (vtx, size >= 2) {
+                        if good.len() >= 2 {
+                            for (k, &j) in good.iter().enumerate() {
+                                wss.swap(k, j);
+                            }
+                            let ng_ = good.len();
+                            let pg: Vec<f64> = good.iter().map(|&j| p[t0 + j]).collect();
+                            match crate::vertex::fit_group(det, &wss[..ng_], &pg, cfg, &vo.fit) {
+                                Some((vf, refs)) => {
+                                    let v = [vf.theta[0], vf.theta[1], vf.theta[2]];
+                                    if vf.ndf > 0 && vf.chi2 / vf.ndf as f64 > vo.max_chi2_ndf {
+                                        vin.push((2, vf.chi2, vf.ndf, ng_ as i32, v));
+                                    } else {
+                                        let ok = accumulate_vertex(&det.planes, spec, &mut wss[..ng_], &refs, &vf, local, &mut scratch, &mut slot, &mut acc);
+                                        if ok {
+                                            vin.push((0, vf.chi2, vf.ndf, ng_ as i32, v));
+                                            as_vertex = true;
+                                        } else {
+                                            vin.push((1, vf.chi2, vf.ndf, ng_ as i32, v));
+                                        }
+                                    }
+                                }
+                                None => vin.push((1, f64::NAN, 0, ng_ as i32, [f64::NAN; 3])),
+                            }
+                            // the good tracks now sit at the front of wss, in `good` order
+                            pos_track = good.clone();
+                            good = (0..ng_).collect();
+                        } else {
+                            vin.push((3, f64::NAN, 0, good.len() as i32, [f64::NAN; 3]));
                         }
                     }
-                    inf.push((status, r.chi2, r.ndf));
+                    if !as_vertex {
+                        // single tracks (or the tracks of a rejected vertex)
+                        for &j in &good {
+                            if !accumulate_track(&det.planes, spec, &mut wss[j], local, &mut scratch, &mut acc) {
+                                inf[first + pos_track[j]].0 = 7;
+                            }
+                        }
+                    }
                 }
-                (acc, inf)
+                (acc, inf, vin)
             })
             .collect();
-        for (acc, inf) in parts {
+        for (acc, inf, vin) in parts {
             total.add(&acc);
             info.extend(inf);
+            vinfo.extend(vin);
         }
         c0 = c1;
     }
-    (total, info)
+    (total, info, vinfo)
+}
+
+/// Accumulate the tracks of an accepted vertex as one object: per track its own
+/// contribution, plus the vertex's (theory section 6): with E = D_alpha^T V^-1 D_p
+/// (alignment parameters x the tracks' reference states),
+///   b += E (p' - p),   M -= E (C' - blockdiag C_in) E^T,   chi2 += chi2_vtx.
+/// C' = J C_theta J^T is never formed: E C' E^T = (E J) C_theta (E J)^T.
+#[allow(clippy::too_many_arguments)]
+fn accumulate_vertex<const D: usize>(
+    planes: &[Plane],
+    spec: &AlignSpec,
+    wss: &mut [Workspace<D>],
+    refs: &[crate::vertex::TrackRef<D>],
+    vf: &crate::vertex::VertexFit<D>,
+    local: bool,
+    scratch: &mut RowDerivs,
+    slot: &mut [i32],
+    acc: &mut Accum,
+) -> bool {
+    let nt = wss.len();
+    let m = vf.theta.len();
+    // dr/dp of every row, before anything is added (a failure leaves acc untouched)
+    let Some(all_ds) = refs.iter().map(crate::vertex::residual_derivs).collect::<Option<Vec<_>>>() else {
+        return false;
+    };
+    let mut loc: Vec<usize> = Vec::new();
+    // E rows per local parameter: D * nt columns
+    let mut e: Vec<Vec<f64>> = Vec::new();
+    let ok = true;
+    for i in 0..nt {
+        let ds = &all_ds[i];
+        // (a track without derivatives adds its chi2 only; its hits still enter r')
+        accumulate_track(planes, spec, &mut wss[i], local, scratch, acc);
+        for (a, &(sa, la)) in scratch.span.iter().enumerate() {
+            if la == 0 {
+                continue;
+            }
+            let va = wss[i].chain.rows[a].v;
+            for k in sa..sa + la {
+                let pidx = scratch.idx[k as usize] as usize;
+                if slot[pidx] < 0 {
+                    slot[pidx] = loc.len() as i32;
+                    loc.push(pidx);
+                    e.push(vec![0.0; D * nt]);
+                }
+                let row = &mut e[slot[pidx] as usize];
+                let w = scratch.val[k as usize] / va;
+                for c in 0..D {
+                    row[D * i + c] += w * ds[a][c];
+                }
+            }
+        }
+    }
+    if ok {
+        let nl = loc.len();
+        let dp: Vec<Vecd<D>> = (0..nt).map(|i| vf.p_new[i] - refs[i].p).collect();
+        for (l, &pidx) in loc.iter().enumerate() {
+            let mut s = 0.0;
+            for i in 0..nt {
+                for c in 0..D {
+                    s += e[l][D * i + c] * dp[i][c];
+                }
+            }
+            acc.b[pidx] += s;
+        }
+        if !local && nl > 0 {
+            // EJ = sum_i E_i J_i  (nl x m)
+            let mut ej = nalgebra::DMatrix::<f64>::zeros(nl, m);
+            let mut ecin = nalgebra::DMatrix::<f64>::zeros(nl, nl);
+            for i in 0..nt {
+                let ji = crate::vertex::jacobian::<D>(&vf.theta, i, vf.z0);
+                let ei = nalgebra::DMatrix::<f64>::from_fn(nl, D, |l, c| e[l][D * i + c]);
+                ej += &ei * &ji;
+                let cin = nalgebra::DMatrix::<f64>::from_fn(D, D, |a, b| refs[i].cin[(a, b)]);
+                ecin += &ei * cin * ei.transpose();
+            }
+            let corr = &ej * &vf.cov * ej.transpose();
+            let n = acc.n;
+            for (l1, &p1) in loc.iter().enumerate() {
+                for (l2, &p2) in loc.iter().enumerate() {
+                    acc.m[p1 * n + p2] += ecin[(l1, l2)] - corr[(l1, l2)];
+                }
+            }
+        }
+        acc.chi2 += vf.chi2;
+        acc.ndf += vf.ndf as i64;
+    }
+    for &pidx in &loc {
+        slot[pidx] = -1;
+    }
+    ok
 }
 
 /// Per-row scratch for one track: the free parameters a row depends on.

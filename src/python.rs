@@ -11,7 +11,7 @@ use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use rayon::prelude::*;
 
-use crate::alignment::{accumulate_many, AlignSpec, NDOF};
+use crate::alignment::{accumulate_many, AlignSpec, VertexOptions, NDOF};
 use crate::fit::{fit_track, FitConfig, Hit, Status, TrackResult, Workspace};
 use crate::geometry::{Bounds, Detector, MeasKind, Plane};
 use crate::vertex::{constrained, fit_group, BeamSpot, MassHypothesis, VertexConfig};
@@ -199,7 +199,7 @@ impl PyDetector {
     /// Fit every track and accumulate the alignment normal equations b, M over the
     /// free parameters (see `alignment`). Tracks with chi2/ndf above `max_chi2_ndf`
     /// are not accumulated. Deterministic for any number of threads.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
         &self,
@@ -224,11 +224,31 @@ impl PyDetector {
         seed_sigma: (f64, f64, f64),
         material: bool,
         threads: usize,
+        groups: Option<PyReadonlyArray1<i64>>,
+        vertex_max_chi2_ndf: Option<f64>,
+        beamspot: Option<(f64, f64, f64, f64)>,
+        mother_mass: Option<f64>,
+        daughter_masses: Option<Vec<f64>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
         let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
         let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
         let nt = off.len().saturating_sub(1);
+        let groups: Vec<usize> = match groups {
+            Some(g) => g.as_array().iter().map(|&o| o as usize).collect(),
+            None => (0..=nt).collect(),
+        };
+        if groups.first().copied().unwrap_or(0) != 0 || groups.last().copied().unwrap_or(0) != nt || groups.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(PyValueError::new_err("groups must rise strictly from 0 to the number of tracks"));
+        }
+        let vtx = vertex_max_chi2_ndf.map(|cut| VertexOptions {
+            fit: VertexConfig {
+                beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
+                mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.clone().unwrap_or_default() }),
+                ..VertexConfig::default()
+            },
+            max_chi2_ndf: cut,
+        });
         if off.first().copied().unwrap_or(0) != 0 || off.last().copied().unwrap_or(0) != hits.len() || off.windows(2).any(|w| w[0] > w[1]) {
             return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
         }
@@ -256,13 +276,13 @@ impl PyDetector {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
             Ok(pool.install(|| {
                 if det.field.is_some() {
-                    accumulate_many::<5>(det, &hits, &off, &p, &q, &cfg, &spec, max_chi2_ndf, local)
+                    accumulate_many::<5>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref())
                 } else {
-                    accumulate_many::<4>(det, &hits, &off, &p, &q, &cfg, &spec, max_chi2_ndf, local)
+                    accumulate_many::<4>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref())
                 }
             }))
         });
-        let (acc, info) = out.map_err(PyRuntimeError::new_err)?;
+        let (acc, info, vinfo) = out.map_err(PyRuntimeError::new_err)?;
         let dict = PyDict::new(py);
         dict.set_item("b", Array1::from_vec(acc.b).into_pyarray(py))?;
         dict.set_item("M", Array2::from_shape_vec((n_par, n_par), acc.m).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))?;
@@ -273,6 +293,11 @@ impl PyDetector {
         dict.set_item("track_status", Array1::from_iter(info.iter().map(|i| i.0)).into_pyarray(py))?;
         dict.set_item("track_chi2", Array1::from_iter(info.iter().map(|i| i.1)).into_pyarray(py))?;
         dict.set_item("track_ndf", Array1::from_iter(info.iter().map(|i| i.2)).into_pyarray(py))?;
+        dict.set_item("vertex_status", Array1::from_iter(vinfo.iter().map(|v| v.0)).into_pyarray(py))?;
+        dict.set_item("vertex_chi2", Array1::from_iter(vinfo.iter().map(|v| v.1)).into_pyarray(py))?;
+        dict.set_item("vertex_ndf", Array1::from_iter(vinfo.iter().map(|v| v.2)).into_pyarray(py))?;
+        dict.set_item("vertex_ntracks", Array1::from_iter(vinfo.iter().map(|v| v.3)).into_pyarray(py))?;
+        dict.set_item("vertex_position", Array2::from_shape_fn((vinfo.len(), 3), |(i, c)| vinfo[i].4[c]).into_pyarray(py))?;
         Ok(dict)
     }
 

@@ -112,3 +112,51 @@ def test_no_refit_vertex_equals_joint_fit(x_over_x0):
     # the blocks between tracks are really there
     rt = out["row_track"]
     assert np.abs(out["HCH"][np.ix_(rt == 0, rt == 1)]).max() > 1e-3 * np.abs(out["HCH"]).max()
+
+
+def _vertex_sample(n_vertices=12, x_over_x0=0.0032, seed=5):
+    geo = S.telescope(n_planes=7, half_size=(40.0, 40.0), x_over_x0=x_over_x0)
+    hits, _ = S.simulate_tracks(geo, 4 * n_vertices, seed=seed, kind="vertex", beam_spot_center=(0.5, -0.3, -60.0),
+                                beam_spot=(0.05, 0.05, 1.0), tracks_per_vertex=(4, 4), eta_range=(2.6, 3.4),
+                                backward_fraction=0.0, momentum=(1.0, 3.0))
+    return geo, hits
+
+
+def _acc(geo, hits, params, deltas=None, vertex=True, **kw):
+    from kfalign import moves
+    from kfalign.align import LocalBackend, VertexOptions, _spec_arrays
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    cur = moves.apply_deltas(geo, deltas or {}, frames=frames)
+    vo = VertexOptions(max_chi2_ndf=1e9, **kw) if vertex else None
+    be = LocalBackend(geo, hits, FitOptions(), vertex=vo)
+    return be.accumulate(cur, _spec_arrays(cur, geo.alignables, frames, params), len(params), np.inf, False)
+
+
+@pytest.mark.parametrize("x_over_x0, tol", [(0.0, 1e-8), (0.0032, 3e-5)])
+def test_vertex_accumulation_matches_finite_differences(x_over_x0, tol):
+    """b and M of the vertex-constrained objects against finite differences of the
+    refitted total chi2 (tracks + vertices) under small plane moves. With material the
+    scattering noise, evaluated at the seed's slopes, moves with the planes too (a
+    ~1e-5 effect the derivatives do not follow)."""
+    from kfalign.geometry import DOFS
+    geo, hits = _vertex_sample(x_over_x0=x_over_x0)
+    params = [(f"mod{i:02d}", d) for i in (1, 2, 4, 5) for d in ("Tx", "Ty")]
+    base = _acc(geo, hits, params)
+    assert (base["vertex_status"] == 0).sum() >= 10
+    n = len(params)
+    g_fd, h_fd = np.zeros(n), np.zeros((n, n))
+    eps = 1e-5
+    for i in range(n):
+        up = {params[i][0]: np.eye(6)[DOFS.index(params[i][1])] * eps}
+        dn = {params[i][0]: -np.eye(6)[DOFS.index(params[i][1])] * eps}
+        a, b = _acc(geo, hits, params, up), _acc(geo, hits, params, dn)
+        g_fd[i] = (a["chi2"] - b["chi2"]) / (2 * eps)
+        h_fd[:, i] = (a["b"] - b["b"]) / (2 * eps)
+    np.testing.assert_allclose(g_fd, 2 * base["b"], rtol=0, atol=tol * np.abs(2 * base["b"]).max())
+    np.testing.assert_allclose(h_fd, base["M"], rtol=0, atol=max(tol, 1e-6) * np.abs(base["M"]).max())
+    # with scattering (tracks of different momenta weigh their hits differently) the
+    # vertex adds information: M differs from the single-track M. (Without it, a plane
+    # move shifts every track of the vertex by the same line, which keeps the vertex.)
+    if x_over_x0 > 0:
+        single = _acc(geo, hits, params, vertex=False)
+        assert np.abs(base["M"] - single["M"]).max() > 1e-4 * np.abs(single["M"]).max()

@@ -31,6 +31,68 @@ TRACK_STATUS = ["ok", "too few measurements", "not converged", "numerical failur
 
 
 @dataclass
+class VertexOptions:
+    """Vertex constraints in the alignment: tracks with the same (event, vertex) in the
+    hits table are accumulated together with a common-vertex fit, without refitting them."""
+
+    max_chi2_ndf: float = 10.0  # vertices above are rejected; their tracks are used alone
+    min_tracks: int = 2
+    max_tracks: int = 15  # larger vertices are split into sub-vertices of at most this many
+    beam_spot: Optional[dict] = None  # {x, y, sigma_x, sigma_y}: vertex x, y measured by the beam
+    mass: Optional[dict] = None  # {mother: M, daughters: [m1, m2]}: mass constraint (needs a field)
+
+    @classmethod
+    def from_dict(cls, d, src="vertex") -> "VertexOptions":
+        if d is True:
+            return cls()
+        if not isinstance(d, dict):
+            raise InputError(f"{src}: must be a mapping (or true)")
+        bad = set(d) - {"max_chi2_ndf", "min_tracks", "max_tracks", "beam_spot", "mass"}
+        if bad:
+            raise InputError(f"{src}: unknown key(s) {sorted(bad)}")
+        v = cls(**d)
+        v.validate(src)
+        return v
+
+    def validate(self, src="vertex") -> None:
+        if not (self.max_chi2_ndf > 0):
+            raise InputError(f"{src}: max_chi2_ndf must be > 0")
+        if int(self.min_tracks) < 2:
+            raise InputError(f"{src}: min_tracks must be >= 2 (a vertex of one track constrains nothing)")
+        if int(self.max_tracks) < int(self.min_tracks):
+            raise InputError(f"{src}: max_tracks must be >= min_tracks")
+        if self.beam_spot is not None:
+            bs = self.beam_spot
+            miss = {"x", "y", "sigma_x", "sigma_y"} - set(bs)
+            if miss:
+                raise InputError(f"{src}: beam_spot needs {sorted(miss)}")
+            if not (bs["sigma_x"] > 0 and bs["sigma_y"] > 0):
+                raise InputError(f"{src}: beam_spot widths must be > 0")
+        if self.mass is not None:
+            m = self.mass
+            if "mother" not in m or "daughters" not in m:
+                raise InputError(f"{src}: mass needs mother and daughters")
+            if not (float(m["mother"]) > 0) or any(not (float(x) >= 0) for x in m["daughters"]):
+                raise InputError(f"{src}: masses must be positive")
+
+    def core_kwargs(self, geometry) -> dict:
+        kw = {"vertex_max_chi2_ndf": float(self.max_chi2_ndf)}
+        if self.beam_spot is not None:
+            bs = self.beam_spot
+            kw["beamspot"] = (float(bs["x"]), float(bs["y"]), float(bs["sigma_x"]), float(bs["sigma_y"]))
+        if self.mass is not None:
+            if geometry.field is None:
+                raise InputError("vertex mass constraint: needs a magnetic field (momenta from q/p states); "
+                                 "the geometry has field: none")
+            kw["mother_mass"] = float(self.mass["mother"])
+            kw["daughter_masses"] = [float(x) for x in self.mass["daughters"]]
+        return kw
+
+
+VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
+
+
+@dataclass
 class AlignConfig:
     """Everything the alignment can be told (the YAML config has the same keys)."""
 
@@ -50,8 +112,9 @@ class AlignConfig:
     precondition: bool = True
     local: bool = False  # block-diagonal second derivatives (the 'local' method), for comparison only
     fit: FitOptions = field(default_factory=FitOptions)
+    vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 
-    KEYS = ("dofs", "alignables", "constraints", "cuts", "convergence", "solver", "fit")
+    KEYS = ("dofs", "alignables", "constraints", "cuts", "convergence", "solver", "fit", "vertex")
 
     @classmethod
     def from_dict(cls, d: dict, src: str = "config") -> "AlignConfig":
@@ -88,6 +151,8 @@ class AlignConfig:
             for k, attr in keys.items():
                 if k in sub:
                     setattr(c, attr, sub[k])
+        if d.get("vertex") is not None:
+            c.vertex = VertexOptions.from_dict(d["vertex"], f"{src}: vertex")
         fit = d.get("fit") or {}
         for k, v in fit.items():
             if not hasattr(c.fit, k):
@@ -135,6 +200,8 @@ class AlignResult:
     nominal: Geometry = field(repr=False)
     frames: dict = field(repr=False)
     track_status: dict = field(default_factory=dict)  # reason -> count in the last iteration
+    vertex_status: dict = field(default_factory=dict)  # vertices used / rejected (reason) in the last iteration
+    vertices: dict = field(default_factory=dict, repr=False)  # per-vertex arrays of the last iteration
 
     @property
     def errors(self) -> np.ndarray:
@@ -157,6 +224,19 @@ class AlignResult:
         eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
                  "weak_modes": list(sol.weak_modes), "dropped_modes": list(sol.dropped_modes)}
         _write_sidecar(path, self.history, self.converged, eigen, self.fixed_low_hits)
+        if self.vertices and len(self.vertices.get("vertex_status", [])):
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            v = self.vertices
+            pos = np.asarray(v["vertex_position"])
+            t = pa.table({"status": pa.array([VERTEX_STATUS[s] for s in v["vertex_status"]]),
+                          "chi2": pa.array(v["vertex_chi2"]), "ndf": pa.array(v["vertex_ndf"], pa.int32()),
+                          "ntracks": pa.array(v["vertex_ntracks"], pa.int32()),
+                          "x": pa.array(pos[:, 0]), "y": pa.array(pos[:, 1]), "z": pa.array(pos[:, 2])})
+            tmp = str(path) + f".vertices.parquet.tmp{os.getpid()}"
+            pq.write_table(t, tmp)
+            os.replace(tmp, str(path) + ".vertices.parquet")
 
     def aligned_geometry(self) -> Geometry:
         return moves.apply_deltas(self.nominal, self.deltas, frames=self.frames)
@@ -276,11 +356,17 @@ class LocalBackend:
     geometry and an alignment spec into the summed normal equations; see
     kfalign.distributed for one that spreads the tracks over Dask workers."""
 
-    def __init__(self, geometry: Geometry, hits: Hits, options: FitOptions, threads: Optional[int] = None):
+    def __init__(self, geometry: Geometry, hits: Hits, options: FitOptions, threads: Optional[int] = None,
+                 vertex: Optional[VertexOptions] = None):
         self.prep = prepare(geometry, hits, options, on_bad="fail")
         prep = self.prep
         good = np.array([b is None for b in prep.bad], bool)
+        self.vertex = vertex
+        self.vertex_notes: dict = {}
         gidx = np.flatnonzero(good)
+        self.groups = None
+        if vertex is not None:
+            gidx, self.groups, self.vertex_notes = vertex_groups(hits, prep, gidx, vertex)
         lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
         from .fit import _ranges
 
@@ -290,6 +376,7 @@ class LocalBackend:
         self.n_bad_input = int((~good).sum())
         self.threads = int(threads or 0)
         self.core_kw = options.core_kwargs()
+        self.vertex_kw = {} if vertex is None else {"groups": self.groups, **vertex.core_kwargs(geometry)}
 
     def median_chi2_ndf(self, geometry: Geometry) -> float:
         f = build_detector(geometry).fit(*self.hit_args, threads=self.threads, **self.core_kw)
@@ -299,13 +386,77 @@ class LocalBackend:
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool) -> dict:
         det = build_detector(geometry)
         return det.accumulate(*self.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local,
-                              threads=self.threads, **self.core_kw)
+                              threads=self.threads, **self.core_kw, **self.vertex_kw)
+
+
+def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
+    """Order the good tracks so that the tracks of each (event, vertex) are contiguous,
+    split vertices above max_tracks into nearly equal sub-vertices, and return
+    (track order, group offsets over it, notes). Tracks without a vertex are groups of one."""
+    notes: dict = {}
+    first = prep.order[prep.offsets[:-1]] if len(prep.offsets) > 1 else np.zeros(0, np.int64)
+    vtx = hits.vertex[first] if len(first) else np.zeros(0, np.int64)
+    # the vertex id must be the same on all hits of a track
+    if len(prep.order):
+        t_of = np.repeat(np.arange(len(first)), np.diff(prep.offsets))
+        incons = hits.vertex[prep.order] != vtx[t_of]
+        if incons.any():
+            k = int(np.flatnonzero(incons)[0])
+            row = int(prep.order[k])
+            raise InputError(f"{hits.source or 'hits'}: row {row} (event {int(hits.event[row])}, track "
+                             f"{int(hits.track[row])}): vertex differs between the hits of the track")
+    ev = prep.event[gidx]
+    vx = vtx[gidx]
+    key_v = np.where(vx >= 0, vx, -1)
+    # singles get their own key after all vertices of the event
+    order = np.lexsort((prep.track[gidx], key_v < 0, key_v, ev))
+    g = gidx[order]
+    ev, kv = ev[order], key_v[order]
+    starts = [0]
+    n_single_vertex = 0
+    n_split = 0
+    i = 0
+    n = len(g)
+    while i < n:
+        if kv[i] < 0:
+            i += 1
+            starts.append(i)
+            continue
+        j = i
+        while j < n and ev[j] == ev[i] and kv[j] == kv[i]:
+            j += 1
+        size = j - i
+        if size < vo.min_tracks:
+            n_single_vertex += 1
+            for k in range(i + 1, j + 1):
+                starts.append(k)
+        else:
+            parts = -(-size // int(vo.max_tracks))
+            if parts > 1:
+                n_split += 1
+            bounds = np.linspace(i, j, parts + 1).round().astype(int)
+            starts.extend(int(b) for b in bounds[1:])
+        i = j
+    groups = np.array(sorted(set(starts)), np.int64)
+    # a vertex id that appears in several events names a different vertex in each (per event)
+    ids = vx[vx >= 0]
+    evs = prep.event[gidx][vx >= 0]
+    if len(ids):
+        pairs = np.unique(np.stack([ids, evs], 1), axis=0)
+        reused = int(np.sum(np.bincount(np.unique(pairs[:, 0], return_inverse=True)[1]) > 1))
+        if reused:
+            notes["vertex ids used in several events (grouped per event)"] = reused
+    if n_single_vertex:
+        notes[f"vertices with fewer than {vo.min_tracks} tracks (tracks used alone)"] = n_single_vertex
+    if n_split:
+        notes[f"vertices split into sub-vertices of at most {vo.max_tracks} tracks"] = n_split
+    return g, groups, notes
 
 
 def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfig] = None, threads: Optional[int] = None,
           start: Optional[dict] = None, out: Optional[str] = None, resume: bool = False, progress: bool = False,
           log: Optional[Callable[[str], None]] = None, iterations: Optional[int] = None,
-          backend=None) -> AlignResult:
+          backend=None, vertex_constraint: bool = False) -> AlignResult:
     """Align `geometry` with the tracks in `hits`.
 
     dofs: restrict the free dofs of every alignable (e.g. ["Tx", "Ty", "Rz"]).
@@ -347,7 +498,11 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                 history = json.load(f).get("history", [])
         log(f"resuming from {out} after {len(history)} iteration(s)")
 
-    backend = backend or LocalBackend(geometry, hits, config.fit, threads)
+    if vertex_constraint and config.vertex is None:
+        config.vertex = VertexOptions()
+    if config.vertex is not None:
+        config.vertex.validate()
+    backend = backend or LocalBackend(geometry, hits, config.fit, threads, vertex=config.vertex)
     n_bad_input = backend.n_bad_input
 
     fixed = set(fix)
@@ -400,6 +555,11 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         counts = {TRACK_STATUS[k]: int(c) for k, c in enumerate(np.bincount(st, minlength=len(TRACK_STATUS))) if c}
         if n_bad_input:
             counts["bad input"] = n_bad_input
+        vcounts = {}
+        if "vertex_status" in acc and len(acc["vertex_status"]):
+            vs = acc["vertex_status"]
+            vcounts = {VERTEX_STATUS[k]: int(c) for k, c in enumerate(np.bincount(vs, minlength=4)) if c}
+            vcounts.update(getattr(backend, "vertex_notes", {}))
         with np.errstate(divide="ignore", invalid="ignore"):
             pull_step = np.abs(sol.delta) / sol.errors
         imax = int(np.nanargmax(pull_step)) if len(pull_step) else 0
@@ -417,6 +577,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             "max_mode_chi2": mode_chi2,
             "largest_step": f"{params[imax][0]}.{params[imax][1]}",
             "largest_step_over_error": float(pull_step[imax]) if len(pull_step) else 0.0,
+            "vertices": vcounts,
             "seconds": time.perf_counter() - t0,
         }
         history.append(rec)
@@ -429,7 +590,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         result = AlignResult(deltas={n: v.copy() for n, v in deltas.items()}, parameters=params,
                              covariance=sol.covariance, history=history, solution=sol, converged=converged,
                              fixed_low_hits=fixed_low_hits, geometry=geo_al, nominal=nominal, frames=frames,
-                             track_status=counts)
+                             track_status=counts, vertex_status=vcounts,
+                             vertices={k: acc[k] for k in ("vertex_status", "vertex_chi2", "vertex_ndf",
+                                                           "vertex_ntracks", "vertex_position") if k in acc})
         if out:
             result.write(out)
         if converged:

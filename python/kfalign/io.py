@@ -744,9 +744,14 @@ def _float_column(src, name, col, pa, pc):
 def read_hits(path, geometry: Optional[Geometry] = None, strict: bool = False) -> Hits:
     """Read a hits table (Parquet). Types are checked here; values by check_hits.
 
+    A path ending in ``.root`` (or ``FILE.root:TREE``) is read as a ROOT TTree or
+    RNTuple through uproot (see _read_hits_root), with the same checks.
+
     With ``strict`` the values are checked too (against ``geometry`` if given:
     module ids and 2-D measurements) and the first bad row raises InputError.
     """
+    if _is_root_path(path):
+        return _read_hits_root(path, geometry, strict)
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
@@ -804,6 +809,142 @@ def read_hits(path, geometry: Optional[Geometry] = None, strict: bool = False) -
     if strict:
         _raise_first_problem(hits, geometry, src)
     return hits
+
+
+_ROOT_PATH_RE = re.compile(r"^(?P<file>.*\.root):(?P<tree>[^:]+)$", re.IGNORECASE)
+
+
+def _is_root_path(path) -> bool:
+    s = os.fspath(path) if isinstance(path, os.PathLike) else path
+    return isinstance(s, str) and (s.lower().endswith(".root") or bool(_ROOT_PATH_RE.match(s)))
+
+
+def _root_tables(f) -> dict:
+    """path in the file -> classname, for every TTree and RNTuple (all directories, newest cycle)."""
+    out = {}
+    for k, cls in f.classnames(recursive=True, cycle=False).items():
+        if cls in ("TTree", "TNtuple", "TNtupleD") or cls.split("::")[-1] == "RNTuple":
+            out[k] = cls
+    return out
+
+
+def _root_column_type(obj, kind: str):
+    """(numpy dtype or None, ROOT type name) of one branch (TTree) or field (RNTuple), before reading
+    any data; None: not one plain number per entry (a jagged, fixed-size-array, string or object column)."""
+    if kind == "TTree":
+        interp = obj.interpretation
+        dt = getattr(interp, "to_dtype", None)
+        typename = getattr(obj, "typename", type(interp).__name__)
+        if type(interp).__name__ == "AsDtype" and dt is not None and dt.shape == () and dt.kind in "biuf":
+            return np.dtype(dt), typename
+        return None, typename
+    typename = getattr(obj, "typename", "?")
+    try:
+        import awkward as ak
+
+        form = obj.to_akform()
+        if isinstance(form, tuple):
+            form = form[0]
+        while isinstance(form, ak.forms.RecordForm) and len(form.contents) == 1:
+            form = form.contents[0]
+        if isinstance(form, ak.forms.NumpyForm) and not form.inner_shape:
+            dt = ak.types.numpytype.primitive_to_dtype(form.primitive)
+            if dt.kind in "biuf":
+                return np.dtype(dt), typename
+    except Exception:  # an unknown form: decided from the data read below
+        return np.dtype(object), typename
+    return None, typename
+
+
+def _read_hits_root(path, geometry: Optional[Geometry], strict: bool) -> Hits:
+    """The hits table from a ROOT file: ``FILE.root`` (the file's single TTree or RNTuple; an error
+    lists them if there are several) or ``FILE.root:NAME`` (NAME may include directories, "dir/hits").
+    Its branches (fields) carry the contract's column names, one number per entry; the type and value
+    checks and their messages are those of the Parquet reader."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    src = str(os.fspath(path))
+    m = _ROOT_PATH_RE.match(src)
+    file, name = (m.group("file"), m.group("tree")) if m and not src.lower().endswith(".root") else (src, None)
+    if not os.path.exists(file):
+        raise InputError(f"{file}: file not found")
+    if os.path.isdir(file):
+        raise InputError(f"{file}: is a directory, not a ROOT file")
+    try:
+        import uproot
+    except ImportError:
+        raise InputError(f"{src}: reading ROOT files needs the 'uproot' package (pip install uproot awkward)") from None
+    try:
+        f = uproot.open(file)
+    except Exception as e:  # uproot raises ValueError, OSError, struct.error, ... for what is not ROOT
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"{file}: not a readable ROOT file ({msg})") from None
+    try:
+        with f:
+            tables = _root_tables(f)
+            if name is None:
+                if len(tables) != 1:
+                    what = (f"{len(tables)} TTrees/RNTuples ({_list_names(sorted(tables))}); name one as {file}:NAME"
+                            if tables else f"no TTree or RNTuple (keys: {_list_names(f.keys(cycle=False)) or '(none)'})")
+                    raise InputError(f"{file}: {what}")
+                name = next(iter(tables))
+            elif name.split(";")[0] not in tables:
+                raise InputError(f"{file}: no TTree or RNTuple named {name!r}; "
+                                 f"those in the file: {_list_names(sorted(tables)) or '(none)'}")
+            tree = f[name]
+            kind = "TTree" if tables[name.split(";")[0]] in ("TTree", "TNtuple", "TNtupleD") else "RNTuple"
+            if kind == "TTree":
+                objs = {b.name: b for b in tree.branches}
+            else:
+                objs = {fl.name: fl for fl in tree.fields}
+            names = list(objs)
+            missing = [c for c in _REQUIRED_COLUMNS if c not in names]
+            if missing:
+                raise InputError(
+                    f"{src}: missing required column{'s' if len(missing) > 1 else ''} "
+                    f"{', '.join(repr(c) for c in missing)} (not {'branches' if len(missing) > 1 else 'a branch'} of {kind} {name!r}); "
+                    f"branches present: {', '.join(names) or '(none)'}"
+                )
+            present = [c for c in Hits.COLUMNS if c in names]
+            types = {}
+            for c in present:  # the declared types before reading any data
+                dt, typename = _root_column_type(objs[c], kind)
+                if dt is None:
+                    raise InputError(f"{src}: column '{c}' (branch of {kind} {name!r}) must hold one number per "
+                                     f"entry, found {typename}")
+                types[c] = dt
+                if dt != np.dtype(object):
+                    _check_root_type(src, c, pa.from_numpy_dtype(dt), pa)
+            arrays = tree.arrays(present, library="np")
+    except InputError:
+        raise
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputError(f"{src}: not a readable ROOT file ({msg})") from None
+
+    cols = {}
+    for c in present:
+        arr = np.asarray(arrays[c])
+        if arr.ndim != 1 or arr.dtype.kind not in "biuf":
+            raise InputError(f"{src}: column '{c}' (branch of {kind} {name!r}) must hold one number per entry, "
+                             f"found an array of {arr.dtype} with shape {arr.shape}")
+        col = pa.array(arr.astype(arr.dtype.newbyteorder("="), copy=False))
+        _check_root_type(src, c, col.type, pa)
+        cols[c] = (_int_column if c in _INT_COLUMNS else _float_column)(src, c, col, pa, pc)
+    hits = Hits(**{c: cols.get(c) for c in Hits.COLUMNS}, source=src)
+    if strict:
+        _raise_first_problem(hits, geometry, src)
+    return hits
+
+
+def _check_root_type(src, c, t, pa) -> None:
+    """The Parquet reader's declared-type check and message for one column."""
+    ok = pa.types.is_integer(t) if c in _INT_COLUMNS else pa.types.is_floating(t) or pa.types.is_integer(t)
+    if not ok:
+        want = (f"an integer type (the contract's {np.dtype(_INT_COLUMNS[c]).name})" if c in _INT_COLUMNS
+                else "a floating-point (float64) or integer type")
+        raise InputError(f"{src}: column '{c}' must have {want}, found {t}")
 
 
 def _hit_checks(hits: Hits, geometry: Optional[Geometry]):

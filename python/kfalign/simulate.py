@@ -500,6 +500,47 @@ def _generate_vertex(n, rng, momentum, beam_spot, beam_spot_center, tracks_per_v
     return event, track, p, q, origin, d, event_vertex
 
 
+def _generate_decay(n, rng, momentum, beam_spot, beam_spot_center, eta_range, mother_mass, daughter_masses):
+    """Two-body decays at rest-frame-isotropic angles, boosted along a mother with
+    pseudo-rapidity in eta_range (forward) and momentum from `momentum`; charges +1, -1."""
+    n_ev = max(1, n // 2)
+    c = np.asarray(beam_spot_center, dtype=float)
+    sig = np.asarray(beam_spot, dtype=float)
+    event_vertex = c + rng.standard_normal((n_ev, 3)) * sig
+    M = float(mother_mass)
+    m1, m2 = (float(daughter_masses[0]), float(daughter_masses[1]))
+    if M <= m1 + m2:
+        raise ValueError("mother mass must exceed the sum of the daughter masses")
+    pstar = np.sqrt((M**2 - (m1 + m2) ** 2) * (M**2 - (m1 - m2) ** 2)) / (2 * M)
+    cos_t = rng.uniform(-1, 1, n_ev)
+    phi_s = rng.uniform(-np.pi, np.pi, n_ev)
+    sin_t = np.sqrt(1 - cos_t**2)
+    dstar = np.column_stack([sin_t * np.cos(phi_s), sin_t * np.sin(phi_s), cos_t])
+    P = _sample_momentum((20.0, 100.0) if momentum is None else momentum, n_ev, rng)
+    eta = rng.uniform(eta_range[0], eta_range[1], n_ev)
+    phi = rng.uniform(-np.pi, np.pi, n_ev)
+    theta = 2.0 * np.arctan(np.exp(-eta))
+    u = np.column_stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)])
+    E = np.sqrt(P**2 + M**2)
+    gamma, bg = E / M, P / M
+    out_p, out_d = [], []
+    for sgn, m in ((1.0, m1), (-1.0, m2)):
+        ps = sgn * pstar * dstar
+        es = np.sqrt(pstar**2 + m**2)
+        par = np.einsum("ij,ij->i", ps, u)
+        lab = ps + ((gamma - 1) * par + bg * es)[:, None] * u
+        pm = np.linalg.norm(lab, axis=1)
+        out_p.append(pm)
+        out_d.append(lab / pm[:, None])
+    event = np.repeat(np.arange(n_ev), 2)
+    track = np.tile([0, 1], n_ev)
+    p = np.column_stack(out_p).ravel()
+    d = np.stack(out_d, axis=1).reshape(-1, 3)
+    q = np.tile([1, -1], n_ev)
+    origin = event_vertex[event]
+    return event, track, p, q, origin, d, event_vertex
+
+
 # --------------------------------------------------------------------------------------
 # simulation
 # --------------------------------------------------------------------------------------
@@ -609,6 +650,7 @@ def simulate_tracks(geometry: Geometry, n_tracks: int, seed: int = 0, kind: str 
                     beam_spot=(0.05, 0.05, 50.0), beam_spot_center=(0.0, 0.0, 0.0),
                     tracks_per_vertex=(5, 20), eta_range=(2.0, 5.0), backward_fraction: float = 0.25,
                     efficiency: float = 1.0, min_hits: Optional[int] = None,
+                    mother_mass: float = 3.0969, daughter_masses=(0.10566, 0.10566),
                     max_fit_error=(0.5, 0.005)):
     """Simulate n_tracks tracks through ``geometry``; returns (Hits, Truth).
 
@@ -626,6 +668,11 @@ def simulate_tracks(geometry: Geometry, n_tracks: int, seed: int = 0, kind: str 
     backward (-z), uniform azimuth; default momentum log-uniform in 2-100 GeV.
     Vertex column 0, or -1 for events left with fewer than 2 tracks.
 
+    kind="decay": two-body decays (default J/psi -> mu+ mu-: mother_mass,
+    daughter_masses), n_tracks // 2 mothers at the beam spot, mother momentum
+    log-uniform in 20-100 GeV (or `momentum`), mother eta in eta_range, decay
+    isotropic in the rest frame; daughters q = +1, -1; vertex column as for "vertex".
+
     momentum: a number (fixed), (lo, hi) (log-uniform), or callable(rng, n) -> p.
     Charge +-1 at random. No energy loss.
 
@@ -641,8 +688,11 @@ def simulate_tracks(geometry: Geometry, n_tracks: int, seed: int = 0, kind: str 
     elif kind == "vertex":
         gen = _generate_vertex(n_tracks, rng, momentum, beam_spot, beam_spot_center,
                                tracks_per_vertex, eta_range, backward_fraction)
+    elif kind == "decay":
+        gen = _generate_decay(n_tracks, rng, momentum, beam_spot, beam_spot_center, eta_range,
+                              mother_mass, daughter_masses)
     else:
-        raise ValueError("kind must be 'beam' or 'vertex'")
+        raise ValueError("kind must be 'beam', 'vertex' or 'decay'")
     g_event, g_track, g_p, g_q, g_origin, g_dir, event_vertex = gen
     N = len(g_p)
 
@@ -702,7 +752,7 @@ def simulate_tracks(geometry: Geometry, n_tracks: int, seed: int = 0, kind: str 
         for dst, key in ((meas, "meas"), (mtrue, "mtrue"), (point, "point"), (din, "d_in"), (dout, "d_out")):
             dst[pos] = r[key] if every else r[key][sel]
 
-    if kind == "vertex":
+    if kind in ("vertex", "decay"):
         n_ev = len(event_vertex)
         n_acc_ev = np.bincount(g_event[accepted], minlength=n_ev)
         g_vertex = np.where(n_acc_ev[g_event] >= 2, 0, -1).astype(np.int64)
