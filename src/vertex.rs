@@ -79,18 +79,21 @@ pub fn track_reference<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f6
     mats.sort_by(|a, b| if up { a.0.partial_cmp(&b.0) } else { b.0.partial_cmp(&a.0) }.unwrap_or(std::cmp::Ordering::Equal));
     let field = det.field.as_ref();
     let mut z = zr;
+    // the noise is evaluated on the reference trajectory, as in the track fit's chain
+    let mut xr = ws.xref[r];
     for (zm, ip) in mats {
         let (xn, f) = propagate(&x, z, zm, field);
         x = xn;
+        xr = propagate(&xr, z, zm, field).0;
         c = f * c * f.transpose();
         f_tot = f * f_tot;
         z = zm;
         let pl = &det.planes[ip];
         let nrm = pl.normal();
-        let d = nalgebra::Vector3::new(x[2], x[3], 1.0);
+        let d = nalgebra::Vector3::new(xr[2], xr[3], 1.0);
         let cosi = (nrm.dot(&d).abs() / d.norm()).max(1e-6);
-        let theta0 = highland_theta0(momentum_of(&x, p_track, cfg), cfg.mass, pl.x_over_x0 / cosi);
-        let qt = slope_noise(x[2], x[3], theta0);
+        let theta0 = highland_theta0(momentum_of(&xr, p_track, cfg), cfg.mass, pl.x_over_x0 / cosi);
+        let qt = slope_noise(xr[2], xr[3], theta0);
         for i in 0..2 {
             for j in 0..2 {
                 c[(2 + i, 2 + j)] += qt[i][j];

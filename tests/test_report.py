@@ -33,7 +33,10 @@ def run(tmp_path_factory):
     write_constants(d / "truth.json", {n: {"delta": list(v)} for n, v in truth.items()})
     rng = np.random.default_rng(3)
     ndf = rng.integers(3, 30, 500)
-    pq.write_table(pa.table({"chi2": rng.chisquare(ndf), "ndf": ndf}), d / "c.json.vertices.parquet")
+    chi2 = rng.chisquare(ndf)
+    status = ["used" if c / k < 3 else "vertex chi2/ndf above the cut" for c, k in zip(chi2, ndf)]
+    pq.write_table(pa.table({"status": status, "chi2": chi2, "ndf": ndf.astype(np.int32)}),
+                   d / "c.json.vertices.parquet")
     index = R.make_report(str(d / "g.yaml"), str(d / "h.parquet"), str(d / "c.json"), str(d / "truth.json"),
                           out_dir=str(d / "rep"))
     return {"dir": d, "geo": geo, "hits": hits, "truth": truth, "index": index}
@@ -43,12 +46,13 @@ def test_index_references_existing_pngs(run):
     text = open(run["index"], encoding="utf-8").read()
     imgs = re.findall(r"<img src='([^']+)'", text)
     assert set(imgs) == {"residual_mean.png", "residual_width.png", "pull_width.png", "track_chi2.png",
-                         "parameters.png", "pulls.png", "convergence.png", "eigenvalues.png", "vertices.png"}
+                         "parameters.png", "differences.png", "pulls.png", "convergence.png", "eigenvalues.png", "vertices.png"}
     for name in imgs:
         f = run["dir"] / "rep" / name
         assert f.stat().st_size > 5000
         assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "<ul id='weak-modes'>" in text and "mode 0:" in text
+    assert "Vertices by status: used: " in text
     assert "id='skipped'" not in text
 
 
@@ -142,7 +146,7 @@ def test_missing_optional_inputs_are_skipped(run, tmp_path):
     assert any("no --truth" in x for x in s["skipped"])
     assert any("history.json not found" in x for x in s["skipped"])
     assert any("vertices.parquet not found" in x for x in s["skipped"])
-    assert not (tmp_path / "rep" / "pulls.png").exists()
+    assert not (tmp_path / "rep" / "pulls.png").exists() and not (tmp_path / "rep" / "differences.png").exists()
 
 
 def test_bad_paths_name_the_file(run, tmp_path):

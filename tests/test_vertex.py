@@ -7,17 +7,21 @@ from kfalign import simulate as S
 from kfalign.fit import FitOptions, build_detector, prepare
 
 
-def _vertex_event(n_tracks=4, seed=1, x_over_x0=0.0032):
+def _vertex_event(n_tracks=4, seed=1, x_over_x0=0.0032, backward=False):
+    """A vertex upstream of a telescope (forward tracks), or downstream (backward tracks)."""
     geo = S.telescope(n_planes=7, half_size=(40.0, 40.0), x_over_x0=x_over_x0)
-    hits, truth = S.simulate_tracks(geo, n_tracks, seed=seed, kind="vertex", beam_spot_center=(0.5, -0.3, -60.0),
+    zc = 180.0 if backward else -60.0
+    hits, truth = S.simulate_tracks(geo, n_tracks, seed=seed, kind="vertex", beam_spot_center=(0.5, -0.3, zc),
                                     beam_spot=(0.05, 0.05, 1.0), tracks_per_vertex=(n_tracks, n_tracks),
-                                    eta_range=(2.6, 3.4), backward_fraction=0.0, momentum=(1.0, 3.0))
+                                    eta_range=(2.6, 3.4), backward_fraction=1.0 if backward else 0.0,
+                                    momentum=(1.0, 3.0))
     return geo, hits
 
 
-def _joint_fit(geo, hits, prep):
+def _joint_fit(geo, hits, prep, vz0=-60.0):
     """Gauss-Newton fit of vertex (3), per-track slopes at the vertex (2) and kinks
-    (2 per plane with material before the last) to all hits: the independent truth."""
+    (2 per plane with material that the particle crosses before its last hit) to all
+    hits, with the trajectory anchored at the vertex: the independent truth."""
     z = np.array([m.position[2] for m in geo.modules])
     npl = len(z)
     nt = len(prep.event)
@@ -49,15 +53,21 @@ def _joint_fit(geo, hits, prep):
             o = 3 + t * (2 + nk)
             tx, ty = par[o], par[o + 1]
             kinks = par[o + 2: o + 2 + nk].reshape(-1, 2) if nk else np.zeros((0, 2))
-            for k in range(len(zt)):
+            nz = len(zt)
+            back = vz0 > zt.max()
+            # kink slot j sits at plane js[j]: forward tracks scatter in planes 0..n-2 before
+            # reaching the higher ones, backward tracks in planes n-1..1 before the lower ones
+            js = list(range(1, nz)) if back else list(range(nz - 1))
+            for k in range(nz):
+                before = [jj for jj, pj in enumerate(js) if (pj > k if back else pj < k)] if len(kinks) else []
                 for c, (mv, vv, sl) in enumerate(((u[k], vx, tx), (v[k], vy, ty))):
-                    pred = vv + sl * (zt[k] - vz) + sum(kinks[j, c] * (zt[k] - zt[j]) for j in range(min(k, len(kinks))))
+                    pred = vv + sl * (zt[k] - vz) + sum(kinks[jj, c] * (zt[k] - zt[js[jj]]) for jj in before)
                     row = np.zeros(npar)
                     row[c] = 1
                     row[2] = -sl
                     row[o + c] = zt[k] - vz
-                    for j in range(min(k, len(kinks))):
-                        row[o + 2 + 2 * j + c] = zt[k] - zt[j]
+                    for jj in before:
+                        row[o + 2 + 2 * jj + c] = zt[k] - zt[js[jj]]
                     res.append((mv - pred) / sig)
                     jac.append(row / sig)
             if nk:
@@ -71,7 +81,7 @@ def _joint_fit(geo, hits, prep):
         return np.array(res), np.array(jac)
 
     par = np.zeros(npar)
-    par[2] = -60.0
+    par[2] = vz0
     for t in range(nt):
         par[3 + t * (2 + nk)] = meas[t][3]
         par[3 + t * (2 + nk) + 1] = meas[t][4]
@@ -95,14 +105,14 @@ def _joint_fit(geo, hits, prep):
     return r[hit_rows] * sig, Hh @ cov @ Hh.T, float(r @ r), par
 
 
-@pytest.mark.parametrize("x_over_x0", [0.0, 0.0032])
-def test_no_refit_vertex_equals_joint_fit(x_over_x0):
-    geo, hits = _vertex_event(n_tracks=4, seed=3, x_over_x0=x_over_x0)
+@pytest.mark.parametrize("x_over_x0, backward", [(0.0, False), (0.0032, False), (0.0032, True)])
+def test_no_refit_vertex_equals_joint_fit(x_over_x0, backward):
+    geo, hits = _vertex_event(n_tracks=4, seed=3, x_over_x0=x_over_x0, backward=backward)
     prep = prepare(geo, hits, FitOptions())
     assert len(prep.event) == 4
     det = build_detector(geo)
     out = det.vertex_fit(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
-    r_j, hch_j, chi2_j, par = _joint_fit(geo, hits, prep)
+    r_j, hch_j, chi2_j, par = _joint_fit(geo, hits, prep, vz0=180.0 if backward else -60.0)
     np.testing.assert_allclose(out["vertex"], par[:3], rtol=0, atol=1e-8)
     np.testing.assert_allclose(out["residual"], r_j, rtol=0, atol=1e-8 * np.abs(r_j).max())
     np.testing.assert_allclose(out["HCH"], hch_j, rtol=0, atol=1e-8 * np.abs(hch_j).max())

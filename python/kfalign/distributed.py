@@ -53,6 +53,11 @@ from .io import Hits, read_hits
 
 __all__ = ["DaskBackend", "backend_from_arg"]
 
+#: the per-track and per-vertex arrays of the core's accumulate, for an input without tracks
+_EMPTY_ENTRIES = {"track_status": np.zeros(0, np.int32), "track_chi2": np.zeros(0), "track_ndf": np.zeros(0, np.int32),
+                  "vertex_status": np.zeros(0, np.int32), "vertex_chi2": np.zeros(0), "vertex_ndf": np.zeros(0, np.int32),
+                  "vertex_ntracks": np.zeros(0, np.int32), "vertex_position": np.zeros((0, 3))}
+
 #: event quantiles a file scan returns to place the boundaries of its partitions
 _SCAN_QUANTILES = 1025
 
@@ -70,6 +75,12 @@ class _Prepared:
     track: np.ndarray
     good: np.ndarray  # bool per track: fitted (not bad input)
     n_bad: int
+    acc_event: np.ndarray  # the good tracks' events in the order they are accumulated
+    acc_track: np.ndarray
+    groups: Optional[np.ndarray] = None  # vertex groups (offsets over the good tracks); None: no vertices
+    vertex_event: Optional[np.ndarray] = None  # event of each vertex entry the core returns (groups >= 2 tracks)
+    vertex_notes: Optional[dict] = None
+    vertex_pairs: Optional[np.ndarray] = None  # unique (vertex id, event) of the good tracks with a vertex
 
 
 def _subset(hits: Hits, rows) -> Hits:
@@ -85,24 +96,37 @@ def _event_mask(event: np.ndarray, lo, hi) -> np.ndarray:
     return m
 
 
-def _prepare_hits(hits: Hits, geometry: Geometry, options: FitOptions) -> _Prepared:
+def _prepare_hits(hits: Hits, geometry: Geometry, options: FitOptions, vertex=None) -> _Prepared:
     """What LocalBackend.__init__ does, for one partition."""
     prep = prepare(geometry, hits, options, on_bad="fail")
     good = np.array([b is None for b in prep.bad], bool)
     gidx = np.flatnonzero(good)
+    extra = {}
+    if vertex is not None:
+        from .align import vertex_groups
+
+        gidx, groups, notes = vertex_groups(hits, prep, gidx, vertex)
+        sizes = np.diff(groups)
+        ev_acc = prep.event[gidx]
+        first_row = prep.order[prep.offsets[gidx]] if len(gidx) else np.zeros(0, np.int64)
+        vx = hits.vertex[first_row]
+        pairs = np.stack([vx[vx >= 0], ev_acc[vx >= 0]], 1)
+        extra = dict(groups=np.asarray(groups, np.int64), vertex_event=ev_acc[groups[:-1][sizes >= 2]],
+                     vertex_notes=notes, vertex_pairs=np.unique(pairs, axis=0) if len(pairs) else pairs)
     lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
     rows = _ranges(prep.offsets[gidx], lens)
     off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
     hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
     return _Prepared(hit_args=hit_args, event=np.asarray(prep.event, np.int64), track=np.asarray(prep.track, np.int64),
-                     good=good, n_bad=int((~good).sum()))
+                     good=good, n_bad=int((~good).sum()), acc_event=np.asarray(prep.event[gidx], np.int64),
+                     acc_track=np.asarray(prep.track[gidx], np.int64), **extra)
 
 
-def _prepare_file(source: str, event_range, geometry: Geometry, options: FitOptions) -> _Prepared:
+def _prepare_file(source: str, event_range, geometry: Geometry, options: FitOptions, vertex=None) -> _Prepared:
     hits = read_hits(source, geometry=geometry)
     if event_range is not None:
         hits = _subset(hits, np.flatnonzero(_event_mask(hits.event, *event_range)))
-    return _prepare_hits(hits, geometry, options)
+    return _prepare_hits(hits, geometry, options, vertex)
 
 
 def _scan_file(source: str, geometry: Geometry, n_quantiles: int) -> tuple:
@@ -117,11 +141,17 @@ def _summary(p: _Prepared) -> dict:
     n = len(p.event)
     return {"tracks": n, "good": int(p.good.sum()), "bad": p.n_bad,
             "first": (int(p.event[0]), int(p.track[0])) if n else None,
-            "last": (int(p.event[-1]), int(p.track[-1])) if n else None}
+            "last": (int(p.event[-1]), int(p.track[-1])) if n else None,
+            "vertex_notes": p.vertex_notes}
 
 
-def _keys(p: _Prepared) -> tuple:
-    return p.event, p.track, p.good
+def _keys(p: _Prepared) -> dict:
+    return {"event": p.event, "track": p.track, "acc_event": p.acc_event, "acc_track": p.acc_track,
+            "vertex_event": p.vertex_event, "vertex_pairs": p.vertex_pairs}
+
+
+def _vertex_pairs(p: _Prepared):
+    return p.vertex_pairs
 
 
 def _fit_part(p: _Prepared, geometry: Geometry, core_kw: dict, threads: int) -> np.ndarray:
@@ -134,9 +164,11 @@ def _fit_part(p: _Prepared, geometry: Geometry, core_kw: dict, threads: int) -> 
 
 
 def _accumulate_part(p: _Prepared, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                     core_kw: dict, threads: int) -> dict:
+                     core_kw: dict, threads: int, vertex_kw: Optional[dict]) -> dict:
     det = build_detector(geometry)
-    return det.accumulate(*p.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local, threads=threads, **core_kw)
+    kw = {} if vertex_kw is None else {"groups": p.groups, **vertex_kw}
+    return det.accumulate(*p.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local, threads=threads,
+                          **core_kw, **kw)
 
 
 # --------------------------------------------------------------------------
@@ -183,18 +215,26 @@ class DaskBackend:
     (split on the client and scattered). options: the FitOptions. partitions: the
     number of partitions to aim for (default: the cluster's worker threads divided
     by threads_per_task, at least one per file). threads_per_task: Rust threads of
-    each task (workers usually run one task per thread, so 1). Use as a context
+    each task (workers usually run one task per thread, so 1). vertex: the
+    align.VertexOptions of vertex-constrained accumulation, as for LocalBackend
+    (then all tracks of an event must be in one file). Use as a context
     manager or call close() to free the workers' memory (and the cluster, if this
     backend started it: see backend_from_arg).
     """
 
     def __init__(self, client, geometry: Geometry, hits: Union[Hits, str, os.PathLike, Sequence],
                  options: Optional[FitOptions] = None, partitions: Optional[int] = None, threads_per_task: int = 1,
-                 max_resubmits: int = 3):
+                 vertex=None, max_resubmits: int = 3):
         self.client = client
         self.geometry = geometry
         self.options = options if options is not None else FitOptions()
         self.core_kw = self.options.core_kwargs()
+        self.vertex = vertex
+        self.vertex_notes: dict = {}
+        self._vertex_kw = None
+        if vertex is not None:
+            vertex.validate()
+            self._vertex_kw = vertex.core_kwargs(geometry)
         self.threads = int(threads_per_task)
         if self.threads < 1:
             raise InputError(f"threads_per_task must be >= 1, got {threads_per_task}")
@@ -204,6 +244,7 @@ class DaskBackend:
         self._owned: list = []  # closed by close(), last first
         self.n_rebuilt = 0  # partitions rebuilt after their data was lost
         self._perm = None  # reorders the concatenated per-track arrays when partitions interleave
+        self._vperm = None  # likewise the per-vertex arrays
         if partitions is None:
             total = sum(client.nthreads().values()) or 1
             partitions = max(1, total // self.threads)
@@ -258,11 +299,12 @@ class DaskBackend:
     def _submit_prepare(self, r: _Recipe, i: int):
         if r.source is not None:
             return self.client.submit(_prepare_file, r.source, r.event_range, self.geometry, self.options,
-                                      key=self._key("prepare", i))
+                                      self.vertex, key=self._key("prepare", i))
         [part] = self.client.scatter([r.hits], hash=False)
         # the scattered part is released once the prepared partition exists; if that is lost,
         # _rebuild scatters the client's copy again
-        return self.client.submit(_prepare_hits, part, self.geometry, self.options, key=self._key("prepare", i))
+        return self.client.submit(_prepare_hits, part, self.geometry, self.options, self.vertex,
+                                  key=self._key("prepare", i))
 
     def _setup(self) -> None:
         summ = self.client.gather([self.client.submit(_summary, p, key=self._key("summary", i))
@@ -275,13 +317,18 @@ class DaskBackend:
         self.n_bad_input = int(sum(s["bad"] for s in summ))
         self.n_tracks = int(sum(s["tracks"] for s in summ))
         self.partition_labels = [r.label for r in self._recipes]
-        overlap = any(summ[i]["last"] >= summ[i + 1]["first"] for i in range(len(summ) - 1))
-        if overlap:  # files with interleaved events: check that no track is in two files, merge the order
+        n = len(summ)
+        key_overlap = any(summ[i]["last"] >= summ[i + 1]["first"] for i in range(n - 1))
+        event_shared = any(summ[i]["last"][0] >= summ[i + 1]["first"][0] for i in range(n - 1))
+        vertex = self.vertex is not None
+        keys = None
+        if key_overlap or (vertex and event_shared):
+            # files with interleaved events: no track may be in two files; merge the order
             keys = self.client.gather([self.client.submit(_keys, p, key=self._key("keys", i))
                                        for i, p in enumerate(self._preps)])
-            ev = np.concatenate([k[0] for k in keys])
-            tr = np.concatenate([k[1] for k in keys])
-            part = np.concatenate([np.full(len(k[0]), i) for i, k in enumerate(keys)])
+            ev = np.concatenate([k["event"] for k in keys])
+            tr = np.concatenate([k["track"] for k in keys])
+            part = np.concatenate([np.full(len(k["event"]), i) for i, k in enumerate(keys)])
             o = np.lexsort((tr, ev))
             dup = np.flatnonzero((ev[o][1:] == ev[o][:-1]) & (tr[o][1:] == tr[o][:-1]))
             if len(dup):
@@ -290,8 +337,46 @@ class DaskBackend:
                     f"{self._recipes[part[a]].label} and {self._recipes[part[b]].label}: event {int(ev[a])}, "
                     f"track {int(tr[a])} has hits in both ({len(dup)} such track(s)); all hits of a track "
                     f"must be in one file")
-            good = np.concatenate([k[2] for k in keys])
-            self._perm = np.lexsort((tr[good], ev[good]))
+            acc_ev = np.concatenate([k["acc_event"] for k in keys])
+            if vertex:  # vertices are per event: an event must not span partitions
+                ue = [np.unique(k["event"]) for k in keys]
+                evs = np.concatenate(ue)
+                part = np.concatenate([np.full(len(u), i) for i, u in enumerate(ue)])
+                o = np.argsort(evs, kind="stable")
+                dup = np.flatnonzero(evs[o][1:] == evs[o][:-1])
+                if len(dup):
+                    a, b = o[dup[0]], o[dup[0] + 1]
+                    raise InputError(
+                        f"{self._recipes[part[a]].label} and {self._recipes[part[b]].label}: event {int(evs[a])} "
+                        f"has tracks in both ({len(dup)} such event(s)); with vertex constraints all tracks of an "
+                        f"event must be in one file")
+                # each event is in one partition, ordered there as LocalBackend orders it
+                self._perm = np.argsort(acc_ev, kind="stable")
+                self._vperm = np.argsort(np.concatenate([k["vertex_event"] for k in keys]), kind="stable")
+            else:
+                self._perm = np.lexsort((np.concatenate([k["acc_track"] for k in keys]), acc_ev))
+        if vertex:
+            pairs = ([k["vertex_pairs"] for k in keys] if keys is not None else self.client.gather(
+                [self.client.submit(_vertex_pairs, p, key=self._key("pairs", i)) for i, p in enumerate(self._preps)]))
+            self.vertex_notes = self._merge_vertex_notes([s["vertex_notes"] for s in summ], pairs)
+
+    @staticmethod
+    def _merge_vertex_notes(notes: list, pairs: list) -> dict:
+        """The notes of align.vertex_groups over all partitions: counts per vertex add up (no vertex
+        spans partitions); the vertex ids reused in several events are counted over all of them."""
+        reused_key = "vertex ids used in several events (grouped per event)"  # as align.vertex_groups words it
+        out: dict = {}
+        pr = np.concatenate([p for p in pairs if p is not None and len(p)]) if any(
+            p is not None and len(p) for p in pairs) else np.zeros((0, 2), np.int64)
+        if len(pr):
+            reused = int(np.sum(np.bincount(np.unique(pr[:, 0], return_inverse=True)[1]) > 1))
+            if reused:
+                out[reused_key] = reused
+        for nt in notes:
+            for k, v in (nt or {}).items():
+                if k != reused_key:
+                    out[k] = out.get(k, 0) + v
+        return out
 
     def _lost(self, fut) -> bool:
         return fut.status in ("cancelled", "lost")
@@ -341,7 +426,7 @@ class DaskBackend:
         n_al = len(spec[1])
         tot = {"b": np.zeros(n_par), "M": np.zeros((n_par, n_par)), "chi2": 0.0, "ndf": 0, "tracks": 0,
                "hits": np.zeros(n_al, np.uint64)}
-        per_track = {"track_status": [], "track_chi2": [], "track_ndf": []}
+        entries: dict = {}  # per-track (track_*) and per-vertex (vertex_*) arrays, by partition
 
         def add(r):
             tot["b"] += r["b"]
@@ -350,15 +435,16 @@ class DaskBackend:
             tot["ndf"] += int(r["ndf"])
             tot["tracks"] += int(r["tracks"])
             tot["hits"] += np.asarray(r["hits"], np.uint64)
-            for k in per_track:
-                per_track[k].append(r[k])
+            for k, v in r.items():
+                if k.startswith(("track_", "vertex_")):
+                    entries.setdefault(k, []).append(v)
 
         self._map_ordered(_accumulate_part, (geometry, spec, n_par, float(max_chi2_ndf), bool(local), self.core_kw,
-                                             self.threads), "accumulate", add)
-        dtypes = {"track_status": np.int32, "track_chi2": np.float64, "track_ndf": np.int32}
-        for k, v in per_track.items():
-            a = np.concatenate(v) if v else np.zeros(0, dtypes[k])
-            tot[k] = a[self._perm] if self._perm is not None else a
+                                             self.threads, self._vertex_kw), "accumulate", add)
+        for k, v in (entries or _EMPTY_ENTRIES).items():
+            a = np.concatenate(v) if isinstance(v, list) else v
+            perm = self._perm if k.startswith("track_") else self._vperm
+            tot[k] = a[perm] if perm is not None else a
         return tot
 
     # -- lifetime -----------------------------------------------------------
@@ -383,7 +469,7 @@ class DaskBackend:
 
 
 def backend_from_arg(address: str, geometry: Geometry, hits_paths, options: Optional[FitOptions] = None,
-                     threads: Optional[int] = None, partitions: Optional[int] = None) -> DaskBackend:
+                     threads: Optional[int] = None, partitions: Optional[int] = None, vertex=None) -> DaskBackend:
     """The backend for ``kfalign align --dask ADDRESS``.
 
     ADDRESS "local" or "local:N": a LocalCluster of N worker processes (default 2),
@@ -391,7 +477,8 @@ def backend_from_arg(address: str, geometry: Geometry, hits_paths, options: Opti
     `threads` Rust threads (default: the cores divided among the workers).
     Otherwise the address of a running scheduler ("tcp://host:8786"); each task runs
     `threads` Rust threads (default 1: Dask workers run one task per thread).
-    hits_paths: one path or a list (read by the workers).
+    hits_paths: one path or a list (read by the workers). vertex: the VertexOptions
+    (config.vertex) or None.
     """
     try:
         import distributed
@@ -424,7 +511,8 @@ def backend_from_arg(address: str, geometry: Geometry, hits_paths, options: Opti
             raise InputError(f"--dask {address}: cannot connect to a Dask scheduler ({e})") from None
     owned.append(client)
     try:
-        be = DaskBackend(client, geometry, hits_paths, options, partitions=partitions, threads_per_task=per_task)
+        be = DaskBackend(client, geometry, hits_paths, options, partitions=partitions, threads_per_task=per_task,
+                         vertex=vertex)
     except BaseException:
         for obj in reversed(owned):
             obj.close()

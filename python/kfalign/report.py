@@ -231,9 +231,16 @@ def _read_vertices(path: str):
     missing = [c for c in ("chi2", "ndf") if c not in t.column_names]
     if missing:
         raise InputError(f"{path}: missing column(s) {', '.join(missing)}; columns present: {', '.join(t.column_names)}")
-    chi2 = np.asarray(t.column("chi2").to_numpy(zero_copy_only=False), float)
-    ndf = np.asarray(t.column("ndf").to_numpy(zero_copy_only=False), float)
-    return chi2, ndf
+    try:
+        chi2 = np.asarray(t.column("chi2").to_numpy(zero_copy_only=False), float)
+        ndf = np.asarray(t.column("ndf").to_numpy(zero_copy_only=False), float)
+    except (TypeError, ValueError, pa.ArrowException):
+        raise InputError(f"{path}: columns chi2 and ndf must be numeric") from None
+    status = {}
+    if "status" in t.column_names:
+        for k in t.column("status").to_pylist():
+            status[str(k)] = status.get(str(k), 0) + 1
+    return chi2, ndf, status
 
 
 def _subset(hits, max_tracks: Optional[int]):
@@ -362,6 +369,39 @@ def _plot_parameters(out_dir, geometry, constants, truth, plots):
         axes[k // ncols, k % ncols].set_visible(False)
     fig.suptitle("Alignment parameters against z" + (" (with truth)" if truth is not None else ""))
     _save(fig, out_dir, "parameters.png", plots)
+    return True
+
+
+def _plot_differences(out_dir, geometry, constants, truth, plots):
+    """estimate - truth against z for the free parameters, with the errors."""
+    z = _alignable_z(geometry)
+    free = _free(constants)
+    dofs = [d for d in DOFS if any(fd == d for _, fd in free)]
+    if not dofs:
+        return False
+    ncols = 2 if len(dofs) > 1 else 1
+    nrows = (len(dofs) + ncols - 1) // ncols
+    fig, axes = _figure(10.0 if ncols == 2 else 8.0, 1.0 + 3.0 * nrows, nrows=nrows, ncols=ncols)
+    for k, dof in enumerate(dofs):
+        ax = axes[k // ncols, k % ncols]
+        scale, unit = _dof_scale(dof)
+        names = [n for n, d in free if d == dof]
+        diff = [scale * (constants["alignables"][n]["delta"][dof]
+                         - truth["alignables"].get(n, {"delta": {}})["delta"].get(dof, 0.0)) for n in names]
+        err = [scale * constants["alignables"][n]["error"][dof] for n in names]
+        ax.errorbar([z[n] for n in names], diff, yerr=err, fmt="o", ms=4, color="tab:purple", capsize=2,
+                    label="estimate − truth ± error")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_xlabel("alignable z (mm)")
+        ax.set_ylabel(f"{dof} estimate − truth ({unit})")
+        ax.set_title(dof, fontsize=10)
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize=9)
+    for k in range(len(dofs), nrows * ncols):
+        axes[k // ncols, k % ncols].set_visible(False)
+    fig.suptitle("Alignment parameters: estimate − truth against z")
+    _save(fig, out_dir, "differences.png", plots)
     return True
 
 
@@ -498,11 +538,14 @@ _EXPLAIN = {
                           "resolution and the track extrapolation allow, and smaller than before.",
     "pull_width.png": "Pull rms per module (residual over its expected error from the fit). Good: 1 (dashed line) "
                       "for every module after alignment; above 1: misalignment or underestimated resolution.",
-    "track_chi2.png": "Track χ²/ndf. Good: after alignment the distribution peaks just below 1 with median "
-                      "about 1 and few tracks in the overflow bin.",
+    "track_chi2.png": "Track χ²/ndf (logarithmic axis). Good: after alignment the distribution peaks at about 1 "
+                      "(dashed line) with a median just below 1 and no tail to large values.",
     "parameters.png": "Estimated alignment parameters (with errors) against the z of the alignable, and the truth "
                       "when given. Good: estimates on the truth within their errors; smooth trends in z usually "
                       "mean a weak mode (shearing, scaling, twist) that the constraints fix arbitrarily.",
+    "differences.png": "Estimate − truth of the free parameters against z, with their errors. Good: scattered "
+                       "around zero within the errors; a common offset or a trend in z is a weakly constrained "
+                       "global mode (the points are then correlated, see the full-covariance χ² above).",
     "pulls.png": "(estimate − truth) / error of the free parameters, with a unit Gaussian. Good: mean 0, rms 1. "
                  "Pulls are only meaningful when the truth obeys the alignment's constraints (e.g. the fixed "
                  "alignables not misaligned).",
@@ -595,7 +638,9 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
         skipped.append("alignment parameters: the constants have no free or non-zero parameters")
     if truth is None:
         skipped.append("pulls of the alignment parameters: no --truth given")
-    elif not _plot_pulls(out_dir, constants, truth, plots):
+    elif _plot_differences(out_dir, geo, constants, truth, plots):
+        _plot_pulls(out_dir, constants, truth, plots)
+    else:
         skipped.append("pulls of the alignment parameters: no parameter has an error > 0")
     history = (hist or {}).get("history") or []
     eigen = (hist or {}).get("eigen") or {}
@@ -623,6 +668,7 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
         "iterations": len(history), "converged": (hist or {}).get("converged"),
         "free_parameters": len(_free(constants)), "dofs": rows,
         "chi2_diff": None if full is None else {"chi2": full[0], "ndf": full[1]},
+        "vertices": None if verts is None else {"n": int(len(verts[0])), "status": verts[2]},
         "plots": plots, "skipped": skipped,
     }
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
@@ -676,6 +722,9 @@ def _html(s, rows, weak, seconds) -> str:
         out.append(f"<h2>{e(title[0].upper() + title[1:])}</h2>")
         out.append(f"<img src='{e(name)}' alt='{e(title)}'>")
         out.append(f"<p class='note'>{e(_EXPLAIN.get(name, ''))}</p>")
+        if name == "vertices.png" and s.get("vertices") and s["vertices"]["status"]:
+            out.append("<p>Vertices by status: " + ", ".join(f"{e(k)}: {v}" for k, v in s["vertices"]["status"].items())
+                       + ".</p>")
         if name == "eigenvalues.png" and weak:
             out.append("<p>Weakest modes:</p><ul id='weak-modes'>"
                        + "".join(f"<li><code>{e(w)}</code></li>" for w in weak) + "</ul>")

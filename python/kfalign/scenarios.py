@@ -318,8 +318,8 @@ def add_base_arguments(parser) -> None:
     parser.add_argument("--planes", type=int, default=12, help="telescope planes (default 12)")
     parser.add_argument("--field", type=float, default=None,
                         help="constant field By in tesla (built-in detectors; default none)")
-    parser.add_argument("--kind", default=None, help="beam | vertex (default: beam for the telescope and "
-                                                     "geometry files, vertex for the VELOs)")
+    parser.add_argument("--kind", default=None, help="beam | vertex | decay if the simulation has it (default: beam "
+                                                     "for the telescope and geometry files, vertex for the VELOs)")
     parser.add_argument("--out", required=True, help="output folder: geometry.yaml, hits.parquet, truth.json")
 
 
@@ -379,8 +379,6 @@ def run(args) -> int:
     geo, default_kind = build_detector(args)
     geo = with_alignables(geo, getattr(args, "alignables", None))
     kind = getattr(args, "kind", None) or default_kind
-    if kind not in ("beam", "vertex"):
-        raise InputError(f"--kind: expected beam or vertex, got {kind!r}")
     n_tracks = int(args.tracks)
     if n_tracks < 1:
         raise InputError(f"--tracks: must be >= 1, got {n_tracks}")
@@ -396,7 +394,7 @@ def run(args) -> int:
     params = inspect.signature(sim.simulate_tracks).parameters
     if getattr(args, "tracks_per_vertex", None) is not None:
         if kind != "vertex":
-            raise InputError("--tracks-per-vertex needs --kind vertex")
+            raise InputError(f"--tracks-per-vertex needs --kind vertex (the kind is {kind})")
         extra["tracks_per_vertex"] = _int_range("--tracks-per-vertex", args.tracks_per_vertex)
     if getattr(args, "vertices_per_event", None) is not None:
         if kind != "vertex":
@@ -408,7 +406,10 @@ def run(args) -> int:
         extra["vertices_per_event"] = int(args.vertices_per_event)
 
     t0 = time.perf_counter()
-    hits, truth = sim.simulate_tracks(true_geo, n_tracks, seed=args.seed, kind=kind, **extra)
+    try:
+        hits, truth = sim.simulate_tracks(true_geo, n_tracks, seed=args.seed, kind=kind, **extra)
+    except ValueError as e:  # bad kind or generator settings
+        raise InputError(f"simulate (--kind {kind}): {e}") from None
     dt = time.perf_counter() - t0
     out = args.out
     try:
