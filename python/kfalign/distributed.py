@@ -32,6 +32,9 @@ Design:
   in-memory Hits are scattered data, which Dask cannot recompute; the client
   keeps them and scatters them again when they are lost. Either way the result
   is unchanged. (The files must not change while the backend is in use.)
+- Vertex constraints (``vertex=VertexOptions``): the vertex groups are formed per
+  partition; since a partition holds whole events, they are LocalBackend's as
+  long as no event has tracks in two files (checked: InputError).
 
 Dask is imported only here and only when a backend is made: single-machine runs
 do not need it. Packages: ``dask``, ``distributed``.

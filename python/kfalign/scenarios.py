@@ -41,7 +41,7 @@ __all__ = [
     "load_spec",
     "module_alignables",
     "with_alignables",
-    "build_detector",
+    "detector_from_args",
     "add_base_arguments",
     "add_arguments",
     "run",
@@ -282,7 +282,7 @@ def with_alignables(geometry: Geometry, which: Optional[str]) -> Geometry:
 DETECTORS = ("telescope", "velo", "velo-pixel")
 
 
-def build_detector(args) -> tuple:
+def detector_from_args(args) -> tuple:
     """(nominal Geometry, default kind) from the simulate arguments."""
     from . import simulate as sim
     from .io import read_geometry
@@ -376,7 +376,7 @@ def run(args) -> int:
     from . import simulate as sim
     from .io import write_constants, write_geometry, write_hits
 
-    geo, default_kind = build_detector(args)
+    geo, default_kind = detector_from_args(args)
     geo = with_alignables(geo, getattr(args, "alignables", None))
     kind = getattr(args, "kind", None) or default_kind
     n_tracks = int(args.tracks)
