@@ -201,16 +201,10 @@ def vdata(tmp_path_factory):
     return dict(dir=d, geo=geo, hits=hits, paths=paths, vertex=VertexOptions())
 
 
-# align.vertex_groups splits a large vertex at np.linspace(i, j, parts + 1).round(), i the group's
-# position among all good tracks: a half-integer rounds differently at another offset, so the
-# split of a vertex depends on the tracks before it (in LocalBackend too). Offset-free rounding,
-# i + np.linspace(0, j - i, parts + 1).round(), makes it depend on the vertex alone.
-SPLIT_XFAIL = pytest.mark.xfail(reason="align.vertex_groups: the sub-vertex split depends on the group's offset",
-                                strict=False)
 
 
 @pytest.mark.parametrize("files, max_tracks", [("ranges", 15), ("parity", 15), ("in-memory", 15),
-                                               pytest.param("ranges", 4, marks=SPLIT_XFAIL)])
+                                               ("ranges", 4)])
 def test_vertex_constrained_accumulation_equals_local(client, vdata, files, max_tracks):
     geo, vo = vdata["geo"], VertexOptions(max_tracks=max_tracks)
     params = [(a.name, dof) for a in geo.alignables[1:-1] for dof in ("Tx", "Ty")]

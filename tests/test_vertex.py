@@ -170,3 +170,112 @@ def test_vertex_accumulation_matches_finite_differences(x_over_x0, tol):
     if x_over_x0 > 0:
         single = _acc(geo, hits, params, vertex=False)
         assert np.abs(base["M"] - single["M"]).max() > 1e-4 * np.abs(single["M"]).max()
+
+
+# --- in the alignment -----------------------------------------------------------------------
+
+def _est_truth_chi2(geo, res, truth, anchor, modes):
+    """chi2 of (estimate - truth) with the output covariance, the unmeasurable global
+    modes (fixed by the Lagrange constraints on `anchor`) removed from the truth."""
+    from kfalign import moves
+    from kfalign.geometry import DOFS
+    params = res.parameters
+    names = [a.name for a in geo.alignables]
+    t = np.array([truth[n][DOFS.index(d)] for n, d in params])
+    nm, G = moves.mode_constraints(geo, anchor, params, modes)
+    mv = moves.mode_vectors(geo, names, params)
+    Vm = np.column_stack([mv[n] for n in nm])
+    tc = t - Vm @ np.linalg.solve(G @ Vm, G @ t)
+    e = np.array([res.deltas[n][DOFS.index(d)] for n, d in params])
+    d = e - tc
+    return float(d @ np.linalg.pinv(res.covariance, rcond=1e-10, hermitian=True) @ d), len(params) - len(nm), d, tc
+
+
+def test_vertex_constraint_measures_the_free_half():
+    """VELO with one half anchored: the vertices tie the other half to it."""
+    from kfalign import moves
+    from kfalign.align import AlignConfig, VertexOptions, align
+    from test_align import velo_modules
+    chi2, ndf, ratios = 0.0, 0, []
+    modes = ["Tx", "Ty", "Szx", "Szy"]
+    for seed in range(3):
+        geo = velo_modules(S.velo(phi_overlap=0.0))
+        names = [a.name for a in geo.alignables]
+        left = [n for n in names if n.startswith("L")]
+        right = [n for n in names if n.startswith("R")]
+        truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=3 + seed)
+        truth = moves.add_deltas(truth, moves.rigid_set_motion(geo, right, T=(0.05, -0.03, 0.0)))
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 30000, seed=4 + seed, kind="vertex")
+        errs = {}
+        for vc in (False, True):
+            cfg = AlignConfig(lagrange=[{"alignables": "L*", "modes": modes}], vertex=VertexOptions() if vc else None)
+            res = align(geo, hits, dofs=["Tx", "Ty"], config=cfg)
+            w = np.array([1.0 / len(right) if (n in right and d == "Tx") else 0.0 for n, d in res.parameters])
+            errs[vc] = float(np.sqrt(w @ res.covariance @ w))
+            if vc:
+                assert res.vertex_status.get("used", 0) > 1000
+                c, n, _, _ = _est_truth_chi2(geo, res, truth, left, modes)
+                chi2 += c
+                ndf += n
+        ratios.append(errs[False] / errs[True])
+    assert 0.8 <= chi2 / ndf <= 1.25, chi2 / ndf
+    # without vertices only tracks crossing x = 0 link the halves
+    assert min(ratios) > 1.3, ratios
+
+
+def test_mass_constraint_recovers_curvature_distortion():
+    """A bowing x ~ (z - z_c)^2 of a tracker in a field looks like a q/p shift to
+    single tracks; J/psi -> mu mu with a mass constraint measures it."""
+    from kfalign import moves
+    from kfalign.align import AlignConfig, VertexOptions, align
+    geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
+    names = [a.name for a in geo.alignables]
+    truth = moves.add_deltas(moves.bowing(geo, names, 0.02, axis="x"),
+                             moves.random_misalignment(geo, {"Tx": 0.005}, seed=1))
+    hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 6000, seed=2, kind="decay",
+                                beam_spot_center=(0, 0, -150), eta_range=(2.5, 3.2), momentum=(20, 60))
+    modes = ["Tx", "Szx"]
+    lag = [{"alignables": "all", "modes": modes}]
+    # single tracks: the bowing is (nearly) degenerate with the curvature
+    single = align(geo, hits, dofs=["Tx"], config=AlignConfig(lagrange=lag))
+    _, _, ds, tc = _est_truth_chi2(geo, single, truth, names, modes)
+    assert np.sqrt(np.mean(ds**2)) > 0.3 * np.sqrt(np.mean(tc**2))
+    jpsi = {"mother": 3.0969, "daughters": [0.10566, 0.10566]}
+    res = align(geo, hits, dofs=["Tx"], config=AlignConfig(lagrange=lag, vertex=VertexOptions(mass=jpsi)))
+    c, n, d, tc = _est_truth_chi2(geo, res, truth, names, modes)
+    assert np.sqrt(np.mean(d**2)) < 0.05 * np.sqrt(np.mean(tc**2))
+    assert c / n < 2.5, c / n
+    # a vertex alone does not see it
+    res_v = align(geo, hits, dofs=["Tx"], config=AlignConfig(lagrange=lag, vertex=VertexOptions()))
+    _, _, dv, _ = _est_truth_chi2(geo, res_v, truth, names, modes)
+    assert np.sqrt(np.mean(dv**2)) > 0.3 * np.sqrt(np.mean(tc**2))
+
+
+def test_vertex_bad_inputs_are_counted_or_named():
+    from kfalign.align import AlignConfig, VertexOptions, align
+    from kfalign.errors import InputError
+    from kfalign.io import Hits
+    geo, hits = _vertex_sample(n_vertices=20)
+    geo.constraints = {"fix": ["mod00", "mod06"]}
+    cols = {c: getattr(hits, c).copy() for c in ("event", "track", "module", "u", "v", "p", "q", "vertex")}
+    # event 0: only one track keeps the vertex id; the rest have none
+    e0 = cols["event"] == cols["event"][0]
+    cols["vertex"][e0 & (cols["track"] != cols["track"][0])] = -1
+    h = Hits(**cols, source="hits.parquet")
+    res = align(geo, h, dofs=["Tx", "Ty"], vertex_constraint=True)
+    vs = res.vertex_status
+    assert any("fewer than 2 tracks" in k for k in vs), vs
+    assert any("several events" in k for k in vs), vs  # id 0 in every event: one vertex per event
+    assert vs["used"] == 19
+    # all tracks are used: 19 vertices' tracks and the 4 of event 0 alone
+    assert res.history[-1]["tracks_used"] == len(np.unique(np.stack([h.event, h.track]), axis=1).T)
+    # a vertex id that changes within a track
+    bad = {k: v.copy() for k, v in cols.items()}
+    bad["vertex"][1] = 7
+    with pytest.raises(InputError, match="row 1 .*vertex differs"):
+        align(geo, Hits(**bad, source="hits.parquet"), dofs=["Tx", "Ty"], vertex_constraint=True)
+    # a mass constraint without a field
+    with pytest.raises(InputError, match="needs a magnetic field"):
+        align(geo, h, dofs=["Tx", "Ty"], config=AlignConfig(vertex=VertexOptions(mass={"mother": 3.1, "daughters": [0.1, 0.1]})))
+    with pytest.raises(InputError, match="min_tracks"):
+        AlignConfig.from_dict({"vertex": {"min_tracks": 1}}, "a.yaml")

@@ -408,7 +408,7 @@ def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
     ev = prep.event[gidx]
     vx = vtx[gidx]
     key_v = np.where(vx >= 0, vx, -1)
-    # singles get their own key after all vertices of the event
+    # within an event: single tracks first, then each vertex's tracks
     order = np.lexsort((prep.track[gidx], key_v < 0, key_v, ev))
     g = gidx[order]
     ev, kv = ev[order], key_v[order]
@@ -434,7 +434,8 @@ def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
             parts = -(-size // int(vo.max_tracks))
             if parts > 1:
                 n_split += 1
-            bounds = np.linspace(i, j, parts + 1).round().astype(int)
+            # split points relative to the vertex's own start: independent of what precedes it
+            bounds = i + np.linspace(0, j - i, parts + 1).round().astype(int)
             starts.extend(int(b) for b in bounds[1:])
         i = j
     groups = np.array(sorted(set(starts)), np.int64)

@@ -1,4 +1,4 @@
-"""Command line: `kfalign fit`, `kfalign align`, `kfalign simulate`."""
+"""Command line: `kfalign simulate`, `kfalign fit`, `kfalign align`, `kfalign report`."""
 from __future__ import annotations
 
 import argparse
@@ -43,44 +43,37 @@ def cmd_fit(a) -> int:
     return 0
 
 
-def cmd_simulate(a) -> int:
-    from . import simulate as sim
-    from .io import read_geometry, write_geometry, write_hits
+def _concat_hits(parts):
+    import numpy as np
 
-    field = None if a.field is None else [0.0, float(a.field), 0.0]
-    if a.geometry:
-        geo = read_geometry(a.geometry)
-        kind = a.kind or "beam"
-    elif a.detector == "telescope":
-        geo = sim.telescope(n_planes=a.planes, field=field)
-        kind = a.kind or "beam"
-    elif a.detector == "velo":
-        geo = sim.velo()
-        kind = a.kind or "vertex"
-    elif a.detector == "velo-pixel":
-        geo = sim.velo_pixel()
-        kind = a.kind or "vertex"
-    else:
-        raise InputError(f"unknown detector {a.detector!r}: telescope, velo or velo-pixel")
-    t0 = time.perf_counter()
-    hits, truth = sim.simulate_tracks(geo, a.tracks, seed=a.seed, kind=kind)
-    dt = time.perf_counter() - t0
-    os.makedirs(a.out, exist_ok=True)
-    write_geometry(geo, os.path.join(a.out, "geometry.yaml"))
-    write_hits(hits, os.path.join(a.out, "hits.parquet"))
-    print(f"simulated {truth.n_tracks} tracks ({len(hits)} hits) through {geo.name} in {dt:.2f} s -> {a.out}")
-    return 0
+    from .io import Hits
+
+    cols = ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex")
+    return Hits(**{c: np.concatenate([getattr(h, c) for h in parts]) for c in cols},
+                source=", ".join(h.source or "hits" for h in parts))
 
 
 def cmd_align(a) -> int:
     from .align import AlignConfig, align
     from .io import read_constants, read_geometry, read_hits
 
+    from .align import VertexOptions
+
     geo = read_geometry(a.geometry)
-    hits = read_hits(a.hits, geometry=geo)
     cfg = AlignConfig.from_yaml(a.config) if a.config else AlignConfig()
     if a.local:
         cfg.local = True
+    if a.vertex_constraint and cfg.vertex is None:
+        cfg.vertex = VertexOptions()
+    backend = None
+    hits = None
+    if a.dask:
+        from .distributed import backend_from_arg
+
+        backend = backend_from_arg(a.dask, geo, a.hits, cfg.fit, a.threads, vertex=cfg.vertex)
+    else:
+        parts = [read_hits(h, geometry=geo) for h in a.hits]
+        hits = parts[0] if len(parts) == 1 else _concat_hits(parts)
     start = None
     if a.start:
         from .geometry import DOFS
@@ -101,10 +94,14 @@ def cmd_align(a) -> int:
             print(line)
 
     t0 = time.perf_counter()
-    res = align(geo, hits, dofs=a.dofs, config=cfg, threads=a.threads, start=start, out=a.out, resume=a.resume,
-                log=log, iterations=a.iterations)
-    if bar is not None:
-        bar.close()
+    try:
+        res = align(geo, hits, dofs=a.dofs, config=cfg, threads=a.threads, start=start, out=a.out, resume=a.resume,
+                    log=log, iterations=a.iterations, backend=backend)
+    finally:
+        if bar is not None:
+            bar.close()
+        if backend is not None:
+            backend.close()
     res.write(a.out)
     if a.aligned_geometry:
         res.write_geometry(a.aligned_geometry)
@@ -114,6 +111,8 @@ def cmd_align(a) -> int:
           f"{len(res.parameters)} free parameters, {time.perf_counter() - t0:.1f} s")
     if res.track_status:
         print("tracks: " + ", ".join(f"{k}: {v}" for k, v in res.track_status.items()))
+    if res.vertex_status:
+        print("vertices: " + ", ".join(f"{k}: {v}" for k, v in res.vertex_status.items()))
     if res.fixed_low_hits:
         print(f"fixed for too few hits: {', '.join(res.fixed_low_hits)}")
     for w in sol.weak_modes[:3]:
@@ -138,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     al = sub.add_parser("align", help="align the detector with the tracks of a hits table")
     al.add_argument("--geometry", required=True)
-    al.add_argument("--hits", required=True)
+    al.add_argument("--hits", required=True, nargs="+", help="hits table(s): Parquet or ROOT")
     al.add_argument("--out", required=True, help="alignment constants (JSON), rewritten after every iteration")
     al.add_argument("--dofs", default=None, help="restrict the free dofs of every alignable, e.g. Tx,Ty,Rz")
     al.add_argument("--iterations", type=int, default=None, help="maximum iterations (default 10)")
@@ -148,19 +147,24 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--aligned-geometry", default=None, help="also write the aligned geometry here")
     al.add_argument("--threads", type=int, default=None)
     al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
+    al.add_argument("--vertex-constraint", action="store_true",
+                    help="fit tracks of one (event, vertex) with a common vertex (options: config 'vertex:')")
+    al.add_argument("--dask", default=None, metavar="ADDRESS",
+                    help="fit and accumulate on a Dask cluster: a scheduler address, or local[:N]")
     al.add_argument("--no-progress", action="store_true")
     al.set_defaults(func=cmd_align)
 
-    s = sub.add_parser("simulate", help="simulate tracks through a built-in detector or a geometry file")
-    s.add_argument("--detector", default="telescope", help="telescope | velo | velo-pixel")
-    s.add_argument("--geometry", default=None, help="a geometry file instead of a built-in detector")
-    s.add_argument("--tracks", type=int, default=10000)
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--planes", type=int, default=12, help="telescope planes")
-    s.add_argument("--field", type=float, default=None, help="constant field By in tesla (telescope)")
-    s.add_argument("--kind", default=None, help="beam | vertex (default by detector)")
-    s.add_argument("--out", required=True, help="output folder: geometry.yaml, hits.parquet")
-    s.set_defaults(func=cmd_simulate)
+    from . import report, scenarios
+
+    s = sub.add_parser("simulate", help="simulate tracks through a built-in detector or a geometry file, "
+                                        "optionally misaligned (truth.json)")
+    scenarios.add_base_arguments(s)
+    scenarios.add_arguments(s)
+    s.set_defaults(func=scenarios.run)
+
+    r = sub.add_parser("report", help="HTML report of an alignment: residuals, constants, pulls, convergence")
+    report.add_arguments(r)
+    r.set_defaults(func=report.run)
     return p
 
 
