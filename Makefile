@@ -16,7 +16,8 @@ $(VPY):
 
 $(DEPS): $(VPY) pyproject.toml
 	$(VPY) -m pip install -q --upgrade pip
-	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML tqdm matplotlib pytest pykalman scipy
+	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML tqdm matplotlib pytest pykalman scipy \
+		dask distributed uproot awkward
 	touch $(DEPS)
 
 # maturin develop reuses target/ (a no-op rebuild takes seconds).
@@ -34,13 +35,13 @@ py-test: build
 
 test: build rust-test py-test
 
+# The VELO alignment demo: simulate, misalign, align without and with vertices, report.
 demo: build
-	@rm -rf demo-out
-	$(VENV)/bin/kfalign simulate --detector velo --tracks 20000 --seed 1 --out demo-out/velo
-	$(VENV)/bin/kfalign fit --geometry demo-out/velo/geometry.yaml --hits demo-out/velo/hits.parquet --out demo-out/velo/fit
+	$(VPY) -m kfalign.demo --out demo-out
 
 bench: build
 	$(VPY) benchmarks/bench_fit.py
+	$(VPY) benchmarks/bench_align.py
 
 clean:
 	rm -rf $(VENV) target demo-out
