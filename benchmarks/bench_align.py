@@ -72,6 +72,25 @@ def main():
         tn = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=nthreads)) / nt
         print(f"{name:28s} {nt:7d} {len(params):6d} {1e6 * t_fit:8.2f} {1e6 * t1:11.2f} {1e6 * tn:11.2f} {t1 / t_fit:8.2f}")
 
+    # vertices: the same tracks accumulated alone and in vertices of at most 15 tracks
+    from kfalign.align import LocalBackend, VertexOptions
+
+    geo = velo_modules(velo)
+    hits, _ = S.simulate_tracks(geo, min(a.tracks, 30000), seed=7, kind="vertex", tracks_per_vertex=(15, 15))
+    frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
+    params = [(al.name, d) for al in geo.alignables for d in ("Tx", "Ty", "Rz")]
+    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    single = LocalBackend(geo, hits, FitOptions(), threads=1)
+    vtx = LocalBackend(geo, hits, FitOptions(), threads=1, vertex=VertexOptions(max_tracks=15))
+    nt = len(single.prep.event)
+    t_s = best_of(lambda: single.accumulate(geo, spec, len(params), np.inf, False)) / nt
+    out = vtx.accumulate(geo, spec, len(params), np.inf, False)
+    nv = int((out["vertex_status"] == 0).sum())
+    t_v = best_of(lambda: vtx.accumulate(geo, spec, len(params), np.inf, False)) / nt
+    print(f"\nvertex constraint, VELO modules Tx,Ty,Rz, 15-track vertices, 1 thread: fit + accumulation "
+          f"{1e6 * t_s:.2f} us/track alone, {1e6 * t_v:.2f} us/track in vertices "
+          f"(+{100 * (t_v / t_s - 1):.0f}%), {1e6 * (t_v - t_s) * nt / max(nv, 1):.1f} us per vertex ({nv} vertices)")
+
     # one full alignment iteration (fit + accumulate + solve), VELO modules, all threads
     geo = velo_modules(velo)
     hits, truth = S.simulate_tracks(geo, a.tracks, seed=5, kind="vertex")

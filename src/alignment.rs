@@ -295,6 +295,9 @@ fn accumulate_vertex<const D: usize>(
     let mut loc: Vec<usize> = Vec::new();
     // E rows per local parameter: D * nt columns
     let mut e: Vec<Vec<f64>> = Vec::new();
+    // the local parameters each track touches (for the block-structured update)
+    let mut touched: Vec<Vec<usize>> = vec![Vec::new(); nt];
+    let mut last: Vec<usize> = Vec::new();
     let ok = true;
     for i in 0..nt {
         let ds = &all_ds[i];
@@ -311,8 +314,14 @@ fn accumulate_vertex<const D: usize>(
                     slot[pidx] = loc.len() as i32;
                     loc.push(pidx);
                     e.push(vec![0.0; D * nt]);
+                    last.push(usize::MAX);
                 }
-                let row = &mut e[slot[pidx] as usize];
+                let l = slot[pidx] as usize;
+                if last[l] != i {
+                    last[l] = i;
+                    touched[i].push(l);
+                }
+                let row = &mut e[l];
                 let w = scratch.val[k as usize] / va;
                 for c in 0..D {
                     row[D * i + c] += w * ds[a][c];
@@ -332,8 +341,40 @@ fn accumulate_vertex<const D: usize>(
             }
             acc.b[pidx] += s;
         }
-        if !local && nl > 0 {
-            // EJ = sum_i E_i J_i  (nl x m)
+        if let (false, true, Some((cv, ub))) = (local, nl > 0, &vf.blocks) {
+            // Billoir structure: E C' E^T = Y C_v Y^T + sum_i E_i P_i E_i^T with Y = sum_i E_i U_i,
+            // so M += sum_i E_i (C_in,i - P_i) E_i^T - Y C_v Y^T: O(N) blocks, no dense C'.
+            let n = acc.n;
+            let mut y = vec![[0.0f64; 3]; nl];
+            for i in 0..nt {
+                let (u, p) = &ub[i];
+                let dci = refs[i].cin - p;
+                for &l in &touched[i] {
+                    let ei = &e[l][D * i..D * i + D];
+                    for c in 0..3 {
+                        y[l][c] += (0..D).map(|a| ei[a] * u[(a, c)]).sum::<f64>();
+                    }
+                    let mut ed = [0.0f64; D];
+                    for b in 0..D {
+                        ed[b] = (0..D).map(|a| ei[a] * dci[(a, b)]).sum::<f64>();
+                    }
+                    let p1 = loc[l];
+                    for &l2 in &touched[i] {
+                        let e2 = &e[l2][D * i..D * i + D];
+                        let v: f64 = (0..D).map(|b| ed[b] * e2[b]).sum();
+                        acc.m[p1 * n + loc[l2]] += v;
+                    }
+                }
+            }
+            let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
+            for l1 in 0..nl {
+                let p1 = loc[l1];
+                for l2 in 0..nl {
+                    acc.m[p1 * n + loc[l2]] -= ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2];
+                }
+            }
+        } else if !local && nl > 0 {
+            // dense C' (mass constraint couples the tracks' momenta): EJ = sum_i E_i J_i (nl x m)
             let mut ej = nalgebra::DMatrix::<f64>::zeros(nl, m);
             let mut ecin = nalgebra::DMatrix::<f64>::zeros(nl, nl);
             for i in 0..nt {

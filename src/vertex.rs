@@ -12,7 +12,7 @@
 //!   (HCH)'_kl = (HCH)_kl + D_k (C'_ii - C_in) D_l^T   (same track),
 //!   (HCH)'_kl = D_k C'_ij D_l^T                       (k on i, l on j).
 
-use nalgebra::{DMatrix, DVector};
+use nalgebra::{DMatrix, DVector, SMatrix};
 
 use crate::fit::{momentum_of, FitConfig, Workspace};
 use crate::geometry::{cross_uv, Detector};
@@ -159,6 +159,76 @@ pub struct VertexFit<const D: usize> {
     pub chi2: f64,
     pub ndf: i32,
     pub outer_iterations: usize,
+    /// Without a mass constraint, the structure of C' (Billoir):
+    /// C'_ij = U_i C_v U_j^T + delta_ij P_i, with U_i = A_i - B_i K_i, P_i = B_i W_i B_i^T.
+    pub blocks: Option<(nalgebra::Matrix3<f64>, Vec<(SMatrix<f64, D, 3>, Matd<D>)>)>,
+}
+
+type M3 = nalgebra::Matrix3<f64>;
+
+/// One Gauss-Newton step of the vertex fit in Billoir's form: the per-track
+/// parameters are eliminated, leaving a 3x3 system for the vertex (O(N), not
+/// O(N^3)). Returns the step, C_v and per track (W_i, K_i, A_i, B_i).
+#[allow(clippy::type_complexity)]
+fn billoir_step<const D: usize>(
+    theta: &DVector<f64>,
+    refs: &[TrackRef<D>],
+    g: &[Matd<D>],
+    z0: f64,
+    bs: Option<&BeamSpot>,
+) -> Option<(DVector<f64>, M3, Vec<(M3, M3, SMatrix<f64, D, 3>, SMatrix<f64, D, 3>)>)> {
+    let k = nq(D);
+    let mut s = M3::zeros();
+    let mut gv = nalgebra::Vector3::<f64>::zeros();
+    let mut per = Vec::with_capacity(refs.len());
+    let mut bqs = Vec::with_capacity(refs.len());
+    for (i, r) in refs.iter().enumerate() {
+        let (p, jv, jq) = model::<D>(theta, i, z0);
+        let a = SMatrix::<f64, D, 3>::from_fn(|x, c| jv[x][c]);
+        let b = SMatrix::<f64, D, 3>::from_fn(|x, c| jq[x][c]);
+        let res = r.p - p;
+        let ga = g[i] * a;
+        let gb = g[i] * b;
+        let dm = a.transpose() * ga;
+        let em = a.transpose() * gb;
+        let mut fm = b.transpose() * gb;
+        if k == 2 {
+            fm[(2, 2)] = 1.0; // no q/p without a field: a decoupled dummy
+        }
+        let w = fm.try_inverse()?;
+        let av = ga.transpose() * res;
+        let bq = gb.transpose() * res;
+        s += dm - em * w * em.transpose();
+        gv += av - em * w * bq;
+        per.push((w, w * em.transpose(), a, b));
+        bqs.push(bq);
+    }
+    if let Some(bs) = bs {
+        for c in 0..2 {
+            let wgt = 1.0 / (bs.sigma[c] * bs.sigma[c]);
+            s[(c, c)] += wgt;
+            gv[c] += wgt * (bs.xy[c] - theta[c]);
+        }
+    }
+    let cv = s.try_inverse()?;
+    let dv = cv * gv;
+    let mut step = DVector::<f64>::zeros(theta.len());
+    for c in 0..3 {
+        step[c] = dv[c];
+    }
+    for (i, (w, _kk, _, _)) in per.iter().enumerate() {
+        let em_t_dv = {
+            // E_i^T dv = (B^T G A) dv
+            let (_, _, a, b) = &per[i];
+            let gi = &g[i];
+            (b.transpose() * gi * a) * dv
+        };
+        let dq = w * (bqs[i] - em_t_dv);
+        for c in 0..k {
+            step[3 + k * i + c] = dq[c];
+        }
+    }
+    Some((step, cv, per))
 }
 
 /// k = D - 2 track parameters at the vertex: slopes (and q/p).
@@ -289,7 +359,47 @@ pub fn fit_vertex<const D: usize>(
         let z0 = refs[0].z0;
         let g: Vec<Matd<D>> = refs.iter().map(|r| spd_solve(&r.cin, &Matd::<D>::identity())).collect::<Option<_>>()?;
         let mut cov = DMatrix::<f64>::zeros(m, m);
+        let mut blocks = None;
         for _inner in 0..cfg.max_inner {
+            if cfg.mass.is_none() {
+                let (step, cv, per) = billoir_step(&theta, &refs, &g, z0, cfg.beamspot.as_ref())?;
+                theta += &step;
+                let small = step.iter().enumerate().all(|(c, s)| s.abs() <= 1e-12 * (1.0 + theta[c].abs()));
+                // C_theta from the blocks: cov(v) = C_v, cov(q_i, v) = -K_i C_v,
+                // cov(q_i, q_j) = delta_ij W_i + K_i C_v K_j^T
+                for a in 0..3 {
+                    for b in 0..3 {
+                        cov[(a, b)] = cv[(a, b)];
+                    }
+                }
+                let kcv: Vec<M3> = per.iter().map(|(_, kk, _, _)| kk * cv).collect();
+                for i in 0..n {
+                    for a in 0..k {
+                        for b in 0..3 {
+                            cov[(3 + k * i + a, b)] = -kcv[i][(a, b)];
+                            cov[(b, 3 + k * i + a)] = -kcv[i][(a, b)];
+                        }
+                    }
+                    for j in 0..n {
+                        let c = kcv[i] * per[j].1.transpose();
+                        for a in 0..k {
+                            for b in 0..k {
+                                let w = if i == j { per[i].0[(a, b)] } else { 0.0 };
+                                cov[(3 + k * i + a, 3 + k * j + b)] = c[(a, b)] + w;
+                            }
+                        }
+                    }
+                }
+                let ub: Vec<(SMatrix<f64, D, 3>, Matd<D>)> = per
+                    .iter()
+                    .map(|(w, kk, a, b)| (a - b * kk, b * w * b.transpose()))
+                    .collect();
+                blocks = Some((cv, ub));
+                if small {
+                    break;
+                }
+                continue;
+            }
             let mut nm = DMatrix::<f64>::zeros(m, m);
             let mut b = DVector::<f64>::zeros(m);
             for (i, r) in refs.iter().enumerate() {
@@ -353,12 +463,16 @@ pub fn fit_vertex<const D: usize>(
             }
         }
         let vz = theta[2];
-        if (vz - z0).abs() < 1e-7 || outer >= cfg.max_outer {
+        // Straight tracks: the extrapolation to z0 and the vertex model are linear, so z0 need
+        // not move to the vertex (unless far, where the material crossed could differ).
+        // In a field the curvature between z0 and the vertex needs z0 -> vz.
+        let done = if D == 4 { (vz - z0).abs() < 1.0 } else { (vz - z0).abs() < 1e-7 };
+        if done || outer >= cfg.max_outer {
             if !chi2.is_finite() || cov.iter().any(|x| !x.is_finite()) {
                 return None;
             }
             let ndf = 2 * n as i32 - 3 + if cfg.beamspot.is_some() { 2 } else { 0 } + if cfg.mass.is_some() { 1 } else { 0 };
-            return Some((VertexFit { z0, theta, cov, p_new, chi2, ndf, outer_iterations: outer }, refs));
+            return Some((VertexFit { z0, theta, cov, p_new, chi2, ndf, outer_iterations: outer, blocks }, refs));
         }
         // re-make the reference states at the vertex z: the model is then exact there
         refs = remake(vz)?;
