@@ -343,6 +343,55 @@ impl PyDetector {
         Ok(dict)
     }
 
+    /// Fit one track and export its linearised model at the solution, for other
+    /// tools (Millepede-II records): the transports F_s, process noise Q_s, the
+    /// measurement rows (h, variance, linearised measurement, residual at the fitted
+    /// states, site, hit, coordinate) and, with an alignment spec, the alignment
+    /// derivatives of every row (dr/dalpha for the six dofs) and their parameter indices.
+    #[pyo3(signature = (plane, m, sigma, p, q, plane_alignable, frame_origin, frame_axes, par_index, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[allow(clippy::too_many_arguments)]
+    fn track_model<'py>(
+        &self,
+        py: Python<'py>,
+        plane: PyReadonlyArray1<i64>,
+        m: PyReadonlyArray2<f64>,
+        sigma: PyReadonlyArray2<f64>,
+        p: f64,
+        q: f64,
+        plane_alignable: PyReadonlyArray1<i32>,
+        frame_origin: PyReadonlyArray2<f64>,
+        frame_axes: PyReadonlyArray3<f64>,
+        par_index: PyReadonlyArray2<i64>,
+        mass: f64,
+        default_p: f64,
+        max_iter: usize,
+        tol_chi2: f64,
+        seed_sigma: (f64, f64, f64),
+        material: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let hits = self.hits(&plane, &m, &sigma)?;
+        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
+        let nal = fo.shape()[0];
+        if pa.len() != self.det.planes.len() || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
+            return Err(PyValueError::new_err("alignment spec: shapes (P,), (A,3), (A,3,3), (A,6) expected"));
+        }
+        let spec = AlignSpec {
+            plane_alignable: pa.to_vec(),
+            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
+            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
+            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
+            n_par: 0,
+        };
+        let dict = PyDict::new(py);
+        if self.det.field.is_some() {
+            export_model::<5>(py, &self.det, &hits, p, q, &cfg, &spec, &dict)?;
+        } else {
+            export_model::<4>(py, &self.det, &hits, p, q, &cfg, &spec, &dict)?;
+        }
+        Ok(dict)
+    }
+
     /// Fit one track and return its full residual covariance R = V - H C H^T over the
     /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
     /// the residuals, and the smoothed states and z of all sites.
@@ -451,6 +500,72 @@ fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64
             o
         })
         .collect()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn export_model<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, q: f64, cfg: &FitConfig, spec: &AlignSpec, dict: &Bound<'_, PyDict>) -> PyResult<()> {
+    let mut ws = Workspace::<D>::default();
+    let res = fit_track::<D>(det, hits, p, q, cfg, &mut ws);
+    dict.set_item("status", res.status as i32)?;
+    dict.set_item("chi2", res.chi2)?;
+    dict.set_item("ndf", res.ndf)?;
+    if res.status != Status::Ok {
+        return Ok(());
+    }
+    let n = ws.sites.len();
+    let nr = ws.chain.rows.len();
+    dict.set_item("site_z", Array1::from_iter(ws.sites.iter().map(|s| s.z)).into_pyarray(py))?;
+    dict.set_item("site_plane", Array1::from_iter(ws.sites.iter().map(|s| s.plane as i64)).into_pyarray(py))?;
+    dict.set_item("states", Array2::from_shape_fn((n, D), |(s, i)| ws.sm.x[s][i]).into_pyarray(py))?;
+    dict.set_item("F", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| ws.chain.f[s][(i, j)]).into_pyarray(py))?;
+    dict.set_item("Q", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| ws.chain.q[s][(i, j)]).into_pyarray(py))?;
+    let sites = ws.row_sites();
+    let mut h = Array2::<f64>::zeros((nr, D));
+    let mut var = Array1::<f64>::zeros(nr);
+    let mut mlin = Array1::<f64>::zeros(nr);
+    let mut resid = Array1::<f64>::zeros(nr);
+    let mut row_hit = Array1::<i64>::zeros(nr);
+    let mut row_coord = Array1::<i64>::zeros(nr);
+    let mut dal = Array2::<f64>::zeros((nr, NDOF));
+    let mut dal_idx = Array2::<i64>::from_elem((nr, NDOF), -1);
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (a, b) = ws.chain.site_rows[s];
+        let mut dd = [[0.0; NDOF]; 2];
+        let al = spec.plane_alignable[site.plane];
+        let pl = &det.planes[site.plane];
+        if al >= 0 && a < b {
+            let x = ws.sm.x[s];
+            crate::alignment::derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd)
+                .ok_or_else(|| PyValueError::new_err("track parallel to a plane"))?;
+        }
+        for (c, row) in (a..b).enumerate() {
+            let r = row as usize;
+            for i in 0..D {
+                h[[r, i]] = ws.chain.rows[r].h[i];
+            }
+            var[r] = ws.chain.rows[r].v;
+            mlin[r] = ws.chain.rows[r].m;
+            resid[r] = ws.residual(r, sites[r]).0;
+            row_hit[r] = site.hit as i64;
+            row_coord[r] = c as i64;
+            if al >= 0 {
+                for k in 0..NDOF {
+                    dal[[r, k]] = dd[c][k];
+                    dal_idx[[r, k]] = spec.par_index[al as usize][k] as i64;
+                }
+            }
+        }
+    }
+    dict.set_item("row_site", Array1::from_iter(sites.iter().map(|&s| s as i64)).into_pyarray(py))?;
+    dict.set_item("h", h.into_pyarray(py))?;
+    dict.set_item("V", var.into_pyarray(py))?;
+    dict.set_item("m_lin", mlin.into_pyarray(py))?;
+    dict.set_item("residual", resid.into_pyarray(py))?;
+    dict.set_item("row_hit", row_hit.into_pyarray(py))?;
+    dict.set_item("row_coord", row_coord.into_pyarray(py))?;
+    dict.set_item("dalpha", dal.into_pyarray(py))?;
+    dict.set_item("dalpha_index", dal_idx.into_pyarray(py))?;
+    Ok(())
 }
 
 #[allow(clippy::too_many_arguments)]
