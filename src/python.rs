@@ -344,7 +344,8 @@ impl PyDetector {
     }
 
     /// Fit one track and export its linearised model at the solution, for other
-    /// tools (Millepede-II records): the transports F_s, process noise Q_s, the
+    /// tools (Millepede-II records): the transports F_s and offsets b_s
+    /// (x_{s+1} = F_s x_s + b_s + w_s), process noise Q_s = cov(w_s), the
     /// measurement rows (h, variance, linearised measurement, residual at the fitted
     /// states, site, hit, coordinate) and, with an alignment spec, the alignment
     /// derivatives of every row (dr/dalpha for the six dofs) and their parameter indices.
@@ -519,6 +520,8 @@ fn export_model<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p:
     dict.set_item("states", Array2::from_shape_fn((n, D), |(s, i)| ws.sm.x[s][i]).into_pyarray(py))?;
     dict.set_item("F", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| ws.chain.f[s][(i, j)]).into_pyarray(py))?;
     dict.set_item("Q", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| ws.chain.q[s][(i, j)]).into_pyarray(py))?;
+    // the affine part of the transports: x_{s+1} = F_s x_s + b_s + w_s
+    dict.set_item("b", Array2::from_shape_fn((n.saturating_sub(1), D), |(s, i)| ws.chain.b[s][i]).into_pyarray(py))?;
     let sites = ws.row_sites();
     let mut h = Array2::<f64>::zeros((nr, D));
     let mut var = Array1::<f64>::zeros(nr);
