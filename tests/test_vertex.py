@@ -191,35 +191,47 @@ def _est_truth_chi2(geo, res, truth, anchor, modes):
     return float(d @ np.linalg.pinv(res.covariance, rcond=1e-10, hermitian=True) @ d), len(params) - len(nm), d, tc
 
 
-def test_vertex_constraint_measures_the_free_half():
-    """VELO with one half anchored: the vertices tie the other half to it."""
+def _half_anchored(phi_overlap, seed, vertex):
     from kfalign import moves
     from kfalign.align import AlignConfig, VertexOptions, align
     from test_align import velo_modules
-    chi2, ndf, ratios = 0.0, 0, []
+    geo = velo_modules(S.velo(phi_overlap=phi_overlap))
+    names = [a.name for a in geo.alignables]
+    right = [n for n in names if n.startswith("R")]
+    truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=3 + seed)
+    truth = moves.add_deltas(truth, moves.rigid_set_motion(geo, right, T=(0.05, -0.03, 0.0)))
+    hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 30000, seed=4 + seed, kind="vertex")
     modes = ["Tx", "Ty", "Szx", "Szy"]
+    cfg = AlignConfig(lagrange=[{"alignables": "L*", "modes": modes}], vertex=VertexOptions() if vertex else None)
+    res = align(geo, hits, dofs=["Tx", "Ty"], config=cfg)
+    w = np.array([1.0 / len(right) if (n in right and d == "Tx") else 0.0 for n, d in res.parameters])
+    return geo, truth, res, float(np.sqrt(w @ res.covariance @ w)), [n for n in names if n.startswith("L")], modes
+
+
+def test_vertex_constraint_measures_the_free_half():
+    """VELO with one half anchored and a small gap between the halves: no track sees
+    both, so the free half's position is unconstrained; the vertices measure it."""
+    from kfalign.solve import UnconstrainedModesError
+    with pytest.raises(UnconstrainedModesError, match="R1"):
+        _half_anchored(-0.02, 0, vertex=False)
+    chi2, ndf = 0.0, 0
     for seed in range(3):
-        geo = velo_modules(S.velo(phi_overlap=0.0))
-        names = [a.name for a in geo.alignables]
-        left = [n for n in names if n.startswith("L")]
-        right = [n for n in names if n.startswith("R")]
-        truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=3 + seed)
-        truth = moves.add_deltas(truth, moves.rigid_set_motion(geo, right, T=(0.05, -0.03, 0.0)))
-        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 30000, seed=4 + seed, kind="vertex")
-        errs = {}
-        for vc in (False, True):
-            cfg = AlignConfig(lagrange=[{"alignables": "L*", "modes": modes}], vertex=VertexOptions() if vc else None)
-            res = align(geo, hits, dofs=["Tx", "Ty"], config=cfg)
-            w = np.array([1.0 / len(right) if (n in right and d == "Tx") else 0.0 for n, d in res.parameters])
-            errs[vc] = float(np.sqrt(w @ res.covariance @ w))
-            if vc:
-                assert res.vertex_status.get("used", 0) > 1000
-                c, n, _, _ = _est_truth_chi2(geo, res, truth, left, modes)
-                chi2 += c
-                ndf += n
-        ratios.append(errs[False] / errs[True])
+        geo, truth, res, err, left, modes = _half_anchored(-0.02, seed, vertex=True)
+        assert res.vertex_status.get("used", 0) > 1000
+        assert err < 3e-3  # the half's mean Tx to a few um
+        c, n, _, _ = _est_truth_chi2(geo, res, truth, left, modes)
+        chi2 += c
+        ndf += n
     assert 0.8 <= chi2 / ndf <= 1.25, chi2 / ndf
-    # without vertices only tracks crossing x = 0 link the halves
+
+
+def test_vertex_constraint_sharpens_the_free_half():
+    """Halves touching (phi_overlap = 0): only tracks that cross x = 0 link them
+    without vertices; the vertex constraint reduces the half's error."""
+    ratios = []
+    for seed in range(2):
+        errs = [_half_anchored(0.0, seed, vertex=v)[3] for v in (False, True)]
+        ratios.append(errs[0] / errs[1])
     assert min(ratios) > 1.3, ratios
 
 
