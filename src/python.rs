@@ -122,16 +122,9 @@ impl PyDetector {
         global_cov: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
-        let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
-        let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
-        let nt = off.len().saturating_sub(1);
-        if off.first().copied().unwrap_or(0) != 0 || off.last().copied().unwrap_or(0) != hits.len() || off.windows(2).any(|w| w[0] > w[1]) {
-            return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
-        }
-        if p.len() != nt || q.len() != nt {
-            return Err(PyValueError::new_err("p and q need one entry per track"));
-        }
-        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
+        let nt = off.len() - 1;
+        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
         let det = &self.det;
         let out = py.detach(|| -> Result<Vec<TrackOut>, String> {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
@@ -231,46 +224,18 @@ impl PyDetector {
         daughter_masses: Option<Vec<f64>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
-        let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
-        let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
-        let nt = off.len().saturating_sub(1);
+        let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
+        let nt = off.len() - 1;
         let groups: Vec<usize> = match groups {
-            Some(g) => g.as_array().iter().map(|&o| o as usize).collect(),
+            Some(g) => g.as_array().iter().map(|&o| o.max(0) as usize).collect(),
             None => (0..=nt).collect(),
         };
         if groups.first().copied().unwrap_or(0) != 0 || groups.last().copied().unwrap_or(0) != nt || groups.windows(2).any(|w| w[0] >= w[1]) {
             return Err(PyValueError::new_err("groups must rise strictly from 0 to the number of tracks"));
         }
-        let vtx = vertex_max_chi2_ndf.map(|cut| VertexOptions {
-            fit: VertexConfig {
-                beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
-                mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.clone().unwrap_or_default() }),
-                ..VertexConfig::default()
-            },
-            max_chi2_ndf: cut,
-        });
-        if off.first().copied().unwrap_or(0) != 0 || off.last().copied().unwrap_or(0) != hits.len() || off.windows(2).any(|w| w[0] > w[1]) {
-            return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
-        }
-        if p.len() != nt || q.len() != nt {
-            return Err(PyValueError::new_err("p and q need one entry per track"));
-        }
-        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
-        let nal = fo.shape()[0];
-        if pa.len() != self.det.planes.len() || fo.shape() != [nal, 3] || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
-            return Err(PyValueError::new_err("alignment spec: shapes (P,), (A,3), (A,3,3), (A,6) expected"));
-        }
-        if pa.iter().any(|&a| a >= nal as i32) || pi.iter().any(|&i| i >= n_par as i64) {
-            return Err(PyValueError::new_err("alignment spec: index out of range"));
-        }
-        let spec = AlignSpec {
-            plane_alignable: pa.to_vec(),
-            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
-            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
-            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
-            n_par,
-        };
-        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let vtx = vertex_max_chi2_ndf.map(|cut| VertexOptions { fit: vertex_config(beamspot, mother_mass, daughter_masses), max_chi2_ndf: cut });
+        let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
+        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
         let det = &self.det;
         let out = py.detach(|| -> Result<_, String> {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
@@ -328,12 +293,8 @@ impl PyDetector {
         let hits = self.hits(&plane, &m, &sigma)?;
         let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
         let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
-        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
-        let vcfg = VertexConfig {
-            beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
-            mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.clone().unwrap_or_default() }),
-            ..VertexConfig::default()
-        };
+        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let vcfg = vertex_config(beamspot, mother_mass, daughter_masses);
         let dict = PyDict::new(py);
         if self.det.field.is_some() {
             single_vertex::<5>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &dict)?;
@@ -371,19 +332,9 @@ impl PyDetector {
         material: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
-        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
-        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
-        let nal = fo.shape()[0];
-        if pa.len() != self.det.planes.len() || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
-            return Err(PyValueError::new_err("alignment spec: shapes (P,), (A,3), (A,3,3), (A,6) expected"));
-        }
-        let spec = AlignSpec {
-            plane_alignable: pa.to_vec(),
-            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
-            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
-            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
-            n_par: 0,
-        };
+        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let n_par = par_index.as_array().iter().map(|&i| i + 1).max().unwrap_or(0).max(0) as usize;
+        let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
         let dict = PyDict::new(py);
         if self.det.field.is_some() {
             export_model::<5>(py, &self.det, &hits, p, q, &cfg, &spec, &dict)?;
@@ -414,7 +365,7 @@ impl PyDetector {
         material: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
-        let cfg = FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material };
+        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
         let dict = PyDict::new(py);
         if self.det.field.is_some() {
             single::<5>(py, &self.det, &hits, p, q, &cfg, &dict)?;
@@ -425,7 +376,58 @@ impl PyDetector {
     }
 }
 
+fn fit_config(mass: f64, default_p: f64, max_iter: usize, tol_chi2: f64, seed_sigma: (f64, f64, f64), material: bool) -> FitConfig {
+    FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material }
+}
+
+fn vertex_config(beamspot: Option<(f64, f64, f64, f64)>, mother_mass: Option<f64>, daughter_masses: Option<Vec<f64>>) -> VertexConfig {
+    VertexConfig {
+        beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
+        mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.unwrap_or_default() }),
+        ..VertexConfig::default()
+    }
+}
+
+/// Track offsets into the hits (rising from 0 to n_hits) and per-track p, q.
+fn track_arrays(offsets: &PyReadonlyArray1<i64>, p: &PyReadonlyArray1<f64>, q: &PyReadonlyArray1<f64>, n_hits: usize) -> PyResult<(Vec<usize>, Vec<f64>, Vec<f64>)> {
+    let off: Vec<usize> = offsets.as_array().iter().map(|&o| o.max(0) as usize).collect();
+    let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
+    if off.is_empty() || off[0] != 0 || off[off.len() - 1] != n_hits || off.windows(2).any(|w| w[0] > w[1]) {
+        return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
+    }
+    if p.len() != off.len() - 1 || q.len() != off.len() - 1 {
+        return Err(PyValueError::new_err("p and q need one entry per track"));
+    }
+    Ok((off, p, q))
+}
+
 impl PyDetector {
+    /// The alignment spec from its arrays, checked against the detector.
+    fn align_spec(
+        &self,
+        plane_alignable: &PyReadonlyArray1<i32>,
+        frame_origin: &PyReadonlyArray2<f64>,
+        frame_axes: &PyReadonlyArray3<f64>,
+        par_index: &PyReadonlyArray2<i64>,
+        n_par: usize,
+    ) -> PyResult<AlignSpec> {
+        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
+        let nal = fo.shape()[0];
+        if pa.len() != self.det.planes.len() || fo.shape() != [nal, 3] || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
+            return Err(PyValueError::new_err("alignment spec: shapes (P,), (A,3), (A,3,3), (A,6) expected"));
+        }
+        if pa.iter().any(|&a| a >= nal as i32) || pi.iter().any(|&i| i >= n_par as i64) {
+            return Err(PyValueError::new_err("alignment spec: index out of range"));
+        }
+        Ok(AlignSpec {
+            plane_alignable: pa.to_vec(),
+            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
+            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
+            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
+            n_par,
+        })
+    }
+
     fn hits(&self, plane: &PyReadonlyArray1<i64>, m: &PyReadonlyArray2<f64>, sigma: &PyReadonlyArray2<f64>) -> PyResult<Vec<Hit>> {
         let (pl, m, s) = (plane.as_array(), m.as_array(), sigma.as_array());
         let n = pl.len();
