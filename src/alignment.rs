@@ -105,17 +105,51 @@ pub fn derivative(plane: &Plane, kind: MeasKind, s: [f64; 4], z: f64, o: &Vector
 pub struct Accum {
     pub n: usize,
     pub b: Vec<f64>,
-    /// full symmetric n x n, row-major
+    /// full symmetric n x n, row-major (empty when sparse)
     pub m: Vec<f64>,
+    /// sparse M for large systems: key p * n + q -> value
+    pub sparse: Option<std::collections::HashMap<u64, f64, FastHash>>,
     pub chi2: f64,
     pub ndf: i64,
     pub tracks: u64,
     pub hits: Vec<u64>,
 }
 
+/// A multiplicative hasher for the sparse M's integer keys (the default SipHash is
+/// several times slower here, and the keys are not adversarial).
+#[derive(Clone, Copy, Default, Debug)]
+pub struct FastHasher(u64);
+
+impl std::hash::Hasher for FastHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.0 = (self.0.rotate_left(5) ^ b as u64).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+        }
+    }
+    fn write_u64(&mut self, k: u64) {
+        self.0 = (k ^ (k >> 29)).wrapping_mul(0xbf58_476d_1ce4_e5b9) ^ (k >> 32);
+    }
+}
+
+pub type FastHash = std::hash::BuildHasherDefault<FastHasher>;
+
 impl Accum {
     pub fn new(n: usize, n_alignables: usize) -> Accum {
-        Accum { n, b: vec![0.0; n], m: vec![0.0; n * n], chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
+        Accum { n, b: vec![0.0; n], m: vec![0.0; n * n], sparse: None, chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
+    }
+    /// A sparse accumulator: M as a map (memory ~ non-zeros, for 10^4-10^5 parameters).
+    pub fn new_sparse(n: usize, n_alignables: usize) -> Accum {
+        Accum { n, b: vec![0.0; n], m: Vec::new(), sparse: Some(Default::default()), chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
+    }
+    #[inline]
+    pub fn add_m(&mut self, p: usize, q: usize, v: f64) {
+        match &mut self.sparse {
+            None => self.m[p * self.n + q] += v,
+            Some(map) => *map.entry((p * self.n + q) as u64).or_insert(0.0) += v,
+        }
     }
     pub fn add(&mut self, o: &Accum) {
         for (a, b) in self.b.iter_mut().zip(&o.b) {
@@ -123,6 +157,12 @@ impl Accum {
         }
         for (a, b) in self.m.iter_mut().zip(&o.m) {
             *a += b;
+        }
+        // each key gets one addend per part, in the order of the parts: deterministic
+        if let (Some(map), Some(om)) = (&mut self.sparse, &o.sparse) {
+            for (k, v) in om {
+                *map.entry(*k).or_insert(0.0) += v;
+            }
         }
         self.chi2 += o.chi2;
         self.ndf += o.ndf;
@@ -164,6 +204,7 @@ pub fn accumulate_many<const D: usize>(
     max_chi2_ndf: f64,
     local: bool,
     vtx: Option<&VertexOptions>,
+    sparse: bool,
 ) -> (Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>) {
     use crate::fit::{fit_track, Status};
     use rayon::prelude::*;
@@ -171,12 +212,14 @@ pub fn accumulate_many<const D: usize>(
     let ng = groups.len().saturating_sub(1);
     let n = spec.n_par;
     let nal = spec.frame_origin.len();
-    // groups per chunk: about 1024 tracks' worth, more for large systems (zeroing M)
-    let chunk = ((n * n / 256).max(1024) * ng / nt.max(1)).max(1);
+    let new_acc = || if sparse { Accum::new_sparse(n, nal) } else { Accum::new(n, nal) };
+    // groups per chunk: about 1024 tracks' worth, more for large dense systems (zeroing M)
+    let per = if sparse { 8192 } else { (n * n / 256).max(1024) };
+    let chunk = (per * ng / nt.max(1)).max(1);
     let nchunks = ng.div_ceil(chunk);
     // partial sums alive at once: bounded memory (~1 GB), independent of the thread count
-    let wave = ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16);
-    let mut total = Accum::new(n, nal);
+    let wave = if sparse { 8 } else { ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16) };
+    let mut total = new_acc();
     let mut info = Vec::with_capacity(nt);
     let mut vinfo = Vec::new();
     let mut c0 = 0;
@@ -185,7 +228,7 @@ pub fn accumulate_many<const D: usize>(
         let parts: Vec<(Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>)> = (c0..c1)
             .into_par_iter()
             .map(|c| {
-                let mut acc = Accum::new(n, nal);
+                let mut acc = new_acc();
                 let mut wss: Vec<Workspace<D>> = vec![Workspace::<D>::default()];
                 let mut scratch = RowDerivs::default();
                 let mut slot = vec![-1i32; n];
@@ -344,7 +387,7 @@ fn accumulate_vertex<const D: usize>(
         if let (false, true, Some((cv, ub))) = (local, nl > 0, &vf.blocks) {
             // Billoir structure: E C' E^T = Y C_v Y^T + sum_i E_i P_i E_i^T with Y = sum_i E_i U_i,
             // so M += sum_i E_i (C_in,i - P_i) E_i^T - Y C_v Y^T: O(N) blocks, no dense C'.
-            let n = acc.n;
+
             let mut y = vec![[0.0f64; 3]; nl];
             for i in 0..nt {
                 let (u, p) = &ub[i];
@@ -362,7 +405,7 @@ fn accumulate_vertex<const D: usize>(
                     for &l2 in &touched[i] {
                         let e2 = &e[l2][D * i..D * i + D];
                         let v: f64 = (0..D).map(|b| ed[b] * e2[b]).sum();
-                        acc.m[p1 * n + loc[l2]] += v;
+                        acc.add_m(p1, loc[l2], v);
                     }
                 }
             }
@@ -370,7 +413,7 @@ fn accumulate_vertex<const D: usize>(
             for l1 in 0..nl {
                 let p1 = loc[l1];
                 for l2 in 0..nl {
-                    acc.m[p1 * n + loc[l2]] -= ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2];
+                    acc.add_m(p1, loc[l2], -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
                 }
             }
         } else if !local && nl > 0 {
@@ -385,10 +428,10 @@ fn accumulate_vertex<const D: usize>(
                 ecin += &ei * cin * ei.transpose();
             }
             let corr = &ej * &vf.cov * ej.transpose();
-            let n = acc.n;
+
             for (l1, &p1) in loc.iter().enumerate() {
                 for (l2, &p2) in loc.iter().enumerate() {
-                    acc.m[p1 * n + p2] += ecin[(l1, l2)] - corr[(l1, l2)];
+                    acc.add_m(p1, p2, ecin[(l1, l2)] - corr[(l1, l2)]);
                 }
             }
         }
@@ -462,7 +505,7 @@ pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
     }
     let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
     ws.compute_hch();
-    let n = acc.n;
+
     for a in 0..nr {
         let (sa, la) = scratch.span[a];
         if la == 0 {
@@ -487,9 +530,9 @@ pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
                 for j in sb..sb + lb {
                     let pj = scratch.idx[j as usize] as usize;
                     let v = di * scratch.val[j as usize];
-                    acc.m[pi * n + pj] += v;
+                    acc.add_m(pi, pj, v);
                     if bb != a {
-                        acc.m[pj * n + pi] += v;
+                        acc.add_m(pj, pi, v);
                     }
                 }
             }

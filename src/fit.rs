@@ -260,8 +260,8 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     }
     let (zlo, zhi) = ws.sites.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| (a.min(s.z), b.max(s.z)));
     if cfg.material {
-        for (ip, pl) in det.planes.iter().enumerate() {
-            if pl.x_over_x0 > 0.0 && !used_planes.contains(&ip) {
+        for (ip, pl) in det.material_planes() {
+            if !used_planes.contains(&ip) {
                 if let Some((z, uv)) = crossing_z(ip) {
                     if z > zlo && z < zhi && pl.bounds.contains(uv[0], uv[1]) {
                         ws.sites.push(Site { plane: ip, z, hit: -1, material: true });
@@ -492,7 +492,7 @@ mod tests {
                 Plane { origin: Vector3::new(0.0, 0.0, 20.0 * i as f64), rot, kind: Some(kind), sigma: [0.004, 0.004], x_over_x0: 0.003, bounds: Bounds::None }
             })
             .collect();
-        Detector { planes, field: None }
+        Detector::new(planes, None)
     }
 
     fn hits_of(det: &Detector, line: [f64; 4]) -> Vec<Hit> {
@@ -541,8 +541,8 @@ mod tests {
 
     #[test]
     fn field_track_recovered() {
-        let mut det = telescope(10, MeasKind::Pixel, 0.1);
-        det.field = Some(Vector3::new(0.0, 1.0, 0.2));
+        let det = telescope(10, MeasKind::Pixel, 0.1);
+        let det = Detector::new(det.planes, Some(Vector3::new(0.0, 1.0, 0.2)));
         // truth: propagate a state with RK4 through the planes (noise-free, no scattering)
         let x0 = Vecd::<5>::new(1.0, 2.0, 0.02, -0.01, 1.0 / 2.0);
         let mut hits = Vec::new();

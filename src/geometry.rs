@@ -100,6 +100,19 @@ pub struct Detector {
     pub planes: Vec<Plane>,
     /// constant field in tesla; None: no field (straight tracks, 4-parameter states)
     pub field: Option<Vector3<f64>>,
+    /// indices of the planes with material: the only ones a track's material scan visits
+    material: Vec<usize>,
+}
+
+impl Detector {
+    pub fn new(planes: Vec<Plane>, field: Option<Vector3<f64>>) -> Detector {
+        let material = planes.iter().enumerate().filter(|(_, p)| p.x_over_x0 > 0.0).map(|(i, _)| i).collect();
+        Detector { planes, field, material }
+    }
+    /// The planes with material, with their indices.
+    pub fn material_planes(&self) -> impl Iterator<Item = (usize, &Plane)> {
+        self.material.iter().map(move |&i| (i, &self.planes[i]))
+    }
 }
 
 /// Where the tangent line of a state crosses a plane, with derivatives.

@@ -82,7 +82,7 @@ impl PyDetector {
             }
             None => None,
         };
-        Ok(PyDetector { det: Detector { planes, field } })
+        Ok(PyDetector { det: Detector::new(planes, field) })
     }
 
     #[getter]
@@ -192,7 +192,7 @@ impl PyDetector {
     /// Fit every track and accumulate the alignment normal equations b, M over the
     /// free parameters (see `alignment`). Tracks with chi2/ndf above `max_chi2_ndf`
     /// are not accumulated. Deterministic for any number of threads.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
         &self,
@@ -222,6 +222,7 @@ impl PyDetector {
         beamspot: Option<(f64, f64, f64, f64)>,
         mother_mass: Option<f64>,
         daughter_masses: Option<Vec<f64>>,
+        sparse: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
         let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
@@ -241,16 +242,29 @@ impl PyDetector {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
             Ok(pool.install(|| {
                 if det.field.is_some() {
-                    accumulate_many::<5>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref())
+                    accumulate_many::<5>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref(), sparse)
                 } else {
-                    accumulate_many::<4>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref())
+                    accumulate_many::<4>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref(), sparse)
                 }
             }))
         });
         let (acc, info, vinfo) = out.map_err(PyRuntimeError::new_err)?;
         let dict = PyDict::new(py);
         dict.set_item("b", Array1::from_vec(acc.b).into_pyarray(py))?;
-        dict.set_item("M", Array2::from_shape_vec((n_par, n_par), acc.m).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))?;
+        match acc.sparse {
+            // COO triplets sorted by (row, column)
+            Some(map) => {
+                let mut keys: Vec<(u64, f64)> = map.into_iter().collect();
+                keys.sort_unstable_by_key(|e| e.0);
+                let n = n_par as u64;
+                dict.set_item("M_rows", Array1::from_iter(keys.iter().map(|e| (e.0 / n) as i64)).into_pyarray(py))?;
+                dict.set_item("M_cols", Array1::from_iter(keys.iter().map(|e| (e.0 % n) as i64)).into_pyarray(py))?;
+                dict.set_item("M_vals", Array1::from_iter(keys.iter().map(|e| e.1)).into_pyarray(py))?;
+            }
+            None => {
+                dict.set_item("M", Array2::from_shape_vec((n_par, n_par), acc.m).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))?;
+            }
+        }
         dict.set_item("chi2", acc.chi2)?;
         dict.set_item("ndf", acc.ndf)?;
         dict.set_item("tracks", acc.tracks)?;

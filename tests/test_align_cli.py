@@ -77,3 +77,16 @@ def test_low_hit_alignables_are_fixed_and_reported():
     assert res.fixed_low_hits == ["mod04"]
     assert all(n != "mod04" for n, _ in res.parameters)
     assert np.all(res.deltas["mod04"] == 0)
+
+
+def test_config_alignables_with_lagrange_constraints(tmp_path):
+    """Alignables from the config (pairs of planes) define the sets of the Lagrange constraints."""
+    from kfalign.align import AlignConfig, align
+    from kfalign.geometry import Alignable
+    geo = S.telescope(n_planes=8)
+    hits, _ = S.simulate_tracks(geo, 2000, seed=5)
+    pairs = [Alignable(name=f"pair{i}", modules=[2 * i, 2 * i + 1], frame="global") for i in range(4)]
+    cfg = AlignConfig(alignables=pairs, lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Szx", "Szy"]}])
+    res = align(geo, hits, dofs=["Tx", "Ty"], config=cfg)
+    assert [n for n, _ in res.parameters][::2] == ["pair0", "pair1", "pair2", "pair3"]
+    assert res.converged

@@ -89,6 +89,8 @@ class VertexOptions:
         return kw
 
 
+SPARSE_ABOVE = 4000
+
 VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
 
 
@@ -111,6 +113,10 @@ class AlignConfig:
     eigenvalue_cut: Optional[float] = None
     precondition: bool = True
     local: bool = False  # block-diagonal second derivatives (the 'local' method), for comparison only
+    # sparse normal equations and a sparse solve for large systems; None: when there are
+    # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
+    sparse: Optional[bool] = None
+    sparse_method: str = "direct"  # direct (sparse LU) | minres
     fit: FitOptions = field(default_factory=FitOptions)
     vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 
@@ -139,7 +145,8 @@ class AlignConfig:
             "cuts": {"track_chi2_ndf": "max_chi2_ndf", "min_hits": "min_hits"},
             "convergence": {"max_iterations": "max_iterations", "delta_chi2_per_dof": "delta_chi2_per_dof",
                             "max_mode_chi2": "max_mode_chi2"},
-            "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local"},
+            "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local",
+                       "sparse": "sparse", "method": "sparse_method"},
         }
         for sec, keys in sections.items():
             sub = d.get(sec) or {}
@@ -205,6 +212,8 @@ class AlignResult:
 
     @property
     def errors(self) -> np.ndarray:
+        if self.covariance is None:  # sparse solve: the errors alone
+            return np.asarray(self.solution.errors)
         return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
 
     def constants(self) -> dict:
@@ -383,10 +392,21 @@ class LocalBackend:
         ok = (f["status"] == 0) & (f["ndf"] > 0)
         return float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
 
-    def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool) -> dict:
+    def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
+                   sparse: bool = False) -> dict:
         det = build_detector(geometry)
         return det.accumulate(*self.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local,
-                              threads=self.threads, **self.core_kw, **self.vertex_kw)
+                              threads=self.threads, sparse=sparse, **self.core_kw, **self.vertex_kw)
+
+
+def _accumulate(backend, geometry, spec, n_par, cut, local, sparse) -> dict:
+    if not sparse:
+        return backend.accumulate(geometry, spec, n_par, cut, local)
+    try:
+        return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True)
+    except TypeError:
+        raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
+                         f"({n_par} parameters); run it in one process or set solver: sparse: false") from None
 
 
 def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
@@ -525,7 +545,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                 median_chi2_ndf = backend.median_chi2_ndf(cur)
             cut = max(10.0, 5.0 * median_chi2_ndf)
         spec = _spec_arrays(cur, alignables, frames, params)
-        acc = backend.accumulate(cur, spec, len(params), cut, bool(config.local))
+        sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
+        acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
         hits_al = dict(zip(names, acc["hits"]))
         low = [n for n in names if n not in fixed and hits_al[n] < config.min_hits and any(p[0] == n for p in params)]
@@ -537,12 +558,22 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             if not params:
                 raise InputError("nothing to align: every alignable has too few hits")
             spec = _spec_arrays(cur, alignables, frames, params)
-            acc = backend.accumulate(cur, spec, len(params), cut, bool(config.local))
+            acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
-        cons, surv = _constraints(geometry, nominal, alignables, params, config, fixed)
-        modev = moves.mode_vectors(nominal, [n for n in names if n not in fixed], params)
-        sol = solver.solve(acc["M"], acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
-                           eigenvalue_cut=config.eigenvalue_cut, precondition=config.precondition, mode_vectors=modev)
+        # the alignables of the run (the config's may replace the geometry's) define the sets and frames
+        cons, surv = _constraints(geometry, geo_al, alignables, params, config, fixed)
+        if sparse:
+            import scipy.sparse as sps
+
+            n_p = len(params)
+            M = sps.csr_matrix((acc["M_vals"], (acc["M_rows"], acc["M_cols"])), shape=(n_p, n_p))
+            sol = solver.solve_sparse(M, acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
+                                      method=config.sparse_method)
+        else:
+            modev = moves.mode_vectors(geo_al, [n for n in names if n not in fixed], params)
+            sol = solver.solve(acc["M"], acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
+                               eigenvalue_cut=config.eigenvalue_cut, precondition=config.precondition,
+                               mode_vectors=modev)
         step = {n: np.zeros(6) for n in names}
         for (n, d), dv in zip(params, sol.delta):
             step[n][DOFS.index(d)] = dv

@@ -1,4 +1,4 @@
-"""Command line: `kfalign simulate`, `kfalign fit`, `kfalign align`, `kfalign report`."""
+"""Command line: `kfalign simulate`, `kfalign fit`, `kfalign align`, `kfalign report`, `kfalign mille`."""
 from __future__ import annotations
 
 import argparse
@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--no-progress", action="store_true")
     al.set_defaults(func=cmd_align)
 
-    from . import report, scenarios
+    from . import mille, report, scenarios
 
     s = sub.add_parser("simulate", help="simulate tracks through a built-in detector or a geometry file, "
                                         "optionally misaligned (truth.json)")
@@ -165,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("report", help="HTML report of an alignment: residuals, constants, pulls, convergence")
     report.add_arguments(r)
     r.set_defaults(func=report.run)
+
+    mp = sub.add_parser("mille", help="write Millepede-II binary records and pede steering files")
+    mille.add_arguments(mp)
+    mp.set_defaults(func=mille.run)
     return p
 
 

@@ -780,3 +780,56 @@ def simulate_tracks(geometry: Geometry, n_tracks: int, seed: int = 0, kind: str 
         kind=kind, seed=seed,
     )
     return hits, truth
+
+
+def tiled_tracker(n_layers: int = 20, nx: int = 40, ny: int = 25, tile=(10.0, 10.0), spacing: float = 50.0,
+                  resolution: float = 0.01, x_over_x0: float = 0.0, name: str = "tiled") -> Geometry:
+    """A large synthetic tracker for scale tests: n_layers layers perpendicular to z,
+    each tiled by nx x ny pixel modules of size tile (mm), without overlaps
+    (n_layers * nx * ny modules; ids layer * nx * ny + iy * nx + ix)."""
+    mods = []
+    w, h = float(tile[0]), float(tile[1])
+    for layer in range(n_layers):
+        for iy in range(ny):
+            for ix in range(nx):
+                mid = layer * nx * ny + iy * nx + ix
+                pos = np.array([(ix - (nx - 1) / 2) * w, (iy - (ny - 1) / 2) * h, layer * spacing])
+                mods.append(Module(id=mid, position=pos, rotation=np.eye(3), measurement="pixel",
+                                   resolution=np.array([resolution, resolution]), x_over_x0=x_over_x0,
+                                   bounds={"u": (-w / 2, w / 2), "v": (-h / 2, h / 2)}, name=f"m{mid}"))
+    return Geometry(name=name, modules=mods)
+
+
+def simulate_tiled(geometry: Geometry, n_layers: int, nx: int, ny: int, tile, spacing: float, n_tracks: int,
+                   seed: int = 0, divergence: float = 0.02, momentum=5.0, deltas=None):
+    """Tracks through a `tiled_tracker` (optionally moved by per-module translation
+    deltas {name: (Tx, Ty, ...)}): simulated through one plane per layer, then each hit
+    assigned to the tile it falls in, in tile-local coordinates. Fast for 10^4+ modules
+    (the per-plane simulation would visit every tile for every track)."""
+    w, h = float(tile[0]), float(tile[1])
+    m0 = geometry.modules[0]
+    layers = [Module(id=k, position=np.array([0.0, 0.0, k * spacing]), rotation=np.eye(3), measurement="pixel",
+                     resolution=np.asarray(m0.resolution, float), x_over_x0=m0.x_over_x0,
+                     bounds={"u": (-w * nx / 2, w * nx / 2), "v": (-h * ny / 2, h * ny / 2)})
+              for k in range(n_layers)]
+    lg = Geometry(name="layers", modules=layers)
+    hits, truth = simulate_tracks(lg, n_tracks, seed=seed, spot=(0.45 * w * nx, 0.45 * h * ny), divergence=divergence,
+                                  momentum=momentum)
+    layer = hits.module.astype(np.int64)
+    # the true crossing point decides the tile; the measurement keeps its noise
+    xt, yt = truth.point[:, 0], truth.point[:, 1]
+    ix = np.clip(np.floor(xt / w + nx / 2).astype(np.int64), 0, nx - 1)
+    iy = np.clip(np.floor(yt / h + ny / 2).astype(np.int64), 0, ny - 1)
+    mid = layer * nx * ny + iy * nx + ix
+    cx = (ix - (nx - 1) / 2) * w
+    cy = (iy - (ny - 1) / 2) * h
+    u, v = hits.u - cx, hits.v - cy
+    if deltas:
+        names = np.array([m.name for m in geometry.modules])
+        t = np.zeros((len(names), 2))
+        for k, nm in enumerate(names):
+            if nm in deltas:
+                t[k] = np.asarray(deltas[nm], float)[:2]
+        u, v = u - t[mid, 0], v - t[mid, 1]
+    out = Hits(event=hits.event, track=hits.track, module=mid.astype(np.int32), u=u, v=v, p=hits.p, q=hits.q)
+    return out, truth

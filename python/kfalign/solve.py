@@ -723,3 +723,112 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names) -> None:
         "these modes.")
     msg = head + "\n  " + "\n  ".join(descs) + "\n" + remedies
     raise UnconstrainedModesError(msg, descs, w[np.asarray(idx)], E[:, np.asarray(idx)], matches)
+
+
+def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "direct",
+                 errors: str = "all", tol: float = 1e-12) -> Solution:
+    """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
+    (scipy.sparse), constraints and survey terms included: the bordered system
+    [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
+    solved by sparse LU (method "direct", SuperLU) or MINRES with a Jacobi
+    preconditioner ("minres"). No eigen-analysis (use `solve` for that);
+    `errors`: "all" (the diagonal of the constrained covariance, from the same
+    factorisation, n extra solves in blocks) or "none" (errors NaN, no covariance).
+    A singular system (unconstrained modes) is an InputError."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    M = sp.csr_matrix(M, dtype=np.float64)
+    n = M.shape[0]
+    b = np.asarray(b, float).ravel()
+    if M.shape != (n, n) or len(b) != n or len(params) != n:
+        raise InputError(f"solve_sparse: M {M.shape}, b {b.shape} and {len(params)} params do not match")
+    if not (np.all(np.isfinite(M.data)) and np.all(np.isfinite(b))):
+        raise InputError("solve_sparse: M or b is not finite")
+    alpha0 = np.zeros(n) if alpha0 is None else np.asarray(alpha0, float)
+    diag_s = np.zeros(n)
+    rhs = -b.copy()
+    for s in survey:
+        if not (s.sigma > 0):
+            raise InputError(f"survey on parameter {s.param_index}: sigma must be > 0, got {s.sigma}")
+        w = 1.0 / s.sigma**2
+        diag_s[s.param_index] += w
+        rhs[s.param_index] -= w * (alpha0[s.param_index] - s.value)
+    Ms = M + sp.diags(diag_s)
+    rows = [np.asarray(c.row, float) for c in constraints]
+    for c, r in zip(constraints, rows):
+        if not np.any(r):
+            raise InputError(f"constraint {c.name!r} is a constraint on nothing (all coefficients zero)")
+    k = len(rows)
+    G = sp.csr_matrix(np.array(rows)) if k else sp.csr_matrix((0, n))
+    g = np.array([c.value for c in constraints]) - (G @ alpha0 if k else np.zeros(0))
+    # Jacobi scaling (1/sqrt(diag M); constraint rows to unit length) so that pivots compare
+    dm = Ms.diagonal()
+    sc = np.where(dm > 0, 1.0 / np.sqrt(np.where(dm > 0, dm, 1.0)), 1.0)
+    if k:
+        gs = G.multiply(sc[None, :]).tocsr()
+        cs = 1.0 / np.maximum(np.sqrt(np.asarray(gs.multiply(gs).sum(axis=1)).ravel()), 1e-300)
+        sc = np.concatenate([sc, cs])
+    S = sp.diags(sc)
+    K = sp.bmat([[Ms, G.T], [G, None]], format="csc") if k else Ms.tocsc()
+    Ks = (S @ K @ S).tocsc()
+    full_rhs = np.concatenate([rhs, g])
+    notes = []
+    singular = ("the alignment system is singular: unconstrained modes; add constraints (fix, lagrange, "
+                "survey), or run the dense solver (solver: sparse: false) for the eigen-analysis naming them")
+    if method == "direct":
+        try:
+            lu = spla.splu(Ks)
+        except RuntimeError as e:
+            raise InputError(f"{singular} ({e})") from None
+        piv = np.abs(lu.U.diagonal())
+        if not np.all(np.isfinite(piv)) or piv.min() <= 1e-10 * piv.max():
+            raise InputError(f"{singular} (smallest/largest pivot {piv.min() / piv.max():.1e})")
+
+        def solve_many(B):
+            w = sc if B.ndim == 1 else sc[:, None]
+            return lu.solve(B * w) * w
+
+        sol = solve_many(full_rhs)
+    elif method == "minres":
+        # on the scaled system (a Jacobi preconditioner)
+        def one(rhs_):
+            y, info = spla.minres(Ks, rhs_ * sc, rtol=tol, maxiter=20 * Ks.shape[0])
+            if info != 0:
+                raise InputError(f"MINRES did not converge (info {info}): {singular}")
+            return y * sc
+
+        sol = one(full_rhs)
+
+        def solve_many(B):
+            return np.column_stack([one(B[:, j]) for j in range(B.shape[1])])
+    else:
+        raise InputError(f"solve_sparse: unknown method {method!r} (direct, minres)")
+    delta = sol[:n]
+    # the residual tells a (near-)singular system from a good solve
+    res = K @ sol - full_rhs
+    if not np.all(np.isfinite(sol)) or np.linalg.norm(res) > 1e-6 * max(np.linalg.norm(full_rhs), 1e-300):
+        raise InputError("the alignment system is (nearly) singular: unconstrained modes; add constraints "
+                         "(fix, lagrange, survey), or run the dense solver for the eigen-analysis")
+    err = np.full(n, np.nan)
+    if errors == "all":
+        block = 256
+        for j0 in range(0, n, block):
+            j1 = min(n, j0 + block)
+            E = np.zeros((K.shape[0], j1 - j0))
+            E[np.arange(j0, j1), np.arange(j1 - j0)] = 1.0
+            X = solve_many(E)
+            err[j0:j1] = np.sqrt(np.clip(X[np.arange(j0, j1), np.arange(j1 - j0)], 0, None))
+    elif errors != "none":
+        raise InputError(f"solve_sparse: errors must be 'all' or 'none', got {errors!r}")
+    # the expected chi2 decrease of the quadratic model, survey terms included
+    sval = np.zeros(n)
+    for s in survey:
+        sval[s.param_index] = s.value
+    dchi2 = -float(2 * b @ delta + delta @ (M @ delta)
+                   + np.sum(diag_s * ((alpha0 + delta - sval) ** 2 - (alpha0 - sval) ** 2)))
+    return Solution(delta=delta, covariance=None, errors=err, delta_chi2=dchi2, eigenvalues=np.zeros(0),
+                    eigenvectors=np.zeros((n, 0)), mode_chi2=np.zeros(0), weak_modes=[], dropped_modes=[],
+                    dropped_mode_indices=[], n_free=n - k, n_constraints=k,
+                    lagrange_multipliers=sol[n:], redundant_constraints=[], notes=notes,
+                    params=[f"{a}.{d}" for a, d in params])

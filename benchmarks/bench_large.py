@@ -1,0 +1,86 @@
+"""Large systems: a synthetic tracker of 20 000 pixel modules (20 layers of 40 x 25
+tiles), Tx and Ty free (40 000 parameters, the first and last layers fixed):
+time and peak memory of the sparse accumulation and of the sparse solve.
+
+    python benchmarks/bench_large.py [--tracks 200000] [--layers 20 --nx 40 --ny 25]
+"""
+import argparse
+import os
+import resource
+import time
+
+import numpy as np
+
+from kfalign import moves
+from kfalign import simulate as S
+from kfalign.align import LocalBackend, _constraints, _spec_arrays, AlignConfig
+from kfalign.fit import FitOptions
+from kfalign.solve import solve_sparse
+
+
+def rss_mb():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--tracks", type=int, default=200_000)
+    ap.add_argument("--layers", type=int, default=20)
+    ap.add_argument("--nx", type=int, default=40)
+    ap.add_argument("--ny", type=int, default=25)
+    ap.add_argument("--errors", type=int, default=200, help="parameters whose error is computed")
+    a = ap.parse_args()
+    tile, dz = (10.0, 10.0), 50.0
+    t0 = time.perf_counter()
+    geo = S.tiled_tracker(a.layers, a.nx, a.ny, tile, dz)
+    rng = np.random.default_rng(1)
+    zl = (a.layers - 1) * dz
+    fixed = {m.name for m in geo.modules if m.position[2] in (0.0, zl)}
+    truth = {m.name: np.r_[rng.normal(0, 0.02, 2), np.zeros(4)] for m in geo.modules if m.name not in fixed}
+    hits, _ = S.simulate_tiled(geo, a.layers, a.nx, a.ny, tile, dz, a.tracks, seed=2, divergence=0.05, deltas=truth)
+    t_sim = time.perf_counter() - t0
+    # modules with too few hits are fixed, as the alignment driver does
+    counts = np.bincount(hits.module, minlength=len(geo.modules))
+    fixed |= {m.name for m in geo.modules if counts[m.id] < 10}
+    params = [(al.name, d) for al in geo.alignables if al.name not in fixed for d in ("Tx", "Ty")]
+    frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
+    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    threads = os.cpu_count()
+    be = LocalBackend(geo, hits, FitOptions(), threads=threads)
+    rss0 = rss_mb()
+    t1 = time.perf_counter()
+    acc = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)
+    t_acc = time.perf_counter() - t1
+    rss1 = rss_mb()
+    import scipy.sparse as sp
+
+    n = len(params)
+    M = sp.csr_matrix((acc["M_vals"], (acc["M_rows"], acc["M_cols"])), shape=(n, n))
+    t2 = time.perf_counter()
+    sol = solve_sparse(M, acc["b"], params, errors="none")
+    t_solve = time.perf_counter() - t2
+    rss2 = rss_mb()
+    print(f"synthetic tracker: {len(geo.modules)} modules, {n} free parameters, {acc['tracks']} tracks "
+          f"({len(hits)} hits; simulated in {t_sim:.1f} s)")
+    print(f"sparse accumulation ({threads} threads): {t_acc:.2f} s ({1e6 * t_acc / acc['tracks']:.1f} us/track), "
+          f"M non-zeros {M.nnz} ({M.nnz / n:.0f} per row, {100 * M.nnz / n**2:.3f}% dense), "
+          f"peak RSS {rss0:.0f} -> {rss1:.0f} MB")
+    print(f"sparse LU solve: {t_solve:.2f} s, peak RSS -> {rss2:.0f} MB")
+    d = sol.delta
+    t = np.array([truth[nm][0 if dof == "Tx" else 1] for nm, dof in params])
+    print(f"rms(estimate - truth) {1e3 * np.sqrt(np.mean((d - t) ** 2)):.3f} um (misalignment rms 20 um)")
+    sel = np.linspace(0, n - 1, a.errors).astype(int)
+    t3 = time.perf_counter()
+    import scipy.sparse.linalg as spla
+
+    lu = spla.splu(M.tocsc())
+    E = np.zeros((n, len(sel)))
+    E[sel, np.arange(len(sel))] = 1.0
+    err = np.sqrt(lu.solve(E)[sel, np.arange(len(sel))])
+    t_err = time.perf_counter() - t3
+    print(f"errors of {len(sel)} selected parameters: {t_err:.2f} s (median {1e3 * np.median(err):.2f} um); "
+          f"pull rms of those {np.sqrt(np.mean(((d - t)[sel] / err) ** 2)):.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,794 @@
+"""Millepede-II interoperability: binary records, steering files, pede results.
+
+``kfalign mille`` writes every fitted track as one Millepede-II record (the
+C binary format that Mille.cc writes and pede reads), with a track model for
+which pede, eliminating the local parameters of each record, obtains exactly
+kfalign's normal equations b, M with multiple scattering (theory sections 3-4).
+
+Binary format (Millepede-II documentation: the ``Mille`` class, Mille.cc/Mille.h,
+and the draft manual, section "Writing data files with Mille"; the layout read
+by pede and tools/readMilleBinary.py). A file is a sequence of records, with no
+file header and, for C files, no Fortran record markers. One record:
+
+    int32  nwords                 = 2 n  (float variant) or -2 n (double variant)
+    n      float32 | float64      the real array
+    n      int32                  the integer array
+
+in native byte order. The two arrays are read in pairs (real[i], int[i]):
+
+    i = 0          0.0              0       (the record's error counter: zero)
+    per measurement:
+                   rMeas            0       the residual z = y - f
+                   df/dq_j          j       local derivatives, j = 1..n_local, only the non-zero ones
+                   sigma            0       the measurement's standard deviation (> 0)
+                   df/dp_l          l       global derivatives, l = the global label (> 0), only non-zero
+    special data (optional, once): (0.0, 0), (-n_special, 0), then n_special (float, int) pairs.
+
+A measurement's derivatives are those of the model prediction f (not of the
+residual): pede minimises sum (z - sum_j df/dq_j dq_j - sum_l df/dp_l dp_l)^2 / sigma^2
+and its corrections dp are then kfalign's alignment step delta.
+
+The track model of a record. Local parameters: the state at the first site
+x_0 (D = 4: x, y, tx, ty; D = 5 in a field: + q/p), then, for every transport
+s with non-zero process noise Q_s (x_{s+1} = F_s x_s + b_s + w_s,
+cov(w_s) = Q_s), the kink parameters z_s with w_s = L_s z_s, L_s = U sqrt(lambda)
+from the eigen-decomposition of Q_s (its non-zero eigenvalues; two for
+multiple scattering), z_s ~ N(0, 1). So x_k = Phi_k x_0 + sum_{s<k} Phi_{k,s+1} L_s z_s
++ offsets and, for a hit row a at site k with measurement row h_a:
+
+    rMeas = r_a = m_a - h_a . x_k          (the residual at the fitted track)
+    df/dq  = h_a dx_k/dq                   (x_0 and the kinks before site k)
+    sigma  = sqrt(V_a)
+    df/dp  = -dr_a/dalpha                  (labels: the alignment parameters)
+
+and every kink component is a pseudo-measurement y = 0 of its own local
+parameter: rMeas = -z_s,i (z_s = L_s^+ (x_{s+1} - F_s x_s - b_s) at the fitted
+states), df/dz_s,i = 1, sigma = 1, no globals. The records are written at the
+fitted tracks: the local fit of each record gives zero corrections and its
+chi2 is the track's chi2 (hits and kinks); then pede's reduced matrix
+C_gg - C_gl C_ll^-1 C_lg is M = sum D^T V^-1 (V - H C H^T) V^-1 D and its
+vector -b (the sign of pede's equations C p = g). Measurements come in the
+order of the track's sites: the site's hit rows, then the kink after it.
+
+Global labels: the 1-based index of the free parameter in the order
+kfalign.align uses (for each alignable not fixed, for each of its dofs; the
+alignables of the geometry or the config). Fixed alignables (constraints.fix,
+or fewer than cuts.min_hits hits on accepted tracks, as in kfalign.align)
+have no labels and are left out of every file. Tracks: those kfalign.align
+accumulates (fit status ok, chi2/ndf at most cuts.track_chi2_ndf, default the
+adaptive max(10, 5 x median)); a track without alignment derivatives (all its
+planes fixed) writes no record. Vertex constraints are not written.
+
+Steering files (draft manual, "Text files"), beside the binary FILE (stem = FILE
+without its extension): ``stem_steer.txt`` (``Cfiles``, the binary, the text
+files, ``entries 1 1``: kfalign has already fixed parameters with too few hits,
+``method inversion 1 0.001``, ``end``); ``stem_parameters.txt`` (``Parameter``,
+then ``label 0.0 0.0 ! name.dof`` for every label: variable, initial value 0;
+fixed parameters have no label and are omitted); ``stem_constraints.txt``
+(each Lagrange constraint of the config/geometry, from
+kfalign.moves.mode_constraints, as ``Constraint value`` and ``label factor``
+lines, redundant ones dropped as kfalign.solve does; each survey penalty as
+``Measurement value sigma`` and ``label 1.0``); ``stem_labels.json``
+(``kfalign-mille-labels/1``: the parameters in label order and the start
+deltas). Constraint and survey values are on the corrections: value minus the
+start parameters (the records are written at the start geometry, pede's
+initial values are 0). Run ``cd DIR && pede stem_steer.txt``; read the result
+with ``read_pede_result`` and ``pede_deltas`` (total = compose(start, dp)).
+
+API: ``MilleWriter`` (mille/special/end/kill, like Mille), ``read_mille``
+(iterates the records of a file, each a list of ``MilleMeasurement``),
+``track_record`` (the record of one ``det.track_model`` dict),
+``write_mille`` (geometry + hits -> binary and steering files, ``MilleResult``),
+``write_steering``, ``read_pede_result``, ``pede_deltas``, and for the CLI
+``add_arguments`` / ``run``. Cost: about 0.4 ms per track (one core; the fits in
+Rust, the records in numpy); a VELO track of 40 sites has about 80 local parameters.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import sys
+from dataclasses import dataclass, field
+from typing import Iterator, NamedTuple, Optional, Sequence
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import DOFS, Geometry
+
+__all__ = [
+    "MilleMeasurement",
+    "MilleWriter",
+    "MilleResult",
+    "TrackRecord",
+    "read_mille",
+    "track_record",
+    "write_mille",
+    "write_steering",
+    "read_pede_result",
+    "pede_deltas",
+    "add_arguments",
+    "run",
+]
+
+#: largest label pede accepts (31-bit positive integers)
+MAX_LABEL = 2**31 - 1
+#: an eigenvalue of Q_s below this fraction of its largest is not a kink direction
+KINK_EIGEN_RTOL = 1e-10
+
+LABELS_FORMAT = "kfalign-mille-labels/1"
+
+
+class MilleMeasurement(NamedTuple):
+    """One measurement of a record, as pede reads it."""
+
+    residual: float  # rMeas, z = y - f
+    sigma: float
+    local_labels: np.ndarray  # int32, 1-based local parameter indices
+    local_derivatives: np.ndarray  # df/dq of those
+    global_labels: np.ndarray  # int32 global labels
+    global_derivatives: np.ndarray  # df/dp of those
+
+    def dense_local(self, n_local: int) -> np.ndarray:
+        """The local derivatives as a dense (n_local,) vector."""
+        out = np.zeros(n_local)
+        out[np.asarray(self.local_labels, np.int64) - 1] = self.local_derivatives
+        return out
+
+
+# --------------------------------------------------------------------------------------
+# the binary format
+# --------------------------------------------------------------------------------------
+
+def _real_dtype(double: bool):
+    return np.dtype(np.float64 if double else np.float32)
+
+
+def _encode(reals: np.ndarray, ints: np.ndarray, double: bool) -> bytes:
+    """One record from its real and integer arrays (the leading zero pair included)."""
+    n = len(reals)
+    nwords = 2 * n
+    if nwords > MAX_LABEL:
+        raise ValueError(f"Mille record too long ({n} words)")
+    head = np.array([-nwords if double else nwords], dtype=np.int32)
+    return (head.tobytes() + np.ascontiguousarray(reals, dtype=_real_dtype(double)).tobytes()
+            + np.ascontiguousarray(ints, dtype=np.int32).tobytes())
+
+
+def _check_labels(labels, what: str, upper: int = MAX_LABEL) -> np.ndarray:
+    lab = np.asarray(labels, dtype=np.int64).ravel()
+    if lab.size and (lab.min() < 1 or lab.max() > upper):
+        raise ValueError(f"Mille: {what} must be in 1..{upper}, got {lab.min()}..{lab.max()}")
+    return lab.astype(np.int32)
+
+
+class MilleWriter:
+    """Writes Millepede-II C binary records, with the calls of Mille.cc.
+
+    ``file``: a path (created/truncated) or a binary file object. ``double``:
+    the double-precision variant (negative word count, float64 reals).
+    ``write_zero``: keep zero derivatives (Mille's debugging option; pede is not
+    tested with them). Use as a context manager or call close().
+    """
+
+    def __init__(self, file, double: bool = False, write_zero: bool = False):
+        if hasattr(file, "write"):
+            self._f = file
+            self._own = False
+        else:
+            self._f = open(os.fspath(file), "wb")
+            self._own = True
+        self.double = bool(double)
+        self.write_zero = bool(write_zero)
+        self._dt = _real_dtype(self.double)
+        self.n_records = 0
+        self.n_bytes = 0
+        self._kill()
+
+    def _kill(self):
+        self._reals: list = []
+        self._ints: list = []
+        self._n = 0
+        self._special = False
+
+    def mille(self, local_derivatives, global_derivatives=(), labels=(), residual: float = 0.0,
+              sigma: float = 1.0) -> None:
+        """Add a measurement: dense local derivatives (index i -> local label i + 1),
+        global derivatives with their labels, the residual rMeas and sigma (> 0)."""
+        dl = np.asarray(local_derivatives, dtype=float).ravel()
+        self.add(residual, sigma, np.arange(1, dl.size + 1), dl, labels, global_derivatives)
+
+    def add(self, residual: float, sigma: float, local_labels=(), local_derivatives=(), global_labels=(),
+            global_derivatives=()) -> None:
+        """Add a measurement with sparse local derivatives (1-based local labels)."""
+        ll = _check_labels(local_labels, "local labels")
+        ld = np.asarray(local_derivatives, dtype=float).ravel()
+        gl = _check_labels(global_labels, "global labels")
+        gd = np.asarray(global_derivatives, dtype=float).ravel()
+        if ll.size != ld.size or gl.size != gd.size:
+            raise ValueError("Mille: labels and derivatives differ in length")
+        vals = np.concatenate([[residual, sigma], ld, gd])
+        if not np.all(np.isfinite(vals)):
+            raise ValueError("Mille: residual, sigma and derivatives must be finite")
+        if not sigma > 0:
+            raise ValueError(f"Mille: sigma must be > 0, got {sigma}")
+        ldc = ld.astype(self._dt)
+        gdc = gd.astype(self._dt)
+        if not self.write_zero:  # as Mille: only non-zero derivatives (as stored)
+            kl, kg = ldc != 0, gdc != 0
+            ll, ldc, gl, gdc = ll[kl], ldc[kl], gl[kg], gdc[kg]
+        self._reals += [np.array([residual], self._dt), ldc, np.array([sigma], self._dt), gdc]
+        self._ints += [np.zeros(1, np.int32), ll, np.zeros(1, np.int32), gl]
+        self._n += 1
+
+    def special(self, floats, ints) -> None:
+        """Special data (at most once per record): (0, 0), (-n, 0), then the n pairs."""
+        f = np.asarray(floats, dtype=float).ravel()
+        i = np.asarray(ints, dtype=np.int64).ravel()
+        if f.size != i.size:
+            raise ValueError("Mille.special: floats and ints differ in length")
+        if f.size == 0:
+            return
+        if self._special:
+            raise ValueError("Mille.special: special data already stored for this record")
+        self._special = True
+        self._reals += [np.array([0.0, -float(f.size)], self._dt), f.astype(self._dt)]
+        self._ints += [np.zeros(2, np.int32), i.astype(np.int32)]
+
+    def add_encoded(self, reals: np.ndarray, ints: np.ndarray) -> None:
+        """Append already interleaved pairs (measurements built elsewhere, zeros already suppressed)."""
+        self._reals.append(np.asarray(reals, self._dt))
+        self._ints.append(np.asarray(ints, np.int32))
+        self._n += 1
+
+    def end(self) -> int:
+        """Write the record (if anything was added); returns the bytes written."""
+        if not self._reals:
+            self._kill()
+            return 0
+        reals = np.concatenate([np.zeros(1, self._dt)] + self._reals)
+        ints = np.concatenate([np.zeros(1, np.int32)] + self._ints)
+        data = _encode(reals, ints, self.double)
+        self._f.write(data)
+        self.n_records += 1
+        self.n_bytes += len(data)
+        self._kill()
+        return len(data)
+
+    def kill(self) -> None:
+        """Discard the measurements of the current record."""
+        self._kill()
+
+    def close(self) -> None:
+        if self._own and not self._f.closed:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _decode(reals: np.ndarray, ints: np.ndarray, where: str) -> list:
+    """The measurements of one record's arrays (pede's reading: groups separated by int 0)."""
+    n = len(ints)
+    out = []
+    if n == 0:
+        return out
+    zeros = np.flatnonzero(ints == 0)
+    # zero positions after the error-counter slot
+    zpos = zeros[zeros > 0]
+    k = 0
+    nz = len(zpos)
+    while k < nz:
+        ja = int(zpos[k])
+        if k + 1 >= nz:
+            raise InputError(f"{where}: measurement at word {ja} has no sigma")
+        jb = int(zpos[k + 1])
+        if jb == ja + 1 and reals[jb] < 0:  # special data: (0, 0), (-n, 0), n pairs
+            nsp = int(round(-float(reals[jb])))
+            end = jb + nsp
+            if end >= n:
+                raise InputError(f"{where}: special data run past the end of the record")
+            k += 2
+            while k < nz and zpos[k] <= end:
+                k += 1
+            continue
+        end = int(zpos[k + 2]) if k + 2 < nz else n
+        sigma = float(reals[jb])
+        out.append(MilleMeasurement(residual=float(reals[ja]), sigma=sigma,
+                                    local_labels=ints[ja + 1:jb].copy(), local_derivatives=reals[ja + 1:jb].copy(),
+                                    global_labels=ints[jb + 1:end].copy(),
+                                    global_derivatives=reals[jb + 1:end].copy()))
+        k += 2
+    return out
+
+
+def read_mille(path, with_format: bool = False) -> Iterator[list]:
+    """Iterate the records of a Millepede-II C binary file (float or double variant;
+    both may be mixed). Each record is a list of MilleMeasurement (reals as float64:
+    float32 values are converted exactly). Special data are skipped.
+    with_format: yield (record, double) pairs."""
+    path = os.fspath(path)
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise InputError(f"{path}: cannot read: {e.strerror}") from None
+    with f:
+        irec = 0
+        while True:
+            head = f.read(4)
+            if not head:
+                return
+            if len(head) < 4:
+                raise InputError(f"{path}: truncated record header after record {irec}")
+            nw = int(np.frombuffer(head, np.int32)[0])
+            if nw == 0 or nw % 2:
+                raise InputError(f"{path}: record {irec + 1}: bad word count {nw}")
+            n = abs(nw) // 2
+            dt = _real_dtype(nw < 0)
+            rb = f.read(n * dt.itemsize)
+            ib = f.read(n * 4)
+            if len(rb) < n * dt.itemsize or len(ib) < n * 4:
+                raise InputError(f"{path}: record {irec + 1} is truncated")
+            irec += 1
+            reals = np.frombuffer(rb, dt).astype(np.float64)
+            ints = np.frombuffer(ib, np.int32).copy()
+            rec = _decode(reals, ints, f"{path}: record {irec}")
+            yield (rec, nw < 0) if with_format else rec
+
+
+# --------------------------------------------------------------------------------------
+# the track model of one record
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class TrackRecord:
+    """The record of one track as arrays: one row per measurement (hit rows and kink
+    pseudo-measurements, in site order)."""
+
+    residual: np.ndarray  # (m,)
+    sigma: np.ndarray  # (m,)
+    local: np.ndarray  # (m, n_local) dense df/dq
+    global_labels: np.ndarray  # (m, 6) int, 0: none
+    global_derivatives: np.ndarray  # (m, 6) df/dp
+    is_hit: np.ndarray  # (m,) bool
+    n_kinks: int
+    chi2: float  # sum (residual / sigma)^2: the track's chi2 at the fitted states
+
+    @property
+    def n_local(self) -> int:
+        return self.local.shape[1]
+
+    def encoded(self, double: bool):
+        """(reals, ints) of the measurements, interleaved as in a record (zeros suppressed)."""
+        dt = _real_dtype(double)
+        m, nl = self.local.shape
+        vals = np.concatenate([self.residual[:, None], self.local, self.sigma[:, None], self.global_derivatives],
+                              axis=1).astype(dt)
+        ints = np.zeros(vals.shape, np.int32)
+        ints[:, 1:1 + nl] = np.arange(1, nl + 1, dtype=np.int32)
+        ints[:, 2 + nl:] = self.global_labels
+        keep = vals != 0
+        keep[:, 0] = True
+        keep[:, 1 + nl] = True
+        keep[:, 2 + nl:] &= self.global_labels > 0
+        return vals[keep], ints[keep]
+
+    def measurements(self) -> list:
+        out = []
+        for a in range(len(self.residual)):
+            nzl = np.flatnonzero(self.local[a])
+            g = np.flatnonzero((self.global_labels[a] > 0) & (self.global_derivatives[a] != 0))
+            out.append(MilleMeasurement(float(self.residual[a]), float(self.sigma[a]), (nzl + 1).astype(np.int32),
+                                        self.local[a, nzl], self.global_labels[a, g].astype(np.int32),
+                                        self.global_derivatives[a, g]))
+        return out
+
+
+def track_record(model: dict) -> TrackRecord:
+    """The record of one fitted track from ``det.track_model(...)`` (status 0)."""
+    if int(model["status"]) != 0:
+        raise ValueError("track_record: the track fit failed")
+    if "b" not in model:
+        raise ValueError("track_record: the track model has no transport offsets 'b' (rebuild kfalign's extension)")
+    x = np.asarray(model["states"], float)
+    n, D = x.shape
+    ns = max(n - 1, 0)
+    F = np.asarray(model["F"], float).reshape(ns, D, D)
+    Q = np.asarray(model["Q"], float).reshape(ns, D, D)
+    bvec = np.asarray(model["b"], float).reshape(ns, D)
+    # kinks: w_s = L_s z_s over the non-zero eigenvalues of Q_s (row-major: by transport, then eigenvector)
+    if ns:
+        lam, U = np.linalg.eigh(0.5 * (Q + np.swapaxes(Q, 1, 2)))
+        lmax = lam.max(axis=1, keepdims=True)
+        ks, ke = np.nonzero((lmax > 0) & (lam > KINK_EIGEN_RTOL * lmax))
+        sq = np.sqrt(lam[ks, ke])
+        Uk = U[ks, :, ke]  # (nk, D) unit eigenvectors
+        wfit = x[1:] - np.einsum("sij,sj->si", F, x[:-1]) - bvec  # fitted w_s
+        z = np.einsum("kd,kd->k", Uk, wfit[ks]) / sq  # z = L^+ w
+    else:
+        ks = np.zeros(0, np.int64)
+        sq = z = np.zeros(0)
+        Uk = np.zeros((0, D))
+    nk = len(ks)
+    nloc = D + nk
+    # J_k = dx_k / d(local parameters): J_0 = [1, 0], J_{s+1} = F_s J_s + (L_s in the columns of z_s)
+    E = np.zeros((n, D, nloc))
+    E[0, :, :D] = np.eye(D)
+    E[ks + 1, :, D + np.arange(nk)] = Uk * sq[:, None]
+    # the affine recurrence as a parallel prefix scan (log2 n batched steps): after the step
+    # with distance d, J[k] = sum_{k-2d < j <= k} Phi_{k,j} E_j and A[k] = Phi_{k,k-2d} (0 before site 0)
+    J = E
+    A = np.zeros((n, D, D))
+    A[1:] = F
+    d = 1
+    while d < n:
+        Jn = np.matmul(A[d:], J[:-d])
+        Jn += J[d:]
+        A[d:] = np.matmul(A[d:], A[:-d])
+        J[d:] = Jn
+        d *= 2
+    h = np.asarray(model["h"], float)
+    V = np.asarray(model["V"], float)
+    r = np.asarray(model["residual"], float)
+    site = np.asarray(model["row_site"], np.int64)
+    dal = np.asarray(model["dalpha"], float)
+    dix = np.asarray(model["dalpha_index"], np.int64)
+    nr = len(r)
+    m = nr + nk
+    res = np.concatenate([r, -z])
+    sig = np.concatenate([np.sqrt(V), np.ones(nk)])
+    loc = np.zeros((m, nloc))
+    if nr:
+        loc[:nr] = np.einsum("ad,adl->al", h, J[site])
+    loc[nr + np.arange(nk), D + np.arange(nk)] = 1.0
+    glab = np.zeros((m, 6), np.int64)
+    gder = np.zeros((m, 6))
+    glab[:nr] = np.where(dix >= 0, dix + 1, 0)
+    gder[:nr] = np.where(dix >= 0, -dal, 0.0)
+    # order: per site, its hit rows, then the kink of the transport after it
+    order = np.argsort(np.concatenate([2 * site, 2 * ks + 1]), kind="stable")
+    is_hit = np.arange(m) < nr
+    return TrackRecord(residual=res[order], sigma=sig[order], local=loc[order], global_labels=glab[order],
+                       global_derivatives=gder[order], is_hit=is_hit[order], n_kinks=int(len(np.unique(ks))),
+                       chi2=float(np.sum((res / sig) ** 2)))
+
+
+# --------------------------------------------------------------------------------------
+# geometry + hits -> records and steering files
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class MilleResult:
+    """What write_mille wrote."""
+
+    path: str
+    parameters: list  # [(name, dof)]: label = index + 1
+    n_records: int
+    n_measurements: int
+    tracks_used: int  # tracks accepted as kfalign.align would (records + tracks without derivatives)
+    track_status: dict
+    chi2: float  # of the accepted tracks
+    ndf: int
+    chi2_ndf_cut: float
+    fixed_low_hits: list
+    constraints: list  # kfalign.solve.Constraint on the corrections (value minus row . start)
+    survey: list  # kfalign.solve.Survey on the corrections
+    alpha0: np.ndarray  # start parameters
+    files: dict = field(default_factory=dict)  # steering, parameters, constraints, labels
+    double: bool = False
+    notes: list = field(default_factory=list)
+
+    @property
+    def labels(self) -> dict:
+        return {f"{n}.{d}": i + 1 for i, (n, d) in enumerate(self.parameters)}
+
+
+def _binary_name_ok(path: str) -> None:
+    ext = os.path.splitext(os.path.basename(path))[1].lower()
+    if "tx" in ext or "xt" in ext:
+        raise InputError(f"{path}: pede takes a file whose extension contains 'tx' or 'xt' for a text file; "
+                         f"name the binary e.g. .bin or .dat")
+
+
+def _sidecars(stem: str) -> dict:
+    return {"steering": stem + "_steer.txt", "parameters": stem + "_parameters.txt",
+            "constraints": stem + "_constraints.txt", "labels": stem + "_labels.json"}
+
+
+def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: Optional[dict] = None,
+                double: bool = False, steering: bool = True, threads: Optional[int] = None,
+                log=None) -> MilleResult:
+    """Write one Millepede-II record per accepted track of ``hits`` (and the steering
+    files beside ``path`` unless ``steering`` is false); see the module docstring.
+
+    dofs / config (AlignConfig): as for kfalign.align (alignables, fix, Lagrange and
+    survey constraints, cuts, fit options). start: name -> 6 start deltas (the records
+    are then written at that geometry). double: the double-precision variant.
+    """
+    from . import align as A
+    from . import moves
+    from . import solve as solver
+    from .fit import build_detector
+
+    log = log or (lambda s: None)
+    path = os.fspath(path)
+    _binary_name_ok(path)
+    config = copy.deepcopy(config) if config is not None else A.AlignConfig()
+    if dofs is not None:
+        config.dofs = A._dof_list(dofs, "dofs")
+    notes = []
+    if config.vertex is not None:
+        notes.append("vertex constraints are not written to Millepede records (tracks are written alone)")
+        log(notes[-1])
+    if config.local:
+        notes.append("solver.local has no meaning for Millepede records (ignored)")
+    alignables = A._alignables(geometry, config)
+    geo_al = copy.copy(geometry)
+    geo_al.alignables = alignables
+    names = [a.name for a in alignables]
+    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
+    unknown = [f for f in fix if f not in names]
+    if unknown:
+        raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
+    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
+    deltas = {n: np.zeros(6) for n in names}
+    for n, v in (start or {}).items():
+        if n not in deltas:
+            raise InputError(f"start constants: unknown alignable {n!r}")
+        deltas[n] = np.asarray(v, float).reshape(6).copy()
+    cur = moves.apply_deltas(geo_al, deltas, frames=frames)
+    backend = A.LocalBackend(geometry, hits, config.fit, threads)
+    if config.max_chi2_ndf is not None:
+        cut = float(config.max_chi2_ndf)
+    else:
+        cut = max(10.0, 5.0 * backend.median_chi2_ndf(cur))
+    fixed = set(fix)
+    fixed_low_hits: list = []
+    det = build_detector(cur)
+    core_kw = config.fit.core_kwargs()
+    plane, mm, sg, off, pp, qq = backend.hit_args
+    tmp = f"{path}.tmp{os.getpid()}"
+
+    def one_pass(params):
+        spec = A._spec_arrays(cur, alignables, frames, params)
+        plane_al = spec[0]
+        hits_al = np.zeros(len(alignables), np.int64)
+        status = np.zeros(len(A.TRACK_STATUS), np.int64)
+        stats = {"records": 0, "measurements": 0, "tracks": 0, "chi2": 0.0, "ndf": 0}
+        with open(tmp, "wb") as f, MilleWriter(f, double=double) as w:
+            for t in range(len(off) - 1):
+                a, b = off[t], off[t + 1]
+                try:
+                    mdl = det.track_model(plane[a:b], mm[a:b], sg[a:b], float(pp[t]), float(qq[t]), *spec, **core_kw)
+                except ValueError:
+                    status[7] += 1  # no derivative: track parallel to a plane
+                    continue
+                st = int(mdl["status"])
+                if st != 0:
+                    status[st] += 1
+                    continue
+                ndf = int(mdl["ndf"])
+                if ndf > 0 and float(mdl["chi2"]) / ndf > cut:
+                    status[6] += 1
+                    continue
+                status[0] += 1
+                stats["tracks"] += 1
+                stats["chi2"] += float(mdl["chi2"])
+                stats["ndf"] += ndf
+                rs = np.unique(np.asarray(mdl["row_site"], np.int64))
+                al = plane_al[np.asarray(mdl["site_plane"], np.int64)[rs]]
+                np.add.at(hits_al, al[al >= 0], 1)
+                if not np.any(np.asarray(mdl["dalpha_index"]) >= 0):
+                    continue
+                rec = track_record(mdl)
+                reals, ints = rec.encoded(double)
+                if not np.all(np.isfinite(reals)):
+                    status[0] -= 1
+                    status[3] += 1  # numerical failure
+                    stats["tracks"] -= 1
+                    stats["chi2"] -= float(mdl["chi2"])
+                    stats["ndf"] -= ndf
+                    continue
+                w.add_encoded(reals, ints)
+                w.end()
+                stats["records"] += 1
+                stats["measurements"] += len(rec.residual)
+        return hits_al, status, stats
+
+    params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
+    if not params:
+        raise InputError("nothing to align: every alignable is fixed or has no free dofs")
+    try:
+        hits_al, status, stats = one_pass(params)
+        counts = dict(zip(names, hits_al))
+        low = [n for n in names if n not in fixed and counts[n] < config.min_hits and any(p[0] == n for p in params)]
+        if low:
+            fixed.update(low)
+            fixed_low_hits.extend(low)
+            log(f"fixed {len(low)} alignable(s) with fewer than {config.min_hits} hits: {', '.join(low)}")
+            params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
+            if not params:
+                raise InputError("nothing to align: every alignable has too few hits")
+            hits_al, status, stats = one_pass(params)
+        alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
+        # the sets of the constraints are selected among the alignables in use (the config's, if it has any);
+        # redundant ones are dropped and contradictory ones raise, as in kfalign.solve
+        cons, surv = A._constraints(geometry, geo_al, alignables, params, config, fixed)
+        _, _, kept, _, cnotes, _ = solver._prepare_constraints(cons, len(params), alpha0)
+        notes.extend(cnotes)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+    cons_corr = [solver.Constraint(name=cons[k].name, row=np.asarray(cons[k].row, float).copy(),
+                                   value=float(cons[k].value - np.dot(cons[k].row, alpha0))) for k in kept]
+    surv_corr = [solver.Survey(param_index=s.param_index, value=float(s.value - alpha0[s.param_index]),
+                               sigma=float(s.sigma)) for s in surv]
+    counts = {A.TRACK_STATUS[k]: int(c) for k, c in enumerate(status) if c}
+    if backend.n_bad_input:
+        counts["bad input"] = int(backend.n_bad_input)
+    res = MilleResult(path=path, parameters=params, n_records=stats["records"], n_measurements=stats["measurements"],
+                      tracks_used=stats["tracks"], track_status=counts, chi2=stats["chi2"], ndf=stats["ndf"],
+                      chi2_ndf_cut=cut, fixed_low_hits=fixed_low_hits, constraints=cons_corr, survey=surv_corr,
+                      alpha0=alpha0, double=bool(double), notes=notes)
+    if steering:
+        res.files = write_steering(path, params, cons_corr, surv_corr, start=deltas if start else None)
+    return res
+
+
+def _num(x: float) -> str:
+    return repr(float(x))  # the shortest text that reads back to the same double
+
+
+def _atomic_text(path: str, text: str) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_steering(binary, parameters: Sequence, constraints: Sequence = (), survey: Sequence = (),
+                   start: Optional[dict] = None, method: str = "inversion 1 0.001", prefix=None) -> dict:
+    """Write the pede steering, parameter, constraint and label files for ``binary``
+    (see the module docstring); returns {kind: path}. ``constraints``: objects with
+    name, row (over ``parameters``), value (on the corrections); ``survey``: with
+    param_index, value, sigma. ``prefix``: the files' stem (default: the binary's)."""
+    binary = os.fspath(binary)
+    files = _sidecars(os.fspath(prefix) if prefix is not None else os.path.splitext(binary)[0])
+    params = [tuple(p) for p in parameters]
+    base = os.path.dirname(os.path.abspath(files["steering"]))
+
+    def rel(p):
+        return os.path.relpath(os.path.abspath(p), base)
+
+    lines = ["Parameter  ! kfalign: label, initial value, pre-sigma (0: variable)"]
+    for i, (n, d) in enumerate(params):
+        lines.append(f"{i + 1:d} 0.0 0.0 ! {n}.{d}")
+    _atomic_text(files["parameters"], "\n".join(lines) + "\n")
+    out = {"steering": files["steering"], "parameters": files["parameters"], "labels": files["labels"]}
+    clines = []
+    for c in constraints:
+        row = np.asarray(c.row, float)
+        clines.append(f"Constraint {_num(c.value)} ! {c.name}")
+        for j in np.flatnonzero(row):
+            clines.append(f"{j + 1:d} {_num(row[j])} ! {params[j][0]}.{params[j][1]}")
+    for s in survey:
+        i = int(s.param_index)
+        clines.append(f"Measurement {_num(s.value)} {_num(s.sigma)} ! survey of {params[i][0]}.{params[i][1]}")
+        clines.append(f"{i + 1:d} 1.0")
+    if clines:
+        _atomic_text(files["constraints"], "\n".join(clines) + "\n")
+        out["constraints"] = files["constraints"]
+    elif os.path.exists(files["constraints"]):
+        os.remove(files["constraints"])
+    steer = ["! kfalign mille: Millepede-II steering file; run: pede " + os.path.basename(files["steering"]),
+             "Cfiles", rel(binary), rel(files["parameters"])]
+    if "constraints" in out:
+        steer.append(rel(files["constraints"]))
+    # pede's default entries cut (25) would fix more parameters than kfalign's cuts.min_hits did
+    steer += ["", "entries 1 1  ! parameters with too few hits are already fixed (left out) by kfalign",
+              f"method {method}", "end"]
+    _atomic_text(files["steering"], "\n".join(steer) + "\n")
+    lab = {"format": LABELS_FORMAT, "binary": os.path.basename(binary),
+           "parameters": [f"{n}.{d}" for n, d in params],
+           "start": {n: [float(x) for x in v] for n, v in (start or {}).items()}}
+    _atomic_text(files["labels"], json.dumps(lab, indent=1) + "\n")
+    return out
+
+
+def read_pede_result(path) -> dict:
+    """pede's millepede.res: label -> (value, error) (error NaN where pede gives none,
+    e.g. fixed parameters or methods without errors)."""
+    out = {}
+    try:
+        with open(os.fspath(path)) as f:
+            lines = f.readlines()
+    except OSError as e:
+        raise InputError(f"{path}: cannot read: {e.strerror}") from None
+    for ln in lines:
+        s = ln.split("!")[0].split()
+        if not s or not s[0].lstrip("-").isdigit():
+            continue
+        label = int(s[0])
+        value = float(s[1])
+        err = float(s[4]) if len(s) >= 5 else float("nan")
+        out[label] = (value, err)
+    return out
+
+
+def pede_deltas(result, parameters, start: Optional[dict] = None) -> dict:
+    """name -> 6-vector of total deltas from a pede result (read_pede_result's dict or a
+    path) for the labelled ``parameters``: compose(start, correction)."""
+    from . import moves
+
+    if not isinstance(result, dict):
+        result = read_pede_result(result)
+    step: dict = {}
+    for i, p in enumerate(moves.parse_params(parameters)):
+        n, d = p
+        v = result.get(i + 1, (0.0, float("nan")))[0]
+        step.setdefault(n, np.zeros(6))[DOFS.index(d)] = v
+    out = {}
+    names = set(step) | set(start or {})
+    for n in names:
+        s0 = np.asarray((start or {}).get(n, np.zeros(6)), float)
+        out[n] = moves.compose(s0, step.get(n, np.zeros(6)))
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# command line
+# --------------------------------------------------------------------------------------
+
+def add_arguments(parser) -> None:
+    """The options of `kfalign mille`."""
+    parser.add_argument("--geometry", required=True, help="geometry file (YAML or JSON)")
+    parser.add_argument("--hits", required=True, nargs="+", help="hits table(s): Parquet or ROOT")
+    parser.add_argument("--out", required=True,
+                        help="Millepede-II binary (e.g. mp2.bin); the steering files are written beside it")
+    parser.add_argument("--config", default=None, help="align YAML: alignables, dofs, constraints, cuts, fit")
+    parser.add_argument("--dofs", default=None, help="restrict the free dofs of every alignable, e.g. Tx,Ty,Rz")
+    parser.add_argument("--double", action="store_true", help="double-precision records (default float)")
+    parser.add_argument("--start", default=None, help="constants file: write the records at these deltas")
+    parser.add_argument("--no-steering", action="store_true", help="write only the binary")
+    parser.add_argument("--threads", type=int, default=None, help="threads of the pre-fit for the chi2 cut")
+
+
+def run(args) -> int:
+    from .align import AlignConfig
+    from .io import read_constants, read_geometry, read_hits
+
+    geo = read_geometry(args.geometry)
+    cfg = AlignConfig.from_yaml(args.config) if args.config else AlignConfig()
+    parts = [read_hits(h, geometry=geo) for h in args.hits]
+    if len(parts) == 1:
+        hits = parts[0]
+    else:
+        from .cli import _concat_hits
+
+        hits = _concat_hits(parts)
+    start = None
+    if args.start:
+        c = read_constants(args.start)
+        start = {n: [v["delta"].get(d, 0.0) for d in DOFS] for n, v in c["alignables"].items()}
+    res = write_mille(geo, hits, args.out, dofs=args.dofs, config=cfg, start=start, double=args.double,
+                      steering=not args.no_steering, threads=args.threads, log=lambda s: print(s, file=sys.stderr))
+    print(f"wrote {res.n_records} records ({res.n_measurements} measurements, "
+          f"{'double' if res.double else 'float'}) with {len(res.parameters)} global labels to {res.path}")
+    print(f"tracks: {res.tracks_used} used, chi2/ndf {res.chi2 / max(res.ndf, 1):.4f} (cut {res.chi2_ndf_cut:.3g}); "
+          + ", ".join(f"{k}: {v}" for k, v in res.track_status.items()))
+    if res.fixed_low_hits:
+        print(f"fixed for too few hits: {', '.join(res.fixed_low_hits)}")
+    for n in res.notes:
+        print(f"note: {n}")
+    if res.files:
+        print(f"{len(res.constraints)} constraints, {len(res.survey)} survey measurements; steering: "
+              f"{res.files['steering']}")
+        print(f"run: cd {os.path.dirname(os.path.abspath(res.files['steering']))} && pede "
+              f"{os.path.basename(res.files['steering'])}")
+    return 0

@@ -1,0 +1,387 @@
+"""Millepede-II records: the binary layout, round trips, and pede's normal equations
+rebuilt from the records read back against kfalign's accumulated b and M."""
+import argparse
+import json
+import struct
+
+import numpy as np
+import pytest
+
+from kfalign import mille, moves, scenarios
+from kfalign import simulate as S
+from kfalign.align import AlignConfig, LocalBackend, _spec_arrays, align
+from kfalign.errors import InputError
+from kfalign.fit import FitOptions, build_detector, prepare
+from kfalign.io import write_geometry, write_hits
+
+
+# --------------------------------------------------------------------------------------
+# the format
+# --------------------------------------------------------------------------------------
+
+def test_tiny_record_bytes_follow_the_mille_layout(tmp_path):
+    # one measurement: rMeas 0.5, local derivatives (1, 0, 2) -> the zero is suppressed,
+    # sigma 0.25, global derivative -3 with label 7; a second record: two measurements
+    p = tmp_path / "t.bin"
+    with mille.MilleWriter(p) as w:
+        w.mille([1.0, 0.0, 2.0], [-3.0], [7], residual=0.5, sigma=0.25)
+        w.end()
+        w.end()  # nothing stored: no record (as Mille::end)
+        w.mille([0.0, 4.0], [], [], residual=-1.5, sigma=2.0)
+        w.mille([1.0], [0.5, 0.0], [3, 9], residual=0.0, sigma=1.0)
+        w.end()
+    # pairs of record 1: (0,0) (0.5,0) (1,1) (2,3) (0.25,0) (-3,7): 6 pairs, 12 words
+    r1 = struct.pack("<i", 12) + struct.pack("<6f", 0.0, 0.5, 1.0, 2.0, 0.25, -3.0) + struct.pack("<6i", 0, 0, 1, 3, 0, 7)
+    # record 2: (0,0) (-1.5,0) (4,2) (2,0) | (0,0) (1,1) (1,0) (0.5,3): 8 pairs
+    r2 = (struct.pack("<i", 16) + struct.pack("<8f", 0.0, -1.5, 4.0, 2.0, 0.0, 1.0, 1.0, 0.5)
+          + struct.pack("<8i", 0, 0, 2, 0, 0, 1, 0, 3))
+    assert p.read_bytes() == r1 + r2
+    # double variant: negative word count, float64 reals, int32 labels
+    q = tmp_path / "d.bin"
+    with mille.MilleWriter(q, double=True) as w:
+        w.mille([1.0, 0.0, 2.0], [-3.0], [7], residual=0.5, sigma=0.25)
+        w.end()
+    d1 = struct.pack("<i", -12) + struct.pack("<6d", 0.0, 0.5, 1.0, 2.0, 0.25, -3.0) + struct.pack("<6i", 0, 0, 1, 3, 0, 7)
+    assert q.read_bytes() == d1
+    recs = list(mille.read_mille(p))
+    assert len(recs) == 2 and len(recs[0]) == 1 and len(recs[1]) == 2
+    m = recs[1][1]
+    assert (m.residual, m.sigma) == (0.0, 1.0)
+    assert list(m.local_labels) == [1] and list(m.global_labels) == [3] and list(m.global_derivatives) == [0.5]
+
+
+def test_writer_rejects_bad_input(tmp_path):
+    with mille.MilleWriter(tmp_path / "x.bin") as w:
+        with pytest.raises(ValueError):
+            w.mille([1.0], [1.0], [0], residual=0.1, sigma=1.0)  # label 0
+        with pytest.raises(ValueError):
+            w.mille([1.0], [], [], residual=0.1, sigma=0.0)
+        with pytest.raises(ValueError):
+            w.mille([np.nan], [], [], residual=0.1, sigma=1.0)
+    with pytest.raises(InputError):
+        mille.write_mille(S.telescope(n_planes=6), None, tmp_path / "x.txt")
+
+
+def _random_records(rng, n_rec, n_meas, n_loc, n_glob):
+    recs = []
+    for _ in range(n_rec):
+        rec = []
+        for _ in range(n_meas):
+            loc = rng.normal(size=n_loc) * (rng.random(n_loc) < 0.6)
+            ng = int(rng.integers(0, 5))
+            lab = rng.choice(np.arange(1, n_glob + 1), size=ng, replace=False)
+            gder = rng.normal(size=ng) * 10.0 ** rng.integers(-6, 3, size=ng)
+            rec.append((loc, gder, lab, rng.normal() * 1e-2, rng.uniform(1e-3, 1.0)))
+        recs.append(rec)
+    return recs
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_round_trip_many_measurements(tmp_path, double):
+    rng = np.random.default_rng(1)
+    recs = _random_records(rng, 20, 300, 40, 5000)
+    p = tmp_path / "r.bin"
+    with mille.MilleWriter(p, double=double) as w:
+        for k, rec in enumerate(recs):
+            for loc, gder, lab, r, s in rec:
+                w.mille(loc, gder, lab, residual=r, sigma=s)
+            if k == 3:
+                w.special([1.5, -2.0], [4, 0])  # skipped by the reader
+            w.end()
+    cast = (lambda x: np.asarray(x, float)) if double else (lambda x: np.asarray(x, np.float32).astype(float))
+    back = list(mille.read_mille(p, with_format=True))
+    assert len(back) == len(recs)
+    for rec, (got, dbl) in zip(recs, back):
+        assert dbl == double
+        assert len(got) == len(rec)
+        for (loc, gder, lab, r, s), m in zip(rec, got):
+            assert m.residual == cast(r) and m.sigma == cast(s)
+            nz = np.flatnonzero(cast(loc))
+            assert np.array_equal(m.local_labels, nz + 1)
+            assert np.array_equal(m.local_derivatives, cast(loc)[nz])
+            np.testing.assert_array_equal(m.dense_local(len(loc)), cast(loc))
+            keep = cast(gder) != 0
+            assert np.array_equal(m.global_labels, lab[keep])
+            assert np.array_equal(m.global_derivatives, cast(gder)[keep])
+
+
+def test_truncated_file_is_an_input_error(tmp_path):
+    p = tmp_path / "r.bin"
+    with mille.MilleWriter(p) as w:
+        w.mille([1.0, 2.0], [1.0], [5], residual=0.1, sigma=1.0)
+        w.end()
+    data = p.read_bytes()
+    (tmp_path / "cut.bin").write_bytes(data[:-3])
+    with pytest.raises(InputError, match="truncated"):
+        list(mille.read_mille(tmp_path / "cut.bin"))
+
+
+# --------------------------------------------------------------------------------------
+# pede's normal equations from the records (the independent truth)
+# --------------------------------------------------------------------------------------
+
+def _pede_system(path, n_par):
+    """The global system C p = g that pede builds: per record the local least-squares
+    fit, then C_gg - C_gl C_ll^-1 C_lg and g_g - C_gl C_ll^-1 g_l, summed over records."""
+    C = np.zeros((n_par, n_par))
+    g = np.zeros(n_par)
+    chi2 = []
+    corr = []
+    for rec in mille.read_mille(path):
+        nl = max(int(m.local_labels.max()) for m in rec if len(m.local_labels))
+        Al = np.zeros((len(rec), nl))
+        Ag = np.zeros((len(rec), n_par))
+        z = np.array([m.residual for m in rec])
+        w = np.array([1.0 / m.sigma ** 2 for m in rec])
+        for i, m in enumerate(rec):
+            Al[i, m.local_labels - 1] = m.local_derivatives
+            np.add.at(Ag[i], m.global_labels - 1, m.global_derivatives)
+        Cll = Al.T @ (w[:, None] * Al)
+        Clg = Al.T @ (w[:, None] * Ag)
+        X = np.linalg.solve(Cll, np.column_stack([Clg, Al.T @ (w * z)]))
+        C += Ag.T @ (w[:, None] * Ag) - Clg.T @ X[:, :n_par]
+        g += Ag.T @ (w * z) - Clg.T @ X[:, n_par]
+        corr.append(np.abs(X[:, n_par]).max())
+        chi2.append(float(np.sum(w * z * z)))
+    return C, g, np.array(chi2), np.array(corr)
+
+
+def _parse_constraints(path, n_par):
+    """Constraint blocks (rows, values) and Measurement blocks (rows, values, sigmas)."""
+    cons, meas = [], []
+    cur = None
+    for ln in open(path):
+        s = ln.split("!")[0].split()
+        if not s:
+            continue
+        if s[0].lower() == "constraint":
+            cur = [np.zeros(n_par), float(s[1])]
+            cons.append(cur)
+        elif s[0].lower() == "measurement":
+            cur = [np.zeros(n_par), float(s[1]), float(s[2])]
+            meas.append(cur)
+        else:
+            cur[0][int(s[0]) - 1] += float(s[1])
+    return cons, meas
+
+
+def _cases(name):
+    if name == "telescope":
+        geo = S.telescope(n_planes=8)
+        truth = moves.random_misalignment(geo, {"Tx": 0.03, "Ty": 0.03, "Rz": 1e-3}, seed=5, exclude=("mod00", "mod07"))
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=1.0)
+        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"], fix=["mod00", "mod07"])
+    elif name == "tilted":
+        # tilted pixels, all six dofs, scattering: Lagrange constraints on global modes, a survey penalty
+        geo = S.telescope(n_planes=7, tilt=(0.2, -0.1))
+        truth = moves.random_misalignment(geo, {"Tx": 0.02, "Ty": 0.02, "Rz": 1e-3}, seed=5, exclude=("mod00", "mod06"))
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=2.0, divergence=0.05)
+        cfg = AlignConfig(fix=["mod00", "mod06"], lagrange=[{"alignables": "all", "modes": ["Tz", "Rx", "Ry", "Szz"]}],
+                          survey=[{"alignables": "mod03", "dofs": ["Tx"], "value": 0.01, "sigma": 0.05}])
+    elif name == "velo":
+        # R and phi sensors (non-linear measurements, iterated fits) in module alignables
+        geo = scenarios.with_alignables(S.velo(n_stations=5), "modules")
+        truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=5)
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 1500, seed=6, kind="vertex")
+        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"],
+                          lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Rz", "Szx", "Szy"]}])
+    elif name == "field":
+        geo = S.telescope(n_planes=8, field=(0.0, 1.0, 0.0))
+        truth = moves.random_misalignment(geo, {"Tx": 0.03, "Ty": 0.03}, seed=5, exclude=("mod00", "mod07"))
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=2.0)
+        cfg = AlignConfig(dofs=["Tx", "Ty"], fix=["mod00", "mod03", "mod07"])
+    return geo, hits, cfg
+
+
+@pytest.mark.parametrize("case", ["telescope", "tilted", "velo", "field"])
+def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
+    geo, hits, cfg = _cases(case)
+    # tilted: records written at start deltas (constraint and survey values shift to the corrections)
+    start = {"mod02": [0.004, -0.003, 0.01, 2e-4, -1e-4, 3e-4], "mod04": [-0.002, 0.0, 0.0, 0.0, 0.0, 1e-4]} \
+        if case == "tilted" else None
+    path = tmp_path / "mp2.bin"
+    res = mille.write_mille(geo, hits, path, config=cfg, double=True, start=start)
+    params = res.parameters
+    n = len(params)
+    assert res.n_records > 50
+    # kfalign's normal equations on the same tracks (same cut)
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    cur = moves.apply_deltas(geo, start or {}, frames=frames)
+    acc = LocalBackend(geo, hits, cfg.fit).accumulate(cur, _spec_arrays(cur, geo.alignables, frames, params), n,
+                                                       res.chi2_ndf_cut, False)
+    assert acc["tracks"] == res.tracks_used
+    C, g, chi2, corr = _pede_system(path, n)
+    # the local fit of every record at the written (fitted) track: no correction
+    assert corr.max() < 1e-6
+    scale_M, scale_b = np.abs(acc["M"]).max(), np.abs(acc["b"]).max()
+    assert np.abs(C - acc["M"]).max() < 1e-8 * scale_M
+    assert np.abs(g + acc["b"]).max() < 1e-8 * scale_b  # pede: C p = g with g = -b
+    if res.tracks_used == res.n_records:  # every track has derivatives: chi2 of hits and kinks
+        assert abs(chi2.sum() - acc["chi2"]) < 1e-8 * acc["chi2"]
+
+    # solving pede's system with the written constraints and survey gives kfalign's step
+    files = res.files
+    cons, meas = _parse_constraints(files["constraints"], n) if "constraints" in files else ([], [])
+    for row, y, s in meas:
+        C = C + np.outer(row, row) / s ** 2
+        g = g + row * y / s ** 2
+    k = len(cons)
+    K = np.zeros((n + k, n + k))
+    K[:n, :n] = C
+    rhs = np.concatenate([g, [v for _, v in cons]])
+    for j, (row, _) in enumerate(cons):
+        K[n + j, :n] = row
+        K[:n, n + j] = row
+    p = np.linalg.solve(K, rhs)[:n]
+    ref = align(geo, hits, config=cfg, iterations=1, start=start)
+    assert ref.parameters == params
+    got = mille.pede_deltas({i + 1: (v, 0.0) for i, v in enumerate(p)}, params, start=start)
+    want = moves.params_from_deltas(params, ref.deltas)
+    step = want - res.alpha0
+    assert np.abs(moves.params_from_deltas(params, got) - want).max() < 1e-6 * np.abs(step).max()
+
+
+def test_record_chi2_and_zero_local_correction_per_track():
+    # strong scattering, tilted pixels: each record's chi2 at the fitted track is the
+    # track's chi2 (hits + kinks) and the local normal equations vanish there
+    geo = S.telescope(n_planes=9, tilt=(0.15, 0.1), x_over_x0=0.02)
+    hits, _ = S.simulate_tracks(geo, 40, seed=3, momentum=0.5)
+    params = [(a.name, d) for a in geo.alignables[1:] for d in ("Tx", "Ty", "Rz")]
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    prep = prepare(geo, hits, FitOptions())
+    det = build_detector(geo)
+    n_done = 0
+    for t in range(len(prep.event)):
+        a, b = prep.offsets[t], prep.offsets[t + 1]
+        mdl = det.track_model(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], float(prep.p[t]), float(prep.q[t]),
+                              *spec, **FitOptions().core_kwargs())
+        if mdl["status"] != 0:
+            continue
+        rec = mille.track_record(mdl)
+        n_site = len(mdl["site_z"])
+        assert rec.n_kinks == n_site - 1  # every plane scatters
+        assert rec.n_local == 4 + 2 * rec.n_kinks
+        assert abs(rec.chi2 - mdl["chi2"]) < 1e-9 * max(mdl["chi2"], 1.0)
+        w = 1.0 / rec.sigma ** 2
+        gl = rec.local.T @ (w * rec.residual)
+        Cll = rec.local.T @ (w[:, None] * rec.local)
+        dq = np.linalg.solve(Cll, gl)
+        assert np.abs(dq).max() < 1e-8
+        # the measurements as written (sparse) are those of the arrays
+        ms = rec.measurements()
+        assert sum(m.local_labels.size for m in ms) == np.count_nonzero(rec.local)
+        n_done += 1
+    assert n_done > 30
+
+
+def test_float_records_give_the_normal_equations_to_float_precision(tmp_path):
+    geo, hits, cfg = _cases("telescope")
+    rd = mille.write_mille(geo, hits, tmp_path / "d.bin", config=cfg, double=True, steering=False)
+    rf = mille.write_mille(geo, hits, tmp_path / "f.bin", config=cfg, double=False, steering=False)
+    assert rf.files == {} and not (tmp_path / "f_steer.txt").exists()
+    n = len(rd.parameters)
+    Cd, gd, _, _ = _pede_system(tmp_path / "d.bin", n)
+    Cf, gf, _, _ = _pede_system(tmp_path / "f.bin", n)
+    assert np.abs(Cf - Cd).max() < 1e-4 * np.abs(Cd).max()
+    assert np.abs(gf - gd).max() < 1e-3 * np.abs(gd).max()
+    assert (tmp_path / "f.bin").stat().st_size < (tmp_path / "d.bin").stat().st_size
+
+
+# --------------------------------------------------------------------------------------
+# steering, parameter and constraint files; pede results; the CLI
+# --------------------------------------------------------------------------------------
+
+def test_steering_parameter_and_constraint_files(tmp_path):
+    geo, hits, cfg = _cases("tilted")
+    res = mille.write_mille(geo, hits, tmp_path / "mp2.bin", config=cfg, start={"mod02": [0.01, 0, 0, 0, 0, 0]})
+    params = res.parameters
+    n = len(params)
+    # labels: 1-based over the free parameters in kfalign.align's order; fixed ones absent
+    names = [a.name for a in geo.alignables if a.name not in ("mod00", "mod06")]
+    assert params == [(nm, d) for nm in names for d in ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")]
+    lines = [ln for ln in open(res.files["parameters"]) if ln.strip()]
+    assert lines[0].split()[0] == "Parameter"
+    rows = [ln.split("!") for ln in lines[1:]]
+    assert [int(r[0].split()[0]) for r in rows] == list(range(1, n + 1))
+    assert all([float(x) for x in r[0].split()[1:3]] == [0.0, 0.0] for r in rows)
+    assert [r[1].strip() for r in rows] == [f"{a}.{d}" for a, d in params]
+    steer = open(res.files["steering"]).read().split("\n")
+    assert steer[1:5] == ["Cfiles", "mp2.bin", "mp2_parameters.txt", "mp2_constraints.txt"]
+    assert "method inversion 1 0.001" in steer and "end" in steer
+    assert any(ln.split("!")[0].split() == ["entries", "1", "1"] for ln in steer)
+    # the Lagrange rows are those of kfalign.moves.mode_constraints; values on the corrections
+    mnames, G = moves.mode_constraints(geo, names, params, ["Tz", "Rx", "Ry", "Szz"])
+    cons, meas = _parse_constraints(res.files["constraints"], n)
+    assert len(cons) == len(mnames) == len(res.constraints)
+    alpha0 = np.zeros(n)
+    alpha0[params.index(("mod02", "Tx"))] = 0.01
+    for (row, val), grow in zip(cons, G):
+        np.testing.assert_allclose(row, grow, rtol=1e-15, atol=0)
+        assert val == pytest.approx(-grow @ alpha0, abs=1e-15)
+    assert len(meas) == 1
+    row, y, s = meas[0]
+    assert np.flatnonzero(row).tolist() == [params.index(("mod03", "Tx"))] and row.max() == 1.0
+    assert (y, s) == (0.01, 0.05)
+    lab = json.load(open(res.files["labels"]))
+    assert lab["parameters"] == [f"{a}.{d}" for a, d in params] and lab["start"]["mod02"][0] == 0.01
+
+
+def test_pede_result_to_deltas(tmp_path):
+    params = [("mod01", "Tx"), ("mod01", "Rz"), ("mod02", "Ty")]
+    (tmp_path / "millepede.res").write_text(
+        " Parameter   ! first 3 elements per line are significant (if used as input)\n"
+        "          1  0.12000000E-01  0.0000     0.12000000E-01  0.10000000E-02\n"
+        "          2 -0.50000000E-03  0.0000    -0.50000000E-03  0.20000000E-04\n"
+        "          3  0.30000000E-02 -1.0000\n")
+    r = mille.read_pede_result(tmp_path / "millepede.res")
+    assert r[1] == (0.012, 0.001) and np.isnan(r[3][1])
+    d = mille.pede_deltas(tmp_path / "millepede.res", params, start={"mod01": [0.001, 0, 0, 0, 0, 0]})
+    np.testing.assert_allclose(d["mod01"], moves.compose([0.001, 0, 0, 0, 0, 0], [0.012, 0, 0, 0, 0, -5e-4]))
+    np.testing.assert_allclose(d["mod02"], [0, 0.003, 0, 0, 0, 0])
+
+
+def test_cli_run(tmp_path, capsys):
+    geo = S.telescope(n_planes=6)
+    hits, _ = S.simulate_tracks(geo, 200, seed=2)
+    write_geometry(geo, tmp_path / "g.yaml")
+    write_hits(hits, tmp_path / "h.parquet")
+    (tmp_path / "align.yaml").write_text(
+        "constraints:\n  fix: [mod00, mod05]\n  lagrange:\n    - {alignables: all, modes: [Rz]}\n")
+    parser = argparse.ArgumentParser()
+    mille.add_arguments(parser)
+    args = parser.parse_args(["--geometry", str(tmp_path / "g.yaml"), "--hits", str(tmp_path / "h.parquet"),
+                              "--out", str(tmp_path / "mp2.bin"),
+                              "--config", str(tmp_path / "align.yaml"), "--dofs", "Tx,Ty,Rz", "--double"])
+    assert mille.run(args) == 0
+    text = capsys.readouterr().out
+    assert "200 records" in text and "12 global labels" in text and "pede mp2_steer.txt" in text
+    recs = list(mille.read_mille(tmp_path / "mp2.bin", with_format=True))
+    assert len(recs) == 200 and all(dbl for _, dbl in recs)
+    labels = {int(x) for rec, _ in recs for m in rec for x in m.global_labels}
+    assert labels == set(range(1, 13))
+    cons, _ = _parse_constraints(tmp_path / "mp2_constraints.txt", 12)
+    assert len(cons) == 1
+
+
+def test_alignables_with_too_few_hits_are_fixed_as_in_align(tmp_path):
+    from kfalign.io import Hits
+
+    geo = S.telescope(n_planes=7)
+    hits, _ = S.simulate_tracks(geo, 300, seed=4)
+    # mod03 keeps the hits of 5 tracks only
+    keep = (hits.module != 3) | (hits.event < 5)
+    cols = {c: getattr(hits, c)[keep] for c in ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q",
+                                                 "vertex")}
+    hits = Hits(**cols)
+    cfg = AlignConfig(dofs=["Tx", "Ty"], fix=["mod00", "mod06"])
+    res = mille.write_mille(geo, hits, tmp_path / "mp2.bin", config=cfg, double=True)
+    ref = align(geo, hits, config=cfg, iterations=1)
+    assert res.fixed_low_hits == ref.fixed_low_hits == ["mod03"]
+    assert res.parameters == ref.parameters and ("mod03", "Tx") not in res.parameters
+    assert "mod03" not in open(res.files["parameters"]).read()
+    n = len(res.parameters)
+    C, g, _, _ = _pede_system(tmp_path / "mp2.bin", n)
+    p = np.linalg.solve(C, g)
+    step = moves.params_from_deltas(ref.parameters, ref.deltas)
+    assert np.abs(p - step).max() < 1e-6 * np.abs(step).max()
