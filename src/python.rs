@@ -635,6 +635,10 @@ fn single_vertex<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], o
     dict.set_item("theta_cov", Array2::from_shape_fn((m, m), |(a, b)| vf.cov[(a, b)]).into_pyarray(py))?;
     dict.set_item("z0", vf.z0)?;
     dict.set_item("outer_iterations", vf.outer_iterations)?;
+    // the vertex fit's inputs: each track's reference state at z0 and its covariance
+    dict.set_item("ref_p", Array2::from_shape_fn((refs.len(), D), |(i, c)| refs[i].p[c]).into_pyarray(py))?;
+    dict.set_item("ref_cov", Array3::from_shape_fn((refs.len(), D, D), |(i, a, c)| refs[i].cin[(a, c)]).into_pyarray(py))?;
+    dict.set_item("p_new", Array2::from_shape_fn((refs.len(), D), |(i, c)| vf.p_new[i][c]).into_pyarray(py))?;
     Ok(())
 }
 

@@ -291,3 +291,96 @@ def test_vertex_bad_inputs_are_counted_or_named():
         align(geo, h, dofs=["Tx", "Ty"], config=AlignConfig(vertex=VertexOptions(mass={"mother": 3.1, "daughters": [0.1, 0.1]})))
     with pytest.raises(InputError, match="min_tracks"):
         AlignConfig.from_dict({"vertex": {"min_tracks": 1}}, "a.yaml")
+
+
+def _constrained_vertex_fit(p, C, z0, masses=None, mother=None, beamspot=None):
+    """Independent truth for the vertex level: Gauss-Newton on (v, slopes[, q/p] per track)
+    with the reference states p_i (at z0, covariance C_i) as measurements, the mass
+    constraint by a Lagrange multiplier and the beam spot as a measurement of (vx, vy)."""
+    n, D = p.shape
+    k = D - 2
+    m = 3 + k * n
+    th = np.zeros(m)
+    th[2] = z0
+    for i in range(n):
+        th[3 + k * i: 3 + k * i + k] = p[i, 2:]
+    th[0], th[1] = p[:, 0].mean(), p[:, 1].mean()
+    G = [np.linalg.inv(c) for c in C]
+
+    def model(th):
+        out, jac = [], []
+        for i in range(n):
+            q = th[3 + k * i: 3 + k * (i + 1)]
+            dz = z0 - th[2]
+            h = np.r_[th[0] + q[0] * dz, th[1] + q[1] * dz, q]
+            J = np.zeros((D, m))
+            J[0, 0] = J[1, 1] = 1
+            J[0, 2], J[1, 2] = -q[0], -q[1]
+            J[0, 3 + k * i], J[1, 3 + k * i + 1] = dz, dz
+            J[2:, 3 + k * i: 3 + k * (i + 1)] = np.eye(k)
+            out.append(h)
+            jac.append(J)
+        return out, jac
+
+    def mass2(th):
+        E, P = 0.0, np.zeros(3)
+        for i in range(n):
+            tx, ty, qop = th[3 + k * i: 3 + k * (i + 1)]
+            d = np.array([tx, ty, 1.0]) / np.sqrt(1 + tx**2 + ty**2)
+            pm = 1 / abs(qop)
+            E += np.sqrt(pm**2 + masses[i] ** 2)
+            P += pm * d
+        return E**2 - P @ P
+
+    for _ in range(50):
+        hs, Js = model(th)
+        N = sum(J.T @ g @ J for J, g in zip(Js, G))
+        rhs = sum(J.T @ g @ (pi - h) for J, g, pi, h in zip(Js, G, p, hs))
+        if beamspot is not None:
+            for c in range(2):
+                w = 1 / beamspot[2 + c] ** 2
+                N[c, c] += w
+                rhs[c] += w * (beamspot[c] - th[c])
+        if mother is not None:
+            eps = 1e-7
+            grad = np.array([(mass2(th + eps * e) - mass2(th - eps * e)) / (2 * eps) for e in np.eye(m)])
+            K = np.block([[N, grad[:, None]], [grad[None, :], np.zeros((1, 1))]])
+            step = np.linalg.solve(K, np.r_[rhs, mother**2 - mass2(th)])[:m]
+            cov = np.linalg.inv(K)[:m, :m]
+        else:
+            step = np.linalg.solve(N, rhs)
+            cov = np.linalg.inv(N)
+        th = th + step
+        if np.abs(step).max() < 1e-13:
+            break
+    hs, _ = model(th)
+    chi2 = sum((pi - h) @ g @ (pi - h) for pi, h, g in zip(p, hs, G))
+    if beamspot is not None:
+        chi2 += sum((beamspot[c] - th[c]) ** 2 / beamspot[2 + c] ** 2 for c in range(2))
+    return th, cov, chi2
+
+
+def test_vertex_fit_with_beam_spot_and_mass_equals_constrained_least_squares():
+    """The vertex level (Billoir with a beam spot; the dense fit with an exact mass
+    constraint) against an independent constrained least-squares fit of the same inputs."""
+    geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
+    hits, _ = S.simulate_tracks(geo, 8, seed=4, kind="decay", beam_spot_center=(0.1, 0.2, -150), eta_range=(2.5, 3.2),
+                                momentum=(20, 60))
+    prep = prepare(geo, hits, FitOptions())
+    det = build_detector(geo)
+    ev = prep.event
+    first = np.flatnonzero(np.bincount(ev)[ev] == 2)[:2]
+    rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in first])
+    off = np.r_[0, np.cumsum(np.diff(prep.offsets)[first])]
+    args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[first], prep.q[first])
+    mu = [0.10566, 0.10566]
+    bs = (0.1, 0.2, 0.05, 0.05)
+    for kw in ({"beamspot": bs}, {"mother_mass": 3.0969, "daughter_masses": mu}):
+        out = det.vertex_fit(*args, **kw)
+        th, cov, chi2 = _constrained_vertex_fit(out["ref_p"], out["ref_cov"], out["z0"],
+                                                masses=mu if "mother_mass" in kw else None,
+                                                mother=kw.get("mother_mass"), beamspot=kw.get("beamspot"))
+        np.testing.assert_allclose(out["theta"], th, rtol=0, atol=1e-8 * np.abs(th).max())
+        np.testing.assert_allclose(out["theta_cov"], cov, rtol=0, atol=1e-6 * np.abs(cov).max())
+        assert abs(out["chi2_vertex"] - chi2) < 1e-6 * max(1.0, chi2)
+        assert out["ndf_vertex"] == 1 + (2 if "beamspot" in kw else 1)
