@@ -13,7 +13,7 @@ import numpy as np
 
 from kfalign import moves
 from kfalign import simulate as S
-from kfalign.align import LocalBackend, _constraints, _spec_arrays, AlignConfig
+from kfalign.align import LocalBackend, _spec_arrays
 from kfalign.fit import FitOptions
 from kfalign.solve import solve_sparse
 

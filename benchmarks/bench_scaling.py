@@ -66,7 +66,7 @@ def main():
         print(f"{npl:7d} {1e6 * t_fit:8.2f} {1e6 * t_gc:9.2f} {1e6 * (t_gc - t_fit):8.2f} "
               f"{1e9 * (t_gc - t_fit) / nr**2:12.2f} {1e9 * t_fit / npl:9.1f}")
 
-    print(f"\n3. threads (VELO-like, 30k tracks, fit + accumulation, modules Tx, Ty, Rz)")
+    print("\n3. threads (VELO-like, 30k tracks, fit + accumulation, modules Tx, Ty, Rz)")
     from kfalign.scenarios import with_alignables
 
     vg = with_alignables(S.velo(), "modules")

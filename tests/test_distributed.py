@@ -15,7 +15,7 @@ from kfalign.align import AlignConfig, LocalBackend, VertexOptions, _spec_arrays
 from kfalign.distributed import DaskBackend, _subset, backend_from_arg  # noqa: E402
 from kfalign.errors import InputError  # noqa: E402
 from kfalign.fit import FitOptions  # noqa: E402
-from kfalign.io import Hits, read_hits, write_hits  # noqa: E402
+from kfalign.io import write_hits  # noqa: E402
 
 CUT = 1e9  # accumulate every fitted track
 

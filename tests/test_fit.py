@@ -3,10 +3,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-import kfalign
 from kfalign import simulate as S
 from kfalign.errors import InputError
-from kfalign.fit import build_detector, fit
+from kfalign.fit import fit
 from kfalign.io import Hits
 from kfalign.kalman import smooth
 

@@ -151,7 +151,7 @@ def test_missing_optional_inputs_are_skipped(run, tmp_path):
 
 def test_bad_paths_name_the_file(run, tmp_path):
     d = run["dir"]
-    g, h, c, t = str(d / "g.yaml"), str(d / "h.parquet"), str(d / "c.json"), str(d / "truth.json")
+    g, h, c = str(d / "g.yaml"), str(d / "h.parquet"), str(d / "c.json")
     out = str(tmp_path / "rep")
     for args, name in (((str(tmp_path / "nog.yaml"), h, c), "nog.yaml"), ((g, str(tmp_path / "noh.parquet"), c),
                        "noh.parquet"), ((g, h, str(tmp_path / "noc.json")), "noc.json")):

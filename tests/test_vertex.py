@@ -93,7 +93,6 @@ def _joint_fit(geo, hits, prep, vz0=-60.0):
             break
     r, J = residuals(par)
     cov = np.linalg.inv(J.T @ J)
-    nrow_hits = sum(2 * len(m[0]) for m in meas)
     # the hit rows of J (whitened): H = -J * sig over the hit rows
     hit_rows = []
     k = 0

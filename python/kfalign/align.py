@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
@@ -474,6 +473,26 @@ def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
     return g, groups, notes
 
 
+def setup_run(geometry: Geometry, config: AlignConfig, start: Optional[dict] = None):
+    """What an alignment run moves: (alignables, the geometry with them, their names,
+    the fixed ones, their nominal frames, the start deltas)."""
+    alignables = _alignables(geometry, config)
+    geo_al = copy.copy(geometry)
+    geo_al.alignables = alignables
+    names = [a.name for a in alignables]
+    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
+    unknown = [f for f in fix if f not in names]
+    if unknown:
+        raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
+    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
+    deltas = {n: np.zeros(6) for n in names}
+    for n, v in (start or {}).items():
+        if n not in deltas:
+            raise InputError(f"start constants: unknown alignable {n!r}")
+        deltas[n] = np.asarray(v, float).reshape(6).copy()
+    return alignables, geo_al, names, fix, frames, deltas
+
+
 def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfig] = None, threads: Optional[int] = None,
           start: Optional[dict] = None, out: Optional[str] = None, resume: bool = False, progress: bool = False,
           log: Optional[Callable[[str], None]] = None, iterations: Optional[int] = None,
@@ -493,22 +512,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         config.max_iterations = int(iterations)
     log = log or (lambda s: None)
     nominal = geometry
-    alignables = _alignables(geometry, config)
-    geo_al = copy.copy(geometry)
-    geo_al.alignables = alignables
-    names = [a.name for a in alignables]
-    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
-    unknown = [f for f in fix if f not in names]
-    if unknown:
-        raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
-    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
-    deltas = {n: np.zeros(6) for n in names}
+    alignables, geo_al, names, fix, frames, deltas = setup_run(geometry, config, start)
     history: list = []
-    if start:
-        for n, v in start.items():
-            if n not in deltas:
-                raise InputError(f"start constants: unknown alignable {n!r}")
-            deltas[n] = np.asarray(v, float).copy()
     if resume and out and os.path.exists(out):
         prev = read_constants(out)
         for n, a in prev["alignables"].items():

@@ -527,20 +527,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         log(notes[-1])
     if config.local:
         notes.append("solver.local has no meaning for Millepede records (ignored)")
-    alignables = A._alignables(geometry, config)
-    geo_al = copy.copy(geometry)
-    geo_al.alignables = alignables
-    names = [a.name for a in alignables]
-    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
-    unknown = [f for f in fix if f not in names]
-    if unknown:
-        raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
-    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
-    deltas = {n: np.zeros(6) for n in names}
-    for n, v in (start or {}).items():
-        if n not in deltas:
-            raise InputError(f"start constants: unknown alignable {n!r}")
-        deltas[n] = np.asarray(v, float).reshape(6).copy()
+    alignables, geo_al, names, fix, frames, deltas = A.setup_run(geometry, config, start)
     cur = moves.apply_deltas(geo_al, deltas, frames=frames)
     backend = A.LocalBackend(geometry, hits, config.fit, threads)
     if config.max_chi2_ndf is not None:
