@@ -484,9 +484,12 @@ pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
         for c in 0..(rb - ra) as usize {
             let start = scratch.idx.len() as u32;
             if have {
+                // the rows of a site share one parameter list (the M blocks below are per
+                // site pair): with several rows keep zeros too; a single row drops them
+                let single = rb - ra == 1;
                 for k in 0..NDOF {
                     let p = spec.par_index[al as usize][k];
-                    if p >= 0 && dd[c][k] != 0.0 {
+                    if p >= 0 && !(single && dd[c][k] == 0.0) {
                         scratch.idx.push(p as u32);
                         scratch.val.push(dd[c][k]);
                         any = true;
@@ -506,33 +509,65 @@ pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
     let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
     ws.compute_hch();
 
+    // b += D_a r_a / v_a
     for a in 0..nr {
         let (sa, la) = scratch.span[a];
-        if la == 0 {
-            continue;
-        }
         let va = ws.chain.rows[a].v;
-        // b += D_a r_a / v_a
         for i in sa..sa + la {
             acc.b[scratch.idx[i as usize] as usize] += scratch.val[i as usize] * res[a] / va;
         }
-        for bb in a..nr {
-            let (sb, lb) = scratch.span[bb];
-            if lb == 0 || (local && scratch.site[bb] != scratch.site[a]) {
+    }
+    // M += D^T W D with W = V^-1 R V^-1, one 6x6 (at most) block per pair of sites:
+    // B_12 = sum_{a in site 1, b in site 2} W_ab d_a d_b^T, scattered once.
+    let mut groups: Vec<(usize, usize)> = Vec::new();
+    let mut a = 0;
+    while a < nr {
+        let mut b = a + 1;
+        while b < nr && scratch.site[b] == scratch.site[a] {
+            b += 1;
+        }
+        if scratch.span[a].1 > 0 {
+            groups.push((a, b));
+        }
+        a = b;
+    }
+    for (g1, &(a0, a1)) in groups.iter().enumerate() {
+        let (s1, l1) = scratch.span[a0];
+        let (s1, l1) = (s1 as usize, l1 as usize);
+        for &(b0, b1) in &groups[g1..] {
+            if local && scratch.site[b0] != scratch.site[a0] {
                 continue;
             }
-            let vb = ws.chain.rows[bb].v;
-            // W_ab = (V^-1 R V^-1)_ab
-            let w = if a == bb { 1.0 / va } else { 0.0 } - ws.hch[a * nr + bb] / (va * vb);
-            for i in sa..sa + la {
-                let pi = scratch.idx[i as usize] as usize;
-                let di = scratch.val[i as usize] * w;
-                for j in sb..sb + lb {
-                    let pj = scratch.idx[j as usize] as usize;
-                    let v = di * scratch.val[j as usize];
-                    acc.add_m(pi, pj, v);
-                    if bb != a {
-                        acc.add_m(pj, pi, v);
+            let (s2, l2) = scratch.span[b0];
+            let (s2, l2) = (s2 as usize, l2 as usize);
+            let mut blk = [[0.0f64; NDOF]; NDOF];
+            for ra in a0..a1 {
+                let va = ws.chain.rows[ra].v;
+                let da = &scratch.val[scratch.span[ra].0 as usize..][..l1];
+                // t = sum_b W_ab d_b
+                let mut t = [0.0f64; NDOF];
+                for rb in b0..b1 {
+                    let vb = ws.chain.rows[rb].v;
+                    let w = if ra == rb { 1.0 / va } else { 0.0 } - ws.hch[ra * nr + rb] / (va * vb);
+                    let db = &scratch.val[scratch.span[rb].0 as usize..][..l2];
+                    for j in 0..l2 {
+                        t[j] += w * db[j];
+                    }
+                }
+                for i in 0..l1 {
+                    for j in 0..l2 {
+                        blk[i][j] += da[i] * t[j];
+                    }
+                }
+            }
+            let same = a0 == b0;
+            for i in 0..l1 {
+                let pi = scratch.idx[s1 + i] as usize;
+                for j in 0..l2 {
+                    let pj = scratch.idx[s2 + j] as usize;
+                    acc.add_m(pi, pj, blk[i][j]);
+                    if !same {
+                        acc.add_m(pj, pi, blk[i][j]);
                     }
                 }
             }
