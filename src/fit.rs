@@ -294,6 +294,8 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     for it in 0..cfg.max_iter.max(1) {
         niter = it as u32 + 1;
         // Linearise around the reference.
+        let mut hl_key = [f64::NAN; 4];
+        let mut hl_q = [[0.0; 2]; 2];
         let ch = &mut ws.chain;
         ch.clear();
         for (si, s) in ws.sites.iter().enumerate() {
@@ -335,8 +337,14 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
                         let d = nalgebra::Vector3::new(xr[2], xr[3], 1.0);
                         nrm.dot(&d).abs() / d.norm()
                     };
-                    let theta0 = highland_theta0(momentum_of(xr, p, cfg), cfg.mass, pl.x_over_x0 / cosi.max(1e-6));
-                    let qt = slope_noise(xr[2], xr[3], theta0);
+                    // Highland costs a log and a square root: reuse it while its inputs repeat
+                    // (a straight reference crossing identical planes)
+                    let key = [momentum_of(xr, p, cfg), pl.x_over_x0 / cosi.max(1e-6), xr[2], xr[3]];
+                    if key != hl_key {
+                        hl_key = key;
+                        hl_q = slope_noise(xr[2], xr[3], highland_theta0(key[0], cfg.mass, key[1]));
+                    }
+                    let qt = hl_q;
                     // Q = (F G) Q_theta (F G)^T, G the slope columns
                     for r in 0..D {
                         for c in 0..D {

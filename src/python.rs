@@ -465,7 +465,7 @@ struct TrackOut {
     z: f64,
     state: [f64; 5],
     cov: [f64; 25],
-    /// per hit: residual u, v; pull u, v; R_kk u, v (NaN where not measured)
+    /// per hit: residual u, v; pull u, v; R_kk u, v (NaN where not measured); empty if the fit failed
     hits: Vec<[f64; 6]>,
     hch_check: f64,
 }
@@ -497,7 +497,7 @@ fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64
         .map_init(Workspace::<D>::default, |ws, t| {
             let th = &hits[off[t]..off[t + 1]];
             let res = fit_track::<D>(det, th, p[t], q[t], cfg, ws);
-            let mut o = TrackOut { res, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hits: vec![[f64::NAN; 6]; th.len()], hch_check: f64::NAN };
+            let mut o = TrackOut { res, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hits: Vec::new(), hch_check: f64::NAN };
             if matches!(res.status, Status::Ok | Status::NotConverged) {
                 o.z = ws.sites[0].z;
                 let c0 = ws.state_covariance(0);
