@@ -602,7 +602,7 @@ fn single_vertex<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], o
         wss.push(ws);
     }
     let (vf, refs) = fit_group(det, &wss, p, cfg, vcfg).ok_or_else(|| PyValueError::new_err("vertex fit failed"))?;
-    let (r, h, offs) = constrained(&mut wss, &refs, &vf).ok_or_else(|| PyValueError::new_err("vertex update failed"))?;
+    let (r, h, _offs) = constrained(&mut wss, &refs, &vf).ok_or_else(|| PyValueError::new_err("vertex update failed"))?;
     let nr = r.len();
     let mut row_track = Vec::with_capacity(nr);
     let mut row_hit = Vec::with_capacity(nr);
@@ -619,7 +619,6 @@ fn single_vertex<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], o
             }
         }
     }
-    let _ = offs;
     dict.set_item("residual", Array1::from_vec(r).into_pyarray(py))?;
     dict.set_item("HCH", Array2::from_shape_fn((nr, nr), |(a, b)| h[(a, b)]).into_pyarray(py))?;
     dict.set_item("V", Array1::from_vec(var).into_pyarray(py))?;
