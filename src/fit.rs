@@ -260,7 +260,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     }
     let (zlo, zhi) = ws.sites.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| (a.min(s.z), b.max(s.z)));
     if cfg.material {
-        for (ip, pl) in det.material_planes() {
+        for (ip, pl) in det.material_between(zlo, zhi) {
             if !used_planes.contains(&ip) {
                 if let Some((z, uv)) = crossing_z(ip) {
                     if z > zlo && z < zhi && pl.bounds.contains(uv[0], uv[1]) {

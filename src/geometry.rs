@@ -93,6 +93,20 @@ impl Plane {
     pub fn normal(&self) -> Vector3<f64> {
         self.rot.column(2).into_owned()
     }
+
+    /// The largest |z - origin z| of a point of the plane within its bounds (infinite
+    /// for an unbounded plane that is not perpendicular to z).
+    pub fn z_extent(&self) -> f64 {
+        let (ru, rv) = (self.rot[(2, 0)].abs(), self.rot[(2, 1)].abs());
+        if ru < 1e-15 && rv < 1e-15 {
+            return 0.0;
+        }
+        match self.bounds {
+            Bounds::None => f64::INFINITY,
+            Bounds::Box { u, v } => ru * u[0].abs().max(u[1].abs()) + rv * v[0].abs().max(v[1].abs()),
+            Bounds::Polar { r, .. } => r[1].abs() * (ru * ru + rv * rv).sqrt(),
+        }
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -100,18 +114,28 @@ pub struct Detector {
     pub planes: Vec<Plane>,
     /// constant field in tesla; None: no field (straight tracks, 4-parameter states)
     pub field: Option<Vector3<f64>>,
-    /// indices of the planes with material: the only ones a track's material scan visits
+    /// indices of the planes with material, sorted by the z of their origin: the only
+    /// planes a track's material scan visits
     material: Vec<usize>,
+    material_z: Vec<f64>,
+    /// how far (in z) any point of a material plane can lie from its origin's z
+    material_dz: f64,
 }
 
 impl Detector {
     pub fn new(planes: Vec<Plane>, field: Option<Vector3<f64>>) -> Detector {
-        let material = planes.iter().enumerate().filter(|(_, p)| p.x_over_x0 > 0.0).map(|(i, _)| i).collect();
-        Detector { planes, field, material }
+        let mut material: Vec<usize> = planes.iter().enumerate().filter(|(_, p)| p.x_over_x0 > 0.0).map(|(i, _)| i).collect();
+        material.sort_by(|&a, &b| planes[a].origin.z.partial_cmp(&planes[b].origin.z).unwrap_or(std::cmp::Ordering::Equal));
+        let material_z = material.iter().map(|&i| planes[i].origin.z).collect();
+        let material_dz = material.iter().map(|&i| planes[i].z_extent()).fold(0.0, f64::max);
+        Detector { planes, field, material, material_z, material_dz }
     }
-    /// The planes with material, with their indices.
-    pub fn material_planes(&self) -> impl Iterator<Item = (usize, &Plane)> {
-        self.material.iter().map(move |&i| (i, &self.planes[i]))
+    /// The planes with material that can be crossed between z1 and z2 (a superset).
+    pub fn material_between(&self, z1: f64, z2: f64) -> impl Iterator<Item = (usize, &Plane)> {
+        let (lo, hi) = (z1.min(z2) - self.material_dz, z1.max(z2) + self.material_dz);
+        let a = self.material_z.partition_point(|&z| z < lo);
+        let b = self.material_z.partition_point(|&z| z <= hi);
+        self.material[a..b.max(a)].iter().map(move |&i| (i, &self.planes[i]))
     }
 }
 
@@ -273,6 +297,22 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn material_between_finds_tilted_planes() {
+        // a plane tilted by 0.3 rad with |u| <= 20 reaches 20 sin(0.3) ~ 5.9 mm off its z
+        let tilted = Plane::new(Vector3::new(0.0, 0.0, 100.0), nalgebra::Rotation3::from_euler_angles(0.0, 0.3, 0.0).into_inner(), None, [1.0, 1.0], 0.01, Bounds::Box { u: [-20.0, 20.0], v: [-5.0, 5.0] });
+        assert!((tilted.z_extent() - 20.0 * 0.3f64.sin()).abs() < 1e-12);
+        let flat = Plane::new(Vector3::new(0.0, 0.0, 50.0), Matrix3::identity(), None, [1.0, 1.0], 0.01, Bounds::None);
+        let det = Detector::new(vec![tilted.clone(), flat], None);
+        // a track crossing the tilted plane at u = 20 (z ~ 94.1) is found from z range [90, 95]
+        let c = cross(&det.planes[0], 20.0 * 0.3f64.cos(), 0.0, 90.0, 0.0, 0.0).unwrap();
+        assert!((c.point.z - (100.0 - 20.0 * 0.3f64.sin())).abs() < 1e-9);
+        let found: Vec<usize> = det.material_between(90.0, 95.0).map(|(i, _)| i).collect();
+        assert_eq!(found, vec![0]);
+        let none: Vec<usize> = det.material_between(60.0, 80.0).map(|(i, _)| i).collect();
+        assert!(none.is_empty());
     }
 
     #[test]

@@ -61,7 +61,7 @@ pub fn track_reference<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f6
     let up = z0 > zr;
     let mut mats: Vec<(f64, usize)> = Vec::new();
     if cfg.material {
-        for (ip, pl) in det.material_planes() {
+        for (ip, pl) in det.material_between(zr, z0) {
             let is_ref_plane = ip == ws.sites[r].plane;
             if let Some((zc, u, v)) = cross_uv(pl, x[0], x[1], zr, x[2], x[3]) {
                 // the state at a site is on the lower-z side of its plane: going up, the
