@@ -335,12 +335,57 @@ fn accumulate_vertex<const D: usize>(
     let Some(all_ds) = refs.iter().map(crate::vertex::residual_derivs).collect::<Option<Vec<_>>>() else {
         return false;
     };
+    if let (false, Some((cv, ub))) = (local, &vf.blocks) {
+        // Billoir structure, C'_ij = U_i C_v U_j^T + delta_ij P_i:
+        //   M = sum_i [track i with H C H^T + D_p (P_i - C_in,i) D_p^T] - Y C_v Y^T,
+        //   b += E (p' - p),  with E = D_alpha^T V^-1 D_p and Y = sum_i E_i U_i (params x 3).
+        let mut loc: Vec<usize> = Vec::new();
+        let mut y: Vec<[f64; 3]> = Vec::new();
+        for i in 0..nt {
+            let ds = &all_ds[i];
+            let (u, p) = &ub[i];
+            let delta = p - refs[i].cin;
+            accumulate_track_with(planes, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)));
+            let dp = vf.p_new[i] - refs[i].p;
+            for (a, &(sa, la)) in scratch.span.iter().enumerate() {
+                if la == 0 {
+                    continue;
+                }
+                let va = wss[i].chain.rows[a].v;
+                let sb = ds[a].dot(&dp) / va;
+                let du = u.transpose() * ds[a] / va; // (D_a U_i)^T / v_a
+                for k in sa..sa + la {
+                    let pidx = scratch.idx[k as usize] as usize;
+                    let val = scratch.val[k as usize];
+                    acc.b[pidx] += val * sb;
+                    if slot[pidx] < 0 {
+                        slot[pidx] = loc.len() as i32;
+                        loc.push(pidx);
+                        y.push([0.0; 3]);
+                    }
+                    let l = slot[pidx] as usize;
+                    for c in 0..3 {
+                        y[l][c] += val * du[c];
+                    }
+                }
+            }
+        }
+        let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
+        for (l1, &p1) in loc.iter().enumerate() {
+            for (l2, &p2) in loc.iter().enumerate() {
+                acc.add_m(p1, p2, -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
+            }
+        }
+        for &pidx in &loc {
+            slot[pidx] = -1;
+        }
+        acc.chi2 += vf.chi2;
+        acc.ndf += vf.ndf as i64;
+        return true;
+    }
     let mut loc: Vec<usize> = Vec::new();
     // E rows per local parameter: D * nt columns
     let mut e: Vec<Vec<f64>> = Vec::new();
-    // the local parameters each track touches (for the block-structured update)
-    let mut touched: Vec<Vec<usize>> = vec![Vec::new(); nt];
-    let mut last: Vec<usize> = Vec::new();
     let ok = true;
     for i in 0..nt {
         let ds = &all_ds[i];
@@ -357,14 +402,8 @@ fn accumulate_vertex<const D: usize>(
                     slot[pidx] = loc.len() as i32;
                     loc.push(pidx);
                     e.push(vec![0.0; D * nt]);
-                    last.push(usize::MAX);
                 }
-                let l = slot[pidx] as usize;
-                if last[l] != i {
-                    last[l] = i;
-                    touched[i].push(l);
-                }
-                let row = &mut e[l];
+                let row = &mut e[slot[pidx] as usize];
                 let w = scratch.val[k as usize] / va;
                 for c in 0..D {
                     row[D * i + c] += w * ds[a][c];
@@ -384,39 +423,7 @@ fn accumulate_vertex<const D: usize>(
             }
             acc.b[pidx] += s;
         }
-        if let (false, true, Some((cv, ub))) = (local, nl > 0, &vf.blocks) {
-            // Billoir structure: E C' E^T = Y C_v Y^T + sum_i E_i P_i E_i^T with Y = sum_i E_i U_i,
-            // so M += sum_i E_i (C_in,i - P_i) E_i^T - Y C_v Y^T: O(N) blocks, no dense C'.
-
-            let mut y = vec![[0.0f64; 3]; nl];
-            for i in 0..nt {
-                let (u, p) = &ub[i];
-                let dci = refs[i].cin - p;
-                for &l in &touched[i] {
-                    let ei = &e[l][D * i..D * i + D];
-                    for c in 0..3 {
-                        y[l][c] += (0..D).map(|a| ei[a] * u[(a, c)]).sum::<f64>();
-                    }
-                    let mut ed = [0.0f64; D];
-                    for b in 0..D {
-                        ed[b] = (0..D).map(|a| ei[a] * dci[(a, b)]).sum::<f64>();
-                    }
-                    let p1 = loc[l];
-                    for &l2 in &touched[i] {
-                        let e2 = &e[l2][D * i..D * i + D];
-                        let v: f64 = (0..D).map(|b| ed[b] * e2[b]).sum();
-                        acc.add_m(p1, loc[l2], v);
-                    }
-                }
-            }
-            let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
-            for l1 in 0..nl {
-                let p1 = loc[l1];
-                for l2 in 0..nl {
-                    acc.add_m(p1, loc[l2], -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
-                }
-            }
-        } else if !local && nl > 0 {
+        if !local && nl > 0 {
             // dense C' (mass constraint couples the tracks' momenta): EJ = sum_i E_i J_i (nl x m)
             let mut ej = nalgebra::DMatrix::<f64>::zeros(nl, m);
             let mut ecin = nalgebra::DMatrix::<f64>::zeros(nl, nl);
@@ -458,6 +465,21 @@ pub struct RowDerivs {
 /// between different sites (the 'local' method, for comparison).
 /// Returns false if a derivative could not be formed (track parallel to a plane).
 pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: &mut Workspace<D>, local: bool, scratch: &mut RowDerivs, acc: &mut Accum) -> bool {
+    accumulate_track_with(planes, spec, ws, local, scratch, acc, None)
+}
+
+/// `accumulate_track`, with `extra` = (D_p rows, Delta): H C H^T_ab += D_a Delta D_b^T
+/// for the rows of this track before M is formed (a vertex's same-track part).
+#[allow(clippy::too_many_arguments)]
+pub fn accumulate_track_with<const D: usize>(
+    planes: &[Plane],
+    spec: &AlignSpec,
+    ws: &mut Workspace<D>,
+    local: bool,
+    scratch: &mut RowDerivs,
+    acc: &mut Accum,
+    extra: Option<(&[Vecd<D>], &crate::kalman::Matd<D>)>,
+) -> bool {
     scratch.span.clear();
     scratch.idx.clear();
     scratch.val.clear();
@@ -508,6 +530,14 @@ pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
     }
     let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
     ws.compute_hch();
+    if let Some((dp, delta)) = extra {
+        let t: Vec<Vecd<D>> = dp.iter().map(|d| delta * d).collect();
+        for a in 0..nr {
+            for b in 0..nr {
+                ws.hch[a * nr + b] += dp[a].dot(&t[b]);
+            }
+        }
+    }
 
     // b += D_a r_a / v_a
     for a in 0..nr {
