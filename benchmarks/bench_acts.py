@@ -36,23 +36,16 @@ import argparse
 import os
 import sys
 import tempfile
-import time
 
 import numpy as np
 
+from _common import best_of
 from kfalign import simulate as S
 from kfalign.fit import FitOptions, build_detector, prepare
 
 Z_START = -1.0  # mm, where the ACTS start parameters sit (kfalign's beam starts there too)
 
 
-def best_of(fn, reps):
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
 
 
 def import_acts():

@@ -11,35 +11,23 @@ for 1M VELO tracks extrapolated from a measurement on --tracks (>= 100k).
 from __future__ import annotations
 
 import argparse
-import copy
 import os
 import time
 
 import numpy as np
 
 from kfalign import moves
+from _common import best_of
 from kfalign import simulate as S
 from kfalign.align import AlignConfig, _spec_arrays, align
 from kfalign.fit import FitOptions, build_detector, prepare
-from kfalign.geometry import Alignable
+from kfalign.scenarios import with_alignables
 
 
 def velo_modules(geo):
-    mods = {m.name: m.id for m in geo.modules}
-    als = [Alignable(name=m.name[:-1], modules=[mods[m.name], mods[m.name[:-1] + "Phi"]], frame="global")
-           for m in geo.modules if m.name.endswith("R")]
-    g = copy.copy(geo)
-    g.alignables = als
-    return g
+    return with_alignables(geo, "modules")
 
 
-def best_of(fn, reps=3):
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
 
 
 def main():

@@ -11,22 +11,15 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 
 import numpy as np
 
+from _common import best_of
 from kfalign import simulate as S
 from kfalign.fit import FitOptions, build_detector, prepare
 from kfalign.kalman import smooth
 
 
-def best_of(fn, reps=5):
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts)
 
 
 def numpy_reference(geo, prep, ntracks, niter):
@@ -84,9 +77,9 @@ def main():
         args = (prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
         out = det.fit(*args, threads=1)
         niter = float(np.mean(out["niter"]))
-        t_fit = best_of(lambda: det.fit(*args, threads=1)) / nt
-        t_gc1 = best_of(lambda: det.fit(*args, threads=1, global_cov=True)) / nt
-        t_gcn = best_of(lambda: det.fit(*args, threads=nthreads, global_cov=True)) / nt
+        t_fit = best_of(lambda: det.fit(*args, threads=1), 5) / nt
+        t_gc1 = best_of(lambda: det.fit(*args, threads=1, global_cov=True), 5) / nt
+        t_gcn = best_of(lambda: det.fit(*args, threads=nthreads, global_cov=True), 5) / nt
         t_ref = numpy_reference(geo, prep, min(a.ref_tracks, nt), max(1, int(round(niter))))
         sites = float(np.mean(np.diff(prep.offsets)))
         print(f"{name:26s} {sites:5.1f} {niter:4.2f} {1e6 * t_fit:8.2f} {1e6 * t_gc1:9.2f} {1e6 * t_gcn:9.2f} "

@@ -7,23 +7,16 @@ with threads; peak memory. Figures only.
 import argparse
 import os
 import resource
-import time
 
 import numpy as np
 
+from _common import best_of as best
 from kfalign import moves
 from kfalign import simulate as S
 from kfalign.align import LocalBackend, _spec_arrays
 from kfalign.fit import FitOptions, build_detector, prepare
 
 
-def best(fn, reps=3):
-    out = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return min(out)
 
 
 def rss_mb():

@@ -1,6 +1,5 @@
 """Closed-form alignment: derivatives, normal equations, solve and iterations,
 against finite differences, a dense joint least-squares fit and simulation truth."""
-import copy
 
 import numpy as np
 import pytest
@@ -10,7 +9,7 @@ from kfalign import simulate as S
 from kfalign.align import AlignConfig, align, _spec_arrays
 from kfalign.errors import InputError
 from kfalign.fit import FitOptions, build_detector, prepare
-from kfalign.geometry import DOFS, Alignable
+from kfalign.geometry import DOFS
 from kfalign.solve import UnconstrainedModesError
 
 
@@ -171,15 +170,8 @@ def test_misaligned_telescope_recovered_with_correct_errors():
 
 def velo_modules(geo):
     """One alignable per VELO module (its R and phi sensor together), global frame."""
-    als = []
-    mods = {m.name: m.id for m in geo.modules}
-    for m in geo.modules:
-        if m.name.endswith("R") and not m.name.endswith("Phi"):
-            base = m.name[:-1]
-            als.append(Alignable(name=base, modules=[mods[base + "R"], mods[base + "Phi"]], frame="global"))
-    g = copy.copy(geo)
-    g.alignables = als
-    return g
+    from kfalign.scenarios import with_alignables
+    return with_alignables(geo, "modules")
 
 
 def test_misaligned_velo_recovered_with_correct_errors():

@@ -398,6 +398,23 @@ class LocalBackend:
                               threads=self.threads, sparse=sparse, **self.core_kw, **self.vertex_kw)
 
 
+def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hits, log):
+    """Fix (in `fixed`, recorded in `fixed_low_hits`) the free alignables with fewer than
+    `min_hits` hits; the new free parameters, or None when nothing changed."""
+    counts = dict(zip(names, hits))
+    free = {p[0] for p in params}
+    low = [n for n in names if n not in fixed and n in free and counts[n] < min_hits]
+    if not low:
+        return None
+    fixed.update(low)
+    fixed_low_hits.extend(low)
+    log(f"fixed {len(low)} alignable(s) with fewer than {min_hits} hits: {', '.join(low)}")
+    params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
+    if not params:
+        raise InputError("nothing to align: every alignable has too few hits")
+    return params
+
+
 def _accumulate(backend, geometry, spec, n_par, cut, local, sparse) -> dict:
     if not sparse:
         return backend.accumulate(geometry, spec, n_par, cut, local)
@@ -553,15 +570,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
         acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
-        hits_al = dict(zip(names, acc["hits"]))
-        low = [n for n in names if n not in fixed and hits_al[n] < config.min_hits and any(p[0] == n for p in params)]
-        if low:
-            fixed.update(low)
-            fixed_low_hits.extend(low)
-            log(f"fixed {len(low)} alignable(s) with fewer than {config.min_hits} hits: {', '.join(low)}")
-            params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
-            if not params:
-                raise InputError("nothing to align: every alignable has too few hits")
+        low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits, config.min_hits, log)
+        if low_params is not None:
+            params = low_params
             spec = _spec_arrays(cur, alignables, frames, params)
             acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])

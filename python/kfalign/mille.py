@@ -592,15 +592,9 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         raise InputError("nothing to align: every alignable is fixed or has no free dofs")
     try:
         hits_al, status, stats = one_pass(params)
-        counts = dict(zip(names, hits_al))
-        low = [n for n in names if n not in fixed and counts[n] < config.min_hits and any(p[0] == n for p in params)]
-        if low:
-            fixed.update(low)
-            fixed_low_hits.extend(low)
-            log(f"fixed {len(low)} alignable(s) with fewer than {config.min_hits} hits: {', '.join(low)}")
-            params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
-            if not params:
-                raise InputError("nothing to align: every alignable has too few hits")
+        low_params = A.fix_low_hits(alignables, names, hits_al, params, fixed, fixed_low_hits, config.min_hits, log)
+        if low_params is not None:
+            params = low_params
             hits_al, status, stats = one_pass(params)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the sets of the constraints are selected among the alignables in use (the config's, if it has any);
