@@ -294,7 +294,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     for it in 0..cfg.max_iter.max(1) {
         niter = it as u32 + 1;
         // Linearise around the reference.
-        let mut hl_key = [f64::NAN; 4];
+        let mut hl_key = [f64::NAN; 7];
         let mut hl_q = [[0.0; 2]; 2];
         let ch = &mut ws.chain;
         ch.clear();
@@ -321,40 +321,52 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
                     if kind == MeasKind::Azimuthal {
                         res = wrap_angle(res);
                     }
-                    ch.rows.push(Row { h, v: hit.sigma[r] * hit.sigma[r], m: res + h.dot(xr) });
+                    ch.rows.push(Row::new(h, hit.sigma[r] * hit.sigma[r], res + h.dot(xr)));
                 }
             }
             ch.site_rows.push((start, ch.rows.len() as u32));
             if si + 1 < n {
                 let z1 = ws.sites[si + 1].z;
                 let (xp, f) = propagate(xr, s.z, z1, field);
-                ch.b.push(xp - f * xr);
+                // the straight line is linear: b = 0 exactly
+                ch.b.push(if field.is_none() { Vecd::<D>::zeros() } else { xp - f * xr });
                 ch.straight_dz.push(if field.is_none() { z1 - s.z } else { f64::NAN });
                 let mut q = Matd::<D>::zeros();
                 if cfg.material && s.material && pl.x_over_x0 > 0.0 {
-                    let cosi = {
-                        let nrm = pl.normal();
-                        let d = nalgebra::Vector3::new(xr[2], xr[3], 1.0);
-                        nrm.dot(&d).abs() / d.norm()
-                    };
-                    // Highland costs a log and a square root: reuse it while its inputs repeat
-                    // (a straight reference crossing identical planes)
-                    let key = [momentum_of(xr, p, cfg), pl.x_over_x0 / cosi.max(1e-6), xr[2], xr[3]];
+                    // Highland costs a log and square roots: reuse it while its inputs repeat
+                    // (a straight reference crossing parallel planes of equal thickness)
+                    let nrm = pl.normal();
+                    let key = [momentum_of(xr, p, cfg), pl.x_over_x0, xr[2], xr[3], nrm.x, nrm.y, nrm.z];
                     if key != hl_key {
                         hl_key = key;
-                        hl_q = slope_noise(xr[2], xr[3], highland_theta0(key[0], cfg.mass, key[1]));
+                        let d = nalgebra::Vector3::new(xr[2], xr[3], 1.0);
+                        let cosi = nrm.dot(&d).abs() / d.norm();
+                        hl_q = slope_noise(xr[2], xr[3], highland_theta0(key[0], cfg.mass, pl.x_over_x0 / cosi.max(1e-6)));
                     }
                     let qt = hl_q;
                     // Q = (F G) Q_theta (F G)^T, G the slope columns
-                    for r in 0..D {
-                        for c in 0..D {
-                            let mut acc = 0.0;
-                            for a in 0..2 {
-                                for b in 0..2 {
-                                    acc += f[(r, 2 + a)] * qt[a][b] * f[(c, 2 + b)];
-                                }
+                    if field.is_none() {
+                        // F G = (dz 1, 1): blocks dz^2 Q_t, dz Q_t, Q_t
+                        let dz = z1 - s.z;
+                        for a in 0..2 {
+                            for b in 0..2 {
+                                q[(a, b)] = dz * dz * qt[a][b];
+                                q[(a, 2 + b)] = dz * qt[a][b];
+                                q[(2 + a, b)] = dz * qt[a][b];
+                                q[(2 + a, 2 + b)] = qt[a][b];
                             }
-                            q[(r, c)] = acc;
+                        }
+                    } else {
+                        for r in 0..D {
+                            for c in 0..D {
+                                let mut acc = 0.0;
+                                for a in 0..2 {
+                                    for b in 0..2 {
+                                        acc += f[(r, 2 + a)] * qt[a][b] * f[(c, 2 + b)];
+                                    }
+                                }
+                                q[(r, c)] = acc;
+                            }
                         }
                     }
                 }
@@ -405,9 +417,9 @@ impl<const D: usize> Workspace<D> {
     pub fn residual(&self, row: usize, site: usize) -> (f64, f64) {
         let r = &self.chain.rows[row];
         let x = &self.sm.x[site];
-        let res = r.m - r.h.dot(x);
+        let res = r.m - r.dot(x);
         let g = &self.prior_g[row];
-        let rkk = r.v - r.h.dot(&(self.sm.c[site] * r.h)) - g.dot(&(self.prior_k * g));
+        let rkk = r.v - r.dot(&r.c_h(&self.sm.c[site])) - g.dot(&(self.prior_k * g));
         (res, rkk)
     }
 
@@ -423,21 +435,23 @@ impl<const D: usize> Workspace<D> {
         self.prior_k = crate::kalman::spd_solve(&diff, &Matd::<D>::identity())?;
         let d0 = self.prior_k * (self.sm.x[0] - self.chain.x0);
         self.prior_g.clear();
-        let mut pi = Matd::<D>::identity(); // A_0 ... A_{s-1}
-        let mut dx = Vec::with_capacity(n);
+        // C_{0,s} = Pi_s C_s with Pi_s = A_0 ... A_{s-1}: g_a = Pi_s (C_s h_a), and the
+        // state correction C_{s,0} d0 = C_s u_s with u_s = Pi_s^T d0 (a vector recursion)
+        let mut pi = Matd::<D>::identity();
+        let mut u = d0;
         for s in 0..n {
             if s > 0 {
-                pi *= self.sm.a[s - 1];
+                let a = &self.sm.a[s - 1];
+                pi *= a;
+                u = a.tr_mul(&u);
             }
-            let c0s = pi * self.sm.c[s];
-            dx.push(c0s.transpose() * d0);
-            let (a, b) = self.chain.site_rows[s];
-            for r in a..b {
-                self.prior_g.push(c0s * self.chain.rows[r as usize].h);
+            let c = &self.sm.c[s];
+            let (ra, rb) = self.chain.site_rows[s];
+            for r in ra..rb {
+                self.prior_g.push(pi * self.chain.rows[r as usize].c_h(c));
             }
-        }
-        for (x, d) in self.sm.x.iter_mut().zip(dx) {
-            *x += d;
+            let dx = c * u;
+            self.sm.x[s] += dx;
         }
         // chi2 of the hits and kinks alone: the prior acted as one more measurement of
         // x_0, which added r^T (C0 + C'_00)^-1 r with r = x'_0 - x0 (x', C' without it)

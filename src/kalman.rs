@@ -16,6 +16,42 @@ pub struct Row<const D: usize> {
     pub h: Vecd<D>,
     pub v: f64,
     pub m: f64,
+    /// k if h is the unit vector e_k (a pixel or strip coordinate measured directly),
+    /// else -1: lets the updates take a column of C instead of C h
+    pub unit: i32,
+}
+
+impl<const D: usize> Row<D> {
+    pub fn new(h: Vecd<D>, v: f64, m: f64) -> Row<D> {
+        let (mut unit, mut nnz) = (-1, 0);
+        for k in 0..D {
+            if h[k] != 0.0 {
+                nnz += 1;
+                if h[k] == 1.0 {
+                    unit = k as i32;
+                }
+            }
+        }
+        Row { h, v, m, unit: if nnz == 1 { unit } else { -1 } }
+    }
+    /// C h
+    #[inline(always)]
+    pub fn c_h(&self, c: &Matd<D>) -> Vecd<D> {
+        if self.unit >= 0 {
+            c.column(self.unit as usize).into_owned()
+        } else {
+            c * self.h
+        }
+    }
+    /// h . x
+    #[inline(always)]
+    pub fn dot(&self, x: &Vecd<D>) -> f64 {
+        if self.unit >= 0 {
+            x[self.unit as usize]
+        } else {
+            self.h.dot(x)
+        }
+    }
 }
 
 /// The linear(ised) model of one track.
@@ -28,8 +64,10 @@ pub struct Chain<const D: usize> {
     pub f: Vec<Matd<D>>,
     pub b: Vec<Vecd<D>>,
     pub q: Vec<Matd<D>>,
-    /// per transport: dz if F is the straight-line transport (x += tx dz, y += ty dz),
-    /// NaN for a general F. Lets the filter use the sparse form (a few adds, not 128 FMAs).
+    /// per transport: dz if F is the straight-line transport (x += tx dz, y += ty dz)
+    /// AND Q is a kink at its start, Q = F G Q_t G^T F^T with G the slope columns
+    /// (so Q_t = Q[2..4, 2..4]); NaN for a general F or Q. Lets the filter and the
+    /// smoother use the sparse forms (see `smooth`).
     pub straight_dz: Vec<f64>,
     pub x0: Vecd<D>,
     pub c0: Matd<D>,
@@ -149,6 +187,10 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
     out.chi2 = 0.0;
     out.n_rows = ch.rows.len();
 
+    let straight = D >= 4 && ch.straight_dz.len() == n - 1 && ch.straight_dz.iter().all(|d| d.is_finite());
+    if straight {
+        return smooth_straight(ch, out);
+    }
     // Filter.
     for s in 0..n {
         let (mut x, mut c) = if s == 0 {
@@ -163,16 +205,7 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
         out.c_pred[s] = c;
         // Sequential scalar updates: for uncorrelated rows identical to the joint update.
         for row in ch.rows_of(s) {
-            let ch_ = c * row.h;
-            let sres = row.v + row.h.dot(&ch_);
-            if !(sres > 0.0) {
-                return Err(KalmanError::NotPositiveDefinite(s));
-            }
-            let r = row.m - row.h.dot(&x);
-            let k = ch_ / sres;
-            x += k * r;
-            c -= k * ch_.transpose();
-            symmetrise(&mut c);
+            let (r, sres) = update_row(&mut x, &mut c, row).ok_or(KalmanError::NotPositiveDefinite(s))?;
             out.chi2 += r * r / sres;
         }
         for i in 0..D {
@@ -199,6 +232,189 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
         out.c[s] = c;
     }
     Ok(())
+}
+
+/// Upper triangle into the lower (for results that are symmetric up to rounding).
+#[inline(always)]
+fn mirror_upper<const D: usize>(m: &mut Matd<D>) {
+    for i in 0..D {
+        for j in 0..i {
+            m[(i, j)] = m[(j, i)];
+        }
+    }
+}
+
+/// One scalar measurement update of (x, c): returns (r, S) or None if S <= 0.
+/// Only the upper triangle of the covariance update is computed (it is symmetric).
+#[inline(always)]
+fn update_row<const D: usize>(x: &mut Vecd<D>, c: &mut Matd<D>, row: &Row<D>) -> Option<(f64, f64)> {
+    let ch_ = row.c_h(c);
+    let sres = row.v + row.dot(&ch_);
+    if !(sres > 0.0) {
+        return None;
+    }
+    let r = row.m - row.dot(x);
+    let inv = 1.0 / sres;
+    for i in 0..D {
+        x[i] += ch_[i] * (r * inv);
+        let ki = ch_[i] * inv;
+        for j in i..D {
+            c[(i, j)] -= ki * ch_[j];
+        }
+    }
+    mirror_upper(c);
+    Some((r, sres))
+}
+
+/// `smooth` for a chain of straight-line transports with kink noise (D >= 4, the
+/// first four components x, y, tx, ty; see `Chain::straight_dz`). Same results as
+/// the general path to rounding, in fewer operations:
+/// - prediction F C F^T by row and column additions;
+/// - smoother gain without the D x D solve: with P = F C F^T + F G Q_t G^T F^T,
+///   C F^T = F^-1 (P - Q), so A = C F^T P^-1 = F^-1 - G Q_t (P^-1 F G)^T: one
+///   Cholesky of P, two solves for the columns F G, a rank-2 correction of F^-1
+///   (A = F^-1 exactly where Q = 0);
+/// - the gains in a loop of their own (independent per site);
+/// - covariance updates on the upper triangle.
+fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    for s in 0..n {
+        let (mut x, mut c) = if s == 0 {
+            (ch.x0, ch.c0)
+        } else {
+            let dz = ch.straight_dz[s - 1];
+            let xf = &out.x_filt[s - 1];
+            let mut xp = *xf + ch.b[s - 1];
+            xp[0] += dz * xf[2];
+            xp[1] += dz * xf[3];
+            // F C F^T + Q, upper triangle
+            let cf = &out.c_filt[s - 1];
+            let mut fc = *cf; // F C: rows 0, 1 gain dz x rows 2, 3
+            for j in 0..D {
+                fc[(0, j)] += dz * cf[(2, j)];
+                fc[(1, j)] += dz * cf[(3, j)];
+            }
+            let q = &ch.q[s - 1];
+            let mut cp = Matd::<D>::zeros();
+            for i in 0..D {
+                for j in i..D {
+                    // (F C F^T)_ij = (F C)_ij + dz (F C)_i,j+2 for j < 2
+                    let mut v = fc[(i, j)];
+                    if j < 2 {
+                        v += dz * fc[(i, j + 2)];
+                    }
+                    cp[(i, j)] = v + q[(i, j)];
+                }
+            }
+            mirror_upper(&mut cp);
+            (xp, cp)
+        };
+        out.x_pred[s] = x;
+        out.c_pred[s] = c;
+        for row in ch.rows_of(s) {
+            let (r, sres) = update_row(&mut x, &mut c, row).ok_or(KalmanError::NotPositiveDefinite(s))?;
+            out.chi2 += r * r / sres;
+        }
+        for i in 0..D {
+            if !(c[(i, i)] > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(s));
+            }
+        }
+        out.x_filt[s] = x;
+        out.c_filt[s] = c;
+    }
+    // Gains (independent per site, so they overlap in the pipeline):
+    // A_{s-1} = F^-1 - G Q_t X^T with P_s X = F G.
+    for s in 1..n {
+        let dz = ch.straight_dz[s - 1];
+        let mut a = Matd::<D>::identity();
+        a[(0, 2)] = -dz;
+        a[(1, 3)] = -dz;
+        let q = &ch.q[s - 1];
+        if q[(2, 2)] != 0.0 || q[(3, 3)] != 0.0 || q[(2, 3)] != 0.0 {
+            let mut fg = SMatrix::<f64, D, 2>::zeros();
+            fg[(0, 0)] = dz;
+            fg[(1, 1)] = dz;
+            fg[(2, 0)] = 1.0;
+            fg[(3, 1)] = 1.0;
+            let xg = spd_solve_cols(&out.c_pred[s], &fg).ok_or(KalmanError::NotPositiveDefinite(s))?;
+            // rows 2, 3 of A: minus Q_t X^T
+            for r in 0..2 {
+                for col in 0..D {
+                    a[(2 + r, col)] -= q[(2 + r, 2)] * xg[(col, 0)] + q[(2 + r, 3)] * xg[(col, 1)];
+                }
+            }
+        }
+        out.a[s - 1] = a;
+    }
+    out.x[n - 1] = out.x_filt[n - 1];
+    out.c[n - 1] = out.c_filt[n - 1];
+    for s in (0..n - 1).rev() {
+        let a = &out.a[s];
+        out.x[s] = out.x_filt[s] + a * (out.x[s + 1] - out.x_pred[s + 1]);
+        let delta = out.c[s + 1] - out.c_pred[s + 1];
+        let t = a * delta;
+        let mut c = out.c_filt[s];
+        for i in 0..D {
+            for j in i..D {
+                let mut v = 0.0;
+                for k in 0..D {
+                    v += t[(i, k)] * a[(j, k)];
+                }
+                c[(i, j)] += v;
+            }
+        }
+        mirror_upper(&mut c);
+        out.c[s] = c;
+    }
+    Ok(())
+}
+
+/// Solve P X = B (B with K columns) for symmetric positive-definite P, by
+/// P = L D L^T (unit L): no square roots, one division per row, which shortens the
+/// dependency chain that bounds the smoother's gains.
+#[inline]
+fn spd_solve_cols<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, D, K>) -> Option<SMatrix<f64, D, K>> {
+    // l[i][j] (j < i) = L_ij d_j while building, then L_ij
+    let mut l = [[0.0f64; D]; D];
+    let mut d = [0.0f64; D];
+    let mut inv_d = [0.0f64; D];
+    for j in 0..D {
+        let mut dj = p[(j, j)];
+        for k in 0..j {
+            dj -= l[j][k] * l[j][k] * d[k];
+        }
+        if !(dj > 0.0) {
+            return None;
+        }
+        d[j] = dj;
+        inv_d[j] = 1.0 / dj;
+        for i in j + 1..D {
+            let mut s = p[(i, j)];
+            for k in 0..j {
+                s -= l[i][k] * l[j][k] * d[k];
+            }
+            l[i][j] = s * inv_d[j];
+        }
+    }
+    let mut x = *b;
+    for c in 0..K {
+        for i in 0..D {
+            let mut s = x[(i, c)];
+            for k in 0..i {
+                s -= l[i][k] * x[(k, c)];
+            }
+            x[(i, c)] = s;
+        }
+        for i in (0..D).rev() {
+            let mut s = x[(i, c)] * inv_d[i];
+            for k in i + 1..D {
+                s -= l[k][i] * x[(k, c)];
+            }
+            x[(i, c)] = s;
+        }
+    }
+    Some(x)
 }
 
 /// Solve P X = B for symmetric positive-definite P (Cholesky, fixed size so the
@@ -274,7 +490,7 @@ pub fn hch<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, 
     ch_buf.clear();
     for s in 0..ch.n_sites() {
         for row in ch.rows_of(s) {
-            ch_buf.push(sm.c[s] * row.h);
+            ch_buf.push(row.c_h(&sm.c[s]));
         }
     }
     let n = ch.n_sites();
@@ -347,7 +563,7 @@ mod tests {
             let a = ch.rows.len() as u32;
             let k = if s % 5 == 3 { 0 } else { 1 + (s % 2) };
             for _ in 0..k {
-                ch.rows.push(Row { h: rnd(rng, 1.0), v: 0.1 + rng.random::<f64>(), m: rng.sample(StandardNormal) });
+                ch.rows.push(Row::new(rnd(rng, 1.0), 0.1 + rng.random::<f64>(), rng.sample(StandardNormal)));
             }
             ch.site_rows.push((a, ch.rows.len() as u32));
             if s + 1 < n {
@@ -440,9 +656,40 @@ mod tests {
         (xs, gc, chi2)
     }
 
+    /// Straight-line transports with kink noise at their start (the fit's chain in a
+    /// field-free detector): `straight_dz` set, so `smooth` takes its sparse path.
+    /// Every third transport has no material (Q = 0).
+    fn model_straight<const D: usize>(rng: &mut R, n: usize) -> Chain<D> {
+        let mut ch = model::<D>(rng, n, 0);
+        ch.f.clear();
+        ch.q.clear();
+        for s in 0..n.saturating_sub(1) {
+            let dz = 5.0 + 20.0 * rng.random::<f64>();
+            let mut f = Matd::<D>::identity();
+            f[(0, 2)] = dz;
+            f[(1, 3)] = dz;
+            let mut g = SMatrix::<f64, D, 2>::zeros();
+            g[(2, 0)] = 1.0;
+            g[(3, 1)] = 1.0;
+            let qt = if s % 3 == 2 { SMatrix::<f64, 2, 2>::zeros() } else { spd::<2>(rng, 0.01, 2) };
+            let fg = f * g;
+            ch.q.push(fg * qt * fg.transpose());
+            ch.f.push(f);
+            ch.b[s] = Vecd::<D>::zeros();
+            ch.straight_dz.push(dz);
+        }
+        ch
+    }
+
     fn check<const D: usize>(seed: u64, n: usize, qrank: usize) {
         let mut rng = R::seed_from_u64(seed);
         let ch = model::<D>(&mut rng, n, qrank);
+        check_chain(&ch, qrank);
+    }
+
+    fn check_chain<const D: usize>(ch: &Chain<D>, qrank: usize) {
+        let n = ch.n_sites();
+        let ch = ch.clone();
         let mut sm = Smoothed::<D>::default();
         smooth(&ch, &mut sm).unwrap();
         let (xs, gc, chi2) = dense(&ch);
@@ -501,6 +748,33 @@ mod tests {
             check::<4>(seed + 300, n, 0);
             check::<5>(seed, n, 5);
             check::<5>(seed + 400, n, 2);
+        }
+    }
+
+    /// The sparse straight-line path (gains from the rank-2 form) against the dense
+    /// least-squares truth, and against the general path on the same model.
+    #[test]
+    fn straight_path_equals_dense_and_general() {
+        for (seed, n) in [(11u64, 2usize), (12, 3), (13, 8), (14, 25)] {
+            let mut rng = R::seed_from_u64(seed);
+            let ch4 = model_straight::<4>(&mut rng, n);
+            check_chain(&ch4, 2);
+            let ch5 = model_straight::<5>(&mut rng, n);
+            check_chain(&ch5, 2);
+            let mut general = ch4.clone();
+            general.straight_dz.clear();
+            let (mut a, mut b) = (Smoothed::<4>::default(), Smoothed::<4>::default());
+            smooth(&ch4, &mut a).unwrap();
+            smooth(&general, &mut b).unwrap();
+            let cmax = b.c.iter().map(|c| c.amax()).fold(0.0, f64::max);
+            for s in 0..n {
+                assert!((a.x[s] - b.x[s]).amax() < 1e-10 * b.x[s].amax().max(1.0), "x {s}");
+                assert!((a.c[s] - b.c[s]).amax() < 1e-10 * cmax, "C {s}");
+                if s + 1 < n {
+                    assert!((a.a[s] - b.a[s]).amax() < 1e-9, "A {s}: {} vs {}", a.a[s], b.a[s]);
+                }
+            }
+            assert!((a.chi2 - b.chi2).abs() < 1e-10 * b.chi2.max(1.0));
         }
     }
 }

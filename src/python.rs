@@ -126,7 +126,7 @@ impl PyDetector {
         let nt = off.len() - 1;
         let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
         let det = &self.det;
-        let out = py.detach(|| -> Result<Vec<TrackOut>, String> {
+        let out = py.detach(|| -> Result<(Vec<TrackOut>, Vec<[f64; 6]>), String> {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
             Ok(pool.install(|| {
                 if det.field.is_some() {
@@ -136,7 +136,7 @@ impl PyDetector {
                 }
             }))
         });
-        let out = out.map_err(PyRuntimeError::new_err)?;
+        let (out, hit_out) = out.map_err(PyRuntimeError::new_err)?;
         let d = self.state_dim();
         let nh = hits.len();
         let mut status = Array1::<i32>::zeros(nt);
@@ -163,13 +163,12 @@ impl PyDetector {
                     cov[[t, i, j]] = o.cov[i * d + j];
                 }
             }
-            for (k, h) in o.hits.iter().enumerate() {
-                let row = off[t] + k;
-                for c in 0..2 {
-                    res[[row, c]] = h[c];
-                    pull[[row, c]] = h[2 + c];
-                    rdiag[[row, c]] = h[4 + c];
-                }
+        }
+        for (row, h) in hit_out.iter().enumerate() {
+            for c in 0..2 {
+                res[[row, c]] = h[c];
+                pull[[row, c]] = h[2 + c];
+                rdiag[[row, c]] = h[4 + c];
             }
         }
         let dict = PyDict::new(py);
@@ -460,19 +459,18 @@ impl PyDetector {
     }
 }
 
+#[derive(Clone, Copy)]
 struct TrackOut {
     res: TrackResult,
     z: f64,
     state: [f64; 5],
     cov: [f64; 25],
-    /// per hit: residual u, v; pull u, v; R_kk u, v (NaN where not measured); empty if the fit failed
-    hits: Vec<[f64; 6]>,
     hch_check: f64,
 }
 
-/// Residuals, pulls and R_kk of every hit of the fitted track in `ws`.
-fn hit_outputs<const D: usize>(ws: &Workspace<D>, nhits: usize) -> Vec<[f64; 6]> {
-    let mut out = vec![[f64::NAN; 6]; nhits];
+/// Residuals, pulls and R_kk of every hit of the fitted track in `ws`, into `out`
+/// (per hit: residual u, v; pull u, v; R_kk u, v; NaN where not measured).
+fn hit_outputs<const D: usize>(ws: &Workspace<D>, out: &mut [[f64; 6]]) {
     for (s, site) in ws.sites.iter().enumerate() {
         if site.hit < 0 {
             continue;
@@ -488,35 +486,44 @@ fn hit_outputs<const D: usize>(ws: &Workspace<D>, nhits: usize) -> Vec<[f64; 6]>
             o[4 + c] = rkk.max(0.0);
         }
     }
-    out
 }
 
-fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, global: bool) -> Vec<TrackOut> {
-    (0..off.len() - 1)
-        .into_par_iter()
-        .map_init(Workspace::<D>::default, |ws, t| {
-            let th = &hits[off[t]..off[t + 1]];
-            let res = fit_track::<D>(det, th, p[t], q[t], cfg, ws);
-            let mut o = TrackOut { res, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hits: Vec::new(), hch_check: f64::NAN };
-            if matches!(res.status, Status::Ok | Status::NotConverged) {
-                o.z = ws.sites[0].z;
-                let c0 = ws.state_covariance(0);
-                for i in 0..D {
-                    o.state[i] = ws.sm.x[0][i];
-                    for j in 0..D {
-                        o.cov[i * D + j] = c0[(i, j)];
-                    }
-                }
-                o.hits = hit_outputs(ws, th.len());
-                if global {
-                    ws.compute_hch();
-                    let nr = ws.chain.rows.len();
-                    o.hch_check = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
+/// Fit every track; the per-track results and the per-hit outputs (in hit order)
+/// are written in place by the worker threads (no per-track allocation).
+fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, global: bool) -> (Vec<TrackOut>, Vec<[f64; 6]>) {
+    let nt = off.len() - 1;
+    let failed = TrackResult { status: Status::Numerical, chi2: 0.0, ndf: 0, niter: 0 };
+    let mut outs = vec![TrackOut { res: failed, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hch_check: f64::NAN }; nt];
+    let mut hit_out = vec![[f64::NAN; 6]; off[nt]];
+    let mut slices: Vec<&mut [[f64; 6]]> = Vec::with_capacity(nt);
+    let mut rest: &mut [[f64; 6]] = &mut hit_out;
+    for t in 0..nt {
+        let (a, b) = std::mem::take(&mut rest).split_at_mut(off[t + 1] - off[t]);
+        slices.push(a);
+        rest = b;
+    }
+    outs.par_iter_mut().zip(slices.into_par_iter()).enumerate().with_min_len(64).for_each_init(Workspace::<D>::default, |ws, (t, (o, hs))| {
+        let th = &hits[off[t]..off[t + 1]];
+        let res = fit_track::<D>(det, th, p[t], q[t], cfg, ws);
+        o.res = res;
+        if matches!(res.status, Status::Ok | Status::NotConverged) {
+            o.z = ws.sites[0].z;
+            let c0 = ws.state_covariance(0);
+            for i in 0..D {
+                o.state[i] = ws.sm.x[0][i];
+                for j in 0..D {
+                    o.cov[i * D + j] = c0[(i, j)];
                 }
             }
-            o
-        })
-        .collect()
+            hit_outputs(ws, hs);
+            if global {
+                ws.compute_hch();
+                let nr = ws.chain.rows.len();
+                o.hch_check = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
+            }
+        }
+    });
+    (outs, hit_out)
 }
 
 #[allow(clippy::too_many_arguments)]
