@@ -8,13 +8,14 @@ use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 
 use crate::alignment::{accumulate_many, AlignSpec, VertexOptions, NDOF};
 use crate::fit::{fit_track, FitConfig, Hit, Status, TrackResult, Workspace};
 use crate::geometry::{Bounds, Detector, MeasKind, Plane};
-use crate::vertex::{constrained, fit_group, BeamSpot, MassHypothesis, VertexConfig};
+use crate::kalman::Matd;
+use crate::vertex::{constrained, fit_group, linearised_model, mass_constraint, residual_derivs, track_reference_kinks, BeamSpot, MassHypothesis, TrackRef, VertexConfig};
 
 #[pyclass(frozen, name = "Detector", module = "kfalign._core")]
 pub struct PyDetector {
@@ -358,6 +359,56 @@ impl PyDetector {
         Ok(dict)
     }
 
+    /// The linear model of one vertex for Millepede-II records: fit the tracks of the
+    /// group (hits of track t: offsets[t]..offsets[t+1]) as `accumulate` does (status 6:
+    /// chi2/ndf above `max_chi2_ndf`), export each good track's `track_model` (status 7:
+    /// no alignment derivative), fit their common vertex and, per vertex track, the
+    /// reference site, F = dp/dx_ref, the material kinks between the reference site and
+    /// z0 (G_m, Q_m: p moves by G_m w_m, cov(w_m) = Q_m), the reference state p, the
+    /// fitted p' = h(v, q) and its Jacobians dp/dv, dp/dq at the fitted vertex, and with a
+    /// mass constraint the gradient of m^2 over theta. vertex_status as in `accumulate`.
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, max_chi2_ndf=f64::INFINITY, vertex_max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[allow(clippy::too_many_arguments)]
+    fn vertex_model<'py>(
+        &self,
+        py: Python<'py>,
+        plane: PyReadonlyArray1<i64>,
+        m: PyReadonlyArray2<f64>,
+        sigma: PyReadonlyArray2<f64>,
+        offsets: PyReadonlyArray1<i64>,
+        p: PyReadonlyArray1<f64>,
+        q: PyReadonlyArray1<f64>,
+        plane_alignable: PyReadonlyArray1<i32>,
+        frame_origin: PyReadonlyArray2<f64>,
+        frame_axes: PyReadonlyArray3<f64>,
+        par_index: PyReadonlyArray2<i64>,
+        max_chi2_ndf: f64,
+        vertex_max_chi2_ndf: f64,
+        beamspot: Option<(f64, f64, f64, f64)>,
+        mother_mass: Option<f64>,
+        daughter_masses: Option<Vec<f64>>,
+        mass: f64,
+        default_p: f64,
+        max_iter: usize,
+        tol_chi2: f64,
+        seed_sigma: (f64, f64, f64),
+        material: bool,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let hits = self.hits(&plane, &m, &sigma)?;
+        let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
+        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let vcfg = vertex_config(beamspot, mother_mass, daughter_masses);
+        let n_par = par_index.as_array().iter().map(|&i| i + 1).max().unwrap_or(0).max(0) as usize;
+        let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
+        let dict = PyDict::new(py);
+        if self.det.field.is_some() {
+            export_vertex::<5>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &spec, max_chi2_ndf, vertex_max_chi2_ndf, &dict)?;
+        } else {
+            export_vertex::<4>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &spec, max_chi2_ndf, vertex_max_chi2_ndf, &dict)?;
+        }
+        Ok(dict)
+    }
+
     /// Fit one track and return its full residual covariance R = V - H C H^T over the
     /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
     /// the residuals, and the smoothed states and z of all sites.
@@ -529,6 +580,15 @@ fn export_model<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p:
     if res.status != Status::Ok {
         return Ok(());
     }
+    if !export_fitted(py, det, &ws, spec, dict)? {
+        return Err(PyValueError::new_err("track parallel to a plane"));
+    }
+    Ok(())
+}
+
+/// The linearised model of the fitted track in `ws` into `dict` (see `track_model`);
+/// false (dict partly filled) when an alignment derivative cannot be formed.
+fn export_fitted<const D: usize>(py: Python<'_>, det: &Detector, ws: &Workspace<D>, spec: &AlignSpec, dict: &Bound<'_, PyDict>) -> PyResult<bool> {
     let n = ws.sites.len();
     let nr = ws.chain.rows.len();
     dict.set_item("site_z", Array1::from_iter(ws.sites.iter().map(|s| s.z)).into_pyarray(py))?;
@@ -554,8 +614,11 @@ fn export_model<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p:
         let pl = &det.planes[site.plane];
         if al >= 0 && a < b {
             let x = ws.sm.x[s];
-            crate::alignment::derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd)
-                .ok_or_else(|| PyValueError::new_err("track parallel to a plane"))?;
+            if crate::alignment::derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd)
+                .is_none()
+            {
+                return Ok(false);
+            }
         }
         for (c, row) in (a..b).enumerate() {
             let r = row as usize;
@@ -584,6 +647,121 @@ fn export_model<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p:
     dict.set_item("row_coord", row_coord.into_pyarray(py))?;
     dict.set_item("dalpha", dal.into_pyarray(py))?;
     dict.set_item("dalpha_index", dal_idx.into_pyarray(py))?;
+    Ok(true)
+}
+
+
+/// See `PyDetector::vertex_model`: the same track and vertex selection as
+/// `alignment::accumulate_many` for one group.
+#[allow(clippy::too_many_arguments)]
+fn export_vertex<const D: usize>(
+    py: Python<'_>,
+    det: &Detector,
+    hits: &[Hit],
+    off: &[usize],
+    p: &[f64],
+    q: &[f64],
+    cfg: &FitConfig,
+    vcfg: &VertexConfig,
+    spec: &AlignSpec,
+    max_chi2_ndf: f64,
+    vertex_max_chi2_ndf: f64,
+    dict: &Bound<'_, PyDict>,
+) -> PyResult<()> {
+    let nt = off.len() - 1;
+    let tracks = PyList::empty(py);
+    let mut wss: Vec<Workspace<D>> = Vec::new();
+    let mut good: Vec<usize> = Vec::new();
+    for t in 0..nt {
+        let mut ws = Workspace::<D>::default();
+        let res = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut ws);
+        let d = PyDict::new(py);
+        let mut status = res.status as i32;
+        if res.status == Status::Ok {
+            if res.ndf > 0 && res.chi2 / res.ndf as f64 > max_chi2_ndf {
+                status = 6;
+            } else {
+                if !export_fitted(py, det, &ws, spec, &d)? {
+                    status = 7; // still in the vertex fit, as in the accumulation
+                }
+                good.push(t);
+                wss.push(ws);
+            }
+        }
+        d.set_item("status", status)?;
+        d.set_item("chi2", res.chi2)?;
+        d.set_item("ndf", res.ndf)?;
+        tracks.append(d)?;
+    }
+    dict.set_item("tracks", tracks)?;
+    dict.set_item("vertex_tracks", Array1::from_iter(good.iter().map(|&t| t as i64)).into_pyarray(py))?;
+    let set_status = |st: i32, chi2: f64, ndf: i32, v: [f64; 3]| -> PyResult<()> {
+        dict.set_item("vertex_status", st)?;
+        dict.set_item("vertex_chi2", chi2)?;
+        dict.set_item("vertex_ndf", ndf)?;
+        dict.set_item("vertex_position", Array1::from_vec(v.to_vec()).into_pyarray(py))
+    };
+    if good.len() < 2 {
+        return set_status(3, f64::NAN, 0, [f64::NAN; 3]);
+    }
+    let pg: Vec<f64> = good.iter().map(|&t| p[t]).collect();
+    let Some((vf, refs)) = fit_group(det, &wss, &pg, cfg, vcfg) else {
+        return set_status(1, f64::NAN, 0, [f64::NAN; 3]);
+    };
+    let v = [vf.theta[0], vf.theta[1], vf.theta[2]];
+    if vf.ndf > 0 && vf.chi2 / vf.ndf as f64 > vertex_max_chi2_ndf {
+        return set_status(2, vf.chi2, vf.ndf, v);
+    }
+    if refs.iter().any(|r| residual_derivs(r).is_none()) {
+        return set_status(1, vf.chi2, vf.ndf, v);
+    }
+    set_status(0, vf.chi2, vf.ndf, v)?;
+    // the references again at the final z0 (the same extrapolation), with their kinks
+    let krefs: Vec<TrackRef<D>> = wss
+        .iter()
+        .zip(&pg)
+        .map(|(ws, &pt)| track_reference_kinks(det, ws, vf.z0, pt, cfg))
+        .collect::<Option<_>>()
+        .ok_or_else(|| PyRuntimeError::new_err("vertex reference extrapolation failed"))?;
+    let nv = krefs.len();
+    let k = D - 2;
+    let m = vf.theta.len();
+    let mut jv = Array3::<f64>::zeros((nv, D, 3));
+    let mut jq = Array3::<f64>::zeros((nv, D, k));
+    let mut pnew = Array2::<f64>::zeros((nv, D));
+    for i in 0..nv {
+        let (pi, a, b) = linearised_model::<D>(&vf.theta, i, vf.z0);
+        for r in 0..D {
+            pnew[[i, r]] = pi[r];
+            for c in 0..3 {
+                jv[[i, r, c]] = a[(r, c)];
+            }
+            for c in 0..k {
+                jq[[i, r, c]] = b[(r, c)];
+            }
+        }
+    }
+    let kink_track: Vec<i64> = krefs.iter().enumerate().flat_map(|(i, r)| std::iter::repeat_n(i as i64, r.kinks.len())).collect();
+    let kinks: Vec<&(Matd<D>, Matd<D>)> = krefs.iter().flat_map(|r| r.kinks.iter()).collect();
+    let nk = kinks.len();
+    dict.set_item("z0", vf.z0)?;
+    dict.set_item("theta", Array1::from_iter(vf.theta.iter().copied()).into_pyarray(py))?;
+    dict.set_item("theta_cov", Array2::from_shape_fn((m, m), |(a, b)| vf.cov[(a, b)]).into_pyarray(py))?;
+    dict.set_item("ref_site", Array1::from_iter(krefs.iter().map(|r| r.site as i64)).into_pyarray(py))?;
+    dict.set_item("ref_p", Array2::from_shape_fn((nv, D), |(i, c)| krefs[i].p[c]).into_pyarray(py))?;
+    dict.set_item("ref_cov", Array3::from_shape_fn((nv, D, D), |(i, a, c)| krefs[i].cin[(a, c)]).into_pyarray(py))?;
+    dict.set_item("F_tot", Array3::from_shape_fn((nv, D, D), |(i, a, c)| krefs[i].f_tot[(a, c)]).into_pyarray(py))?;
+    dict.set_item("p_new", pnew.into_pyarray(py))?;
+    dict.set_item("dp_dv", jv.into_pyarray(py))?;
+    dict.set_item("dp_dq", jq.into_pyarray(py))?;
+    dict.set_item("kink_track", Array1::from_vec(kink_track).into_pyarray(py))?;
+    dict.set_item("kink_G", Array3::from_shape_fn((nk, D, D), |(i, a, c)| kinks[i].0[(a, c)]).into_pyarray(py))?;
+    dict.set_item("kink_Q", Array3::from_shape_fn((nk, D, D), |(i, a, c)| kinks[i].1[(a, c)]).into_pyarray(py))?;
+    if let Some(mh) = &vcfg.mass {
+        let (m2, g) = mass_constraint(&vf.theta, &mh.daughters);
+        dict.set_item("mass2", m2)?;
+        dict.set_item("mass_gradient", Array1::from_iter(g.iter().copied()).into_pyarray(py))?;
+    }
     Ok(())
 }
 

@@ -28,10 +28,27 @@ pub struct TrackRef<const D: usize> {
     pub cin: Matd<D>,
     /// per chain row a: y_a = cov(p, h_a . x_k) = F C'_{ref,k} h_a, so D_a = -y_a^T C_in^-1
     pub y: Vec<Vecd<D>>,
+    /// F = dp/dx_ref, the transport from the reference site to z0
+    pub f_tot: Matd<D>,
+    /// With `track_reference_kinks`: the material between the reference site and z0,
+    /// (G_m, Q_m) in the order crossed: the kink w_m ~ N(0, Q_m) at plane m moves p by
+    /// G_m w_m (G_m the transport from m to z0), so p = F x_ref + sum_m G_m w_m + const
+    /// and C_in = F C_ref F^T + sum_m G_m Q_m G_m^T. Empty otherwise.
+    pub kinks: Vec<(Matd<D>, Matd<D>)>,
 }
 
 /// Extrapolate the fitted track in `ws` to z0 (see module docs).
 pub fn track_reference<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_track: f64, cfg: &FitConfig) -> Option<TrackRef<D>> {
+    reference_impl(det, ws, z0, p_track, cfg, false)
+}
+
+/// `track_reference` that also records the material kinks crossed on the way to z0
+/// (`TrackRef::kinks`), for exporting the vertex's linear model (Millepede records).
+pub fn track_reference_kinks<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_track: f64, cfg: &FitConfig) -> Option<TrackRef<D>> {
+    reference_impl(det, ws, z0, p_track, cfg, true)
+}
+
+fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_track: f64, cfg: &FitConfig, record: bool) -> Option<TrackRef<D>> {
     let n = ws.sites.len();
     // the site nearest z0 (sites are ordered in z): the first or the last
     let r = if (ws.sites[0].z - z0).abs() <= (ws.sites[n - 1].z - z0).abs() { 0 } else { n - 1 };
@@ -78,12 +95,16 @@ pub fn track_reference<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f6
     let mut z = zr;
     // the noise is evaluated on the reference trajectory, as in the track fit's chain
     let mut xr = ws.xref[r];
+    let mut kinks: Vec<(Matd<D>, Matd<D>)> = Vec::new();
     for (zm, ip) in mats {
         let (xn, f) = propagate(&x, z, zm, field);
         x = xn;
         xr = propagate(&xr, z, zm, field).0;
         c = f * c * f.transpose();
         f_tot = f * f_tot;
+        for k in kinks.iter_mut() {
+            k.0 = f * k.0;
+        }
         z = zm;
         let pl = &det.planes[ip];
         let nrm = pl.normal();
@@ -91,16 +112,24 @@ pub fn track_reference<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f6
         let cosi = (nrm.dot(&d).abs() / d.norm()).max(1e-6);
         let theta0 = highland_theta0(momentum_of(&xr, p_track, cfg), cfg.mass, pl.x_over_x0 / cosi);
         let qt = slope_noise(xr[2], xr[3], theta0);
+        let mut qm = Matd::<D>::zeros();
         for i in 0..2 {
             for j in 0..2 {
                 c[(2 + i, 2 + j)] += qt[i][j];
+                qm[(2 + i, 2 + j)] = qt[i][j];
             }
+        }
+        if record {
+            kinks.push((Matd::<D>::identity(), qm));
         }
     }
     let (xn, f) = propagate(&x, z, z0, field);
     x = xn;
     c = f * c * f.transpose();
     f_tot = f * f_tot;
+    for k in kinks.iter_mut() {
+        k.0 = f * k.0;
+    }
     // y_a for every chain row
     let mut y = Vec::with_capacity(ws.chain.rows.len());
     for (k, &(ra, rb)) in ws.chain.site_rows.iter().enumerate() {
@@ -116,7 +145,7 @@ pub fn track_reference<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f6
             c[(j, i)] = a;
         }
     }
-    Some(TrackRef { site: r, z0, p: x, cin: c, y })
+    Some(TrackRef { site: r, z0, p: x, cin: c, y, f_tot, kinks })
 }
 
 #[derive(Clone, Debug)]
@@ -258,6 +287,19 @@ fn model<const D: usize>(theta: &DVector<f64>, i: usize, z0: f64) -> (Vecd<D>, [
         jq[4][2] = 1.0;
     }
     (p, jv, jq)
+}
+
+/// The vertex model of track i linearised at theta: p_i = h_i(v, q_i) and its Jacobians
+/// dp/dv (D x 3) and dp/dq_i (D x (D - 2)), at z0.
+pub fn linearised_model<const D: usize>(theta: &DVector<f64>, i: usize, z0: f64) -> (Vecd<D>, DMatrix<f64>, DMatrix<f64>) {
+    let k = nq(D);
+    let (p, jv, jq) = model::<D>(theta, i, z0);
+    (p, DMatrix::from_fn(D, 3, |r, c| jv[r][c]), DMatrix::from_fn(D, k, |r, c| jq[r][c]))
+}
+
+/// The mass constraint's function m^2(theta) and its gradient over theta (D = 5).
+pub fn mass_constraint(theta: &DVector<f64>, masses: &[f64]) -> (f64, DVector<f64>) {
+    mass2(theta, masses)
 }
 
 /// J_i as a dense D x m matrix.
