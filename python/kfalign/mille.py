@@ -391,6 +391,12 @@ class TrackRecord:
 
 def track_record(model: dict) -> TrackRecord:
     """The record of one fitted track from ``det.track_model(...)`` (status 0)."""
+    return _track_linear(model)[0]
+
+
+def _track_linear(model: dict):
+    """(TrackRecord, J): J[k] = dx_k / d(local parameters) (n_sites, D, n_local), the
+    columns in the record's order (x_0, then the kinks)."""
     if int(model["status"]) != 0:
         raise ValueError("track_record: the track fit failed")
     if "b" not in model:
@@ -453,9 +459,143 @@ def track_record(model: dict) -> TrackRecord:
     # order: per site, its hit rows, then the kink of the transport after it
     order = np.argsort(np.concatenate([2 * site, 2 * ks + 1]), kind="stable")
     is_hit = np.arange(m) < nr
-    return TrackRecord(residual=res[order], sigma=sig[order], local=loc[order], global_labels=glab[order],
-                       global_derivatives=gder[order], is_hit=is_hit[order], n_kinks=int(len(np.unique(ks))),
-                       chi2=float(np.sum((res / sig) ** 2)))
+    rec = TrackRecord(residual=res[order], sigma=sig[order], local=loc[order], global_labels=glab[order],
+                      global_derivatives=gder[order], is_hit=is_hit[order], n_kinks=int(len(np.unique(ks))),
+                      chi2=float(np.sum((res / sig) ** 2)))
+    return rec, J
+
+
+def _kink_factor(Q: np.ndarray) -> np.ndarray:
+    """L with L L^T = Q over Q's non-zero eigenvalues (D x n_kink), as for the track kinks."""
+    lam, U = np.linalg.eigh(0.5 * (Q + Q.T))
+    lmax = lam.max()
+    keep = (lmax > 0) & (lam > KINK_EIGEN_RTOL * lmax)
+    return U[:, keep] * np.sqrt(lam[keep])
+
+
+@dataclass
+class VertexRecord(TrackRecord):
+    """The record of one vertex: all its tracks' measurements, the kinks of the material
+    between the vertex and each track's reference site, and the beam spot (see the module
+    docstring). Rows: per track (in the vertex's order) its material kinks then its own
+    record's rows, then the beam spot; ``row_track`` is -1 for the beam spot."""
+
+    row_track: np.ndarray = None  # (m,) track of each row within the vertex
+    n_tracks: int = 0
+    local_correction: float = 0.0  # largest |correction| of the local fit moved into the residuals
+
+
+def vertex_record(vmodel: dict, beamspot=None) -> VertexRecord:
+    """The record of one accepted vertex from ``det.vertex_model(...)`` (vertex_status 0,
+    every vertex track with status 0). ``beamspot``: (x, y, sigma_x, sigma_y) or a 2-vector
+    centre with a 2x2 covariance as ((x, y), cov); the same as given to the vertex fit."""
+    if int(vmodel["vertex_status"]) != 0:
+        raise ValueError("vertex_record: the vertex was not accepted")
+    vt = np.asarray(vmodel["vertex_tracks"], np.int64)
+    tracks = [vmodel["tracks"][t] for t in vt]
+    if any(int(t["status"]) != 0 for t in tracks):
+        raise ValueError("vertex_record: a track of the vertex has no model (status != 0)")
+    theta = np.asarray(vmodel["theta"], float)
+    Ftot = np.asarray(vmodel["F_tot"], float)
+    nv, D, _ = Ftot.shape
+    k = D - 2
+    ref_site = np.asarray(vmodel["ref_site"], np.int64)
+    dp = np.asarray(vmodel["p_new"], float) - np.asarray(vmodel["ref_p"], float)
+    Jv, Jq = np.asarray(vmodel["dp_dv"], float), np.asarray(vmodel["dp_dq"], float)
+    ktrack = np.asarray(vmodel["kink_track"], np.int64)
+    kG, kQ = np.asarray(vmodel["kink_G"], float), np.asarray(vmodel["kink_Q"], float)
+    parts = []  # per track: (record, X = d(measurement)/dp, material factors)
+    ncol = 3
+    tcol = [0, 1, 2]  # record column of each theta component
+    for i, mdl in enumerate(tracks):
+        rec, J = _track_linear(mdl)
+        # x_0 from the reference state and the track's own kinks: x_r = Phi_r x_0 + J_r,z z
+        Jr = J[ref_site[i]]
+        Tx = np.linalg.inv(Jr[:, :D])
+        Tz = -Tx @ Jr[:, D:]
+        A0 = rec.local[:, :D]
+        # the measurements' derivative w.r.t. p_i (state at z0): x_ref = F^-1 (p_i - sum G_m w_m)
+        X = A0 @ Tx @ np.linalg.inv(Ftot[i])
+        Ls = [G @ _kink_factor(Q) for G, Q in zip(kG[ktrack == i], kQ[ktrack == i])]
+        nmat = sum(L.shape[1] for L in Ls)
+        tcol += list(range(ncol, ncol + k))
+        parts.append((rec, X, Ls, Tz, ncol, nmat))
+        ncol += k + nmat + rec.n_local - D
+    bs_rows = 0
+    if beamspot is not None:
+        bsc, bs_w = _beamspot_whitening(beamspot)
+        bs_rows = 2
+    m = sum(len(p[0].residual) + p[5] for p in parts) + bs_rows
+    loc = np.zeros((m, ncol))
+    res = np.zeros(m)
+    sig = np.ones(m)
+    glab = np.zeros((m, 6), np.int64)
+    gder = np.zeros((m, 6))
+    is_hit = np.zeros(m, bool)
+    row_track = np.full(m, -1, np.int64)
+    row = 0
+    for i, (rec, X, Ls, Tz, c0, nmat) in enumerate(parts):
+        # the material kinks' pseudo-measurements (z = 0 at the written point, sigma 1)
+        cm = c0 + k
+        for L in Ls:
+            for c in range(L.shape[1]):
+                loc[row, cm] = 1.0
+                row_track[row] = i
+                row += 1
+                cm += 1
+        nm = len(rec.residual)
+        sl = slice(row, row + nm)
+        # p_i = h(v, q_i) linearised at the fitted vertex: the written point has p_i = p_i'
+        loc[sl, 0:3] = X @ Jv[i]
+        loc[sl, c0:c0 + k] = X @ Jq[i]
+        cm = c0 + k
+        for L in Ls:
+            loc[sl, cm:cm + L.shape[1]] = -X @ L
+            cm += L.shape[1]
+        A0 = rec.local[:, :D]
+        loc[sl, cm:cm + rec.n_local - D] = rec.local[:, D:] + A0 @ Tz
+        res[sl] = rec.residual - X @ dp[i]
+        sig[sl] = rec.sigma
+        glab[sl], gder[sl] = rec.global_labels, rec.global_derivatives
+        is_hit[sl] = rec.is_hit
+        row_track[sl] = i
+        row += nm
+    if bs_rows:
+        # whitened beam-spot measurements of (v_x, v_y): W (b - v), W^T W = cov^-1
+        loc[row:row + 2, 0:2] = bs_w
+        res[row:row + 2] = bs_w @ (bsc - theta[:2])
+    if "mass_gradient" in vmodel:
+        # the exact mass constraint, linearised at the fitted vertex (where it holds):
+        # g . dtheta = 0. Eliminate the theta component j best determined by it,
+        # dtheta_j = -sum_{l != j} g_l dtheta_l / g_j, from the local parameters.
+        g = np.asarray(vmodel["mass_gradient"], float)
+        cov = np.asarray(vmodel["theta_cov"], float)
+        tc = np.asarray(tcol)
+        j = int(np.argmax(np.abs(g) * np.sqrt(np.abs(np.diag(cov)))))  # |dm^2| per sigma of theta_j
+        others = np.flatnonzero(np.arange(len(g)) != j)
+        loc[:, tc[others]] -= np.outer(loc[:, tc[j]], g[others] / g[j])
+        loc = np.delete(loc, tc[j], axis=1)
+    # move the written point to the local fit's minimum (the vertex-constrained tracks):
+    # the model is linear, so this changes the residuals only, not pede's reduced system
+    w = 1.0 / sig
+    Aw = loc * w[:, None]
+    u = np.linalg.solve(Aw.T @ Aw, Aw.T @ (res * w))
+    res = res - loc @ u
+    return VertexRecord(residual=res, sigma=sig, local=loc, global_labels=glab, global_derivatives=gder,
+                        is_hit=is_hit, n_kinks=int(sum(p[0].n_kinks + len(p[2]) for p in parts)),
+                        chi2=float(np.sum((res / sig) ** 2)), row_track=row_track, n_tracks=nv,
+                        local_correction=float(np.abs(u).max()) if u.size else 0.0)
+
+
+def _beamspot_whitening(beamspot):
+    """(centre (2,), W (2, 2)) with W^T W = cov^-1 (the Cholesky factor of the inverse)."""
+    if len(beamspot) == 4 and np.ndim(beamspot[0]) == 0:
+        x, y, sx, sy = (float(b) for b in beamspot)
+        return np.array([x, y]), np.diag([1.0 / sx, 1.0 / sy])
+    c, cov = beamspot
+    cov = np.asarray(cov, float).reshape(2, 2)
+    Lc = np.linalg.cholesky(cov)  # cov = Lc Lc^T -> W = Lc^-1
+    return np.asarray(c, float).reshape(2), np.linalg.inv(Lc)
 
 
 # --------------------------------------------------------------------------------------
@@ -482,6 +622,8 @@ class MilleResult:
     files: dict = field(default_factory=dict)  # steering, parameters, constraints, labels
     double: bool = False
     notes: list = field(default_factory=list)
+    vertex_records: int = 0  # records of accepted vertices (the rest are single tracks)
+    vertex_status: dict = field(default_factory=dict)  # as kfalign.align's: used / rejected (reason), notes
 
     @property
     def labels(self) -> dict:
@@ -503,8 +645,10 @@ def _sidecars(stem: str) -> dict:
 def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: Optional[dict] = None,
                 double: bool = False, steering: bool = True, threads: Optional[int] = None,
                 log=None) -> MilleResult:
-    """Write one Millepede-II record per accepted track of ``hits`` (and the steering
-    files beside ``path`` unless ``steering`` is false); see the module docstring.
+    """Write one Millepede-II record per accepted track of ``hits`` or, with a vertex
+    constraint in the config, per accepted vertex (its tracks together; the tracks of
+    rejected vertices alone), and the steering files beside ``path`` unless ``steering``
+    is false; see the module docstring.
 
     dofs / config (AlignConfig): as for kfalign.align (alignables, fix, Lagrange and
     survey constraints, cuts, fit options). start: name -> 6 start deltas (the records
@@ -522,14 +666,16 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     if dofs is not None:
         config.dofs = A._dof_list(dofs, "dofs")
     notes = []
-    if config.vertex is not None:
-        notes.append("vertex constraints are not written to Millepede records (tracks are written alone)")
-        log(notes[-1])
+    vo = config.vertex
+    vkw = {}
+    if vo is not None:
+        vo.validate()
+        vkw = vo.core_kwargs(geometry)  # names a mass constraint without a field
     if config.local:
         notes.append("solver.local has no meaning for Millepede records (ignored)")
     alignables, geo_al, names, fix, frames, deltas = A.setup_run(geometry, config, start)
     cur = moves.apply_deltas(geo_al, deltas, frames=frames)
-    backend = A.LocalBackend(geometry, hits, config.fit, threads)
+    backend = A.LocalBackend(geometry, hits, config.fit, threads, vertex=vo)
     if config.max_chi2_ndf is not None:
         cut = float(config.max_chi2_ndf)
     else:
@@ -539,6 +685,8 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     det = build_detector(cur)
     core_kw = config.fit.core_kwargs()
     plane, mm, sg, off, pp, qq = backend.hit_args
+    nt = len(off) - 1
+    groups = backend.groups if backend.groups is not None else np.arange(nt + 1)
     tmp = f"{path}.tmp{os.getpid()}"
 
     def one_pass(params):
@@ -546,56 +694,101 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         plane_al = spec[0]
         hits_al = np.zeros(len(alignables), np.int64)
         status = np.zeros(len(A.TRACK_STATUS), np.int64)
-        stats = {"records": 0, "measurements": 0, "tracks": 0, "chi2": 0.0, "ndf": 0}
-        with open(tmp, "wb") as f, MilleWriter(f, double=double) as w:
-            for t in range(len(off) - 1):
-                a, b = off[t], off[t + 1]
-                try:
-                    mdl = det.track_model(plane[a:b], mm[a:b], sg[a:b], float(pp[t]), float(qq[t]), *spec, **core_kw)
-                except ValueError:
-                    status[7] += 1  # no derivative: track parallel to a plane
-                    continue
-                st = int(mdl["status"])
-                if st != 0:
-                    status[st] += 1
-                    continue
-                ndf = int(mdl["ndf"])
-                if ndf > 0 and float(mdl["chi2"]) / ndf > cut:
-                    status[6] += 1
-                    continue
+        vstatus = np.zeros(len(A.VERTEX_STATUS), np.int64)
+        stats = {"records": 0, "measurements": 0, "tracks": 0, "chi2": 0.0, "ndf": 0, "vertex_records": 0,
+                 "vertex_parallel": 0}
+
+        def use(mdls, extra_chi2=0.0, extra_ndf=0):
+            """Count accepted tracks (one record's); returns a function that undoes it."""
+            before = (status[0], stats["tracks"], stats["chi2"], stats["ndf"], hits_al.copy())
+            for mdl in mdls:
                 status[0] += 1
                 stats["tracks"] += 1
                 stats["chi2"] += float(mdl["chi2"])
-                stats["ndf"] += ndf
+                stats["ndf"] += int(mdl["ndf"])
                 rs = np.unique(np.asarray(mdl["row_site"], np.int64))
                 al = plane_al[np.asarray(mdl["site_plane"], np.int64)[rs]]
                 np.add.at(hits_al, al[al >= 0], 1)
-                if not np.any(np.asarray(mdl["dalpha_index"]) >= 0):
+            stats["chi2"] += extra_chi2
+            stats["ndf"] += extra_ndf
+
+            def undo():
+                status[0], stats["tracks"], stats["chi2"], stats["ndf"] = before[:4]
+                hits_al[:] = before[4]
+            return undo
+
+        def write(rec, undo, n_tracks) -> None:
+            reals, ints = rec.encoded(double)
+            if not np.all(np.isfinite(reals)):
+                undo()
+                status[3] += n_tracks  # numerical failure
+                return
+            w.add_encoded(reals, ints)
+            w.end()
+            stats["records"] += 1
+            stats["measurements"] += len(rec.residual)
+
+        def single(mdl) -> None:
+            """A fitted track (status 0) alone: bookkeeping and its record."""
+            undo = use([mdl])
+            if np.any(np.asarray(mdl["dalpha_index"]) >= 0):
+                write(track_record(mdl), undo, 1)
+
+        with open(tmp, "wb") as f, MilleWriter(f, double=double) as w:
+            for g in range(len(groups) - 1):
+                t0, t1 = int(groups[g]), int(groups[g + 1])
+                a, b = off[t0], off[t1]
+                if vo is None or t1 - t0 < 2:
+                    try:
+                        mdl = det.track_model(plane[a:b], mm[a:b], sg[a:b], float(pp[t0]), float(qq[t0]), *spec,
+                                              **core_kw)
+                    except ValueError:
+                        status[7] += 1  # no derivative: track parallel to a plane
+                        continue
+                    st = int(mdl["status"])
+                    ndf = int(mdl["ndf"])
+                    if st != 0:
+                        status[st] += 1
+                    elif ndf > 0 and float(mdl["chi2"]) / ndf > cut:
+                        status[6] += 1
+                    else:
+                        single(mdl)
                     continue
-                rec = track_record(mdl)
-                reals, ints = rec.encoded(double)
-                if not np.all(np.isfinite(reals)):
-                    status[0] -= 1
-                    status[3] += 1  # numerical failure
-                    stats["tracks"] -= 1
-                    stats["chi2"] -= float(mdl["chi2"])
-                    stats["ndf"] -= ndf
+                # a vertex: the same track cuts and vertex selection as kfalign's accumulation
+                vm = det.vertex_model(plane[a:b], mm[a:b], sg[a:b], off[t0:t1 + 1] - a, pp[t0:t1], qq[t0:t1], *spec,
+                                      max_chi2_ndf=cut, **vkw, **core_kw)
+                tracks = vm["tracks"]
+                vs = int(vm["vertex_status"])
+                vt = [int(t) for t in vm["vertex_tracks"]]
+                if vs == 0 and any(int(tracks[t]["status"]) != 0 for t in vt):
+                    vs = 1  # a track parallel to a plane: no derivatives, the others go alone
+                    stats["vertex_parallel"] += 1
+                vstatus[vs] += 1
+                if vs == 0:
+                    mdls = [tracks[t] for t in vt]
+                    undo = use(mdls, float(vm["vertex_chi2"]), int(vm["vertex_ndf"]))
+                    if any(np.any(np.asarray(m["dalpha_index"]) >= 0) for m in mdls):
+                        write(vertex_record(vm, beamspot=vkw.get("beamspot")), undo, len(mdls))
+                        stats["vertex_records"] += 1
                     continue
-                w.add_encoded(reals, ints)
-                w.end()
-                stats["records"] += 1
-                stats["measurements"] += len(rec.residual)
-        return hits_al, status, stats
+                # a rejected vertex releases its tracks
+                for mdl in tracks:
+                    st = int(mdl["status"])
+                    if st != 0:
+                        status[st] += 1
+                    else:
+                        single(mdl)
+        return hits_al, status, stats, vstatus
 
     params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
     if not params:
         raise InputError("nothing to align: every alignable is fixed or has no free dofs")
     try:
-        hits_al, status, stats = one_pass(params)
+        hits_al, status, stats, vstatus = one_pass(params)
         low_params = A.fix_low_hits(alignables, names, hits_al, params, fixed, fixed_low_hits, config.min_hits, log)
         if low_params is not None:
             params = low_params
-            hits_al, status, stats = one_pass(params)
+            hits_al, status, stats, vstatus = one_pass(params)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the sets of the constraints are selected among the alignables in use (the config's, if it has any);
         # redundant ones are dropped and contradictory ones raise, as in kfalign.solve
@@ -613,10 +806,17 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     counts = {A.TRACK_STATUS[k]: int(c) for k, c in enumerate(status) if c}
     if backend.n_bad_input:
         counts["bad input"] = int(backend.n_bad_input)
+    vcounts = {}
+    if vo is not None:
+        vcounts = {A.VERTEX_STATUS[k]: int(c) for k, c in enumerate(vstatus) if c}
+        vcounts.update(backend.vertex_notes)
+        if stats["vertex_parallel"]:
+            vcounts["vertices with a track parallel to a plane (tracks written alone)"] = stats["vertex_parallel"]
     res = MilleResult(path=path, parameters=params, n_records=stats["records"], n_measurements=stats["measurements"],
                       tracks_used=stats["tracks"], track_status=counts, chi2=stats["chi2"], ndf=stats["ndf"],
                       chi2_ndf_cut=cut, fixed_low_hits=fixed_low_hits, constraints=cons_corr, survey=surv_corr,
-                      alpha0=alpha0, double=bool(double), notes=notes)
+                      alpha0=alpha0, double=bool(double), notes=notes, vertex_records=stats["vertex_records"],
+                      vertex_status=vcounts)
     if steering:
         res.files = write_steering(path, params, cons_corr, surv_corr, start=deltas if start else None)
     return res
@@ -738,14 +938,19 @@ def add_arguments(parser) -> None:
     parser.add_argument("--start", default=None, help="constants file: write the records at these deltas")
     parser.add_argument("--no-steering", action="store_true", help="write only the binary")
     parser.add_argument("--threads", type=int, default=None, help="threads of the pre-fit for the chi2 cut")
+    parser.add_argument("--vertex-constraint", action="store_true",
+                        help="one record per (event, vertex): its tracks with a common vertex (options: config "
+                             "'vertex:', e.g. beam_spot, mass, max_chi2_ndf)")
 
 
 def run(args) -> int:
-    from .align import AlignConfig
+    from .align import AlignConfig, VertexOptions
     from .io import read_constants, read_geometry, read_hits
 
     geo = read_geometry(args.geometry)
     cfg = AlignConfig.from_yaml(args.config) if args.config else AlignConfig()
+    if getattr(args, "vertex_constraint", False) and cfg.vertex is None:
+        cfg.vertex = VertexOptions()
     parts = [read_hits(h, geometry=geo) for h in args.hits]
     if len(parts) == 1:
         hits = parts[0]
@@ -763,6 +968,8 @@ def run(args) -> int:
           f"{'double' if res.double else 'float'}) with {len(res.parameters)} global labels to {res.path}")
     print(f"tracks: {res.tracks_used} used, chi2/ndf {res.chi2 / max(res.ndf, 1):.4f} (cut {res.chi2_ndf_cut:.3g}); "
           + ", ".join(f"{k}: {v}" for k, v in res.track_status.items()))
+    if res.vertex_status:
+        print(f"vertices: {res.vertex_records} records; " + ", ".join(f"{k}: {v}" for k, v in res.vertex_status.items()))
     if res.fixed_low_hits:
         print(f"fixed for too few hits: {', '.join(res.fixed_low_hits)}")
     for n in res.notes:
