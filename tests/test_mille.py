@@ -385,3 +385,225 @@ def test_alignables_with_too_few_hits_are_fixed_as_in_align(tmp_path):
     p = np.linalg.solve(C, g)
     step = moves.params_from_deltas(ref.parameters, ref.deltas)
     assert np.abs(p - step).max() < 1e-6 * np.abs(step).max()
+
+
+# --------------------------------------------------------------------------------------
+# vertex records: one record per accepted vertex
+# --------------------------------------------------------------------------------------
+
+JPSI = {"mother": 3.0969, "daughters": [0.10566, 0.10566]}
+
+
+def _vertex_case(name):
+    """Geometry, hits and a config with a vertex constraint. VELO events have forward and
+    backward tracks (reference site first or last) and R/phi sensors; the field cases fit
+    q/p (D = 5)."""
+    from kfalign.align import VertexOptions
+    if name.startswith("velo"):
+        field = (0.0, 0.3, 0.0) if name == "velo_field" else None
+        geo = scenarios.with_alignables(S.velo(n_stations=7, field=field), "modules")
+        truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=5)
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 700, seed=6, kind="vertex",
+                                    tracks_per_vertex=(2, 12))
+        bs = {"x": 0.0, "y": 0.0, "sigma_x": 0.03, "sigma_y": 0.05} if name == "velo_beamspot" else None
+        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"], vertex=VertexOptions(max_chi2_ndf=1e6, beam_spot=bs))
+    elif name == "telescope_field_backward":
+        # vertices downstream of a telescope in a field: backward tracks, reference site last
+        geo = S.telescope(n_planes=7, half_size=(40.0, 40.0), field=(0.0, 1.0, 0.0))
+        hits, _ = S.simulate_tracks(geo, 200, seed=3, kind="vertex", beam_spot_center=(0.5, -0.3, 180.0),
+                                    beam_spot=(0.05, 0.05, 1.0), tracks_per_vertex=(2, 5), eta_range=(2.6, 3.4),
+                                    backward_fraction=1.0, momentum=(1.0, 3.0))
+        cfg = AlignConfig(dofs=["Tx", "Ty"], fix=["mod00"],
+                          vertex=VertexOptions(max_chi2_ndf=1e6, beam_spot={"x": 0.5, "y": -0.3, "sigma_x": 0.05,
+                                                                             "sigma_y": 0.05}))
+    elif name == "decay_mass":
+        geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
+        hits, _ = S.simulate_tracks(geo, 400, seed=2, kind="decay", beam_spot_center=(0, 0, -150),
+                                    eta_range=(2.5, 3.2), momentum=(20, 60))
+        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
+    return geo, hits, cfg
+
+
+def _kfalign_vertex_acc(geo, hits, cfg, res):
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    be = LocalBackend(geo, hits, cfg.fit, vertex=cfg.vertex)
+    return be.accumulate(geo, _spec_arrays(geo, geo.alignables, frames, res.parameters), len(res.parameters),
+                         res.chi2_ndf_cut, False)
+
+
+@pytest.mark.parametrize("case", ["velo", "velo_beamspot", "velo_field", "telescope_field_backward", "decay_mass"])
+def test_vertex_records_give_kfalign_vertex_normal_equations(tmp_path, case):
+    """pede's reduced system from the vertex records (all local parameters of each record
+    eliminated) is kfalign's vertex-constrained b and M."""
+    from kfalign.align import VERTEX_STATUS
+    geo, hits, cfg = _vertex_case(case)
+    path = tmp_path / "mp2.bin"
+    res = mille.write_mille(geo, hits, path, config=cfg, double=True)
+    n = len(res.parameters)
+    acc = _kfalign_vertex_acc(geo, hits, cfg, res)
+    vs = np.bincount(acc["vertex_status"], minlength=4)
+    assert res.vertex_status.get("used", 0) == vs[0] == res.vertex_records >= 15
+    assert {k: v for k, v in res.vertex_status.items() if k in VERTEX_STATUS} == \
+        {VERTEX_STATUS[k]: int(c) for k, c in enumerate(vs) if c}
+    assert acc["tracks"] == res.tracks_used
+    # single-track records for the tracks outside vertices; one record per vertex
+    assert res.n_records == res.vertex_records + (res.tracks_used - int(acc["vertex_ntracks"][acc["vertex_status"] == 0].sum()))
+    C, g, chi2, corr = _pede_system(path, n)
+    assert corr.max() < 1e-6  # written at the vertex-constrained solution
+    dM = np.abs(C - acc["M"]).max() / np.abs(acc["M"]).max()
+    db = np.abs(g + acc["b"]).max() / np.abs(acc["b"]).max()
+    print(f"{case}: max relative difference M {dM:.2e}, b {db:.2e}")
+    assert dM < 1e-9 and db < 1e-9
+    # chi2 of the records: the tracks' and the vertices' (beam spot included)
+    assert abs(chi2.sum() - acc["chi2"]) < 1e-8 * acc["chi2"]
+    assert res.ndf == acc["ndf"]
+    # the vertex adds information: the single-track system differs
+    single = LocalBackend(geo, hits, cfg.fit).accumulate(
+        geo, _spec_arrays(geo, geo.alignables, {a.name: moves.alignable_frame(geo, a) for a in geo.alignables},
+                          res.parameters), n, res.chi2_ndf_cut, False)
+    assert np.abs(single["b"] - acc["b"]).max() > 1e-6 * np.abs(acc["b"]).max()
+
+
+def _groups(geo, hits, cfg, params):
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    be = LocalBackend(geo, hits, cfg.fit, vertex=cfg.vertex)
+    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    plane, m, s, off, p, q = be.hit_args
+    G = be.groups
+    for g in range(len(G) - 1):
+        t0, t1 = G[g], G[g + 1]
+        if t1 - t0 < 2:
+            continue
+        a, b = off[t0], off[t1]
+        yield (plane[a:b], m[a:b], s[a:b], off[t0:t1 + 1] - a, p[t0:t1], q[t0:t1]), spec
+
+
+@pytest.mark.parametrize("case", ["velo_beamspot", "telescope_field_backward"])
+def test_vertex_record_is_the_constrained_fit_of_its_tracks(case):
+    """Per vertex: the record's hit residuals are the constrained residuals r' of
+    det.vertex_fit, its local fit's covariance of the hit predictions is H C' H^T
+    (blocks between tracks included), and its chi2 is the tracks' plus the vertex's."""
+    geo, hits, cfg = _vertex_case(case)
+    bs = cfg.vertex.core_kwargs(geo)["beamspot"]
+    params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty")]
+    det = build_detector(geo)
+    core = cfg.fit.core_kwargs()
+    n_done, sites, n_mat_total = 0, set(), 0
+    for args, spec in _groups(geo, hits, cfg, params):
+        vm = det.vertex_model(*args, *spec, beamspot=bs, **core)
+        if vm["vertex_status"] != 0 or len(vm["vertex_tracks"]) != len(args[4]):
+            continue
+        rec = mille.vertex_record(vm, beamspot=bs)
+        out = det.vertex_fit(*args, beamspot=bs, **core)
+        r = rec.residual[rec.is_hit]
+        np.testing.assert_allclose(r, out["residual"], rtol=0, atol=1e-9 * np.abs(r).max())
+        w = 1.0 / rec.sigma ** 2
+        Cll = rec.local.T @ (w[:, None] * rec.local)
+        Ah = rec.local[rec.is_hit]
+        hch = Ah @ np.linalg.solve(Cll, Ah.T)
+        np.testing.assert_allclose(hch, out["HCH"], rtol=0, atol=1e-9 * np.abs(out["HCH"]).max())
+        assert abs(rec.chi2 - (out["chi2_tracks"].sum() + out["chi2_vertex"])) < 1e-9 * rec.chi2
+        assert rec.local_correction < 10.0  # the fitted tracks were a sensible start
+        # one vertex (3), per track its directions, material kinks and own kinks
+        D = vm["F_tot"].shape[1]
+        n_own = sum(mille.track_record(t).n_local - D for t in vm["tracks"])
+        n_mat = sum(mille._kink_factor(Q).shape[1] for Q in vm["kink_Q"])
+        assert rec.n_local == 3 + (D - 2) * len(args[4]) + n_mat + n_own
+        for t, s in zip(vm["tracks"], vm["ref_site"]):
+            sites.add("first" if s == 0 else "last" if s == len(t["site_z"]) - 1 else "middle")
+        n_mat_total += n_mat
+        n_done += 1
+    assert n_done >= 10
+    # forward tracks start at the vertex (x_0 = x_ref); backward ones end there (x_0 through
+    # the track's own transports); material between the reference site and the vertex
+    assert sites == ({"last"} if case == "telescope_field_backward" else {"first", "last"})
+    assert n_mat_total > 0
+
+
+def test_rejected_vertices_release_their_tracks(tmp_path):
+    """A tight vertex cut rejects some vertices: their tracks are written as single-track
+    records, and the counts are kfalign's vertex statistics."""
+    from kfalign.align import VertexOptions
+    geo, hits, cfg = _vertex_case("velo")
+    cfg.vertex = VertexOptions(max_chi2_ndf=1.2)
+    res = mille.write_mille(geo, hits, tmp_path / "mp2.bin", config=cfg, double=True)
+    acc = _kfalign_vertex_acc(geo, hits, cfg, res)
+    vs = np.bincount(acc["vertex_status"], minlength=4)
+    assert vs[0] >= 5 and vs[2] >= 5  # used and rejected for chi2
+    assert res.vertex_status["used"] == vs[0] and res.vertex_status["vertex chi2/ndf above the cut"] == vs[2]
+    in_vertex = int(acc["vertex_ntracks"][acc["vertex_status"] == 0].sum())
+    recs = list(mille.read_mille(tmp_path / "mp2.bin"))
+    assert len(recs) == res.n_records == vs[0] + res.tracks_used - in_vertex
+    # a single-track record has x_0 and kinks, a vertex record several tracks' worth
+    n = len(res.parameters)
+    C, g, _, _ = _pede_system(tmp_path / "mp2.bin", n)
+    assert np.abs(C - acc["M"]).max() < 1e-9 * np.abs(acc["M"]).max()
+    assert np.abs(g + acc["b"]).max() < 1e-9 * np.abs(acc["b"]).max()
+    # a looser cut accepts more vertices: fewer records
+    cfg.vertex = VertexOptions(max_chi2_ndf=1e6)
+    loose = mille.write_mille(geo, hits, tmp_path / "l.bin", config=cfg, steering=False)
+    assert loose.vertex_records > res.vertex_records and loose.n_records < res.n_records
+
+
+@pytest.mark.parametrize("double", [False, True])
+def test_vertex_records_round_trip(tmp_path, double):
+    geo, hits, cfg = _vertex_case("velo_beamspot")
+    bs = cfg.vertex.core_kwargs(geo)["beamspot"]
+    params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty", "Rz")]
+    det = build_detector(geo)
+    cast = (lambda x: np.asarray(x, float)) if double else (lambda x: np.asarray(x, np.float32).astype(float))
+    recs = []
+    for args, spec in _groups(geo, hits, cfg, params):
+        vm = det.vertex_model(*args, *spec, beamspot=bs, **cfg.fit.core_kwargs())
+        if vm["vertex_status"] == 0:
+            recs.append(mille.vertex_record(vm, beamspot=bs))
+        if len(recs) == 5:
+            break
+    p = tmp_path / "v.bin"
+    with mille.MilleWriter(p, double=double) as w:
+        for rec in recs:
+            w.add_encoded(*rec.encoded(double))
+            w.end()
+    back = list(mille.read_mille(p, with_format=True))
+    assert len(back) == len(recs)
+    for rec, (got, dbl) in zip(recs, back):
+        assert dbl == double
+        want = rec.measurements()
+        assert len(got) == len(want) == len(rec.residual)
+        for a, b in zip(want, got):
+            keep_l = cast(a.local_derivatives) != 0
+            keep_g = cast(a.global_derivatives) != 0
+            assert b.residual == cast(a.residual) and b.sigma == cast(a.sigma)
+            np.testing.assert_array_equal(b.local_labels, a.local_labels[keep_l])
+            np.testing.assert_array_equal(b.local_derivatives, cast(a.local_derivatives)[keep_l])
+            np.testing.assert_array_equal(b.global_labels, a.global_labels[keep_g])
+            np.testing.assert_array_equal(b.global_derivatives, cast(a.global_derivatives)[keep_g])
+    # float records: the same normal equations to float precision
+    if not double:
+        rd = mille.write_mille(geo, hits, tmp_path / "d.bin", config=cfg, double=True, steering=False)
+        rf = mille.write_mille(geo, hits, tmp_path / "f.bin", config=cfg, double=False, steering=False)
+        Cd, gd, _, _ = _pede_system(tmp_path / "d.bin", len(rd.parameters))
+        Cf, gf, _, _ = _pede_system(tmp_path / "f.bin", len(rf.parameters))
+        assert np.abs(Cf - Cd).max() < 1e-4 * np.abs(Cd).max()
+        assert np.abs(gf - gd).max() < 1e-3 * np.abs(gd).max()
+
+
+def test_vertex_mass_constraint_needs_a_field_and_vertex_cli(tmp_path, capsys):
+    from kfalign.align import VertexOptions
+    geo, hits, cfg = _vertex_case("velo")
+    cfg.vertex = VertexOptions(mass=JPSI)
+    with pytest.raises(InputError, match="mass constraint: needs a magnetic field"):
+        mille.write_mille(geo, hits, tmp_path / "x.bin", config=cfg)
+    assert not (tmp_path / "x.bin").exists()
+    # the CLI: --vertex-constraint writes vertex records and says so
+    write_geometry(geo, tmp_path / "g.yaml")
+    write_hits(hits, tmp_path / "h.parquet")
+    parser = argparse.ArgumentParser()
+    mille.add_arguments(parser)
+    args = parser.parse_args(["--geometry", str(tmp_path / "g.yaml"), "--hits", str(tmp_path / "h.parquet"),
+                              "--out", str(tmp_path / "mp2.bin"), "--dofs", "Tx,Ty", "--vertex-constraint"])
+    assert mille.run(args) == 0
+    text = capsys.readouterr().out
+    assert "vertices:" in text and "used:" in text
+    nv = int(text.split("vertices: ")[1].split(" records")[0])
+    assert nv >= 15
