@@ -607,3 +607,16 @@ def test_vertex_mass_constraint_needs_a_field_and_vertex_cli(tmp_path, capsys):
     assert "vertices:" in text and "used:" in text
     nv = int(text.split("vertices: ")[1].split(" records")[0])
     assert nv >= 15
+
+
+def test_beamspot_whitening():
+    c, W = mille._beamspot_whitening((0.1, -0.2, 0.03, 0.05))
+    np.testing.assert_array_equal(c, [0.1, -0.2])
+    np.testing.assert_allclose(W, np.diag([1 / 0.03, 1 / 0.05]), rtol=1e-15)
+    # a correlated spot: the rows W (b - v) give chi2 = (b - v)^T cov^-1 (b - v)
+    cov = np.array([[9e-4, 6e-4], [6e-4, 2.5e-3]])
+    c, W = mille._beamspot_whitening(((0.1, -0.2), cov))
+    d = np.array([0.02, -0.07])
+    assert abs(np.sum((W @ d) ** 2) - d @ np.linalg.solve(cov, d)) < 1e-12 * (d @ np.linalg.solve(cov, d))
+    with pytest.raises(ValueError, match="not positive definite"):
+        mille._beamspot_whitening(((0.0, 0.0), [[1e-3, 2e-3], [2e-3, 1e-3]]))

@@ -3,7 +3,9 @@
 ``kfalign mille`` writes every fitted track as one Millepede-II record (the
 C binary format that Mille.cc writes and pede reads), with a track model for
 which pede, eliminating the local parameters of each record, obtains exactly
-kfalign's normal equations b, M with multiple scattering (theory sections 3-4).
+kfalign's normal equations b, M with multiple scattering (theory sections 3-4);
+with a vertex constraint, every accepted vertex as one record of all its tracks,
+so that pede obtains kfalign's vertex-constrained b, M (theory section 6).
 
 Binary format (Millepede-II documentation: the ``Mille`` class, Mille.cc/Mille.h,
 and the draft manual, section "Writing data files with Mille"; the layout read
@@ -57,7 +59,38 @@ or fewer than cuts.min_hits hits on accepted tracks, as in kfalign.align)
 have no labels and are left out of every file. Tracks: those kfalign.align
 accumulates (fit status ok, chi2/ndf at most cuts.track_chi2_ndf, default the
 adaptive max(10, 5 x median)); a track without alignment derivatives (all its
-planes fixed) writes no record. Vertex constraints are not written.
+planes fixed) writes no record.
+
+The vertex record (config ``vertex:``, or ``--vertex-constraint``). The tracks of
+one (event, vertex) group (kfalign.align.vertex_groups: at least min_tracks, split
+above max_tracks) whose vertex kfalign accepts (fit ok, chi2/ndf at most
+vertex.max_chi2_ndf) are one record; tracks of rejected vertices are written alone,
+as kfalign accumulates them (``det.vertex_model`` applies the same cuts). Each
+track i has a reference site r_i (its site nearest the vertex: the first for tracks
+leaving the vertex towards +z, the last for backward ones) and its reference state
+p_i at z0 near the vertex: p_i = F_i x_{r_i} + sum_m G_m L_m z_m, with F_i the
+transport to z0 and z_m the kinks of the material m crossed on the way (G_m its
+transport to z0, L_m L_m^T = Q_m, the noise on the reference trajectory). The
+vertex model p_i = h_i(v, q_i) (v the vertex position, q_i the slopes, and q/p in
+a field, at the vertex) is linearised at the fitted vertex: p_i = p_i' + dh/dv dv
++ dh/dq dq_i. Local parameters, in this order: v (3), then per track q_i (2 or 3),
+its material kinks z_m and its own kinks z_s. A track's x_0 is a linear function of
+them: x_{r} = F^-1 (p_i - sum G_m L_m z_m) and, for r > 0, x_0 = Phi_r^-1 (x_r -
+sum_{s<r} Phi_{r,s+1} L_s z_s) through the track's own transports. Its hit rows are
+those of its track record with df/dq chained through x_0; every kink (own or
+material) is a pseudo-measurement (y = 0, sigma 1) of its parameter. A beam spot
+b adds two rows: residual W (b - v), df/dv = W, sigma 1, with W^T W the inverse of
+its covariance (W = diag(1/sigma_x, 1/sigma_y) for kfalign's beam spot). The mass
+constraint m^2(q) = M^2 is exact (a Lagrange constraint in kfalign's fit): it is
+linearised at the fitted vertex, where it holds, g . dtheta = 0 (theta = v, q_1..),
+and the theta component j with the largest |g_j| sigma_j is eliminated from the
+local parameters (dtheta_j = -sum_{l != j} g_l dtheta_l / g_j): pede's local fit
+then stays on the constraint surface, as kfalign's bordered fit does. The record is
+written at the vertex-constrained solution (the local fit of the linear model from
+the fitted tracks and vertex, moved into the residuals): the hit residuals are
+kfalign's r', the local fit gives zero corrections, the record's chi2 is the
+tracks' plus the vertex's, and the reduced C_gg - C_gl C_ll^-1 C_lg is kfalign's
+vertex M (with H C' H^T including the blocks between tracks), -g its b.
 
 Steering files (draft manual, "Text files"), beside the binary FILE (stem = FILE
 without its extension): ``stem_steer.txt`` (``Cfiles``, the binary, the text
@@ -77,11 +110,14 @@ with ``read_pede_result`` and ``pede_deltas`` (total = compose(start, dp)).
 
 API: ``MilleWriter`` (mille/special/end/kill, like Mille), ``read_mille``
 (iterates the records of a file, each a list of ``MilleMeasurement``),
-``track_record`` (the record of one ``det.track_model`` dict),
+``track_record`` (the record of one ``det.track_model`` dict), ``vertex_record``
+(of one ``det.vertex_model`` dict),
 ``write_mille`` (geometry + hits -> binary and steering files, ``MilleResult``),
 ``write_steering``, ``read_pede_result``, ``pede_deltas``, and for the CLI
 ``add_arguments`` / ``run``. Cost: about 0.4 ms per track (one core; the fits in
 Rust, the records in numpy); a VELO track of 40 sites has about 80 local parameters.
+A vertex record costs about 2 ms more (a VELO vertex of 15 tracks has 300-550 local
+parameters).
 """
 from __future__ import annotations
 
@@ -104,6 +140,8 @@ __all__ = [
     "TrackRecord",
     "read_mille",
     "track_record",
+    "VertexRecord",
+    "vertex_record",
     "write_mille",
     "write_steering",
     "read_pede_result",
@@ -594,7 +632,10 @@ def _beamspot_whitening(beamspot):
         return np.array([x, y]), np.diag([1.0 / sx, 1.0 / sy])
     c, cov = beamspot
     cov = np.asarray(cov, float).reshape(2, 2)
-    Lc = np.linalg.cholesky(cov)  # cov = Lc Lc^T -> W = Lc^-1
+    try:
+        Lc = np.linalg.cholesky(0.5 * (cov + cov.T))  # cov = Lc Lc^T -> W = Lc^-1
+    except np.linalg.LinAlgError:
+        raise ValueError(f"beam spot covariance is not positive definite: {cov.tolist()}") from None
     return np.asarray(c, float).reshape(2), np.linalg.inv(Lc)
 
 
