@@ -179,7 +179,7 @@ fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f
                 g += d * (res * w);
             }
         }
-        let step = a.cholesky()?.solve(&g);
+        let step = crate::kalman::spd_solve(&a, &g)?;
         for i in 0..4 {
             par[i] += step[i];
         }
@@ -457,8 +457,8 @@ impl<const D: usize> Workspace<D> {
         // x_0, which added r^T (C0 + C'_00)^-1 r with r = x'_0 - x0 (x', C' without it)
         let c00 = self.sm.c[0] + self.sm.c[0] * self.prior_k * self.sm.c[0];
         let r0 = self.sm.x[0] - self.chain.x0;
-        let w = crate::kalman::spd_solve(&(self.chain.c0 + c00), &Matd::<D>::identity())?;
-        self.sm.chi2 -= r0.dot(&(w * r0));
+        let wr0 = crate::kalman::spd_solve(&(self.chain.c0 + c00), &r0)?;
+        self.sm.chi2 -= r0.dot(&wr0);
         Some(())
     }
 

@@ -150,8 +150,6 @@ pub struct Crossing {
     pub duv: [[f64; 4]; 2],
     /// path parameter: z_cross - z_state
     pub dz: f64,
-    /// |cos| of the angle between the track direction and the plane normal
-    pub cos_incidence: f64,
 }
 
 /// Intersect the line p + s d, p = (x, y, z), d = (tx, ty, 1), with the plane.
@@ -160,12 +158,13 @@ pub fn cross(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<
     let r = &plane.rot;
     let n = Vector3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]);
     let nd = n.x * tx + n.y * ty + n.z;
-    let dnorm = (1.0 + tx * tx + ty * ty).sqrt();
-    if nd.abs() < 1e-9 * dnorm {
+    // |n.d| < 1e-9 |d| without the square root
+    if nd * nd < 1e-18 * (1.0 + tx * tx + ty * ty) {
         return None;
     }
+    let inv_nd = 1.0 / nd;
     let rel = Vector3::new(x, y, z) - plane.origin;
-    let s = -n.dot(&rel) / nd;
+    let s = -n.dot(&rel) * inv_nd;
     let q = rel + Vector3::new(tx, ty, 1.0) * s; // crossing point relative to the origin
     let (u, v) = (r[(0, 0)] * q.x + r[(1, 0)] * q.y + r[(2, 0)] * q.z, r[(0, 1)] * q.x + r[(1, 1)] * q.y + r[(2, 1)] * q.z);
     // dq/d(x, y) = P e_{x,y}, P = I - d n^T / (n.d); dq/d(tx, ty) = s P e_{x,y}.
@@ -173,14 +172,14 @@ pub fn cross(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<
     let du_dd = [r[(0, 0)] * tx + r[(1, 0)] * ty + r[(2, 0)], r[(0, 1)] * tx + r[(1, 1)] * ty + r[(2, 1)]]; // R^T d
     let mut duv = [[0.0; 4]; 2];
     for c in 0..2 {
-        let nc = n[c] / nd;
+        let nc = n[c] * inv_nd;
         for row in 0..2 {
             let val = r[(c, row)] - du_dd[row] * nc;
             duv[row][c] = val;
             duv[row][c + 2] = s * val;
         }
     }
-    Some(Crossing { point: plane.origin + q, uv: [u, v], duv, dz: s, cos_incidence: nd.abs() / dnorm })
+    Some(Crossing { point: plane.origin + q, uv: [u, v], duv, dz: s })
 }
 
 /// Where the tangent line crosses the plane: (z of the crossing, local u, v),
@@ -190,7 +189,7 @@ pub fn cross_uv(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Opti
     let r = &plane.rot;
     let (nx, ny, nz) = (r[(0, 2)], r[(1, 2)], r[(2, 2)]);
     let nd = nx * tx + ny * ty + nz;
-    if nd.abs() < 1e-9 * (1.0 + tx * tx + ty * ty).sqrt() {
+    if nd * nd < 1e-18 * (1.0 + tx * tx + ty * ty) {
         return None;
     }
     let (rx, ry, rz) = (x - plane.origin.x, y - plane.origin.y, z - plane.origin.z);

@@ -420,7 +420,7 @@ fn spd_solve_cols<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, 
 /// Solve P X = B for symmetric positive-definite P (Cholesky, fixed size so the
 /// loops unroll; nalgebra's generic decomposition is several times slower here).
 #[inline]
-pub fn spd_solve<const D: usize>(p: &Matd<D>, b: &Matd<D>) -> Option<Matd<D>> {
+pub fn spd_solve<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, D, K>) -> Option<SMatrix<f64, D, K>> {
     let mut l = [[0.0f64; D]; D];
     let mut inv_diag = [0.0f64; D];
     for j in 0..D {
@@ -443,7 +443,7 @@ pub fn spd_solve<const D: usize>(p: &Matd<D>, b: &Matd<D>) -> Option<Matd<D>> {
         }
     }
     let mut x = *b;
-    for c in 0..D {
+    for c in 0..K {
         // forward: L y = b
         for i in 0..D {
             let mut s = x[(i, c)];
