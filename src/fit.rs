@@ -442,15 +442,15 @@ impl<const D: usize> Workspace<D> {
         for s in 0..n {
             if s > 0 {
                 let a = &self.sm.a[s - 1];
-                pi *= a;
+                pi = crate::kalman::mat_mul(&pi, a);
                 u = a.tr_mul(&u);
             }
             let c = &self.sm.c[s];
             let (ra, rb) = self.chain.site_rows[s];
             for r in ra..rb {
-                self.prior_g.push(pi * self.chain.rows[r as usize].c_h(c));
+                self.prior_g.push(crate::kalman::mat_vec(&pi, &self.chain.rows[r as usize].c_h(c)));
             }
-            let dx = c * u;
+            let dx = crate::kalman::mat_vec(c, &u);
             self.sm.x[s] += dx;
         }
         // chi2 of the hits and kinks alone: the prior acted as one more measurement of

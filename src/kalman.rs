@@ -349,18 +349,50 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
     }
     out.x[n - 1] = out.x_filt[n - 1];
     out.c[n - 1] = out.c_filt[n - 1];
+    // Smoother. Rows 0, 1 of A are those of F^-1, (1, 0, -dz, 0) and (0, 1, 0, -dz):
+    // products with them are one FMA per element.
     for s in (0..n - 1).rev() {
         let a = &out.a[s];
-        out.x[s] = out.x_filt[s] + a * (out.x[s + 1] - out.x_pred[s + 1]);
+        let dz = ch.straight_dz[s];
+        let dx = out.x[s + 1] - out.x_pred[s + 1];
+        let mut x = out.x_filt[s];
+        x[0] += dx[0] - dz * dx[2];
+        x[1] += dx[1] - dz * dx[3];
+        for i in 2..D {
+            let mut v = 0.0;
+            for k in 0..D {
+                v += a[(i, k)] * dx[k];
+            }
+            x[i] += v;
+        }
+        out.x[s] = x;
         let delta = out.c[s + 1] - out.c_pred[s + 1];
-        let t = a * delta;
+        // t = A delta
+        let mut t = delta;
+        for j in 0..D {
+            t[(0, j)] = delta[(0, j)] - dz * delta[(2, j)];
+            t[(1, j)] = delta[(1, j)] - dz * delta[(3, j)];
+            for i in 2..D {
+                let mut v = 0.0;
+                for k in 0..D {
+                    v += a[(i, k)] * delta[(k, j)];
+                }
+                t[(i, j)] = v;
+            }
+        }
+        // C = C_f + t A^T, upper triangle
         let mut c = out.c_filt[s];
         for i in 0..D {
             for j in i..D {
-                let mut v = 0.0;
-                for k in 0..D {
-                    v += t[(i, k)] * a[(j, k)];
-                }
+                let v = if j < 2 {
+                    t[(i, j)] - dz * t[(i, j + 2)]
+                } else {
+                    let mut v = 0.0;
+                    for k in 0..D {
+                        v += t[(i, k)] * a[(j, k)];
+                    }
+                    v
+                };
                 c[(i, j)] += v;
             }
         }
@@ -415,6 +447,34 @@ fn spd_solve_cols<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, 
         }
     }
     Some(x)
+}
+
+/// A B for fixed-size square matrices, written out so that it inlines (nalgebra's
+/// product is an out-of-line call in the hot loops).
+#[inline(always)]
+pub fn mat_mul<const D: usize>(a: &Matd<D>, b: &Matd<D>) -> Matd<D> {
+    let mut o = Matd::<D>::zeros();
+    for j in 0..D {
+        for k in 0..D {
+            let bkj = b[(k, j)];
+            for i in 0..D {
+                o[(i, j)] += a[(i, k)] * bkj;
+            }
+        }
+    }
+    o
+}
+
+/// A x, written out (see `mat_mul`).
+#[inline(always)]
+pub fn mat_vec<const D: usize>(a: &Matd<D>, x: &Vecd<D>) -> Vecd<D> {
+    let mut o = Vecd::<D>::zeros();
+    for k in 0..D {
+        for i in 0..D {
+            o[i] += a[(i, k)] * x[k];
+        }
+    }
+    o
 }
 
 /// Solve P X = B for symmetric positive-definite P (Cholesky, fixed size so the
