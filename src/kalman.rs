@@ -718,9 +718,18 @@ mod tests {
 
     /// Straight-line transports with kink noise at their start (the fit's chain in a
     /// field-free detector): `straight_dz` set, so `smooth` takes its sparse path.
-    /// Every third transport has no material (Q = 0).
+    /// Every third transport has no material (Q = 0), every third row is a unit row.
     fn model_straight<const D: usize>(rng: &mut R, n: usize) -> Chain<D> {
         let mut ch = model::<D>(rng, n, 0);
+        // every third row measures a state component directly (the unit-row path)
+        for (k, row) in ch.rows.iter_mut().enumerate() {
+            if k % 3 == 0 {
+                let mut h = Vecd::<D>::zeros();
+                h[k % 2] = 1.0;
+                *row = Row::new(h, row.v, row.m);
+                assert_eq!(row.unit, (k % 2) as i32);
+            }
+        }
         ch.f.clear();
         ch.q.clear();
         for s in 0..n.saturating_sub(1) {
