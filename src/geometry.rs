@@ -218,16 +218,18 @@ pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4
         MeasKind::Radial => {
             let r = (u * u + v * v).sqrt().max(1e-12);
             h[0] = r;
+            let (ur, vr) = (u / r, v / r);
             for i in 0..4 {
-                dh[0][i] = (u * c.duv[0][i] + v * c.duv[1][i]) / r;
+                dh[0][i] = ur * c.duv[0][i] + vr * c.duv[1][i];
             }
             1
         }
         MeasKind::Azimuthal => {
             let r2 = (u * u + v * v).max(1e-24);
             h[0] = v.atan2(u);
+            let (ur, vr) = (u / r2, v / r2);
             for i in 0..4 {
-                dh[0][i] = (u * c.duv[1][i] - v * c.duv[0][i]) / r2;
+                dh[0][i] = ur * c.duv[1][i] - vr * c.duv[0][i];
             }
             1
         }
@@ -236,6 +238,10 @@ pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4
 
 /// Wrap an angle difference into (-pi, pi].
 pub fn wrap_angle(a: f64) -> f64 {
+    // the usual case (a residual) needs no fmod, and stays exact
+    if a > -std::f64::consts::PI && a <= std::f64::consts::PI {
+        return a;
+    }
     let two_pi = std::f64::consts::TAU;
     let mut d = a.rem_euclid(two_pi);
     if d > std::f64::consts::PI {
@@ -247,6 +253,21 @@ pub fn wrap_angle(a: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn wrap_angle_into_minus_pi_pi() {
+        use std::f64::consts::{PI, TAU};
+        for a in [0.0, 1e-3, -1e-3, 3.0, -3.0, PI] {
+            assert_eq!(wrap_angle(a), a, "{a}"); // unchanged inside (-pi, pi]
+        }
+        assert!((wrap_angle(-PI) - PI).abs() < 1e-15);
+        for a in [4.0, -4.0, 7.0 * PI + 0.25, -9.5, 100.0] {
+            let w = wrap_angle(a);
+            assert!(w > -PI && w <= PI, "{a} -> {w}");
+            let k = ((a - w) / TAU).round();
+            assert!((a - w - k * TAU).abs() < 1e-12, "{a} -> {w}");
+        }
+    }
 
     fn tilted_plane(kind: MeasKind) -> Plane {
         let rot = nalgebra::Rotation3::from_euler_angles(0.3, -0.2, 0.7).into_inner();
