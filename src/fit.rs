@@ -21,14 +21,15 @@ pub struct FitConfig {
     pub max_iter: usize,
     /// converged when the chi2 changes by less than this between iterations
     pub tol_chi2: f64,
-    /// prior widths of the seed: position [mm], slope, q/p [1/GeV]
+    /// prior widths of the seed: position [mm], slope, q/p [1/GeV]; NaN: automatic
+    /// (`seed_sigma`)
     pub seed_sigma: [f64; 3],
     pub material: bool,
 }
 
 impl Default for FitConfig {
     fn default() -> Self {
-        FitConfig { mass: 0.13957, default_p: 10.0, max_iter: 10, tol_chi2: 1e-3, seed_sigma: [10.0, 0.1, 1.0], material: true }
+        FitConfig { mass: 0.13957, default_p: 10.0, max_iter: 10, tol_chi2: 1e-3, seed_sigma: [f64::NAN; 3], material: true }
     }
 }
 
@@ -195,6 +196,22 @@ fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f
     }
 }
 
+/// The seed prior's widths. Its information is removed exactly after the fit
+/// (`remove_prior`), so the widths matter only for rounding, which grows like their
+/// square (the filter subtracts prior-sized numbers): automatic widths are as tight
+/// as is safe. Without a field the seed line is the fitted line up to the kinks
+/// (far below 1 mm and 0.01); in a field the seed is a straight line that misses
+/// the bending, so the prior stays wide.
+pub fn seed_sigma(cfg: &FitConfig, field: bool) -> [f64; 3] {
+    if cfg.seed_sigma.iter().all(|s| s.is_finite() && *s > 0.0) {
+        cfg.seed_sigma
+    } else if field {
+        [10.0, 0.1, 1.0]
+    } else {
+        [1.0, 0.01, 1.0]
+    }
+}
+
 pub(crate) fn momentum_of<const D: usize>(x: &Vecd<D>, p_track: f64, cfg: &FitConfig) -> f64 {
     if D == 5 {
         let qop = x[4].abs();
@@ -282,7 +299,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     }
     let field = det.field.as_ref();
     let mut c0 = Matd::<D>::zeros();
-    let ss = cfg.seed_sigma;
+    let ss = seed_sigma(cfg, det.field.is_some());
     for i in 0..D {
         let s = if i < 2 { ss[0] } else if i < 4 { ss[1] } else { ss[2] };
         c0[(i, i)] = s * s;

@@ -102,7 +102,7 @@ impl PyDetector {
 
     /// Fit many tracks. Hits of track t are rows offsets[t]..offsets[t+1].
     /// Returns a dict of numpy arrays (see kfalign.fit).
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0, global_cov=false))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true, threads=0, global_cov=false))]
     #[allow(clippy::too_many_arguments)]
     fn fit<'py>(
         &self,
@@ -192,7 +192,7 @@ impl PyDetector {
     /// Fit every track and accumulate the alignment normal equations b, M over the
     /// free parameters (see `alignment`). Tracks with chi2/ndf above `max_chi2_ndf`
     /// are not accumulated. Deterministic for any number of threads.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
         &self,
@@ -283,7 +283,7 @@ impl PyDetector {
     /// Fit the tracks of one vertex (hits of track t: offsets[t]..offsets[t+1]), fit their
     /// common vertex, and return the constrained residuals and H C H^T over all their rows
     /// (tracks in order, rows in site order) without refitting the tracks.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
     #[allow(clippy::too_many_arguments)]
     fn vertex_fit<'py>(
         &self,
@@ -324,7 +324,7 @@ impl PyDetector {
     /// measurement rows (h, variance, linearised measurement, residual at the fitted
     /// states, site, hit, coordinate) and, with an alignment spec, the alignment
     /// derivatives of every row (dr/dalpha for the six dofs) and their parameter indices.
-    #[pyo3(signature = (plane, m, sigma, p, q, plane_alignable, frame_origin, frame_axes, par_index, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[pyo3(signature = (plane, m, sigma, p, q, plane_alignable, frame_origin, frame_axes, par_index, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
     #[allow(clippy::too_many_arguments)]
     fn track_model<'py>(
         &self,
@@ -366,7 +366,7 @@ impl PyDetector {
     /// z0 (G_m, Q_m: p moves by G_m w_m, cov(w_m) = Q_m), the reference state p, the
     /// fitted p' = h(v, q) and its Jacobians dp/dv, dp/dq at the fitted vertex, and with a
     /// mass constraint the gradient of m^2 over theta. vertex_status as in `accumulate`.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, max_chi2_ndf=f64::INFINITY, vertex_max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, max_chi2_ndf=f64::INFINITY, vertex_max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
     #[allow(clippy::too_many_arguments)]
     fn vertex_model<'py>(
         &self,
@@ -411,7 +411,7 @@ impl PyDetector {
     /// Fit one track and return its full residual covariance R = V - H C H^T over the
     /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
     /// the residuals, and the smoothed states and z of all sites.
-    #[pyo3(signature = (plane, m, sigma, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(10.0, 0.1, 1.0), material=true))]
+    #[pyo3(signature = (plane, m, sigma, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
     #[allow(clippy::too_many_arguments)]
     fn track_covariance<'py>(
         &self,

@@ -5,7 +5,7 @@ from scipy import stats
 
 from kfalign import simulate as S
 from kfalign.errors import InputError
-from kfalign.fit import fit
+from kfalign.fit import FitOptions, fit
 from kfalign.io import Hits
 from kfalign.kalman import smooth
 
@@ -100,7 +100,8 @@ def test_R_projector_without_scattering():
         P = rc.R / rc.V[None, :]
         n = len(rc.V)
         # the seed prior's information is removed from the covariances: exact projector
-        np.testing.assert_allclose(P @ P, P, atol=1e-8)
+        # (to the rounding of the automatic prior widths, about 2e-10 here; 1e-8 with 10 mm)
+        np.testing.assert_allclose(P @ P, P, atol=2e-9)
         assert abs(np.trace(P) - (n - 4)) < 1e-8
         np.testing.assert_allclose(P @ rc.residuals, rc.residuals, atol=1e-7 * np.abs(rc.residuals).max())
 
@@ -259,3 +260,28 @@ def test_detector_rejects_bad_shapes():
     with pytest.raises(ValueError):
         _core.Detector(np.zeros((2, 3)), np.zeros((2, 3, 3)), np.zeros(3, np.int32), np.ones((2, 2)),
                        np.zeros(2), np.zeros(2, np.int32), np.zeros((2, 4)))
+
+
+def test_results_do_not_depend_on_the_seed_prior():
+    """The prior is removed exactly: any widths give the same fit (to rounding), on a
+    linear telescope and on the non-linear R/phi VELO with scattering; bad widths are
+    named."""
+    for geo, kw in [(S.telescope(n_planes=8), {}), (S.velo(), dict(kind="vertex"))]:
+        hits, _ = S.simulate_tracks(geo, 200, seed=9, **kw)
+        # converged tightly: the non-linear fit's answer then no longer depends on its path
+        auto = fit(geo, hits, options=FitOptions(tol_chi2=1e-9))
+        # a 10 mm prior (the old default) loses digits in R_kk where R_kk << V (a hit that
+        # nearly fixes its own track: one here has R_kk = 6e-10 V), hence its looser pulls
+        for ss, pull_tol in [((10.0, 0.1, 1.0), 1e-3), ((0.3, 0.003, 1.0), 1e-5)]:
+            other = fit(geo, hits, options=FitOptions(seed_sigma=ss, tol_chi2=1e-9))
+            ca, cb = np.asarray(auto.tracks["chi2"], float), np.asarray(other.tracks["chi2"], float)
+            both = np.isfinite(ca) & np.isfinite(cb)
+            assert both.mean() > 0.95  # a few may stop at max_iterations before 1e-9
+            np.testing.assert_allclose(cb[both], ca[both], rtol=1e-7, atol=1e-8)
+            for k in ("pull_u", "pull_v"):
+                a, b = np.asarray(auto.hits[k], float), np.asarray(other.hits[k], float)
+                m = np.isfinite(a) & np.isfinite(b)
+                np.testing.assert_allclose(b[m], a[m], atol=pull_tol)
+    with pytest.raises(InputError, match="seed_sigma"):
+        fit(S.telescope(n_planes=4), S.simulate_tracks(S.telescope(n_planes=4), 2, seed=1)[0],
+            options=FitOptions(seed_sigma=(1.0, 0.0, 1.0)))

@@ -74,7 +74,10 @@ class FitOptions:
     mass: float = 0.13957  # GeV, mass hypothesis for beta in Highland
     max_iterations: int = 10
     tol_chi2: float = 1e-3  # converged when the chi2 changes less than this
-    seed_sigma: tuple = (10.0, 0.1, 1.0)  # prior widths: position mm, slope, q/p 1/GeV
+    # prior widths of the seed (position mm, slope, q/p 1/GeV), removed exactly after the
+    # fit; None: automatic, (1, 0.01, 1) without a field, (10, 0.1, 1) in one (rounding
+    # grows like the widths squared; in a field the straight seed misses the bending)
+    seed_sigma: Optional[tuple] = None
     material: bool = True
 
     def core_kwargs(self) -> dict:
@@ -84,9 +87,15 @@ class FitOptions:
             raise InputError(f"fit options: mass must be >= 0 GeV, got {self.mass}")
         if int(self.max_iterations) < 1:
             raise InputError(f"fit options: max_iterations must be >= 1, got {self.max_iterations}")
+        if self.seed_sigma is None:
+            seed = (float("nan"),) * 3
+        else:
+            seed = tuple(float(s) for s in self.seed_sigma)
+            if len(seed) != 3 or not all(np.isfinite(s) and s > 0 for s in seed):
+                raise InputError(f"fit options: seed_sigma must be three widths > 0 (position mm, slope, "
+                                 f"q/p 1/GeV), got {self.seed_sigma}")
         return dict(mass=float(self.mass), default_p=float(self.momentum), max_iter=int(self.max_iterations),
-                    tol_chi2=float(self.tol_chi2), seed_sigma=tuple(float(s) for s in self.seed_sigma),
-                    material=bool(self.material))
+                    tol_chi2=float(self.tol_chi2), seed_sigma=seed, material=bool(self.material))
 
 
 @dataclass
