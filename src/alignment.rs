@@ -107,8 +107,8 @@ pub struct Accum {
     pub b: Vec<f64>,
     /// full symmetric n x n, row-major (empty when sparse)
     pub m: Vec<f64>,
-    /// sparse M for large systems: key p * n + q -> value
-    pub sparse: Option<std::collections::HashMap<u64, f64, FastHash>>,
+    /// block-sparse M for large systems (10^4-10^5 parameters)
+    pub sparse: Option<SparseM>,
     pub chi2: f64,
     pub ndf: i64,
     pub tracks: u64,
@@ -136,21 +136,359 @@ impl std::hash::Hasher for FastHasher {
 
 pub type FastHash = std::hash::BuildHasherDefault<FastHasher>;
 
+/// Which alignable owns each free parameter: the blocks of the sparse M are the
+/// (free dofs of alignable a) x (free dofs of alignable b).
+#[derive(Clone, Debug)]
+pub struct BlockLayout {
+    pub n_par: usize,
+    /// per alignable: its free parameters, increasing
+    pub dofs: Vec<Vec<u32>>,
+    /// per parameter: (alignable, position among its free parameters); u32::MAX: none
+    pub owner: Vec<(u32, u32)>,
+}
+
+impl BlockLayout {
+    /// Every free parameter must belong to exactly one alignable dof.
+    pub fn new(spec: &AlignSpec) -> Result<BlockLayout, String> {
+        let n = spec.n_par;
+        if n >= i32::MAX as usize || spec.par_index.len() >= u32::MAX as usize {
+            return Err(format!("sparse normal equations: {n} parameters, {} alignables: too many", spec.par_index.len()));
+        }
+        let mut owner = vec![(u32::MAX, u32::MAX); n];
+        let mut dofs = Vec::with_capacity(spec.par_index.len());
+        for (a, pi) in spec.par_index.iter().enumerate() {
+            let mut d: Vec<u32> = pi.iter().filter(|&&p| p >= 0).map(|&p| p as u32).collect();
+            d.sort_unstable();
+            for (k, &p) in d.iter().enumerate() {
+                if owner[p as usize].0 != u32::MAX {
+                    return Err(format!("sparse normal equations: parameter {p} belongs to two alignable dofs (alignables {} and {a})", owner[p as usize].0));
+                }
+                owner[p as usize] = (a as u32, k as u32);
+            }
+            dofs.push(d);
+        }
+        Ok(BlockLayout { n_par: n, dofs, owner })
+    }
+    #[inline]
+    fn dim(&self, a: u32) -> usize {
+        self.dofs[a as usize].len()
+    }
+}
+
+/// Partitions of the block store (block row a goes to a mod PARTS): each is merged by one
+/// thread and is small enough to stay in cache. (The results do not depend on it: see `SparseM`.)
+const PARTS: usize = 256;
+
+#[inline]
+fn block_key(a: u32, b: u32) -> u64 {
+    ((a as u64) << 32) | b as u64
+}
+
+/// Blocks of one partition in the order they were emitted: key, then the values.
+#[derive(Clone, Debug, Default)]
+pub struct Records {
+    keys: Vec<u64>,
+    vals: Vec<f64>,
+}
+
+/// The summed blocks of one partition: key -> offset of the row-major block in `arena`.
+#[derive(Clone, Debug, Default)]
+pub struct BlockStore {
+    map: std::collections::HashMap<u64, usize, FastHash>,
+    arena: Vec<f64>,
+}
+
+impl BlockStore {
+    fn add_records(&mut self, r: &Records, layout: &BlockLayout) {
+        let BlockStore { map, arena } = self;
+        let mut o = 0;
+        for &k in &r.keys {
+            let sz = layout.dim((k >> 32) as u32) * layout.dim(k as u32);
+            let off = *map.entry(k).or_insert_with(|| {
+                let off = arena.len();
+                arena.resize(off + sz, 0.0);
+                off
+            });
+            for (x, v) in arena[off..off + sz].iter_mut().zip(&r.vals[o..o + sz]) {
+                *x += v;
+            }
+            o += sz;
+        }
+    }
+}
+
+/// Block-sparse symmetric M: blocks (a, b) with a <= b only (the lower triangle is their
+/// transpose), a diagonal block in full. A chunk of tracks emits its blocks as records,
+/// per partition, in track order; `merge` adds the chunks' records in chunk order. So
+/// every block is the sum of its contributions in track order, whatever the chunks,
+/// threads or partitions: the result is reproducible bit for bit.
+#[derive(Clone, Debug)]
+pub struct SparseM {
+    pub layout: std::sync::Arc<BlockLayout>,
+    recs: Vec<Records>,
+    store: Vec<BlockStore>,
+}
+
+impl SparseM {
+    pub fn new(layout: std::sync::Arc<BlockLayout>) -> SparseM {
+        let parts = layout.dofs.len().clamp(1, PARTS);
+        SparseM { layout, recs: vec![Records::default(); parts], store: vec![BlockStore::default(); parts] }
+    }
+
+    /// A chunk partial that reuses emptied record buffers (no fresh pages per chunk).
+    fn with_records(layout: std::sync::Arc<BlockLayout>, recs: Vec<Records>) -> SparseM {
+        SparseM { layout, recs, store: Vec::new() }
+    }
+
+    /// The record buffers, emptied, for `with_records`.
+    fn take_records(&mut self) -> Vec<Records> {
+        let mut r = std::mem::take(&mut self.recs);
+        for x in &mut r {
+            x.keys.clear();
+            x.vals.clear();
+        }
+        r
+    }
+
+    /// Emit the row-major block (a, b), a <= b.
+    #[inline]
+    fn emit(recs: &mut [Records], a: u32, b: u32, vals: &[f64]) {
+        let r = &mut recs[a as usize % recs.len()];
+        r.keys.push(block_key(a, b));
+        r.vals.extend_from_slice(vals);
+    }
+
+    /// Add the records of the chunk partials `parts`, in order, to this store (one thread
+    /// per partition).
+    pub fn merge(&mut self, parts: &[&SparseM]) {
+        use rayon::prelude::*;
+        let layout = &*self.layout;
+        self.store.par_iter_mut().enumerate().for_each(|(p, st)| {
+            for part in parts {
+                st.add_records(&part.recs[p], layout);
+            }
+        });
+    }
+
+    /// Stored values (blocks, the diagonal ones in full, each off-diagonal one once).
+    pub fn stored(&self) -> usize {
+        self.store.iter().map(|s| s.arena.len()).sum()
+    }
+
+    /// The full symmetric M (both triangles) as CSR: (indptr, column indices, values),
+    /// columns increasing within a row; the entries are those of the blocks coupled by
+    /// some track (explicit zeros included).
+    pub fn to_csr(&self) -> (Vec<i64>, Vec<i32>, Vec<f64>) {
+        use rayon::prelude::*;
+        let l = &*self.layout;
+        let nal = l.dofs.len();
+        let first: Vec<u32> = l.dofs.iter().map(|d| d.first().copied().unwrap_or(0)).collect();
+        // per block row its blocks: (first parameter of the column alignable, column
+        // alignable, partition << 1 | transposed, offset), sorted
+        let mut cnt = vec![0usize; nal + 1];
+        for st in &self.store {
+            assert!(st.arena.len() <= u32::MAX as usize, "sparse M: a partition of the block store exceeds 2^32 values");
+            for &k in st.map.keys() {
+                let (a, b) = ((k >> 32) as usize, (k as u32) as usize);
+                cnt[a + 1] += 1;
+                if a != b {
+                    cnt[b + 1] += 1;
+                }
+            }
+        }
+        for a in 0..nal {
+            cnt[a + 1] += cnt[a];
+        }
+        let mut pos = cnt.clone();
+        let mut rows: Vec<[u32; 4]> = vec![[0; 4]; cnt[nal]];
+        for (p, st) in self.store.iter().enumerate() {
+            for (&k, &off) in &st.map {
+                let (a, b) = ((k >> 32) as u32, k as u32);
+                rows[pos[a as usize]] = [first[b as usize], b, (p as u32) << 1, off as u32];
+                pos[a as usize] += 1;
+                if a != b {
+                    rows[pos[b as usize]] = [first[a as usize], a, (p as u32) << 1 | 1, off as u32];
+                    pos[b as usize] += 1;
+                }
+            }
+        }
+        drop(pos);
+        split_lengths(&mut rows, (0..nal).map(|a| cnt[a + 1] - cnt[a])).into_par_iter().for_each(|r| r.sort_unstable());
+        let mut indptr = vec![0i64; l.n_par + 1];
+        for a in 0..nal {
+            let w: usize = rows[cnt[a]..cnt[a + 1]].iter().map(|e| l.dim(e[1])).sum();
+            for &p in &l.dofs[a] {
+                indptr[p as usize + 1] = w as i64;
+            }
+        }
+        for p in 0..l.n_par {
+            indptr[p + 1] += indptr[p];
+        }
+        let nnz = indptr[l.n_par] as usize;
+        let mut idx = vec![0i32; nnz];
+        let mut val = vec![0.0f64; nnz];
+        // the rows of alignable a, each its block row's columns in order
+        let fill = |a: usize, idx: &mut [i32], val: &mut [f64], row_start: &dyn Fn(usize) -> usize| {
+            let na = l.dim(a as u32);
+            let mut o: [usize; NDOF] = std::array::from_fn(|i| if i < na { row_start(i) } else { 0 });
+            for e in &rows[cnt[a]..cnt[a + 1]] {
+                let (b, part, tr, off) = (e[1], (e[2] >> 1) as usize, e[2] & 1 == 1, e[3] as usize);
+                let qs = &l.dofs[b as usize];
+                let nb = qs.len();
+                let blk = &self.store[part].arena[off..off + na * nb];
+                for (i, oi) in o.iter_mut().enumerate().take(na) {
+                    for (j, &q) in qs.iter().enumerate() {
+                        idx[*oi + j] = q as i32;
+                        // stored (a, b) is row-major na x nb; transposed: stored (b, a) is nb x na
+                        val[*oi + j] = if tr { blk[j * na + i] } else { blk[i * nb + j] };
+                    }
+                    *oi += nb;
+                }
+            }
+        };
+        if l.dofs.iter().all(|d| d.windows(2).all(|w| w[1] == w[0] + 1)) {
+            // each alignable's parameters are a contiguous range (the usual numbering): its rows
+            // are one contiguous piece of the output, filled in parallel, columns increasing
+            let mut order: Vec<usize> = (0..nal).filter(|&a| !l.dofs[a].is_empty()).collect();
+            order.sort_unstable_by_key(|&a| first[a]);
+            let len = |a: usize| (indptr[first[a] as usize + l.dofs[a].len()] - indptr[first[a] as usize]) as usize;
+            let lens: Vec<usize> = order.iter().map(|&a| len(a)).collect();
+            let ip = split_lengths(&mut idx, lens.iter().copied());
+            let vp = split_lengths(&mut val, lens.iter().copied());
+            order.into_par_iter().zip(ip).zip(vp).for_each(|((a, ix), vx)| {
+                let w = if l.dofs[a].is_empty() { 0 } else { ix.len() / l.dofs[a].len() };
+                fill(a, ix, vx, &|i| i * w);
+            });
+        } else {
+            // otherwise fill row by row and sort each row by column
+            let (idx_all, val_all) = (&mut idx, &mut val);
+            for a in 0..nal {
+                let dofs = &l.dofs[a];
+                fill(a, idx_all, val_all, &|i| indptr[dofs[i] as usize] as usize);
+                for &p in dofs {
+                    let (s, e) = (indptr[p as usize] as usize, indptr[p as usize + 1] as usize);
+                    let mut row: Vec<(i32, f64)> = idx_all[s..e].iter().copied().zip(val_all[s..e].iter().copied()).collect();
+                    row.sort_unstable_by_key(|x| x.0);
+                    for (k, (c, v)) in row.into_iter().enumerate() {
+                        idx_all[s + k] = c;
+                        val_all[s + k] = v;
+                    }
+                }
+            }
+        }
+        (indptr, idx, val)
+    }
+}
+
+/// `s` cut into consecutive pieces of the given lengths (summing to at most its length).
+fn split_lengths<T>(mut s: &mut [T], lens: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
+    let mut out = Vec::new();
+    for n in lens {
+        let (h, t) = std::mem::take(&mut s).split_at_mut(n);
+        out.push(h);
+        s = t;
+    }
+    out
+}
+
 impl Accum {
     pub fn new(n: usize, n_alignables: usize) -> Accum {
         Accum { n, b: vec![0.0; n], m: vec![0.0; n * n], sparse: None, chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
     }
-    /// A sparse accumulator: M as a map (memory ~ non-zeros, for 10^4-10^5 parameters).
-    pub fn new_sparse(n: usize, n_alignables: usize) -> Accum {
-        Accum { n, b: vec![0.0; n], m: Vec::new(), sparse: Some(Default::default()), chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
+    /// A sparse accumulator: M in blocks per pair of alignables (memory ~ non-zeros).
+    pub fn new_sparse(layout: std::sync::Arc<BlockLayout>) -> Accum {
+        let (n, nal) = (layout.n_par, layout.dofs.len());
+        Accum { n, b: vec![0.0; n], m: Vec::new(), sparse: Some(SparseM::new(layout)), chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; nal] }
     }
+
+    /// M += the block between the parameters `pa` (one alignable's) and `pb` (one
+    /// alignable's): blk[i][j] at (pa[i], pb[j]) and, unless `diag`, also at (pb[j], pa[i]).
+    /// `diag`: pa and pb are the same list and blk is the whole symmetric contribution.
     #[inline]
-    pub fn add_m(&mut self, p: usize, q: usize, v: f64) {
-        match &mut self.sparse {
-            None => self.m[p * self.n + q] += v,
-            Some(map) => *map.entry((p * self.n + q) as u64).or_insert(0.0) += v,
+    fn add_block(&mut self, pa: &[u32], pb: &[u32], blk: &[[f64; NDOF]; NDOF], diag: bool) {
+        let n = self.n;
+        let Some(sp) = &mut self.sparse else {
+            for (i, &p) in pa.iter().enumerate() {
+                for (j, &q) in pb.iter().enumerate() {
+                    self.m[p as usize * n + q as usize] += blk[i][j];
+                    if !diag {
+                        self.m[q as usize * n + p as usize] += blk[i][j];
+                    }
+                }
+            }
+            return;
+        };
+        let SparseM { layout, recs, .. } = sp;
+        let l = &**layout;
+        let (a, b) = (l.owner[pa[0] as usize].0, l.owner[pb[0] as usize].0);
+        let (lo, hi) = (a.min(b), a.max(b));
+        let nh = l.dim(hi);
+        let mut buf = [0.0f64; NDOF * NDOF];
+        let buf = &mut buf[..l.dim(lo) * nh];
+        for (i, &p) in pa.iter().enumerate() {
+            let ip = l.owner[p as usize].1 as usize;
+            for (j, &q) in pb.iter().enumerate() {
+                let jq = l.owner[q as usize].1 as usize;
+                let v = blk[i][j];
+                if a < b {
+                    buf[ip * nh + jq] += v;
+                } else if a > b {
+                    buf[jq * nh + ip] += v;
+                } else {
+                    buf[ip * nh + jq] += v;
+                    if !diag {
+                        buf[jq * nh + ip] += v;
+                    }
+                }
+            }
+        }
+        SparseM::emit(recs, lo, hi, buf);
+    }
+
+    /// M[loc[i], loc[j]] += f(i, j) for all i, j: a symmetric contribution over `loc`
+    /// (f(i, j) = f(j, i) up to rounding; the sparse M takes the upper triangle's).
+    fn add_sym(&mut self, loc: &[usize], f: impl Fn(usize, usize) -> f64) {
+        let n = self.n;
+        let Some(sp) = &mut self.sparse else {
+            for (l1, &p1) in loc.iter().enumerate() {
+                for (l2, &p2) in loc.iter().enumerate() {
+                    self.m[p1 * n + p2] += f(l1, l2);
+                }
+            }
+            return;
+        };
+        let SparseM { layout, recs, .. } = sp;
+        let l = &**layout;
+        let mut buf = [0.0f64; NDOF * NDOF];
+        // loc positions grouped by alignable, in alignable order
+        let mut ord: Vec<(u32, u32, usize)> = loc.iter().enumerate().map(|(k, &p)| (l.owner[p].0, l.owner[p].1, k)).collect();
+        ord.sort_unstable();
+        let mut groups: Vec<(usize, usize)> = Vec::new();
+        let mut s = 0;
+        while s < ord.len() {
+            let mut e = s + 1;
+            while e < ord.len() && ord[e].0 == ord[s].0 {
+                e += 1;
+            }
+            groups.push((s, e));
+            s = e;
+        }
+        for (g, &(s1, e1)) in groups.iter().enumerate() {
+            for &(s2, e2) in &groups[g..] {
+                let (a, b) = (ord[s1].0, ord[s2].0);
+                let nb = l.dim(b);
+                let buf = &mut buf[..l.dim(a) * nb];
+                buf.fill(0.0);
+                for x in &ord[s1..e1] {
+                    for y in &ord[s2..e2] {
+                        buf[x.1 as usize * nb + y.1 as usize] = f(x.2, y.2);
+                    }
+                }
+                SparseM::emit(recs, a, b, buf);
+            }
         }
     }
+
     pub fn add(&mut self, o: &Accum) {
         for (a, b) in self.b.iter_mut().zip(&o.b) {
             *a += b;
@@ -158,11 +496,8 @@ impl Accum {
         for (a, b) in self.m.iter_mut().zip(&o.m) {
             *a += b;
         }
-        // each key gets one addend per part, in the order of the parts: deterministic
-        if let (Some(map), Some(om)) = (&mut self.sparse, &o.sparse) {
-            for (k, v) in om {
-                *map.entry(*k).or_insert(0.0) += v;
-            }
+        if let (Some(sp), Some(osp)) = (&mut self.sparse, &o.sparse) {
+            sp.merge(&[osp]);
         }
         self.chi2 += o.chi2;
         self.ndf += o.ndf;
@@ -171,11 +506,27 @@ impl Accum {
             *a += b;
         }
     }
+
+    /// `add` for many parts in order, the sparse M's records merged in one parallel pass.
+    pub fn add_all(&mut self, parts: &[&Accum]) {
+        if let Some(sp) = &mut self.sparse {
+            let sps: Vec<&SparseM> = parts.iter().filter_map(|p| p.sparse.as_ref()).collect();
+            sp.merge(&sps);
+        }
+        let sp = self.sparse.take();
+        for p in parts {
+            self.add(p);
+        }
+        self.sparse = sp;
+    }
 }
 
 /// Per-vertex outcome: status (0 used, 1 vertex fit failed, 2 above the vertex chi2/ndf
 /// cut, 3 fewer than two good tracks), chi2, ndf, tracks in the fit, position.
 pub type VertexInfo = (i32, f64, i32, i32, [f64; 3]);
+
+/// The accumulation's sums, per-track (status, chi2, ndf) and per-vertex outcomes.
+pub type AccumOut = (Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>);
 
 /// Vertex options of the accumulation.
 #[derive(Clone, Debug)]
@@ -188,8 +539,9 @@ pub struct VertexOptions {
 /// a group of one is a single track, a larger one a vertex (with `vtx`) whose tracks
 /// are accumulated together with the vertex constraint; tracks of a rejected vertex
 /// are accumulated alone. Deterministic for any number of threads: groups are summed
-/// in fixed chunks (in order) and the chunks are added in order.
-/// Per track: (status, chi2, ndf): status = the fit status, or 6 = outlier
+/// in fixed chunks (in order) and the chunks are added in order; with `sparse`, M is
+/// block-sparse (`SparseM`, each entry summed in track order). Err: a spec the sparse M
+/// cannot take. Per track: (status, chi2, ndf): status = the fit status, or 6 = outlier
 /// (chi2/ndf above the cut), 7 = no derivative (track parallel to a plane).
 #[allow(clippy::too_many_arguments)]
 pub fn accumulate_many<const D: usize>(
@@ -205,27 +557,40 @@ pub fn accumulate_many<const D: usize>(
     local: bool,
     vtx: Option<&VertexOptions>,
     sparse: bool,
-) -> (Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>) {
+) -> Result<AccumOut, String> {
     use crate::fit::{fit_track, Status};
     use rayon::prelude::*;
     let nt = off.len().saturating_sub(1);
     let ng = groups.len().saturating_sub(1);
     let n = spec.n_par;
     let nal = spec.frame_origin.len();
-    let new_acc = || if sparse { Accum::new_sparse(n, nal) } else { Accum::new(n, nal) };
+    let layout = if sparse { Some(std::sync::Arc::new(BlockLayout::new(spec)?)) } else { None };
+    // emptied record buffers of merged chunks, for the next ones
+    let pool: std::sync::Mutex<Vec<Vec<Records>>> = std::sync::Mutex::new(Vec::new());
+    let new_acc = || match &layout {
+        Some(l) => {
+            let mut acc = Accum::new_sparse(l.clone());
+            if let Some(r) = pool.lock().unwrap().pop() {
+                acc.sparse = Some(SparseM::with_records(l.clone(), r));
+            }
+            acc
+        }
+        None => Accum::new(n, nal),
+    };
     // groups per chunk: about 1024 tracks' worth, more for large dense systems (zeroing M)
-    let per = if sparse { 8192 } else { (n * n / 256).max(1024) };
+    let per = if sparse { 1024 } else { (n * n / 256).max(1024) };
     let chunk = (per * ng / nt.max(1)).max(1);
     let nchunks = ng.div_ceil(chunk);
-    // partial sums alive at once: bounded memory (~1 GB), independent of the thread count
-    let wave = if sparse { 8 } else { ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16) };
+    // partial sums alive at once: bounded memory (dense ~1 GB; sparse: the chunks' block
+    // records, ~10-60 MB each). The sparse result does not depend on it (see SparseM).
+    let wave = if sparse { 4 * rayon::current_num_threads().max(1) } else { ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16) };
     let mut total = new_acc();
     let mut info = Vec::with_capacity(nt);
     let mut vinfo = Vec::new();
     let mut c0 = 0;
     while c0 < nchunks {
         let c1 = (c0 + wave).min(nchunks);
-        let parts: Vec<(Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>)> = (c0..c1)
+        let parts: Vec<AccumOut> = (c0..c1)
             .into_par_iter()
             .map(|c| {
                 let mut acc = new_acc();
@@ -302,14 +667,17 @@ pub fn accumulate_many<const D: usize>(
                 (acc, inf, vin)
             })
             .collect();
-        for (acc, inf, vin) in parts {
-            total.add(&acc);
+        total.add_all(&parts.iter().map(|p| &p.0).collect::<Vec<_>>());
+        for (mut acc, inf, vin) in parts {
+            if let Some(sp) = &mut acc.sparse {
+                pool.lock().unwrap().push(sp.take_records());
+            }
             info.extend(inf);
             vinfo.extend(vin);
         }
         c0 = c1;
     }
-    (total, info, vinfo)
+    Ok((total, info, vinfo))
 }
 
 /// Accumulate the tracks of an accepted vertex as one object: per track its own
@@ -371,11 +739,7 @@ fn accumulate_vertex<const D: usize>(
             }
         }
         let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
-        for (l1, &p1) in loc.iter().enumerate() {
-            for (l2, &p2) in loc.iter().enumerate() {
-                acc.add_m(p1, p2, -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
-            }
-        }
+        acc.add_sym(&loc, |l1, l2| -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
         for &pidx in &loc {
             slot[pidx] = -1;
         }
@@ -436,11 +800,7 @@ fn accumulate_vertex<const D: usize>(
             }
             let corr = &ej * &vf.cov * ej.transpose();
 
-            for (l1, &p1) in loc.iter().enumerate() {
-                for (l2, &p2) in loc.iter().enumerate() {
-                    acc.add_m(p1, p2, ecin[(l1, l2)] - corr[(l1, l2)]);
-                }
-            }
+            acc.add_sym(&loc, |l1, l2| ecin[(l1, l2)] - corr[(l1, l2)]);
         }
         acc.chi2 += vf.chi2;
         acc.ndf += vf.ndf as i64;
@@ -590,17 +950,7 @@ pub fn accumulate_track_with<const D: usize>(
                     }
                 }
             }
-            let same = a0 == b0;
-            for i in 0..l1 {
-                let pi = scratch.idx[s1 + i] as usize;
-                for j in 0..l2 {
-                    let pj = scratch.idx[s2 + j] as usize;
-                    acc.add_m(pi, pj, blk[i][j]);
-                    if !same {
-                        acc.add_m(pj, pi, blk[i][j]);
-                    }
-                }
-            }
+            acc.add_block(&scratch.idx[s1..s1 + l1], &scratch.idx[s2..s2 + l2], &blk, a0 == b0);
         }
     }
     true
@@ -625,6 +975,108 @@ mod tests {
         p.origin = o + q * (dr * (q.transpose() * (pl.origin - o)) + t);
         p.rot = q * dr * q.transpose() * pl.rot;
         p
+    }
+
+    /// A layout of `dims.len()` alignables, parameters numbered by alignable (or interleaved).
+    fn layout(dims: &[usize], interleaved: bool) -> BlockLayout {
+        let n: usize = dims.iter().sum();
+        let mut perm: Vec<i32> = (0..n as i32).collect();
+        if interleaved {
+            perm.reverse();
+            perm.rotate_left(n / 3);
+        }
+        let mut k = 0;
+        let par_index = dims
+            .iter()
+            .map(|&d| {
+                std::array::from_fn(|j| {
+                    if j < d {
+                        k += 1;
+                        perm[k - 1]
+                    } else {
+                        -1
+                    }
+                })
+            })
+            .collect();
+        let nal = dims.len();
+        let spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); nal], frame_axes: vec![Matrix3::identity(); nal], par_index, n_par: n };
+        BlockLayout::new(&spec).unwrap()
+    }
+
+    #[test]
+    fn block_sparse_sums_every_entry_in_emission_order_whatever_the_chunks() {
+        for interleaved in [false, true] {
+            let dims = [2, 3, 1, 6, 2, 4, 1];
+            let l = std::sync::Arc::new(layout(&dims, interleaved));
+            let n = l.n_par;
+            // random blocks (a <= b), some repeated
+            let mut seed = 12345u64;
+            let mut rnd = || {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                (seed >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let mut blocks: Vec<(u32, u32, Vec<f64>)> = Vec::new();
+            for _ in 0..400 {
+                let (x, y) = ((rnd() * 7.0) as u32, (rnd() * 7.0) as u32);
+                let (a, b) = (x.min(y), x.max(y));
+                let vals = (0..dims[a as usize] * dims[b as usize]).map(|_| rnd() - 0.5).collect();
+                blocks.push((a, b, vals));
+            }
+            // reference: the dense sums in emission order, both triangles
+            let mut dense = vec![0.0f64; n * n];
+            for (a, b, v) in &blocks {
+                let (pa, pb) = (&l.dofs[*a as usize], &l.dofs[*b as usize]);
+                for (i, &p) in pa.iter().enumerate() {
+                    for (j, &q) in pb.iter().enumerate() {
+                        dense[p as usize * n + q as usize] += v[i * pb.len() + j];
+                        if a != b {
+                            dense[q as usize * n + p as usize] += v[i * pb.len() + j];
+                        }
+                    }
+                }
+            }
+            let mut results = Vec::new();
+            for (chunk, wave) in [(400, 1), (1, 1), (7, 3), (64, 2)] {
+                let mut total = SparseM::new(l.clone());
+                for w in blocks.chunks(chunk * wave) {
+                    let parts: Vec<SparseM> = w
+                        .chunks(chunk)
+                        .map(|c| {
+                            let mut s = SparseM::new(l.clone());
+                            for (a, b, v) in c {
+                                SparseM::emit(&mut s.recs, *a, *b, v);
+                            }
+                            s
+                        })
+                        .collect();
+                    total.merge(&parts.iter().collect::<Vec<_>>());
+                }
+                results.push(total.to_csr());
+            }
+            let (ip, ix, vx) = &results[0];
+            for r in &results[1..] {
+                assert_eq!(&results[0], r);
+            }
+            for p in 0..n {
+                let row = &ix[ip[p] as usize..ip[p + 1] as usize];
+                assert!(row.windows(2).all(|w| w[0] < w[1]), "row {p} not sorted");
+                for k in ip[p] as usize..ip[p + 1] as usize {
+                    assert_eq!(vx[k], dense[p * n + ix[k] as usize], "({p}, {})", ix[k]);
+                }
+            }
+            // every dense entry is stored
+            let nnz_dense = dense.iter().filter(|&&x| x != 0.0).count();
+            assert_eq!(vx.iter().filter(|&&x| x != 0.0).count(), nnz_dense);
+        }
+    }
+
+    #[test]
+    fn block_layout_rejects_shared_parameters() {
+        let mut spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); 2], frame_axes: vec![Matrix3::identity(); 2], par_index: vec![[0, 1, -1, -1, -1, -1], [2, 1, -1, -1, -1, -1]], n_par: 3 };
+        assert!(BlockLayout::new(&spec).unwrap_err().contains("parameter 1 belongs to two"));
+        spec.par_index[1][1] = -1;
+        assert!(BlockLayout::new(&spec).is_ok());
     }
 
     #[test]

@@ -240,26 +240,33 @@ impl PyDetector {
         let det = &self.det;
         let out = py.detach(|| -> Result<_, String> {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
-            Ok(pool.install(|| {
-                if det.field.is_some() {
+            let res = pool.install(|| {
+                let (acc, info, vinfo) = if det.field.is_some() {
                     accumulate_many::<5>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref(), sparse)
                 } else {
                     accumulate_many::<4>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref(), sparse)
-                }
-            }))
+                }?;
+                let csr = acc.sparse.as_ref().map(|s| s.to_csr());
+                Ok::<_, String>((acc, info, vinfo, csr))
+            });
+            Ok(res)
         });
-        let (acc, info, vinfo) = out.map_err(PyRuntimeError::new_err)?;
+        let (mut acc, info, vinfo, csr) = out.map_err(PyRuntimeError::new_err)?.map_err(PyValueError::new_err)?;
         let dict = PyDict::new(py);
-        dict.set_item("b", Array1::from_vec(acc.b).into_pyarray(py))?;
-        match acc.sparse {
-            // COO triplets sorted by (row, column)
-            Some(map) => {
-                let mut keys: Vec<(u64, f64)> = map.into_iter().collect();
-                keys.sort_unstable_by_key(|e| e.0);
-                let n = n_par as u64;
-                dict.set_item("M_rows", Array1::from_iter(keys.iter().map(|e| (e.0 / n) as i64)).into_pyarray(py))?;
-                dict.set_item("M_cols", Array1::from_iter(keys.iter().map(|e| (e.0 % n) as i64)).into_pyarray(py))?;
-                dict.set_item("M_vals", Array1::from_iter(keys.iter().map(|e| e.1)).into_pyarray(py))?;
+        dict.set_item("b", Array1::from_vec(std::mem::take(&mut acc.b)).into_pyarray(py))?;
+        acc.sparse = None; // the blocks are in the CSR arrays now
+        match csr {
+            // the full symmetric M as CSR (scipy.sparse.csr_matrix((data, indices, indptr))), int32
+            // indices unless the non-zeros exceed them
+            Some((indptr, indices, data)) => {
+                if indptr.last().copied().unwrap_or(0) <= i32::MAX as i64 {
+                    dict.set_item("M_indptr", Array1::from_iter(indptr.iter().map(|&x| x as i32)).into_pyarray(py))?;
+                    dict.set_item("M_indices", Array1::from_vec(indices).into_pyarray(py))?;
+                } else {
+                    dict.set_item("M_indptr", Array1::from_vec(indptr).into_pyarray(py))?;
+                    dict.set_item("M_indices", Array1::from_iter(indices.iter().map(|&x| x as i64)).into_pyarray(py))?;
+                }
+                dict.set_item("M_data", Array1::from_vec(data).into_pyarray(py))?;
             }
             None => {
                 dict.set_item("M", Array2::from_shape_vec((n_par, n_par), acc.m).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))?;

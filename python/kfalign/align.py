@@ -418,11 +418,21 @@ def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hit
 def _accumulate(backend, geometry, spec, n_par, cut, local, sparse) -> dict:
     if not sparse:
         return backend.accumulate(geometry, spec, n_par, cut, local)
-    try:
-        return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True)
-    except TypeError:
+    import inspect
+
+    if "sparse" not in inspect.signature(backend.accumulate).parameters:
         raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
-                         f"({n_par} parameters); run it in one process or set solver: sparse: false") from None
+                         f"({n_par} parameters); run it in one process or set solver: sparse: false")
+    return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True)
+
+
+def sparse_normal_matrix(acc: dict, n_par: int):
+    """M of a sparse accumulation (``accumulate(..., sparse=True)``: the CSR arrays
+    M_data, M_indices, M_indptr of the full symmetric M) as a scipy.sparse CSR matrix,
+    without copying the arrays."""
+    import scipy.sparse as sps
+
+    return sps.csr_matrix((acc["M_data"], acc["M_indices"], acc["M_indptr"]), shape=(n_par, n_par))
 
 
 def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
@@ -579,10 +589,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         # the alignables of the run (the config's may replace the geometry's) define the sets and frames
         cons, surv = _constraints(geometry, geo_al, alignables, params, config, fixed)
         if sparse:
-            import scipy.sparse as sps
-
-            n_p = len(params)
-            M = sps.csr_matrix((acc["M_vals"], (acc["M_rows"], acc["M_cols"])), shape=(n_p, n_p))
+            M = sparse_normal_matrix(acc, len(params))
             sol = solver.solve_sparse(M, acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
                                       method=config.sparse_method)
         else:
