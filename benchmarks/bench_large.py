@@ -1,8 +1,10 @@
 """Large systems: a synthetic tracker of 20 000 pixel modules (20 layers of 40 x 25
-tiles), Tx and Ty free (40 000 parameters, the first and last layers fixed):
-time and peak memory of the sparse accumulation and of the sparse solve.
+tiles), Tx and Ty free (about 34 000 parameters, the first and last layers and the
+modules with fewer than 10 hits fixed): time and peak memory of the sparse (block)
+accumulation and of the sparse solve.
 
-    python benchmarks/bench_large.py [--tracks 200000] [--layers 20 --nx 40 --ny 25]
+    python benchmarks/bench_large.py [--tracks 100000] [--layers 20 --nx 40 --ny 25]
+        [--no-solve] [--errors 200]
 """
 import argparse
 import os
@@ -13,7 +15,7 @@ import numpy as np
 
 from kfalign import moves
 from kfalign import simulate as S
-from kfalign.align import LocalBackend, _spec_arrays
+from kfalign.align import LocalBackend, _spec_arrays, sparse_normal_matrix
 from kfalign.fit import FitOptions
 from kfalign.solve import solve_sparse
 
@@ -24,11 +26,12 @@ def rss_mb():
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--tracks", type=int, default=200_000)
+    ap.add_argument("--tracks", type=int, default=100_000)
     ap.add_argument("--layers", type=int, default=20)
     ap.add_argument("--nx", type=int, default=40)
     ap.add_argument("--ny", type=int, default=25)
-    ap.add_argument("--errors", type=int, default=200, help="parameters whose error is computed")
+    ap.add_argument("--errors", type=int, default=200, help="parameters whose error is computed (0: none)")
+    ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
     a = ap.parse_args()
     tile, dz = (10.0, 10.0), 50.0
     t0 = time.perf_counter()
@@ -52,23 +55,25 @@ def main():
     acc = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)
     t_acc = time.perf_counter() - t1
     rss1 = rss_mb()
-    import scipy.sparse as sp
-
     n = len(params)
-    M = sp.csr_matrix((acc["M_vals"], (acc["M_rows"], acc["M_cols"])), shape=(n, n))
-    t2 = time.perf_counter()
-    sol = solve_sparse(M, acc["b"], params, errors="none")
-    t_solve = time.perf_counter() - t2
-    rss2 = rss_mb()
+    M = sparse_normal_matrix(acc, n)
     print(f"synthetic tracker: {len(geo.modules)} modules, {n} free parameters, {acc['tracks']} tracks "
           f"({len(hits)} hits; simulated in {t_sim:.1f} s)")
     print(f"sparse accumulation ({threads} threads): {t_acc:.2f} s ({1e6 * t_acc / acc['tracks']:.1f} us/track), "
           f"M non-zeros {M.nnz} ({M.nnz / n:.0f} per row, {100 * M.nnz / n**2:.3f}% dense), "
-          f"peak RSS {rss0:.0f} -> {rss1:.0f} MB")
+          f"peak RSS {rss0:.0f} -> {rss1:.0f} MB", flush=True)
+    if a.no_solve:
+        return
+    t2 = time.perf_counter()
+    sol = solve_sparse(M, acc["b"], params, errors="none")
+    t_solve = time.perf_counter() - t2
+    rss2 = rss_mb()
     print(f"sparse LU solve: {t_solve:.2f} s, peak RSS -> {rss2:.0f} MB")
     d = sol.delta
     t = np.array([truth[nm][0 if dof == "Tx" else 1] for nm, dof in params])
     print(f"rms(estimate - truth) {1e3 * np.sqrt(np.mean((d - t) ** 2)):.3f} um (misalignment rms 20 um)")
+    if a.errors <= 0:
+        return
     sel = np.linspace(0, n - 1, a.errors).astype(int)
     t3 = time.perf_counter()
     import scipy.sparse.linalg as spla
