@@ -12,7 +12,8 @@ distributed = pytest.importorskip("distributed")
 from kfalign import moves  # noqa: E402
 from kfalign import simulate as S  # noqa: E402
 from kfalign.align import AlignConfig, LocalBackend, VertexOptions, _spec_arrays, align  # noqa: E402
-from kfalign.distributed import DaskBackend, _subset, backend_from_arg  # noqa: E402
+from kfalign.align import sparse_normal_matrix  # noqa: E402
+from kfalign.distributed import DaskBackend, _accumulate_part, _subset, backend_from_arg  # noqa: E402
 from kfalign.errors import InputError  # noqa: E402
 from kfalign.fit import FitOptions  # noqa: E402
 from kfalign.io import write_hits  # noqa: E402
@@ -239,6 +240,77 @@ def test_vertex_align_end_to_end_equals_local(client, vdata):
     assert dsk.vertex_status == loc.vertex_status and loc.vertex_status["used"] > 100
     for k in loc.vertices:  # the last iteration's geometry differs in the last bits
         np.testing.assert_allclose(dsk.vertices[k], loc.vertices[k], rtol=1e-9, atol=1e-12, err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def tiled(tmp_path_factory):
+    """A small misaligned tiled tracker (6 layers of 4 x 4 modules), the hits in two Parquet files."""
+    d = tmp_path_factory.mktemp("dask-sparse")
+    nl, nx, ny, tile, dz = 6, 4, 4, (10.0, 10.0), 40.0
+    geo = S.tiled_tracker(nl, nx, ny, tile, dz, x_over_x0=0.003)
+    fixed = [m.name for m in geo.modules if m.position[2] in (0.0, (nl - 1) * dz)]
+    rng = np.random.default_rng(3)
+    truth = {m.name: np.r_[rng.normal(0, 0.02, 2), np.zeros(4)] for m in geo.modules if m.name not in fixed}
+    hits, _ = S.simulate_tiled(geo, nl, nx, ny, tile, dz, 6000, seed=4, divergence=0.05, deltas=truth)
+    geo.constraints = {"fix": fixed}
+    paths = []
+    for k, sel in enumerate([hits.event < 2500, hits.event >= 2500]):
+        p = str(d / f"tiled{k}.parquet")
+        write_hits(_subset(hits, np.flatnonzero(sel)), p)
+        paths.append(p)
+    params = [(a.name, dof) for a in geo.alignables if a.name not in fixed for dof in ("Tx", "Ty", "Rz")]
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    return dict(dir=d, geo=geo, hits=hits, paths=paths, params=params, spec=spec)
+
+
+def _check_same_sparse(r, ref, n):
+    from kfalign.align import sparse_normal_matrix
+    M, Mref = sparse_normal_matrix(r, n), sparse_normal_matrix(ref, n)
+    assert abs(M - Mref).max() <= 1e-12 * abs(Mref).max() and Mref.nnz > 0
+    assert "M" not in r and set(r) == set(ref)
+    _check_same({**r, "M": np.zeros(1)}, {**ref, "M": np.zeros(1)})
+
+
+def test_sparse_accumulate_equals_local(client, tiled):
+    geo, n = tiled["geo"], len(tiled["params"])
+    local = LocalBackend(geo, tiled["hits"], FitOptions())
+    ref = local.accumulate(geo, tiled["spec"], n, CUT, False, sparse=True)
+    with DaskBackend(client, geo, tiled["paths"], FitOptions(), partitions=5) as be:
+        assert len(be.partition_labels) == 5
+        r = be.accumulate(geo, tiled["spec"], n, CUT, False, sparse=True)
+        _check_same_sparse(r, ref, n)
+        # the partials were summed: the partitions' M differ from the whole
+        one = _accumulate_part(be._preps[0].result(), geo, tiled["spec"], n, CUT, False, be.core_kw, 1, None, True)
+        assert one["tracks"] < r["tracks"]
+        # the dense accumulation of the same backend agrees
+        dense = be.accumulate(geo, tiled["spec"], n, CUT, False)
+        assert _rel(sparse_normal_matrix(r, n).toarray(), dense["M"]) < 1e-12
+
+
+def test_sparse_align_end_to_end_equals_local(client, tiled):
+    """kfalign align --dask with the sparse normal equations (solver: sparse: true): the result
+    of the single-process sparse run. (One iteration: later ones start from geometries that
+    differ in the last bits, which this small tracker amplifies to ~1e-12 in the errors, dense
+    or sparse alike.)"""
+    from kfalign.cli import main
+    from kfalign.io import read_constants, write_geometry
+    d = tiled["dir"]
+    write_geometry(tiled["geo"], d / "g.yaml")
+    (d / "align.yaml").write_text("dofs: [Tx, Ty, Rz]\nsolver:\n  sparse: true\nconvergence:\n  max_iterations: 1\n")
+    out = {}
+    for how, extra in (("local", []), ("dask", ["--dask", "local:2", "--threads", "1"])):
+        rc = main(["align", "--geometry", str(d / "g.yaml"), "--hits", *tiled["paths"], "--out", str(d / f"{how}.json"),
+                   "--config", str(d / "align.yaml"), "--no-progress", *extra])
+        assert rc == 0, how
+        out[how] = read_constants(d / f"{how}.json")
+    loc, dsk = out["local"], out["dask"]
+    assert set(loc["alignables"]) == set(dsk["alignables"]) and loc["covariance"] is None
+    names = sorted(loc["alignables"])
+    for key in ("delta", "error"):
+        a = np.array([[loc["alignables"][n][key][k] for k in ("Tx", "Ty", "Rz")] for n in names])
+        b = np.array([[dsk["alignables"][n][key][k] for k in ("Tx", "Ty", "Rz")] for n in names])
+        assert np.abs(a).max() > 0 and _rel(b, a) < 1e-12, key
 
 
 def test_backend_from_arg_local_cluster(data):

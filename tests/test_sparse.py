@@ -172,3 +172,17 @@ def test_block_sparse_rejects_a_parameter_shared_by_two_alignables():
     pi[1, 0] = pi[0, 0]  # alignable 1's Tx is alignable 0's
     with pytest.raises(ValueError, match="belongs to two alignable dofs"):
         be.accumulate(geo, (pa, fo, fa, pi), len(params), np.inf, False, sparse=True)
+
+
+def test_a_backend_without_the_sparse_mode_is_reported(tiled):
+    from kfalign.align import LocalBackend
+    from kfalign.errors import InputError
+    from kfalign.fit import FitOptions
+    geo, hits, _ = tiled
+
+    class DenseOnly(LocalBackend):
+        def accumulate(self, geometry, spec, n_par, max_chi2_ndf, local):
+            return super().accumulate(geometry, spec, n_par, max_chi2_ndf, local)
+
+    with pytest.raises(InputError, match="DenseOnly does not support the sparse normal equations"):
+        align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True), backend=DenseOnly(geo, hits, FitOptions()))

@@ -32,6 +32,11 @@ Design:
   in-memory Hits are scattered data, which Dask cannot recompute; the client
   keeps them and scatters them again when they are lost. Either way the result
   is unchanged. (The files must not change while the backend is in use.)
+- Sparse normal equations (``accumulate(..., sparse=True)``, used by the alignment
+  above align.SPARSE_ABOVE parameters or with ``solver: sparse: true``): each
+  partition returns its block-sparse M as CSR arrays and the client adds them
+  entry by entry in partition order (scipy.sparse), so the result equals
+  LocalBackend's sparse one up to the rounding of the summation order.
 - Vertex constraints (``vertex=VertexOptions``): the vertex groups are formed per
   partition; since a partition holds whole events, they are LocalBackend's as
   long as no event has tracks in two files (checked: InputError).
@@ -167,11 +172,11 @@ def _fit_part(p: _Prepared, geometry: Geometry, core_kw: dict, threads: int) -> 
 
 
 def _accumulate_part(p: _Prepared, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                     core_kw: dict, threads: int, vertex_kw: Optional[dict]) -> dict:
+                     core_kw: dict, threads: int, vertex_kw: Optional[dict], sparse: bool = False) -> dict:
     det = build_detector(geometry)
     kw = {} if vertex_kw is None else {"groups": p.groups, **vertex_kw}
     return det.accumulate(*p.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local, threads=threads,
-                          **core_kw, **kw)
+                          sparse=sparse, **core_kw, **kw)
 
 
 # --------------------------------------------------------------------------
@@ -423,17 +428,30 @@ class DaskBackend:
         x = np.concatenate(parts) if parts else np.zeros(0)
         return float(np.median(x)) if len(x) else 1.0
 
-    def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool) -> dict:
+    def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
+                   sparse: bool = False) -> dict:
+        """The summed normal equations, as LocalBackend.accumulate. sparse: M as CSR arrays
+        (M_indptr, M_indices, M_data), the partitions' sparse M added in partition order."""
         spec = tuple(np.asarray(a) for a in spec)
         n_par = int(n_par)
         n_al = len(spec[1])
-        tot = {"b": np.zeros(n_par), "M": np.zeros((n_par, n_par)), "chi2": 0.0, "ndf": 0, "tracks": 0,
-               "hits": np.zeros(n_al, np.uint64)}
+        tot = {"b": np.zeros(n_par), "chi2": 0.0, "ndf": 0, "tracks": 0, "hits": np.zeros(n_al, np.uint64)}
+        if sparse:
+            import scipy.sparse as sps
+
+            from .align import sparse_normal_matrix
+
+            tot["M"] = sps.csr_matrix((n_par, n_par))
+        else:
+            tot["M"] = np.zeros((n_par, n_par))
         entries: dict = {}  # per-track (track_*) and per-vertex (vertex_*) arrays, by partition
 
         def add(r):
             tot["b"] += r["b"]
-            tot["M"] += r["M"]
+            if sparse:  # entrywise: the running sum plus this partition's, in partition order
+                tot["M"] = tot["M"] + sparse_normal_matrix(r, n_par)
+            else:
+                tot["M"] += r["M"]
             tot["chi2"] += r["chi2"]
             tot["ndf"] += int(r["ndf"])
             tot["tracks"] += int(r["tracks"])
@@ -443,7 +461,11 @@ class DaskBackend:
                     entries.setdefault(k, []).append(v)
 
         self._map_ordered(_accumulate_part, (geometry, spec, n_par, float(max_chi2_ndf), bool(local), self.core_kw,
-                                             self.threads, self._vertex_kw), "accumulate", add)
+                                             self.threads, self._vertex_kw, bool(sparse)), "accumulate", add)
+        if sparse:
+            M = tot.pop("M").tocsr()
+            M.sort_indices()
+            tot.update(M_indptr=M.indptr, M_indices=M.indices, M_data=M.data)
         for k, v in (entries or _EMPTY_ENTRIES).items():
             a = np.concatenate(v) if isinstance(v, list) else v
             perm = self._perm if k.startswith("track_") else self._vperm
