@@ -270,11 +270,6 @@ impl SparseM {
         });
     }
 
-    /// Stored values (blocks, the diagonal ones in full, each off-diagonal one once).
-    pub fn stored(&self) -> usize {
-        self.store.iter().map(|s| s.arena.len()).sum()
-    }
-
     /// The full symmetric M (both triangles) as CSR: (indptr, column indices, values),
     /// columns increasing within a row; the entries are those of the blocks coupled by
     /// some track (explicit zeros included).

@@ -191,7 +191,9 @@ impl PyDetector {
 
     /// Fit every track and accumulate the alignment normal equations b, M over the
     /// free parameters (see `alignment`). Tracks with chi2/ndf above `max_chi2_ndf`
-    /// are not accumulated. Deterministic for any number of threads.
+    /// are not accumulated. Deterministic for any number of threads. sparse: M block-sparse,
+    /// returned as the CSR arrays M_indptr, M_indices, M_data of the full symmetric M (each
+    /// parameter must then belong to one alignable dof) instead of the dense M.
     #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
