@@ -24,6 +24,12 @@ def rss_mb():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def cpu_s():
+    """CPU seconds of this process (on a shared machine less disturbed than the wall time)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--tracks", type=int, default=100_000)
@@ -51,15 +57,18 @@ def main():
     threads = os.cpu_count()
     be = LocalBackend(geo, hits, FitOptions(), threads=threads)
     rss0 = rss_mb()
+    cpu0 = cpu_s()
     t1 = time.perf_counter()
     acc = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)
     t_acc = time.perf_counter() - t1
+    cpu_acc = cpu_s() - cpu0
     rss1 = rss_mb()
     n = len(params)
     M = sparse_normal_matrix(acc, n)
     print(f"synthetic tracker: {len(geo.modules)} modules, {n} free parameters, {acc['tracks']} tracks "
           f"({len(hits)} hits; simulated in {t_sim:.1f} s)")
-    print(f"sparse accumulation ({threads} threads): {t_acc:.2f} s ({1e6 * t_acc / acc['tracks']:.1f} us/track), "
+    print(f"sparse accumulation ({threads} threads): {t_acc:.2f} s ({1e6 * t_acc / acc['tracks']:.1f} us/track; "
+          f"CPU {1e6 * cpu_acc / acc['tracks']:.1f} us/track), "
           f"M non-zeros {M.nnz} ({M.nnz / n:.0f} per row, {100 * M.nnz / n**2:.3f}% dense), "
           f"peak RSS {rss0:.0f} -> {rss1:.0f} MB", flush=True)
     if a.no_solve:
