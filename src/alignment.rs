@@ -105,7 +105,9 @@ pub fn derivative(plane: &Plane, kind: MeasKind, s: [f64; 4], z: f64, o: &Vector
 pub struct Accum {
     pub n: usize,
     pub b: Vec<f64>,
-    /// full symmetric n x n, row-major (empty when sparse)
+    /// n x n, row-major (empty when sparse): while accumulating only the upper
+    /// triangle (p <= q) is summed, `finish` mirrors it (half the scattered writes,
+    /// and an exactly symmetric M)
     pub m: Vec<f64>,
     /// block-sparse M for large systems (10^4-10^5 parameters)
     pub sparse: Option<SparseM>,
@@ -403,11 +405,20 @@ impl Accum {
     fn add_block(&mut self, pa: &[u32], pb: &[u32], blk: &[[f64; NDOF]; NDOF], diag: bool) {
         let n = self.n;
         let Some(sp) = &mut self.sparse else {
+            // upper triangle: (p, q) and (q, p) are one entry (twice on the diagonal)
+            let m = &mut self.m[..];
             for (i, &p) in pa.iter().enumerate() {
+                let p = p as usize;
                 for (j, &q) in pb.iter().enumerate() {
-                    self.m[p as usize * n + q as usize] += blk[i][j];
-                    if !diag {
-                        self.m[q as usize * n + p as usize] += blk[i][j];
+                    let q = q as usize;
+                    if diag {
+                        if j >= i {
+                            m[p.min(q) * n + p.max(q)] += blk[i][j];
+                        }
+                    } else if p == q {
+                        m[p * n + p] += 2.0 * blk[i][j];
+                    } else {
+                        m[p.min(q) * n + p.max(q)] += blk[i][j];
                     }
                 }
             }
@@ -445,9 +456,17 @@ impl Accum {
     fn add_sym(&mut self, loc: &[usize], f: impl Fn(usize, usize) -> f64) {
         let n = self.n;
         let Some(sp) = &mut self.sparse else {
+            // upper triangle (see `m`): the (l1, l2), l1 <= l2 half of the symmetric f
             for (l1, &p1) in loc.iter().enumerate() {
-                for (l2, &p2) in loc.iter().enumerate() {
-                    self.m[p1 * n + p2] += f(l1, l2);
+                for (l2, &p2) in loc.iter().enumerate().skip(l1) {
+                    let v = f(l1, l2);
+                    if l1 == l2 {
+                        self.m[p1 * n + p1] += v;
+                    } else if p1 == p2 {
+                        self.m[p1 * n + p1] += 2.0 * v;
+                    } else {
+                        self.m[p1.min(p2) * n + p1.max(p2)] += v;
+                    }
                 }
             }
             return;
@@ -499,6 +518,19 @@ impl Accum {
         self.tracks += o.tracks;
         for (a, b) in self.hits.iter_mut().zip(&o.hits) {
             *a += b;
+        }
+    }
+
+    /// The dense M in full: its upper triangle mirrored into the lower (call once,
+    /// after the last `add`).
+    pub fn finish(&mut self) {
+        let n = self.n;
+        if self.sparse.is_none() && self.m.len() == n * n {
+            for p in 0..n {
+                for q in 0..p {
+                    self.m[p * n + q] = self.m[q * n + p];
+                }
+            }
         }
     }
 
@@ -672,6 +704,7 @@ pub fn accumulate_many<const D: usize>(
         }
         c0 = c1;
     }
+    total.finish();
     Ok((total, info, vinfo))
 }
 
@@ -814,6 +847,57 @@ pub struct RowDerivs {
     pub idx: Vec<u32>,
     pub val: Vec<f64>,
     pub site: Vec<u32>,
+    /// val / v of its row (the rows of E = V^-1 D)
+    pub eval: Vec<f64>,
+}
+
+/// The block sum_{a in rows1, b in rows2} R_ab e_a e_b^T (L1 x L2 of the two sites'
+/// parameters), R_ab = v_a delta_ab - (H C H^T)_ab; fixed sizes so the loops unroll.
+#[inline(always)]
+fn pair_block<const L1: usize, const L2: usize>(rows1: (usize, usize), rows2: (usize, usize), span: &[(u32, u32)], e: &[f64], r: impl Fn(usize, usize) -> f64, blk: &mut [[f64; NDOF]; NDOF]) {
+    let mut acc = [[0.0f64; L2]; L1];
+    for ra in rows1.0..rows1.1 {
+        let ea = &e[span[ra].0 as usize..][..L1];
+        let mut t = [0.0f64; L2];
+        for rb in rows2.0..rows2.1 {
+            let w = r(ra, rb);
+            let eb = &e[span[rb].0 as usize..][..L2];
+            for j in 0..L2 {
+                t[j] += w * eb[j];
+            }
+        }
+        for i in 0..L1 {
+            for j in 0..L2 {
+                acc[i][j] += ea[i] * t[j];
+            }
+        }
+    }
+    for i in 0..L1 {
+        blk[i][..L2].copy_from_slice(&acc[i]);
+    }
+}
+
+/// `pair_block` for sizes only known at run time.
+fn pair_block_dyn(l1: usize, l2: usize, rows1: (usize, usize), rows2: (usize, usize), span: &[(u32, u32)], e: &[f64], r: impl Fn(usize, usize) -> f64, blk: &mut [[f64; NDOF]; NDOF]) {
+    for row in blk.iter_mut().take(l1) {
+        row[..l2].fill(0.0);
+    }
+    for ra in rows1.0..rows1.1 {
+        let ea = &e[span[ra].0 as usize..][..l1];
+        let mut t = [0.0f64; NDOF];
+        for rb in rows2.0..rows2.1 {
+            let w = r(ra, rb);
+            let eb = &e[span[rb].0 as usize..][..l2];
+            for j in 0..l2 {
+                t[j] += w * eb[j];
+            }
+        }
+        for i in 0..l1 {
+            for j in 0..l2 {
+                blk[i][j] += ea[i] * t[j];
+            }
+        }
+    }
 }
 
 /// Add one fitted track (in `ws`) to `acc`. `local`: drop the cross terms
@@ -894,16 +978,19 @@ pub fn accumulate_track_with<const D: usize>(
         }
     }
 
-    // b += D_a r_a / v_a
+    // E = V^-1 D (row a scaled by 1/v_a); b += E_a r_a
+    scratch.eval.clear();
     for a in 0..nr {
         let (sa, la) = scratch.span[a];
-        let va = ws.chain.rows[a].v;
+        let inv_v = 1.0 / ws.chain.rows[a].v;
         for i in sa..sa + la {
-            acc.b[scratch.idx[i as usize] as usize] += scratch.val[i as usize] * res[a] / va;
+            let e = scratch.val[i as usize] * inv_v;
+            scratch.eval.push(e);
+            acc.b[scratch.idx[i as usize] as usize] += e * res[a];
         }
     }
-    // M += D^T W D with W = V^-1 R V^-1, one 6x6 (at most) block per pair of sites:
-    // B_12 = sum_{a in site 1, b in site 2} W_ab d_a d_b^T, scattered once.
+    // M += D^T V^-1 R V^-1 D = E^T R E, R = V - H C H^T, one 6x6 (at most) block per
+    // pair of sites: B_12 = sum_{a in site 1, b in site 2} R_ab e_a e_b^T, scattered once.
     let mut groups: Vec<(usize, usize)> = Vec::new();
     let mut a = 0;
     while a < nr {
@@ -916,6 +1003,9 @@ pub fn accumulate_track_with<const D: usize>(
         }
         a = b;
     }
+    let (hch, rows) = (&ws.hch, &ws.chain.rows);
+    let r = |ra: usize, rb: usize| if ra == rb { rows[ra].v } else { 0.0 } - hch[ra * nr + rb];
+    let (span, e) = (&scratch.span[..], &scratch.eval[..]);
     for (g1, &(a0, a1)) in groups.iter().enumerate() {
         let (s1, l1) = scratch.span[a0];
         let (s1, l1) = (s1 as usize, l1 as usize);
@@ -926,25 +1016,18 @@ pub fn accumulate_track_with<const D: usize>(
             let (s2, l2) = scratch.span[b0];
             let (s2, l2) = (s2 as usize, l2 as usize);
             let mut blk = [[0.0f64; NDOF]; NDOF];
-            for ra in a0..a1 {
-                let va = ws.chain.rows[ra].v;
-                let da = &scratch.val[scratch.span[ra].0 as usize..][..l1];
-                // t = sum_b W_ab d_b
-                let mut t = [0.0f64; NDOF];
-                for rb in b0..b1 {
-                    let vb = ws.chain.rows[rb].v;
-                    let w = if ra == rb { 1.0 / va } else { 0.0 } - ws.hch[ra * nr + rb] / (va * vb);
-                    let db = &scratch.val[scratch.span[rb].0 as usize..][..l2];
-                    for j in 0..l2 {
-                        t[j] += w * db[j];
+            let (r1, r2) = ((a0, a1), (b0, b1));
+            // the common sizes unrolled (an R sensor with Tx, Ty, Rz has 2 non-zero
+            // derivatives, a phi sensor 3, a pixel plane with six dofs 6)
+            macro_rules! sizes {
+                ($(($a:literal, $b:literal)),*) => {
+                    match (l1, l2) {
+                        $(($a, $b) => pair_block::<$a, $b>(r1, r2, span, e, r, &mut blk),)*
+                        _ => pair_block_dyn(l1, l2, r1, r2, span, e, r, &mut blk),
                     }
-                }
-                for i in 0..l1 {
-                    for j in 0..l2 {
-                        blk[i][j] += da[i] * t[j];
-                    }
-                }
+                };
             }
+            sizes!((1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2), (3, 3), (6, 6));
             acc.add_block(&scratch.idx[s1..s1 + l1], &scratch.idx[s2..s2 + l2], &blk, a0 == b0);
         }
     }
