@@ -193,7 +193,7 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
     }
     // Filter.
     for s in 0..n {
-        let (mut x, mut c) = if s == 0 {
+        let (x, c) = if s == 0 {
             (ch.x0, ch.c0)
         } else {
             let xp = ch.f[s - 1] * out.x_filt[s - 1] + ch.b[s - 1];
@@ -201,20 +201,7 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
             symmetrise(&mut cp);
             (xp, cp)
         };
-        out.x_pred[s] = x;
-        out.c_pred[s] = c;
-        // Sequential scalar updates: for uncorrelated rows identical to the joint update.
-        for row in ch.rows_of(s) {
-            let (r, sres) = update_row(&mut x, &mut c, row).ok_or(KalmanError::NotPositiveDefinite(s))?;
-            out.chi2 += r * r / sres;
-        }
-        for i in 0..D {
-            if !(c[(i, i)] > 0.0) {
-                return Err(KalmanError::NotPositiveDefinite(s));
-            }
-        }
-        out.x_filt[s] = x;
-        out.c_filt[s] = c;
+        filter_site(ch, out, s, x, c)?;
     }
 
     // Smoother.
@@ -231,6 +218,27 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
         out.x[s] = x;
         out.c[s] = c;
     }
+    Ok(())
+}
+
+/// The filter at site s from its prediction (x, c): store the prediction, apply the
+/// site's rows as sequential scalar updates (for uncorrelated rows identical to the
+/// joint update), check and store the filtered state.
+#[inline(always)]
+fn filter_site<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, s: usize, mut x: Vecd<D>, mut c: Matd<D>) -> Result<(), KalmanError> {
+    out.x_pred[s] = x;
+    out.c_pred[s] = c;
+    for row in ch.rows_of(s) {
+        let (r, sres) = update_row(&mut x, &mut c, row).ok_or(KalmanError::NotPositiveDefinite(s))?;
+        out.chi2 += r * r / sres;
+    }
+    for i in 0..D {
+        if !(c[(i, i)] > 0.0) {
+            return Err(KalmanError::NotPositiveDefinite(s));
+        }
+    }
+    out.x_filt[s] = x;
+    out.c_filt[s] = c;
     Ok(())
 }
 
@@ -279,7 +287,7 @@ fn update_row<const D: usize>(x: &mut Vecd<D>, c: &mut Matd<D>, row: &Row<D>) ->
 fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
     let n = ch.n_sites();
     for s in 0..n {
-        let (mut x, mut c) = if s == 0 {
+        let (x, c) = if s == 0 {
             (ch.x0, ch.c0)
         } else {
             let dz = ch.straight_dz[s - 1];
@@ -309,19 +317,7 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
             mirror_upper(&mut cp);
             (xp, cp)
         };
-        out.x_pred[s] = x;
-        out.c_pred[s] = c;
-        for row in ch.rows_of(s) {
-            let (r, sres) = update_row(&mut x, &mut c, row).ok_or(KalmanError::NotPositiveDefinite(s))?;
-            out.chi2 += r * r / sres;
-        }
-        for i in 0..D {
-            if !(c[(i, i)] > 0.0) {
-                return Err(KalmanError::NotPositiveDefinite(s));
-            }
-        }
-        out.x_filt[s] = x;
-        out.c_filt[s] = c;
+        filter_site(ch, out, s, x, c)?;
     }
     // Gains (independent per site, so they overlap in the pipeline):
     // A_{s-1} = F^-1 - G Q_t X^T with P_s X = F G.
