@@ -102,7 +102,7 @@ impl PyDetector {
 
     /// Fit many tracks. Hits of track t are rows offsets[t]..offsets[t+1].
     /// Returns a dict of numpy arrays (see kfalign.fit).
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true, threads=0, global_cov=false))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, fit=None, threads=0, global_cov=false))]
     #[allow(clippy::too_many_arguments)]
     fn fit<'py>(
         &self,
@@ -113,19 +113,14 @@ impl PyDetector {
         offsets: PyReadonlyArray1<i64>,
         p: PyReadonlyArray1<f64>,
         q: PyReadonlyArray1<f64>,
-        mass: f64,
-        default_p: f64,
-        max_iter: usize,
-        tol_chi2: f64,
-        seed_sigma: (f64, f64, f64),
-        material: bool,
+        fit: Option<PyRef<'_, PyFitConfig>>,
         threads: usize,
         global_cov: bool,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
         let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
         let nt = off.len() - 1;
-        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let det = &self.det;
         let out = py.detach(|| -> Result<(Vec<TrackOut>, Vec<[f64; 6]>), String> {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
@@ -194,7 +189,7 @@ impl PyDetector {
     /// are not accumulated. Deterministic for any number of threads. sparse: M block-sparse,
     /// returned as the CSR arrays M_indptr, M_indices, M_data of the full symmetric M (each
     /// parameter must then belong to one alignable dof) instead of the dense M.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, fit=None, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
         &self,
@@ -212,12 +207,7 @@ impl PyDetector {
         n_par: usize,
         max_chi2_ndf: f64,
         local: bool,
-        mass: f64,
-        default_p: f64,
-        max_iter: usize,
-        tol_chi2: f64,
-        seed_sigma: (f64, f64, f64),
-        material: bool,
+        fit: Option<PyRef<'_, PyFitConfig>>,
         threads: usize,
         groups: Option<PyReadonlyArray1<i64>>,
         vertex_max_chi2_ndf: Option<f64>,
@@ -238,7 +228,7 @@ impl PyDetector {
         }
         let vtx = vertex_max_chi2_ndf.map(|cut| VertexOptions { fit: vertex_config(beamspot, mother_mass, daughter_masses), max_chi2_ndf: cut });
         let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
-        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let det = &self.det;
         let out = py.detach(|| -> Result<_, String> {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
@@ -292,7 +282,7 @@ impl PyDetector {
     /// Fit the tracks of one vertex (hits of track t: offsets[t]..offsets[t+1]), fit their
     /// common vertex, and return the constrained residuals and H C H^T over all their rows
     /// (tracks in order, rows in site order) without refitting the tracks.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, beamspot=None, mother_mass=None, daughter_masses=None, fit=None))]
     #[allow(clippy::too_many_arguments)]
     fn vertex_fit<'py>(
         &self,
@@ -306,17 +296,12 @@ impl PyDetector {
         beamspot: Option<(f64, f64, f64, f64)>,
         mother_mass: Option<f64>,
         daughter_masses: Option<Vec<f64>>,
-        mass: f64,
-        default_p: f64,
-        max_iter: usize,
-        tol_chi2: f64,
-        seed_sigma: (f64, f64, f64),
-        material: bool,
+        fit: Option<PyRef<'_, PyFitConfig>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
         let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
         let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
-        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let vcfg = vertex_config(beamspot, mother_mass, daughter_masses);
         let dict = PyDict::new(py);
         if self.det.field.is_some() {
@@ -333,7 +318,7 @@ impl PyDetector {
     /// measurement rows (h, variance, linearised measurement, residual at the fitted
     /// states, site, hit, coordinate) and, with an alignment spec, the alignment
     /// derivatives of every row (dr/dalpha for the six dofs) and their parameter indices.
-    #[pyo3(signature = (plane, m, sigma, p, q, plane_alignable, frame_origin, frame_axes, par_index, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
+    #[pyo3(signature = (plane, m, sigma, p, q, plane_alignable, frame_origin, frame_axes, par_index, fit=None))]
     #[allow(clippy::too_many_arguments)]
     fn track_model<'py>(
         &self,
@@ -347,15 +332,10 @@ impl PyDetector {
         frame_origin: PyReadonlyArray2<f64>,
         frame_axes: PyReadonlyArray3<f64>,
         par_index: PyReadonlyArray2<i64>,
-        mass: f64,
-        default_p: f64,
-        max_iter: usize,
-        tol_chi2: f64,
-        seed_sigma: (f64, f64, f64),
-        material: bool,
+        fit: Option<PyRef<'_, PyFitConfig>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
-        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let n_par = par_index.as_array().iter().map(|&i| i + 1).max().unwrap_or(0).max(0) as usize;
         let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
         let dict = PyDict::new(py);
@@ -375,7 +355,7 @@ impl PyDetector {
     /// z0 (G_m, Q_m: p moves by G_m w_m, cov(w_m) = Q_m), the reference state p, the
     /// fitted p' = h(v, q) and its Jacobians dp/dv, dp/dq at the fitted vertex, and with a
     /// mass constraint the gradient of m^2 over theta. vertex_status as in `accumulate`.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, max_chi2_ndf=f64::INFINITY, vertex_max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, max_chi2_ndf=f64::INFINITY, vertex_max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None, fit=None))]
     #[allow(clippy::too_many_arguments)]
     fn vertex_model<'py>(
         &self,
@@ -395,16 +375,11 @@ impl PyDetector {
         beamspot: Option<(f64, f64, f64, f64)>,
         mother_mass: Option<f64>,
         daughter_masses: Option<Vec<f64>>,
-        mass: f64,
-        default_p: f64,
-        max_iter: usize,
-        tol_chi2: f64,
-        seed_sigma: (f64, f64, f64),
-        material: bool,
+        fit: Option<PyRef<'_, PyFitConfig>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
         let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
-        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let vcfg = vertex_config(beamspot, mother_mass, daughter_masses);
         let n_par = par_index.as_array().iter().map(|&i| i + 1).max().unwrap_or(0).max(0) as usize;
         let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
@@ -420,7 +395,7 @@ impl PyDetector {
     /// Fit one track and return its full residual covariance R = V - H C H^T over the
     /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
     /// the residuals, and the smoothed states and z of all sites.
-    #[pyo3(signature = (plane, m, sigma, p, q, mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
+    #[pyo3(signature = (plane, m, sigma, p, q, fit=None))]
     #[allow(clippy::too_many_arguments)]
     fn track_covariance<'py>(
         &self,
@@ -430,15 +405,10 @@ impl PyDetector {
         sigma: PyReadonlyArray2<f64>,
         p: f64,
         q: f64,
-        mass: f64,
-        default_p: f64,
-        max_iter: usize,
-        tol_chi2: f64,
-        seed_sigma: (f64, f64, f64),
-        material: bool,
+        fit: Option<PyRef<'_, PyFitConfig>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let hits = self.hits(&plane, &m, &sigma)?;
-        let cfg = fit_config(mass, default_p, max_iter, tol_chi2, seed_sigma, material);
+        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let dict = PyDict::new(py);
         if self.det.field.is_some() {
             single::<5>(py, &self.det, &hits, p, q, &cfg, &dict)?;
@@ -449,8 +419,30 @@ impl PyDetector {
     }
 }
 
-fn fit_config(mass: f64, default_p: f64, max_iter: usize, tol_chi2: f64, seed_sigma: (f64, f64, f64), material: bool) -> FitConfig {
-    FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material }
+/// The track fit's options, one object for every method that fits
+/// (`kfalign.fit.FitOptions.core_kwargs` builds it); picklable, for Dask workers.
+#[pyclass(name = "FitConfig", module = "kfalign._core", frozen)]
+#[derive(Clone)]
+pub struct PyFitConfig(FitConfig);
+
+#[pymethods]
+impl PyFitConfig {
+    /// mass [GeV] for beta in Highland; default_p [GeV] for tracks without p;
+    /// seed_sigma: prior widths of the seed (NaN: automatic, see `fit::seed_sigma`).
+    #[new]
+    #[pyo3(signature = (mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
+    fn new(mass: f64, default_p: f64, max_iter: usize, tol_chi2: f64, seed_sigma: (f64, f64, f64), material: bool) -> Self {
+        PyFitConfig(FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material })
+    }
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, (f64, f64, usize, f64, (f64, f64, f64), bool))> {
+        let c = &slf.get().0;
+        let s = c.seed_sigma;
+        Ok((slf.get_type().into_any(), (c.mass, c.default_p, c.max_iter, c.tol_chi2, (s[0], s[1], s[2]), c.material)))
+    }
+    fn __repr__(&self) -> String {
+        let c = &self.0;
+        format!("FitConfig(mass={}, default_p={}, max_iter={}, tol_chi2={}, seed_sigma={:?}, material={})", c.mass, c.default_p, c.max_iter, c.tol_chi2, c.seed_sigma, c.material)
+    }
 }
 
 fn vertex_config(beamspot: Option<(f64, f64, f64, f64)>, mother_mass: Option<f64>, daughter_masses: Option<Vec<f64>>) -> VertexConfig {
@@ -889,6 +881,7 @@ fn single<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, 
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyDetector>()?;
+    m.add_class::<PyFitConfig>()?;
     m.add("STATUS_NAMES", vec!["ok", "too few measurements", "not converged", "numerical failure", "seed failed", "track parallel to a plane", "outlier", "no derivative"])?;
     Ok(())
 }

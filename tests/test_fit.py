@@ -285,3 +285,17 @@ def test_results_do_not_depend_on_the_seed_prior():
     with pytest.raises(InputError, match="seed_sigma"):
         fit(S.telescope(n_planes=4), S.simulate_tracks(S.telescope(n_planes=4), 2, seed=1)[0],
             options=FitOptions(seed_sigma=(1.0, 0.0, 1.0)))
+
+
+def test_fit_options_reach_the_core_and_pickle():
+    """FitOptions become one core FitConfig object (picklable: Dask ships it to the
+    workers); its settings change the fit."""
+    import pickle
+    geo = S.telescope(n_planes=8)
+    hits, _ = S.simulate_tracks(geo, 50, seed=3)
+    cfg = FitOptions(material=False, max_iterations=3).core_kwargs()["fit"]
+    again = pickle.loads(pickle.dumps(cfg))
+    assert repr(again) == repr(cfg) and "material=false" in repr(cfg)
+    with_mat = fit(geo, hits).tracks["chi2"]
+    no_mat = fit(geo, hits, options=FitOptions(material=False)).tracks["chi2"]
+    assert np.all(no_mat >= with_mat - 1e-9) and np.mean(no_mat) > 1.2 * np.mean(with_mat)

@@ -81,6 +81,7 @@ class FitOptions:
     material: bool = True
 
     def core_kwargs(self) -> dict:
+        """The keyword arguments of the core's fitting methods: {"fit": _core.FitConfig}."""
         if not (np.isfinite(self.momentum) and self.momentum > 0):
             raise InputError(f"fit options: momentum must be > 0 GeV, got {self.momentum}")
         if not (np.isfinite(self.mass) and self.mass >= 0):
@@ -94,8 +95,9 @@ class FitOptions:
             if len(seed) != 3 or not all(np.isfinite(s) and s > 0 for s in seed):
                 raise InputError(f"fit options: seed_sigma must be three widths > 0 (position mm, slope, "
                                  f"q/p 1/GeV), got {self.seed_sigma}")
-        return dict(mass=float(self.mass), default_p=float(self.momentum), max_iter=int(self.max_iterations),
-                    tol_chi2=float(self.tol_chi2), seed_sigma=seed, material=bool(self.material))
+        return dict(fit=_core().FitConfig(mass=float(self.mass), default_p=float(self.momentum),
+                                          max_iter=int(self.max_iterations), tol_chi2=float(self.tol_chi2),
+                                          seed_sigma=seed, material=bool(self.material)))
 
 
 @dataclass
