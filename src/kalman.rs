@@ -333,7 +333,7 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
             fg[(1, 1)] = dz;
             fg[(2, 0)] = 1.0;
             fg[(3, 1)] = 1.0;
-            let xg = spd_solve_cols(&out.c_pred[s], &fg).ok_or(KalmanError::NotPositiveDefinite(s))?;
+            let xg = spd_solve(&out.c_pred[s], &fg).ok_or(KalmanError::NotPositiveDefinite(s))?;
             // rows 2, 3 of A: minus Q_t X^T
             for r in 0..2 {
                 for col in 0..D {
@@ -398,11 +398,40 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
     Ok(())
 }
 
+/// A B for fixed-size square matrices, written out so that it inlines (nalgebra's
+/// product is an out-of-line call in the hot loops).
+#[inline(always)]
+pub fn mat_mul<const D: usize>(a: &Matd<D>, b: &Matd<D>) -> Matd<D> {
+    let mut o = Matd::<D>::zeros();
+    for j in 0..D {
+        for k in 0..D {
+            let bkj = b[(k, j)];
+            for i in 0..D {
+                o[(i, j)] += a[(i, k)] * bkj;
+            }
+        }
+    }
+    o
+}
+
+/// A x, written out (see `mat_mul`).
+#[inline(always)]
+pub fn mat_vec<const D: usize>(a: &Matd<D>, x: &Vecd<D>) -> Vecd<D> {
+    let mut o = Vecd::<D>::zeros();
+    for k in 0..D {
+        for i in 0..D {
+            o[i] += a[(i, k)] * x[k];
+        }
+    }
+    o
+}
+
 /// Solve P X = B (B with K columns) for symmetric positive-definite P, by
-/// P = L D L^T (unit L): no square roots, one division per row, which shortens the
-/// dependency chain that bounds the smoother's gains.
+/// P = L D L^T (unit L; fixed size so the loops unroll, several times faster here
+/// than nalgebra's generic decomposition): no square roots, one division per row,
+/// which shortens the dependency chain that bounds the smoother's gains.
 #[inline]
-fn spd_solve_cols<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, D, K>) -> Option<SMatrix<f64, D, K>> {
+pub fn spd_solve<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, D, K>) -> Option<SMatrix<f64, D, K>> {
     // l[i][j] (j < i) = L_ij d_j while building, then L_ij
     let mut l = [[0.0f64; D]; D];
     let mut d = [0.0f64; D];
@@ -440,81 +469,6 @@ fn spd_solve_cols<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, 
                 s -= l[k][i] * x[(k, c)];
             }
             x[(i, c)] = s;
-        }
-    }
-    Some(x)
-}
-
-/// A B for fixed-size square matrices, written out so that it inlines (nalgebra's
-/// product is an out-of-line call in the hot loops).
-#[inline(always)]
-pub fn mat_mul<const D: usize>(a: &Matd<D>, b: &Matd<D>) -> Matd<D> {
-    let mut o = Matd::<D>::zeros();
-    for j in 0..D {
-        for k in 0..D {
-            let bkj = b[(k, j)];
-            for i in 0..D {
-                o[(i, j)] += a[(i, k)] * bkj;
-            }
-        }
-    }
-    o
-}
-
-/// A x, written out (see `mat_mul`).
-#[inline(always)]
-pub fn mat_vec<const D: usize>(a: &Matd<D>, x: &Vecd<D>) -> Vecd<D> {
-    let mut o = Vecd::<D>::zeros();
-    for k in 0..D {
-        for i in 0..D {
-            o[i] += a[(i, k)] * x[k];
-        }
-    }
-    o
-}
-
-/// Solve P X = B for symmetric positive-definite P (Cholesky, fixed size so the
-/// loops unroll; nalgebra's generic decomposition is several times slower here).
-#[inline]
-pub fn spd_solve<const D: usize, const K: usize>(p: &Matd<D>, b: &SMatrix<f64, D, K>) -> Option<SMatrix<f64, D, K>> {
-    let mut l = [[0.0f64; D]; D];
-    let mut inv_diag = [0.0f64; D];
-    for j in 0..D {
-        let mut d = p[(j, j)];
-        for k in 0..j {
-            d -= l[j][k] * l[j][k];
-        }
-        if !(d > 0.0) {
-            return None;
-        }
-        let ljj = d.sqrt();
-        l[j][j] = ljj;
-        inv_diag[j] = 1.0 / ljj;
-        for i in j + 1..D {
-            let mut s = p[(i, j)];
-            for k in 0..j {
-                s -= l[i][k] * l[j][k];
-            }
-            l[i][j] = s * inv_diag[j];
-        }
-    }
-    let mut x = *b;
-    for c in 0..K {
-        // forward: L y = b
-        for i in 0..D {
-            let mut s = x[(i, c)];
-            for k in 0..i {
-                s -= l[i][k] * x[(k, c)];
-            }
-            x[(i, c)] = s * inv_diag[i];
-        }
-        // backward: L^T x = y
-        for i in (0..D).rev() {
-            let mut s = x[(i, c)];
-            for k in i + 1..D {
-                s -= l[k][i] * x[(k, c)];
-            }
-            x[(i, c)] = s * inv_diag[i];
         }
     }
     Some(x)
