@@ -8,12 +8,14 @@
 //! - `fit`: the track fit on a detector (seeding, material, iterations)
 //! - `alignment`: alignment derivatives and the accumulation of the normal equations
 //! - `vertex`: vertex and mass constraints applied without refitting the tracks
+//! - `sparse_solve`: sparse LDL^T (faer) of the bordered alignment system
 
 pub mod alignment;
 pub mod fit;
 pub mod geometry;
 pub mod kalman;
 pub mod propagation;
+pub mod sparse_solve;
 pub mod vertex;
 
 #[cfg(feature = "python")]

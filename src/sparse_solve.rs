@@ -1,0 +1,288 @@
+//! Sparse symmetric LDL^T of the bordered alignment system [[M + S, G^T], [G, 0]]
+//! (faer: AMD ordering, supernodal). The system is indefinite; pivots are
+//! factorised without pivoting, with dynamic regularisation (a pivot of the wrong
+//! sign or below `eps` in magnitude becomes +-`delta`, the sign given per row:
+//! + for parameters, - for constraints). Iterative refinement against the
+//! unregularised matrix then recovers the exact solution.
+
+use faer::dyn_stack::{MemBuffer, MemStack};
+use faer::linalg::cholesky::ldlt::factor::LdltRegularization;
+use faer::sparse::linalg::cholesky::supernodal::SupernodalLdltRef;
+use faer::sparse::linalg::cholesky::{
+    factorize_symbolic_cholesky, CholeskySymbolicParams, LdltRef, SymbolicCholesky, SymbolicCholeskyRaw,
+    SymmetricOrdering,
+};
+use faer::sparse::linalg::SupernodalThreshold;
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::{Conj, MatMut, Par, Side};
+use rayon::prelude::*;
+
+/// The factorisation together with the full matrix (for the refinement residuals).
+pub struct SparseLdlt {
+    n: usize,
+    col_ptr: Vec<usize>,
+    row_idx: Vec<usize>,
+    vals: Vec<f64>,
+    symbolic: SymbolicCholesky<usize>,
+    l_values: Vec<f64>,
+    /// D in the factor's (permuted) order
+    pivots: Vec<f64>,
+    n_regularized: usize,
+    par: Par,
+}
+
+fn check_csc(n: usize, col_ptr: &[usize], row_idx: &[usize], vals: &[f64]) -> Result<(), String> {
+    if col_ptr.len() != n + 1 || col_ptr[0] != 0 {
+        return Err(format!("indptr: length {} (expected {}) or first entry not 0", col_ptr.len(), n + 1));
+    }
+    if col_ptr.windows(2).any(|w| w[1] < w[0]) || col_ptr[n] != row_idx.len() || vals.len() != row_idx.len() {
+        return Err("indptr must not decrease and end at the number of entries (= len(indices) = len(data))".into());
+    }
+    if let Some(&r) = row_idx.iter().find(|&&r| r >= n) {
+        return Err(format!("row index {r} out of range (n = {n})"));
+    }
+    if !vals.iter().all(|v| v.is_finite()) {
+        return Err("the matrix has non-finite entries".into());
+    }
+    Ok(())
+}
+
+impl SparseLdlt {
+    /// Factorise the symmetric matrix given in full (both triangles) as CSC, without
+    /// duplicate entries. `signs[i]` (+1/-1) is the expected sign of pivot i.
+    pub fn factorize(
+        n: usize,
+        col_ptr: Vec<usize>,
+        row_idx: Vec<usize>,
+        vals: Vec<f64>,
+        signs: &[i8],
+        eps: f64,
+        delta: f64,
+        threads: usize,
+    ) -> Result<Self, String> {
+        check_csc(n, &col_ptr, &row_idx, &vals)?;
+        if signs.len() != n || signs.iter().any(|&s| s != 1 && s != -1) {
+            return Err(format!("signs: {} entries of +1/-1 expected, got {}", n, signs.len()));
+        }
+        if !(eps >= 0.0 && delta > 0.0) {
+            return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
+        }
+        // the lower triangle, which is what faer reads
+        let mut lcp = Vec::with_capacity(n + 1);
+        let mut lri = Vec::new();
+        let mut lv = Vec::new();
+        lcp.push(0usize);
+        for j in 0..n {
+            for p in col_ptr[j]..col_ptr[j + 1] {
+                if row_idx[p] >= j {
+                    lri.push(row_idx[p]);
+                    lv.push(vals[p]);
+                }
+            }
+            lcp.push(lri.len());
+        }
+        let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, &lcp, None, &lri);
+        let params = CholeskySymbolicParams {
+            supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
+            ..Default::default()
+        };
+        let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, SymmetricOrdering::Amd, params)
+            .map_err(|e| format!("symbolic factorisation: {e:?}"))?;
+        let par = if threads > 1 { Par::rayon(threads) } else { Par::Seq };
+        let mut l_values = Vec::new();
+        l_values
+            .try_reserve_exact(symbolic.len_val())
+            .map_err(|_| format!("out of memory for the factor ({} values)", symbolic.len_val()))?;
+        l_values.resize(symbolic.len_val(), 0.0);
+        let req = symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default());
+        let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory for the factorisation workspace".to_string())?;
+        let reg = LdltRegularization {
+            dynamic_regularization_signs: Some(signs),
+            dynamic_regularization_delta: delta,
+            dynamic_regularization_epsilon: eps,
+        };
+        symbolic
+            .factorize_numeric_ldlt(
+                &mut l_values,
+                SparseColMatRef::new(sym, &lv),
+                Side::Lower,
+                reg,
+                par,
+                MemStack::new(&mut mem),
+                Default::default(),
+            )
+            .map_err(|e| format!("numeric factorisation: {e:?}"))?;
+        drop(mem);
+        let mut pivots = Vec::with_capacity(n);
+        match symbolic.raw() {
+            SymbolicCholeskyRaw::Supernodal(s) => {
+                let f = SupernodalLdltRef::new(s, &l_values);
+                for k in 0..s.n_supernodes() {
+                    let m = f.supernode(k).val();
+                    for i in 0..m.ncols() {
+                        pivots.push(m[(i, i)]);
+                    }
+                }
+            }
+            SymbolicCholeskyRaw::Simplicial(_) => return Err("expected a supernodal factorisation".into()),
+        }
+        // a regularised pivot is exactly +-delta
+        let n_regularized = pivots.iter().filter(|d| d.abs() == delta).count();
+        Ok(Self { n, col_ptr, row_idx, vals, symbolic, l_values, pivots, n_regularized, par })
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+
+    pub fn n_regularized(&self) -> usize {
+        self.n_regularized
+    }
+
+    pub fn factor_nnz(&self) -> usize {
+        self.l_values.len()
+    }
+
+    pub fn pivots(&self) -> &[f64] {
+        &self.pivots
+    }
+
+    /// x <- F^-1 x for the n x k column-major block x (the regularised factor).
+    fn apply_factor(&self, x: &mut [f64], k: usize) {
+        let f = LdltRef::new(&self.symbolic, &self.l_values);
+        let mut mem = MemBuffer::new(self.symbolic.solve_in_place_scratch::<f64>(k, self.par));
+        let x = MatMut::from_column_major_slice_mut(x, self.n, k);
+        f.solve_in_place_with_conj(Conj::No, x, self.par, MemStack::new(&mut mem));
+    }
+
+    /// r <- b - K x, column by column (parallel over columns: no faer inside).
+    fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) {
+        let n = self.n;
+        r.par_chunks_mut(n).zip(b.par_chunks(n)).zip(x.par_chunks(n)).for_each(|((r, b), x)| {
+            r.copy_from_slice(b);
+            for j in 0..n {
+                let xj = x[j];
+                if xj != 0.0 {
+                    for p in self.col_ptr[j]..self.col_ptr[j + 1] {
+                        r[self.row_idx[p]] -= self.vals[p] * xj;
+                    }
+                }
+            }
+        });
+    }
+
+    /// Solve K X = B (n x k, column-major) with up to `max_refine` refinement steps
+    /// against the unregularised K, stopping when the largest column residual
+    /// ||b - K x|| / ||b|| is below `tol` or stops falling. Returns X and that residual.
+    pub fn solve(&self, b: &[f64], k: usize, max_refine: usize, tol: f64) -> Result<(Vec<f64>, f64), String> {
+        let n = self.n;
+        if b.len() != n * k {
+            return Err(format!("right-hand side: {} values, expected {} x {}", b.len(), n, k));
+        }
+        let mut x = b.to_vec();
+        self.apply_factor(&mut x, k);
+        if max_refine == 0 {
+            return Ok((x, f64::NAN));
+        }
+        let bnorm: Vec<f64> = b.chunks(n.max(1)).map(|c| c.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-300)).collect();
+        let mut r = vec![0.0; n * k];
+        let rel = |r: &[f64]| -> f64 {
+            r.chunks(n.max(1)).zip(&bnorm).map(|(c, bn)| c.iter().map(|v| v * v).sum::<f64>().sqrt() / bn).fold(0.0, f64::max)
+        };
+        self.residual(b, &x, &mut r);
+        let mut res = rel(&r);
+        for _ in 0..max_refine {
+            if !(res > tol) {
+                break;
+            }
+            self.apply_factor(&mut r, k);
+            let mut xn = x.clone();
+            xn.iter_mut().zip(&r).for_each(|(a, d)| *a += d);
+            self.residual(b, &xn, &mut r);
+            let rn = rel(&r);
+            if !(rn < res) {
+                break; // stagnation: keep the better iterate
+            }
+            x = xn;
+            res = rn;
+        }
+        Ok((x, res))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn to_csc(a: &[Vec<f64>]) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+        let n = a.len();
+        let (mut cp, mut ri, mut v) = (vec![0], vec![], vec![]);
+        for j in 0..n {
+            for i in 0..n {
+                if a[i][j] != 0.0 {
+                    ri.push(i);
+                    v.push(a[i][j]);
+                }
+            }
+            cp.push(ri.len());
+        }
+        (cp, ri, v)
+    }
+
+    #[test]
+    fn bordered_singular_m_is_solved_exactly() {
+        // M = Laplacian of a chain (null space: the constant vector), one constraint sum(x) = 1.
+        let n = 6;
+        let mut a = vec![vec![0.0; n + 1]; n + 1];
+        for i in 0..n - 1 {
+            a[i][i] += 1.0;
+            a[i + 1][i + 1] += 1.0;
+            a[i][i + 1] -= 1.0;
+            a[i + 1][i] -= 1.0;
+        }
+        for i in 0..n {
+            a[i][n] = 1.0;
+            a[n][i] = 1.0;
+        }
+        let (cp, ri, v) = to_csc(&a);
+        let mut signs = vec![1i8; n];
+        signs.push(-1);
+        let f = SparseLdlt::factorize(n + 1, cp, ri, v, &signs, 1e-10, 1e-8, 1).unwrap();
+        let mut b: Vec<f64> = (0..n).map(|i| (i as f64) - 2.5).collect();
+        b.push(1.0);
+        let (x, res) = f.solve(&b, 1, 10, 1e-14).unwrap();
+        assert!(res < 1e-13, "residual {res}");
+        let s: f64 = x[..n].iter().sum();
+        assert!((s - 1.0).abs() < 1e-12);
+        for i in 0..=n {
+            let kx: f64 = (0..=n).map(|j| a[i][j] * x[j]).sum();
+            assert!((kx - b[i]).abs() < 1e-12, "row {i}: {kx} vs {}", b[i]);
+        }
+    }
+
+    #[test]
+    fn singular_system_does_not_refine() {
+        // the same M without the constraint: singular; a rhs with a null-space component cannot be matched
+        let n = 5;
+        let mut a = vec![vec![0.0; n]; n];
+        for i in 0..n - 1 {
+            a[i][i] += 1.0;
+            a[i + 1][i + 1] += 1.0;
+            a[i][i + 1] -= 1.0;
+            a[i + 1][i] -= 1.0;
+        }
+        let (cp, ri, v) = to_csc(&a);
+        let f = SparseLdlt::factorize(n, cp, ri, v, &vec![1i8; n], 1e-10, 1e-8, 1).unwrap();
+        assert!(f.n_regularized() >= 1);
+        let b = vec![1.0, 0.0, 0.0, 0.0, 0.0];
+        let (_, res) = f.solve(&b, 1, 10, 1e-14).unwrap();
+        assert!(res > 1e-3, "residual {res}");
+    }
+
+    #[test]
+    fn bad_input_is_an_error() {
+        assert!(SparseLdlt::factorize(2, vec![0, 1], vec![0], vec![1.0], &[1, 1], 0.0, 1e-8, 1).is_err());
+        assert!(SparseLdlt::factorize(1, vec![0, 1], vec![3], vec![1.0], &[1], 0.0, 1e-8, 1).is_err());
+        assert!(SparseLdlt::factorize(1, vec![0, 1], vec![0], vec![f64::NAN], &[1], 0.0, 1e-8, 1).is_err());
+    }
+}
