@@ -601,3 +601,100 @@ def test_weak_mode_is_described_and_matched():
     assert first.startswith("mode 0: w=") and "matches Tx (1.00)" in first
     assert "mod0" in first
     assert sol.eigenvalues[0] < 1e-3 * sol.eigenvalues[1]
+
+
+# ----------------------------------------------------------------------------
+# sparse solves (solve_sparse): LU ("direct") and LDL^T ("ldlt") equal the dense solve
+# ----------------------------------------------------------------------------
+
+def _chain(n=60, seed=3):
+    """Springs between neighbours (null mode: the common translation) plus noise couplings."""
+    rng = np.random.default_rng(seed)
+    M = np.zeros((n, n))
+    for i in range(n - 1):
+        w = rng.uniform(0.5, 2.0)
+        M[[i, i + 1], [i, i + 1]] += w
+        M[i, i + 1] -= w
+        M[i + 1, i] -= w
+    b = rng.standard_normal(n)
+    return M, b - b.mean()      # b in the range of M
+
+
+def _sparse_cases():
+    A, y, alpha0 = ls_problem(4, m=30, n=7)
+    rng = np.random.default_rng(104)
+    G = rng.standard_normal((2, 7))
+    M, b = normal_equations(A, y, alpha0)
+    yield "lagrange", M, b, dict(alpha0=alpha0, constraints=[Constraint(f"c{i}", G[i], v)
+                                                             for i, v in enumerate(rng.standard_normal(2))])
+    A, y, alpha0 = ls_problem(10, m=25, n=5)
+    M, b = normal_equations(A, y, alpha0)
+    yield "survey", M, b, dict(alpha0=alpha0, survey=[Survey(1, 0.3, 0.2), Survey(3, -0.1, 0.05)])
+    # singular M: the null modes removed by Lagrange constraints (regularised pivots in LDL^T)
+    _, _, z, M, b, _ = telescope(15, slopes=True)
+    zc = z.mean()
+    cons = [Constraint("Tx", np.ones(6) / 6, 0.002), Constraint("Sx", (z - zc) / np.sum((z - zc) ** 2), -0.001)]
+    yield "telescope", M, b, dict(alpha0=0.01 * np.arange(6.0), constraints=cons)
+    M, b = _chain()
+    yield "chain+sum", M, b, dict(constraints=[Constraint("sum", np.ones(len(b)), 0.1)],
+                                  survey=[Survey(5, 0.01, 0.5)])
+    # the translation removed by a survey term alone
+    yield "chain+survey", M, b, dict(survey=[Survey(0, 0.0, 0.1)])
+
+
+@pytest.mark.parametrize("case", list(_sparse_cases()), ids=lambda c: c[0])
+def test_sparse_solves_equal_the_dense_solve(case):
+    import scipy.sparse as sp
+
+    from kfalign.solve import solve_sparse
+    name, M, b, kw = case
+    n = len(b)
+    dense = solve(M, b, names(n), **kw)
+    out = {}
+    for method in ("direct", "ldlt"):
+        s = solve_sparse(sp.csr_matrix(M), b, names(n), method=method, **kw)
+        assert_rel(s.delta, dense.delta, rtol=1e-9, what=f"{name} {method} delta")
+        assert_rel(s.errors, np.sqrt(np.diag(dense.covariance)), rtol=1e-9, what=f"{name} {method} errors")
+        if dense.lagrange_multipliers.size:   # (zero up to rounding where b is in the range of M)
+            lam = dense.lagrange_multipliers
+            scale = max(np.abs(lam).max(), np.abs(b).max())
+            assert np.abs(s.lagrange_multipliers - lam).max() <= 1e-9 * scale, f"{name} {method} lambda"
+        assert abs(s.delta_chi2 - dense.delta_chi2) <= 1e-9 * abs(dense.delta_chi2)
+        out[method] = s
+    assert_rel(out["ldlt"].delta, out["direct"].delta, rtol=1e-10, what=f"{name} ldlt vs LU")
+    assert_rel(out["ldlt"].errors, out["direct"].errors, rtol=1e-10, what=f"{name} ldlt vs LU errors")
+
+
+def test_ldlt_regularises_the_null_mode_and_refines_it_away():
+    # AMD orders the dense constraint row last: the translation pivot is regularised
+    import scipy.sparse as sp
+
+    from kfalign.solve import solve_sparse
+    M, b = _chain(400)
+    s = solve_sparse(sp.csr_matrix(M), b, names(len(b)), method="ldlt",
+                     constraints=[Constraint("sum", np.ones(len(b)), 0.1)])
+    note = next(x for x in s.notes if x.startswith("sparse LDL^T"))
+    assert "0 regularised" not in note
+    K = np.block([[M, np.ones((len(b), 1))], [np.ones((1, len(b))), np.zeros((1, 1))]])
+    x = np.linalg.solve(K, np.r_[-b, 0.1])
+    assert_rel(s.delta, x[:-1], rtol=1e-10, what="delta")   # (cond(K) ~ 1e6)
+    assert_rel(s.errors, np.sqrt(np.diag(np.linalg.inv(K))[:-1]), rtol=1e-10, what="errors")
+
+
+@pytest.mark.parametrize("method", ["direct", "ldlt"])
+@pytest.mark.parametrize("slopes", [False, True])
+def test_sparse_singular_system_raises(method, slopes):
+    import scipy.sparse as sp
+
+    from kfalign.solve import solve_sparse
+    _, _, z, M, b, _ = telescope(16, slopes=slopes)   # b lies in the range of M
+    with pytest.raises(InputError, match="the alignment system is singular: unconstrained modes"):
+        solve_sparse(sp.csr_matrix(M), b, names(6), method=method)
+    # one constraint leaves the shear mode when there are slopes
+    cons = [Constraint("Tx", np.ones(6) / 6)]
+    if slopes:
+        with pytest.raises(InputError, match="singular"):
+            solve_sparse(sp.csr_matrix(M), b, names(6), method=method, constraints=cons)
+    else:
+        s = solve_sparse(sp.csr_matrix(M), b, names(6), method=method, constraints=cons)
+        assert_rel(s.delta, solve(M, b, names(6), constraints=cons).delta, rtol=1e-9)

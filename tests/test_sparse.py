@@ -19,7 +19,7 @@ def tiled():
     return geo, hits, truth
 
 
-@pytest.mark.parametrize("method", ["direct", "minres"])
+@pytest.mark.parametrize("method", ["direct", "ldlt", "minres"])
 def test_sparse_alignment_equals_dense(tiled, method):
     geo, hits, truth = tiled
     dense = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=False))
@@ -28,7 +28,7 @@ def test_sparse_alignment_equals_dense(tiled, method):
     assert sparse.covariance is None
     e_d = np.array([dense.deltas[n][DOFS.index(d)] for n, d in dense.parameters])
     e_s = np.array([sparse.deltas[n][DOFS.index(d)] for n, d in sparse.parameters])
-    tol = 1e-9 if method == "direct" else 1e-6
+    tol = 1e-6 if method == "minres" else 1e-9
     np.testing.assert_allclose(e_s, e_d, rtol=0, atol=tol * np.abs(e_d).max())
     np.testing.assert_allclose(sparse.errors, dense.errors, rtol=tol * 10)
     # and both find the truth
@@ -56,14 +56,15 @@ def test_sparse_normal_equations_equal_dense(tiled):
     assert len(s["M_data"]) < 0.5 * len(params) ** 2
 
 
-def test_sparse_singular_system_is_reported(tiled):
+@pytest.mark.parametrize("method", ["direct", "ldlt"])
+def test_sparse_singular_system_is_reported(tiled, method):
     from kfalign.errors import InputError
     geo, hits, _ = tiled
     import copy
     g = copy.copy(geo)
     g.constraints = {}
-    with pytest.raises(InputError, match="singular"):
-        align(g, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True), iterations=1)
+    with pytest.raises(InputError, match="the alignment system is singular: unconstrained modes"):
+        align(g, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True, sparse_method=method), iterations=1)
 
 
 # --------------------------------------------------------------------------

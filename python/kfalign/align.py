@@ -115,7 +115,7 @@ class AlignConfig:
     # sparse normal equations and a sparse solve for large systems; None: when there are
     # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
     sparse: Optional[bool] = None
-    sparse_method: str = "direct"  # direct (sparse LU) | minres
+    sparse_method: str = "direct"  # direct (sparse LU) | ldlt (sparse LDL^T, faer) | minres
     fit: FitOptions = field(default_factory=FitOptions)
     vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 

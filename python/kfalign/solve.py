@@ -730,8 +730,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
     (scipy.sparse), constraints and survey terms included: the bordered system
     [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
-    solved by sparse LU (method "direct", SuperLU) or MINRES with a Jacobi
-    preconditioner ("minres"). No eigen-analysis (use `solve` for that);
+    solved by sparse LU (method "direct", SuperLU), sparse LDL^T with iterative
+    refinement ("ldlt", faer, in Rust) or MINRES with a Jacobi preconditioner ("minres"). No eigen-analysis (use `solve` for that);
     `errors`: "all" (the diagonal of the constrained covariance, from the same
     factorisation, n extra solves in blocks) or "none" (errors NaN, no covariance).
     A singular system (unconstrained modes) is an InputError."""
@@ -790,6 +790,43 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
             return lu.solve(B * w) * w
 
         sol = solve_many(full_rhs)
+    elif method == "ldlt":
+        # sparse LDL^T (faer, AMD, supernodal) of the scaled bordered matrix, no pivoting: a pivot
+        # of the wrong sign or below 1e-10 (the parameter diagonal is 1 after scaling) becomes
+        # +-1e-8 (+ for parameters, - for constraints); refinement against the unregularised
+        # matrix removes that perturbation. A regularised pivot is either a null mode of M + S
+        # that a constraint removes (eliminated before the constraint) or an unconstrained mode:
+        # then a generic right-hand side cannot be matched.
+        import os
+
+        from . import _core
+
+        Kc = Ks.tocsc()
+        Kc.sum_duplicates()
+        signs = np.concatenate([np.ones(n), -np.ones(k)]).astype(np.int8)
+        try:
+            fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr.astype(np.int64), Kc.indices.astype(np.int64),
+                                   np.ascontiguousarray(Kc.data, dtype=np.float64), signs, 1e-10, 1e-8,
+                                   threads=min(os.cpu_count() or 1, 8))
+        except ValueError as e:
+            raise InputError(f"{singular} ({e})") from None
+        refine = 20 if fac.n_regularized else 3
+        if fac.n_regularized:
+            probe = np.random.default_rng(0).standard_normal(Kc.shape[0])
+            _, pres = fac.solve(probe, refine=refine, tol=1e-12)
+            if not pres <= 1e-9:
+                raise InputError(f"{singular} ({fac.n_regularized} regularised pivot"
+                                 f"{'s' if fac.n_regularized != 1 else ''}; a generic right-hand side "
+                                 f"leaves a relative residual {pres:.1e})")
+        notes.append(f"sparse LDL^T: {fac.factor_nnz} factor values, {fac.n_regularized} regularised pivots")
+
+        def solve_many(B):
+            w = sc if B.ndim == 1 else sc[:, None]
+            # the errors need refinement only where pivots were regularised
+            x, _ = fac.solve(B * w, refine=refine if (B.ndim == 1 or fac.n_regularized) else 0, tol=1e-14)
+            return x * w
+
+        sol = solve_many(full_rhs)
     elif method == "minres":
         # on the scaled system (a Jacobi preconditioner)
         def one(rhs_):
@@ -803,7 +840,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         def solve_many(B):
             return np.column_stack([one(B[:, j]) for j in range(B.shape[1])])
     else:
-        raise InputError(f"solve_sparse: unknown method {method!r} (direct, minres)")
+        raise InputError(f"solve_sparse: unknown method {method!r} (direct, ldlt, minres)")
     delta = sol[:n]
     # the residual tells a (near-)singular system from a good solve
     res = K @ sol - full_rhs
