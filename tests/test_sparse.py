@@ -67,6 +67,14 @@ def test_sparse_singular_system_is_reported(tiled, method):
         align(g, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True, sparse_method=method), iterations=1)
 
 
+def test_solver_method_key():
+    from kfalign.errors import InputError
+    assert AlignConfig().sparse_method == "ldlt"
+    assert AlignConfig.from_dict({"solver": {"method": "direct"}}, "a.yaml").sparse_method == "direct"
+    with pytest.raises(InputError, match="solver.method must be one of ldlt, direct, minres"):
+        AlignConfig.from_dict({"solver": {"method": "cholesky"}}, "a.yaml")
+
+
 # --------------------------------------------------------------------------
 # the block-sparse accumulation: blocks per pair of alignables, equal to the dense M
 

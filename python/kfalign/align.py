@@ -89,6 +89,8 @@ class VertexOptions:
 
 
 SPARSE_ABOVE = 4000
+# the sparse solvers of solve_sparse (solver: method:)
+SPARSE_METHODS = ("ldlt", "direct", "minres")
 
 VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
 
@@ -115,7 +117,7 @@ class AlignConfig:
     # sparse normal equations and a sparse solve for large systems; None: when there are
     # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
     sparse: Optional[bool] = None
-    sparse_method: str = "direct"  # direct (sparse LU) | ldlt (sparse LDL^T, faer) | minres
+    sparse_method: str = "ldlt"  # ldlt (sparse LDL^T, faer) | direct (sparse LU, SuperLU) | minres
     fit: FitOptions = field(default_factory=FitOptions)
     vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 
@@ -166,6 +168,9 @@ class AlignConfig:
             setattr(c.fit, k, v)
         if int(c.max_iterations) < 1:
             raise InputError(f"{src}: convergence.max_iterations must be >= 1")
+        if c.sparse_method not in SPARSE_METHODS:
+            raise InputError(f"{src}: solver.method must be one of {', '.join(SPARSE_METHODS)}, "
+                             f"got {c.sparse_method!r}")
         return c
 
     @classmethod

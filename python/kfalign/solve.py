@@ -725,13 +725,14 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names) -> None:
     raise UnconstrainedModesError(msg, descs, w[np.asarray(idx)], E[:, np.asarray(idx)], matches)
 
 
-def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "direct",
+def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
                  errors: str = "all", tol: float = 1e-12) -> Solution:
     """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
     (scipy.sparse), constraints and survey terms included: the bordered system
     [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
-    solved by sparse LU (method "direct", SuperLU), sparse LDL^T with iterative
-    refinement ("ldlt", faer, in Rust) or MINRES with a Jacobi preconditioner ("minres"). No eigen-analysis (use `solve` for that);
+    solved by sparse LDL^T with iterative refinement (method "ldlt", the default: faer,
+    in Rust; about 10x faster than LU on 34k parameters), sparse LU ("direct", SuperLU,
+    partial pivoting) or MINRES with a Jacobi preconditioner ("minres"). No eigen-analysis (use `solve` for that);
     `errors`: "all" (the diagonal of the constrained covariance, from the same
     factorisation, n extra solves in blocks) or "none" (errors NaN, no covariance).
     A singular system (unconstrained modes) is an InputError."""
