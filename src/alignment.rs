@@ -851,37 +851,12 @@ pub struct RowDerivs {
     pub eval: Vec<f64>,
 }
 
-/// The block sum_{a in rows1, b in rows2} R_ab e_a e_b^T (L1 x L2 of the two sites'
-/// parameters), R_ab = v_a delta_ab - (H C H^T)_ab; fixed sizes so the loops unroll.
+/// The block sum_{a in rows1, b in rows2} R_ab e_a e_b^T (l1 x l2 of the two sites'
+/// parameters) into blk, R_ab = v_a delta_ab - (H C H^T)_ab. Always inlined: called
+/// with literal sizes, its loops unroll.
 #[inline(always)]
-fn pair_block<const L1: usize, const L2: usize>(rows1: (usize, usize), rows2: (usize, usize), span: &[(u32, u32)], e: &[f64], r: impl Fn(usize, usize) -> f64, blk: &mut [[f64; NDOF]; NDOF]) {
-    let mut acc = [[0.0f64; L2]; L1];
-    for ra in rows1.0..rows1.1 {
-        let ea = &e[span[ra].0 as usize..][..L1];
-        let mut t = [0.0f64; L2];
-        for rb in rows2.0..rows2.1 {
-            let w = r(ra, rb);
-            let eb = &e[span[rb].0 as usize..][..L2];
-            for j in 0..L2 {
-                t[j] += w * eb[j];
-            }
-        }
-        for i in 0..L1 {
-            for j in 0..L2 {
-                acc[i][j] += ea[i] * t[j];
-            }
-        }
-    }
-    for i in 0..L1 {
-        blk[i][..L2].copy_from_slice(&acc[i]);
-    }
-}
-
-/// `pair_block` for sizes only known at run time.
-fn pair_block_dyn(l1: usize, l2: usize, rows1: (usize, usize), rows2: (usize, usize), span: &[(u32, u32)], e: &[f64], r: impl Fn(usize, usize) -> f64, blk: &mut [[f64; NDOF]; NDOF]) {
-    for row in blk.iter_mut().take(l1) {
-        row[..l2].fill(0.0);
-    }
+#[allow(clippy::too_many_arguments)]
+fn pair_block(l1: usize, l2: usize, rows1: (usize, usize), rows2: (usize, usize), span: &[(u32, u32)], e: &[f64], r: impl Fn(usize, usize) -> f64, blk: &mut [[f64; NDOF]; NDOF]) {
     for ra in rows1.0..rows1.1 {
         let ea = &e[span[ra].0 as usize..][..l1];
         let mut t = [0.0f64; NDOF];
@@ -1017,13 +992,14 @@ pub fn accumulate_track_with<const D: usize>(
             let (s2, l2) = (s2 as usize, l2 as usize);
             let mut blk = [[0.0f64; NDOF]; NDOF];
             let (r1, r2) = ((a0, a1), (b0, b1));
-            // the common sizes unrolled (an R sensor with Tx, Ty, Rz has 2 non-zero
-            // derivatives, a phi sensor 3, a pixel plane with six dofs 6)
+            // the common sizes with literal arguments, so the loops unroll (an R sensor
+            // with Tx, Ty, Rz has 2 non-zero derivatives, a phi sensor 3, a pixel plane
+            // with six dofs 6)
             macro_rules! sizes {
                 ($(($a:literal, $b:literal)),*) => {
                     match (l1, l2) {
-                        $(($a, $b) => pair_block::<$a, $b>(r1, r2, span, e, r, &mut blk),)*
-                        _ => pair_block_dyn(l1, l2, r1, r2, span, e, r, &mut blk),
+                        $(($a, $b) => pair_block($a, $b, r1, r2, span, e, r, &mut blk),)*
+                        _ => pair_block(l1, l2, r1, r2, span, e, r, &mut blk),
                     }
                 };
             }
