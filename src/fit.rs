@@ -293,11 +293,12 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     // A straight track through planes perpendicular to z measuring u, v is linear: one pass.
     let linear = linear_hits && ws.sites.iter().all(|s| untilted_linear(s.plane));
 
+    let field = det.field.as_ref();
+    let split = linear && field.is_none() && hits.iter().all(|h| h.sigma[0] == h.sigma[1] && det.pixel_xy(h.plane));
     ws.xref.clear();
     for s in &ws.sites {
         ws.xref.push(seed_at(s.z));
     }
-    let field = det.field.as_ref();
     let mut c0 = Matd::<D>::zeros();
     let ss = seed_sigma(cfg, det.field.is_some());
     for i in 0..D {
@@ -393,6 +394,14 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
         }
         ch.x0 = ws.xref[0];
         ch.c0 = c0;
+        // A straight track through planes normal to z with isotropic pixel hits falls apart
+        // into two projections along the axes of the kinks, which the reference's common
+        // slope t sets: Q_t ~ I + t t^T (`kalman::split_basis`); the prior is isotropic.
+        if split {
+            let (tx, ty) = (line[2], line[3]);
+            let tn = (tx * tx + ty * ty).sqrt();
+            ch.split = Some(if tn > 0.0 { (tx / tn, ty / tn) } else { (1.0, 0.0) });
+        }
         if smooth(&ws.chain, &mut ws.sm).is_err() {
             return fail(Status::Numerical);
         }
@@ -567,6 +576,57 @@ mod tests {
                 assert!((x[3] - line[3]).abs() < 1e-10);
             }
         }
+    }
+
+    /// A straight pixel telescope normal to z (planes turned about z, isotropic hits)
+    /// falls apart into projections: the fit sets `Chain::split` along the slope, as
+    /// `kalman::split_basis` finds from the chain itself, and smoothing the chain with
+    /// and without the split agrees. Anisotropic hits or a tilted plane keep it whole.
+    #[test]
+    fn split_projections_used_and_exact() {
+        let planes: Vec<Plane> = (0..9)
+            .map(|i| {
+                let rot = nalgebra::Rotation3::from_euler_angles(0.0, 0.0, 0.7 * i as f64).into_inner();
+                Plane { origin: Vector3::new(0.0, 0.0, 25.0 * i as f64), rot, kind: Some(MeasKind::Pixel), sigma: [0.005, 0.005], x_over_x0: 0.004 * (1 + i % 3) as f64, bounds: Bounds::None }
+            })
+            .collect();
+        let det = Detector::new(planes, None);
+        let mut hits = hits_of(&det, [0.4, -0.3, 0.03, -0.05]);
+        for (k, h) in hits.iter_mut().enumerate() {
+            h.m[0] += 0.004 * ((k * 7 % 5) as f64 - 2.0);
+            h.m[1] -= 0.003 * ((k * 3 % 4) as f64 - 1.5);
+        }
+        let mut ws = Workspace::<4>::default();
+        let r = fit_track(&det, &hits, 3.0, 1.0, &FitConfig::default(), &mut ws);
+        assert_eq!(r.status, Status::Ok);
+        let (c, s) = ws.chain.split.expect("the telescope's chain falls apart");
+        let (bc, bs) = crate::kalman::split_basis(&ws.chain).expect("split_basis agrees");
+        assert!((c * bs - s * bc).abs() < 1e-12, "axes ({c}, {s}) vs ({bc}, {bs})");
+        let mut whole = ws.chain.clone();
+        whole.split = None;
+        let (mut a, mut b) = (crate::kalman::Smoothed::<4>::default(), crate::kalman::Smoothed::<4>::default());
+        smooth(&ws.chain, &mut a).unwrap();
+        smooth(&whole, &mut b).unwrap();
+        let cmax = b.c.iter().map(|m| m.amax()).fold(0.0, f64::max);
+        for k in 0..ws.sites.len() {
+            assert!((a.x[k] - b.x[k]).amax() < 1e-12 * b.x[k].amax().max(1.0), "x {k}");
+            assert!((a.c[k] - b.c[k]).amax() < 1e-10 * cmax, "C {k}");
+            if k + 1 < ws.sites.len() {
+                assert!((a.a[k] - b.a[k]).amax() < 1e-9, "A {k}");
+            }
+        }
+        assert!((a.chi2 - b.chi2).abs() < 1e-10 * b.chi2, "chi2 {} vs {}", a.chi2, b.chi2);
+        // anisotropic hits, or one plane tilted: no split
+        let mut aniso = hits.clone();
+        aniso[3].sigma[1] *= 2.0;
+        fit_track(&det, &aniso, 3.0, 1.0, &FitConfig::default(), &mut ws);
+        assert!(ws.chain.split.is_none());
+        let mut planes = det.planes.clone();
+        planes[4].rot = nalgebra::Rotation3::from_euler_angles(0.1, 0.0, 0.0).into_inner();
+        let tilted = Detector::new(planes, None);
+        let r = fit_track(&tilted, &hits_of(&tilted, [0.4, -0.3, 0.03, -0.05]), 3.0, 1.0, &FitConfig::default(), &mut ws);
+        assert_eq!(r.status, Status::Ok);
+        assert!(ws.chain.split.is_none());
     }
 
     #[test]

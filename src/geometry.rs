@@ -120,6 +120,9 @@ pub struct Detector {
     material_z: Vec<f64>,
     /// how far (in z) any point of a material plane can lie from its origin's z
     material_dz: f64,
+    /// per plane: a pixel plane normal to z (exactly) whose (u, v) axes are orthonormal
+    /// in (x, y) to rounding: its isotropic hits keep the fit's projections apart
+    pixel_xy: Vec<bool>,
 }
 
 impl Detector {
@@ -128,7 +131,20 @@ impl Detector {
         material.sort_by(|&a, &b| planes[a].origin.z.partial_cmp(&planes[b].origin.z).unwrap_or(std::cmp::Ordering::Equal));
         let material_z = material.iter().map(|&i| planes[i].origin.z).collect();
         let material_dz = material.iter().map(|&i| planes[i].z_extent()).fold(0.0, f64::max);
-        Detector { planes, field, material, material_z, material_dz }
+        let pixel_xy = planes
+            .iter()
+            .map(|p| {
+                let r = &p.rot;
+                let ortho = (r[(0, 0)] * r[(0, 0)] + r[(1, 0)] * r[(1, 0)] - 1.0).abs().max((r[(0, 1)] * r[(0, 1)] + r[(1, 1)] * r[(1, 1)] - 1.0).abs()).max((r[(0, 0)] * r[(0, 1)] + r[(1, 0)] * r[(1, 1)]).abs());
+                p.kind == Some(MeasKind::Pixel) && r[(0, 2)] == 0.0 && r[(1, 2)] == 0.0 && r[(2, 0)] == 0.0 && r[(2, 1)] == 0.0 && ortho <= 1e-13
+            })
+            .collect();
+        Detector { planes, field, material, material_z, material_dz, pixel_xy }
+    }
+    /// Whether plane i is a pixel plane normal to z with orthonormal (u, v) in (x, y).
+    #[inline]
+    pub fn pixel_xy(&self, i: usize) -> bool {
+        self.pixel_xy[i]
     }
     /// The planes with material that can be crossed between z1 and z2 (a superset).
     pub fn material_between(&self, z1: f64, z2: f64) -> impl Iterator<Item = (usize, &Plane)> {

@@ -69,6 +69,10 @@ pub struct Chain<const D: usize> {
     /// (so Q_t = Q[2..4, 2..4]); NaN for a general F or Q. Lets the filter and the
     /// smoother use the sparse forms (see `smooth`).
     pub straight_dz: Vec<f64>,
+    /// Some((c, s)): the builder's word that the chain falls apart into independent
+    /// projections along e0 = (c, s) and e1 = (-s, c) (see `split_basis`), which
+    /// `smooth` then fits separately
+    pub split: Option<(f64, f64)>,
     pub x0: Vecd<D>,
     pub c0: Matd<D>,
 }
@@ -82,6 +86,7 @@ impl<const D: usize> Default for Chain<D> {
             b: Vec::new(),
             q: Vec::new(),
             straight_dz: Vec::new(),
+            split: None,
             x0: Vecd::<D>::zeros(),
             c0: Matd::<D>::identity(),
         }
@@ -96,6 +101,7 @@ impl<const D: usize> Chain<D> {
         self.b.clear();
         self.q.clear();
         self.straight_dz.clear();
+        self.split = None;
     }
 
     /// F_s M (M square), using the straight-line form where known.
@@ -147,10 +153,13 @@ pub enum KalmanError {
 /// Filter and smoother results; buffers are reused between tracks.
 #[derive(Clone, Debug, Default)]
 pub struct Smoothed<const D: usize> {
-    pub x_pred: Vec<Vecd<D>>,
-    pub c_pred: Vec<Matd<D>>,
-    pub x_filt: Vec<Vecd<D>>,
-    pub c_filt: Vec<Matd<D>>,
+    // The filter's intermediate results (predicted and filtered) of the D-dimensional
+    // paths; the split path (`smooth_split`) keeps its own, per projection, in `proj`.
+    x_pred: Vec<Vecd<D>>,
+    c_pred: Vec<Matd<D>>,
+    x_filt: Vec<Vecd<D>>,
+    c_filt: Vec<Matd<D>>,
+    proj: Vec<ProjSite>,
     pub x: Vec<Vecd<D>>,
     pub c: Vec<Matd<D>>,
     /// smoother gains A_s = C_s F_s^T (C_{s+1}^s)^-1
@@ -171,6 +180,12 @@ fn symmetrise<const D: usize>(m: &mut Matd<D>) {
 
 /// Run the filter and the RTS smoother.
 pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
+    smooth_paths(ch, out, true)
+}
+
+/// `smooth`; `split`: whether the decoupled projections (`smooth_split`) may be used
+/// (false in tests that compare the paths).
+fn smooth_paths<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, split: bool) -> Result<(), KalmanError> {
     let n = ch.n_sites();
     if n == 0 {
         return Err(KalmanError::Empty);
@@ -188,6 +203,11 @@ pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<()
     out.n_rows = ch.rows.len();
 
     let straight = D >= 4 && ch.straight_dz.len() == n - 1 && ch.straight_dz.iter().all(|d| d.is_finite());
+    if let (true, true, Some(axes)) = (straight && D == 4, split, ch.split) {
+        if split_prepare(ch, &mut out.proj, axes) {
+            return smooth_split(ch, out, axes);
+        }
+    }
     if straight {
         return smooth_straight(ch, out);
     }
@@ -394,6 +414,253 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
         }
         mirror_upper(&mut c);
         out.c[s] = c;
+    }
+    Ok(())
+}
+
+/// The two projections (position p and slope t along the axes e0, e1) at one site of
+/// the split path (`smooth_split`), one lane per projection.
+#[derive(Clone, Copy, Debug)]
+struct ProjSite {
+    /// the site's measurement of each projection, m = g p + e with var(e) = v
+    /// (g = 0, m = 0, v = 1: none, which makes the update a no-op without a branch)
+    g: [f64; 2],
+    m: [f64; 2],
+    v: [f64; 2],
+    /// the transport to the next site: kink variance and affine part (p, t)
+    lam: [f64; 2],
+    bp: [f64; 2],
+    bt: [f64; 2],
+    /// predicted and filtered (p, t, C_pp, C_pt, C_tt)
+    pred: [[f64; 2]; 5],
+    filt: [[f64; 2]; 5],
+}
+
+impl Default for ProjSite {
+    fn default() -> Self {
+        ProjSite { g: [0.0; 2], m: [0.0; 2], v: [1.0; 2], lam: [0.0; 2], bp: [0.0; 2], bt: [0.0; 2], pred: [[0.0; 2]; 5], filt: [[0.0; 2]; 5] }
+    }
+}
+
+/// Whether a straight-line chain (D = 4) falls apart into two independent
+/// two-state chains, and if so the axes (c, s): e0 = (c, s), e1 = (-s, c) in (x, y).
+/// It does when, in one transverse basis,
+/// - every kink covariance Q_t is diagonal (true for the Highland kinks of a straight
+///   reference, Q_t ~ I + t t^T: axes along and across the slope t, the same at
+///   every site),
+/// - every site measures either nothing, a pixel (two rows on (x, y) with an
+///   orthonormal 2 x 2 H and equal variances: isotropic, so diagonal in any basis) or
+///   one row along an axis of the basis,
+/// - the prior is isotropic in the transverse plane ([[a I, c I], [c I, b I]]).
+/// A chain's builder that knows this sets `Chain::split` (the fit does; this check
+/// costs as much as the split smoother itself, so `smooth` does not run it).
+pub fn split_basis<const D: usize>(ch: &Chain<D>) -> Option<(f64, f64)> {
+    let c0 = &ch.c0;
+    if D != 4 || ch.straight_dz.len() + 1 != ch.n_sites() || ch.straight_dz.iter().any(|d| !d.is_finite()) {
+        return None;
+    }
+    if c0[(0, 0)] != c0[(1, 1)] || c0[(2, 2)] != c0[(3, 3)] || c0[(0, 2)] != c0[(1, 3)] || c0[(0, 1)] != 0.0 || c0[(0, 3)] != 0.0 || c0[(1, 2)] != 0.0 || c0[(2, 3)] != 0.0 {
+        return None;
+    }
+    // the principal axes of the first kink covariance
+    let (mut c, mut s) = (1.0, 0.0);
+    if let Some(q) = ch.q.iter().find(|q| q[(2, 2)] + q[(3, 3)] > 0.0) {
+        (s, c) = (0.5 * (2.0 * q[(2, 3)]).atan2(q[(2, 2)] - q[(3, 3)])).sin_cos();
+    }
+    for q in &ch.q {
+        let (a, b, o) = (q[(2, 2)], q[(3, 3)], q[(2, 3)]);
+        // e0^T Q_t e1 must vanish (to rounding)
+        if ((b - a) * c * s + o * (c * c - s * s)).abs() > 1e-13 * (a + b) {
+            return None;
+        }
+    }
+    for si in 0..ch.n_sites() {
+        if let [u, w] = ch.rows_of(si) {
+            let (hu, hw) = ((u.h[0], u.h[1]), (w.h[0], w.h[1]));
+            let ortho = (hu.0 * hu.0 + hu.1 * hu.1 - 1.0).abs().max((hw.0 * hw.0 + hw.1 * hw.1 - 1.0).abs()).max((hu.0 * hw.0 + hu.1 * hw.1).abs());
+            if u.v != w.v || !(ortho <= 1e-13) {
+                return None;
+            }
+        }
+    }
+    let mut proj = Vec::new();
+    split_prepare(ch, &mut proj, (c, s)).then_some((c, s))
+}
+
+/// The projections' measurements, kink variances and affine parts into `proj`, for
+/// a chain that falls apart along the axes (c, s) (`split_basis`). False where a
+/// site's rows do not fit (more than two, slope components, one row off the axes);
+/// the rest (pixels isotropic, kinks and prior diagonal) is the caller's word.
+fn split_prepare<const D: usize>(ch: &Chain<D>, proj: &mut Vec<ProjSite>, (c, s): (f64, f64)) -> bool {
+    let n = ch.n_sites();
+    proj.clear();
+    proj.resize(n, ProjSite::default());
+    let cs2 = 2.0 * c * s;
+    let (cc, ss) = (c * c, s * s);
+    for (k, q) in ch.q.iter().enumerate() {
+        let (a, b, o) = (q[(2, 2)], q[(3, 3)], q[(2, 3)]);
+        let bv = &ch.b[k];
+        let ps = &mut proj[k];
+        ps.lam = [cc * a + cs2 * o + ss * b, ss * a - cs2 * o + cc * b];
+        ps.bp = [c * bv[0] + s * bv[1], c * bv[1] - s * bv[0]];
+        ps.bt = [c * bv[2] + s * bv[3], c * bv[3] - s * bv[2]];
+    }
+    for (si, ps) in proj.iter_mut().enumerate() {
+        match ch.rows_of(si) {
+            [] => {}
+            [u, w] => {
+                if u.h[2] != 0.0 || u.h[3] != 0.0 || w.h[2] != 0.0 || w.h[3] != 0.0 {
+                    return false;
+                }
+                // a pixel: (x, y) = H^T m, then its components along the axes
+                let (gx, gy) = (u.h[0] * u.m + w.h[0] * w.m, u.h[1] * u.m + w.h[1] * w.m);
+                ps.g = [1.0; 2];
+                ps.m = [c * gx + s * gy, c * gy - s * gx];
+                ps.v = [u.v; 2];
+            }
+            [r] => {
+                if r.h[2] != 0.0 || r.h[3] != 0.0 {
+                    return false;
+                }
+                let (g0, g1) = (c * r.h[0] + s * r.h[1], c * r.h[1] - s * r.h[0]);
+                let tol = 1e-13 * (g0.abs() + g1.abs());
+                let k = if g1.abs() <= tol {
+                    0
+                } else if g0.abs() <= tol {
+                    1
+                } else {
+                    return false;
+                };
+                ps.g[k] = if k == 0 { g0 } else { g1 };
+                ps.m[k] = r.m;
+                ps.v[k] = r.v;
+            }
+            _ => return false,
+        }
+    }
+    true
+}
+
+/// U diag(d0, d1) U^T with U = (e0 e1): (xx, xy, yy).
+#[inline(always)]
+fn rot2(cc: f64, ss: f64, cs: f64, d: [f64; 2]) -> [f64; 3] {
+    [cc * d[0] + ss * d[1], cs * (d[0] - d[1]), ss * d[0] + cc * d[1]]
+}
+
+#[inline(always)]
+fn put2<const D: usize>(m: &mut Matd<D>, i: usize, j: usize, b: [f64; 3], sym: bool) {
+    m[(i, j)] = b[0];
+    m[(i, j + 1)] = b[1];
+    m[(i + 1, j)] = b[1];
+    m[(i + 1, j + 1)] = b[2];
+    if sym && i != j {
+        m[(j, i)] = b[0];
+        m[(j, i + 1)] = b[1];
+        m[(j + 1, i)] = b[1];
+        m[(j + 1, i + 1)] = b[2];
+    }
+}
+
+/// Lane-wise a op b over the two projections.
+macro_rules! lanes {
+    (|$i:ident| $e:expr) => {
+        [{
+            let $i = 0;
+            $e
+        }, {
+            let $i = 1;
+            $e
+        }]
+    };
+}
+
+/// `smooth` for a chain that falls apart into two projections (`split_basis`): the
+/// filter and smoother of each projection's (p, t) chain with 2 x 2 covariances, the
+/// two side by side (their dependency chains overlap), the gain from the rank-1 form
+/// of `smooth_straight` (A = F^-1 exactly without material); assembled into the
+/// D = 4 states, covariances and gains. The same results as the D = 4 paths to
+/// rounding, in a fraction of the operations.
+fn smooth_split<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f64, f64)) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    let (x0, c0) = (&ch.x0, &ch.c0);
+    let mut chi2 = [0.0; 2];
+    let mut st: [[f64; 2]; 5] = [[c * x0[0] + s * x0[1], c * x0[1] - s * x0[0]], [c * x0[2] + s * x0[3], c * x0[3] - s * x0[2]], [c0[(0, 0)]; 2], [c0[(0, 2)]; 2], [c0[(2, 2)]; 2]];
+    for si in 0..n {
+        if si > 0 {
+            let dz = ch.straight_dz[si - 1];
+            let tr = &out.proj[si - 1];
+            let [p, t, cpp, cpt, ctt] = st;
+            let ctl = lanes!(|i| ctt[i] + tr.lam[i]);
+            st = [lanes!(|i| p[i] + dz * t[i] + tr.bp[i]), lanes!(|i| t[i] + tr.bt[i]), lanes!(|i| cpp[i] + dz * (2.0 * cpt[i] + dz * ctl[i])), lanes!(|i| cpt[i] + dz * ctl[i]), ctl];
+        }
+        let ps = &mut out.proj[si];
+        ps.pred = st;
+        if ch.site_rows[si].0 != ch.site_rows[si].1 {
+            let [p, t, cpp, cpt, ctt] = st;
+            let (g, v) = (ps.g, ps.v);
+            let sres = lanes!(|i| g[i] * g[i] * cpp[i] + v[i]);
+            if !(sres[0] > 0.0 && sres[1] > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(si));
+            }
+            let inv = lanes!(|i| 1.0 / sres[i]);
+            let r = lanes!(|i| ps.m[i] - g[i] * p[i]);
+            let k1 = lanes!(|i| g[i] * cpt[i] * inv[i]);
+            let vinv = lanes!(|i| v[i] * inv[i]);
+            st = [lanes!(|i| p[i] + g[i] * cpp[i] * inv[i] * r[i]), lanes!(|i| t[i] + k1[i] * r[i]), lanes!(|i| cpp[i] * vinv[i]), lanes!(|i| cpt[i] * vinv[i]), lanes!(|i| ctt[i] - k1[i] * g[i] * cpt[i])];
+            chi2 = lanes!(|i| chi2[i] + r[i] * r[i] * inv[i]);
+        }
+        if !(st[2][0] > 0.0 && st[2][1] > 0.0 && st[4][0] > 0.0 && st[4][1] > 0.0) {
+            return Err(KalmanError::NotPositiveDefinite(si));
+        }
+        ps.filt = st;
+    }
+    out.chi2 = chi2[0] + chi2[1];
+    let (cc, ss, cs) = (c * c, s * s, c * s);
+    let put = |x: &mut Vecd<D>, cm: &mut Matd<D>, sm: &[[f64; 2]; 5]| {
+        x[0] = c * sm[0][0] - s * sm[0][1];
+        x[1] = s * sm[0][0] + c * sm[0][1];
+        x[2] = c * sm[1][0] - s * sm[1][1];
+        x[3] = s * sm[1][0] + c * sm[1][1];
+        put2(cm, 0, 0, rot2(cc, ss, cs, sm[2]), true);
+        put2(cm, 0, 2, rot2(cc, ss, cs, sm[3]), true);
+        put2(cm, 2, 2, rot2(cc, ss, cs, sm[4]), true);
+    };
+    let mut sm = out.proj[n - 1].filt;
+    put(&mut out.x[n - 1], &mut out.c[n - 1], &sm);
+    for si in (0..n - 1).rev() {
+        let dz = ch.straight_dz[si];
+        let ps = &out.proj[si];
+        let [pp, tp, ppp, ppt, ptt] = out.proj[si + 1].pred;
+        // A = F^-1 - G lam X^T with P X = F G = (dz, 1): rows (1, -dz), (a10, a11)
+        let det = lanes!(|i| ppp[i] * ptt[i] - ppt[i] * ppt[i]);
+        for i in 0..2 {
+            if ps.lam[i] != 0.0 && !(det[i] > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(si + 1));
+            }
+        }
+        let w = lanes!(|i| if ps.lam[i] != 0.0 { ps.lam[i] / det[i] } else { 0.0 });
+        let a10 = lanes!(|i| -w[i] * (ptt[i] * dz - ppt[i]));
+        let a11 = lanes!(|i| 1.0 - w[i] * (ppp[i] - ppt[i] * dz));
+        let [pf, tf, cpp, cpt, ctt] = ps.filt;
+        let [psm, tsm, spp, spt, stt] = sm;
+        let (dp, dt) = (lanes!(|i| psm[i] - pp[i]), lanes!(|i| tsm[i] - tp[i]));
+        let (dpp, dpt, dtt) = (lanes!(|i| spp[i] - ppp[i]), lanes!(|i| spt[i] - ppt[i]), lanes!(|i| stt[i] - ptt[i]));
+        // C = C_f + (A Delta) A^T
+        let (t00, t01) = (lanes!(|i| dpp[i] - dz * dpt[i]), lanes!(|i| dpt[i] - dz * dtt[i]));
+        let (t10, t11) = (lanes!(|i| a10[i] * dpp[i] + a11[i] * dpt[i]), lanes!(|i| a10[i] * dpt[i] + a11[i] * dtt[i]));
+        sm = [
+            lanes!(|i| pf[i] + dp[i] - dz * dt[i]),
+            lanes!(|i| tf[i] + a10[i] * dp[i] + a11[i] * dt[i]),
+            lanes!(|i| cpp[i] + t00[i] - dz * t01[i]),
+            lanes!(|i| cpt[i] + t00[i] * a10[i] + t01[i] * a11[i]),
+            lanes!(|i| ctt[i] + t10[i] * a10[i] + t11[i] * a11[i]),
+        ];
+        let a = &mut out.a[si];
+        put2(a, 0, 0, [1.0, 0.0, 1.0], false);
+        put2(a, 0, 2, [-dz, 0.0, -dz], false);
+        put2(a, 2, 0, rot2(cc, ss, cs, a10), false);
+        put2(a, 2, 2, rot2(cc, ss, cs, a11), false);
+        put(&mut out.x[si], &mut out.c[si], &sm);
     }
     Ok(())
 }
@@ -794,6 +1061,105 @@ mod tests {
                 }
             }
             assert!((a.chi2 - b.chi2).abs() < 1e-10 * b.chi2.max(1.0));
+        }
+    }
+
+    /// A chain that falls apart into projections (`split_basis`): Highland-like kinks
+    /// Q_t = th^2 (I + t t^T) with one slope t, pixels with random orientations and
+    /// equal variances, single rows along the kink axes, unmeasured sites, an affine
+    /// part, an isotropic prior.
+    fn model_split(rng: &mut R, n: usize, t: (f64, f64)) -> Chain<4> {
+        let mut ch = model_straight::<4>(rng, n);
+        let tn = (t.0 * t.0 + t.1 * t.1).sqrt();
+        let (c, s) = if tn > 0.0 { (t.0 / tn, t.1 / tn) } else { (1.0, 0.0) };
+        let mut rows = Vec::new();
+        for k in 0..n {
+            let a = rows.len() as u32;
+            let v = 0.1 + rng.random::<f64>();
+            match k % 4 {
+                0 | 2 => {
+                    let phi: f64 = rng.random::<f64>() * 6.0;
+                    let (sp, cp) = phi.sin_cos();
+                    let sgn = if k % 8 == 2 { -1.0 } else { 1.0 }; // a reflection too
+                    rows.push(Row::new(Vecd::<4>::new(cp, sp, 0.0, 0.0), v, rng.sample(StandardNormal)));
+                    rows.push(Row::new(Vecd::<4>::new(-sp * sgn, cp * sgn, 0.0, 0.0), v, rng.sample(StandardNormal)));
+                }
+                1 => {
+                    // one row along the slope or across it
+                    let h = if k % 8 == 1 { Vecd::<4>::new(c, s, 0.0, 0.0) * 0.7 } else { Vecd::<4>::new(-s, c, 0.0, 0.0) * -1.3 };
+                    rows.push(Row::new(h, v, rng.sample(StandardNormal)));
+                }
+                _ => {}
+            }
+            ch.site_rows[k] = (a, rows.len() as u32);
+        }
+        ch.rows = rows;
+        for k in 0..n.saturating_sub(1) {
+            let dz = ch.straight_dz[k];
+            let th2 = if k % 3 == 2 { 0.0 } else { 1e-3 * (0.5 + rng.random::<f64>()) };
+            let mut q = Matd::<4>::zeros();
+            let qt = [[th2 * (1.0 + t.0 * t.0), th2 * t.0 * t.1], [th2 * t.0 * t.1, th2 * (1.0 + t.1 * t.1)]];
+            for a in 0..2 {
+                for b in 0..2 {
+                    q[(a, b)] = dz * dz * qt[a][b];
+                    q[(a, 2 + b)] = dz * qt[a][b];
+                    q[(2 + a, b)] = dz * qt[a][b];
+                    q[(2 + a, 2 + b)] = qt[a][b];
+                }
+            }
+            ch.q[k] = q;
+            ch.b[k] = rnd(rng, 0.3);
+        }
+        ch.c0 = Matd::<4>::from_diagonal(&Vecd::<4>::new(2.0, 2.0, 0.5, 0.5));
+        ch.c0[(0, 2)] = 0.3;
+        ch.c0[(2, 0)] = 0.3;
+        ch.c0[(1, 3)] = 0.3;
+        ch.c0[(3, 1)] = 0.3;
+        ch
+    }
+
+    /// The split path against the dense least-squares truth and the D = 4 straight
+    /// path; chains that do not fall apart are recognised.
+    #[test]
+    fn split_path_equals_dense_and_straight() {
+        for (seed, n, t) in [(21u64, 2usize, (0.3, -0.2)), (22, 3, (0.0, 0.0)), (23, 9, (0.05, 0.4)), (24, 26, (-0.7, 0.01)), (25, 12, (0.0, 0.2))] {
+            let mut rng = R::seed_from_u64(seed);
+            let mut ch = model_split(&mut rng, n, t);
+            ch.split = split_basis(&ch);
+            assert!(ch.split.is_some(), "seed {seed}: not recognised as split");
+            check_chain(&ch, 2);
+            let (mut a, mut b) = (Smoothed::<4>::default(), Smoothed::<4>::default());
+            smooth_paths(&ch, &mut a, true).unwrap();
+            smooth_paths(&ch, &mut b, false).unwrap();
+            let cmax = b.c.iter().map(|c| c.amax()).fold(0.0, f64::max);
+            for s in 0..n {
+                assert!((a.x[s] - b.x[s]).amax() < 1e-10 * b.x[s].amax().max(1.0), "x {s}");
+                assert!((a.c[s] - b.c[s]).amax() < 1e-10 * cmax, "C {s}");
+                if s + 1 < n {
+                    assert!((a.a[s] - b.a[s]).amax() < 1e-9, "A {s}: {} vs {}", a.a[s], b.a[s]);
+                }
+            }
+            assert!((a.chi2 - b.chi2).abs() < 1e-10 * b.chi2.max(1.0));
+            // what breaks the split: unequal pixel variances, a row across the axes, a kink
+            // with other axes, an anisotropic prior
+            let mut bad = ch.clone();
+            bad.rows[1].v *= 1.5;
+            assert!(split_basis(&bad).is_none());
+            let mut bad = ch.clone();
+            let r = bad.rows[0];
+            bad.rows[0] = Row::new(Vecd::<4>::new(0.6, 0.8, 0.0, 0.0), r.v, r.m);
+            bad.rows[1] = Row::new(Vecd::<4>::new(0.6, 0.8, 0.0, 0.0), r.v, r.m);
+            assert!(split_basis(&bad).is_none());
+            if n > 2 {
+                let mut bad = ch.clone();
+                let o = 0.3 * bad.q[1][(2, 2)];
+                bad.q[1][(2, 3)] += o;
+                bad.q[1][(3, 2)] += o;
+                assert!(split_basis(&bad).is_none());
+            }
+            let mut bad = ch.clone();
+            bad.c0[(1, 1)] *= 1.1;
+            assert!(split_basis(&bad).is_none());
         }
     }
 }
