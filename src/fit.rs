@@ -75,6 +75,9 @@ pub struct Workspace<const D: usize> {
     /// per row g_a = C_{0,s} h_a, and K = (C0 - C_00^n)^-1.
     pub prior_g: Vec<Vecd<D>>,
     pub prior_k: Matd<D>,
+    /// per plane: the number of the last track that crossed it (`stamp`)
+    plane_stamp: Vec<u32>,
+    stamp: u32,
 }
 
 impl<const D: usize> Default for Workspace<D> {
@@ -89,6 +92,8 @@ impl<const D: usize> Default for Workspace<D> {
             hit_row: Vec::new(),
             prior_g: Vec::new(),
             prior_k: Matd::<D>::zeros(),
+            plane_stamp: Vec::new(),
+            stamp: 0,
         }
     }
 }
@@ -196,6 +201,37 @@ fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f
     }
 }
 
+/// The seed line (x, y, tx, ty at z_ref) from isotropic pixel hits on planes normal
+/// to z (`Detector::pixel_xy`): each hit is a point (x, y) = o + R m with covariance
+/// sigma^2 I, so the least-squares line (the exact solution that `seed_line`'s
+/// Gauss-Newton step finds) is a weighted straight-line fit in x and in y.
+fn seed_iso(det: &Detector, hits: &[Hit], zref: f64) -> Option<[f64; 4]> {
+    let (mut sw, mut sz, mut szz) = (0.0, 0.0, 0.0);
+    let (mut sx, mut sxz, mut sy, mut syz) = (0.0, 0.0, 0.0, 0.0);
+    for h in hits {
+        let pl = &det.planes[h.plane];
+        let r = &pl.rot;
+        let x = pl.origin.x + r[(0, 0)] * h.m[0] + r[(0, 1)] * h.m[1];
+        let y = pl.origin.y + r[(1, 0)] * h.m[0] + r[(1, 1)] * h.m[1];
+        let w = 1.0 / (h.sigma[0] * h.sigma[0]);
+        let dz = pl.origin.z - zref;
+        sw += w;
+        sz += w * dz;
+        szz += w * dz * dz;
+        sx += w * x;
+        sxz += w * x * dz;
+        sy += w * y;
+        syz += w * y * dz;
+    }
+    // the variance of the hits' z times their weight: zero if all lie in one plane
+    let d = sw * szz - sz * sz;
+    if !(d > 1e-12 * sw * szz) {
+        return None;
+    }
+    let line = [(sx * szz - sz * sxz) / d, (sy * szz - sz * syz) / d, (sw * sxz - sz * sx) / d, (sw * syz - sz * sy) / d];
+    line.iter().all(|p| p.is_finite()).then_some(line)
+}
+
 /// The seed prior's widths. Its information is removed exactly after the fit
 /// (`remove_prior`), so the widths matter only for rounding, which grows like their
 /// square (the filter subtracts prior-sized numbers): automatic widths are as tight
@@ -243,8 +279,14 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
         let nrm = pl.normal();
         nrm.x.abs() < 1e-14 && nrm.y.abs() < 1e-14 && matches!(pl.kind, None | Some(MeasKind::Pixel) | Some(MeasKind::Strip))
     };
-    let linear_hits = D == 4 && hits.iter().all(|h| untilted_linear(h.plane));
-    let Some(line) = seed_line(det, hits, zref, linear_hits) else {
+    let field = det.field.as_ref();
+    // Isotropic pixel hits on planes normal to z without a field: the hits are linear in
+    // the line, and the fit falls apart into projections if the material planes are
+    // normal to z too (`kalman::split_basis`).
+    let iso = D == 4 && field.is_none() && hits.iter().all(|h| h.sigma[0] == h.sigma[1] && det.pixel_xy(h.plane));
+    let linear_hits = iso || (D == 4 && hits.iter().all(|h| untilted_linear(h.plane)));
+    let seed = if iso { seed_iso(det, hits, zref) } else { seed_line(det, hits, zref, linear_hits) };
+    let Some(line) = seed else {
         return fail(Status::SeedFailed);
     };
     let qop0 = if D == 5 && q != 0.0 && p.is_finite() && p > 0.0 { q / p } else { 0.0 };
@@ -266,19 +308,31 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
 
     // Sites: every hit, plus material planes between the first and last hit that the seed crosses.
     ws.sites.clear();
-    let mut used_planes: Vec<usize> = Vec::with_capacity(hits.len());
+    // planes seen by this track: stamped with the track's number
+    ws.stamp = ws.stamp.wrapping_add(1);
+    if ws.stamp == 0 || ws.plane_stamp.len() != det.planes.len() {
+        ws.plane_stamp.clear();
+        ws.plane_stamp.resize(det.planes.len(), 0);
+        ws.stamp = 1;
+    }
     for (i, h) in hits.iter().enumerate() {
-        let Some((z, _)) = crossing_z(h.plane) else {
-            return fail(Status::ParallelPlane);
+        // a plane normal to z is crossed at its origin's z
+        let z = if iso {
+            det.planes[h.plane].origin.z
+        } else {
+            let Some((z, _)) = crossing_z(h.plane) else {
+                return fail(Status::ParallelPlane);
+            };
+            z
         };
-        let first = !used_planes.contains(&h.plane);
-        used_planes.push(h.plane);
+        let first = ws.plane_stamp[h.plane] != ws.stamp;
+        ws.plane_stamp[h.plane] = ws.stamp;
         ws.sites.push(Site { plane: h.plane, z, hit: i as i32, material: first });
     }
     let (zlo, zhi) = ws.sites.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), s| (a.min(s.z), b.max(s.z)));
     if cfg.material {
         for (ip, pl) in det.material_between(zlo, zhi) {
-            if !used_planes.contains(&ip) {
+            if ws.plane_stamp[ip] != ws.stamp {
                 if let Some((z, uv)) = crossing_z(ip) {
                     if z > zlo && z < zhi && pl.bounds.contains(uv[0], uv[1]) {
                         ws.sites.push(Site { plane: ip, z, hit: -1, material: true });
@@ -293,8 +347,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     // A straight track through planes perpendicular to z measuring u, v is linear: one pass.
     let linear = linear_hits && ws.sites.iter().all(|s| untilted_linear(s.plane));
 
-    let field = det.field.as_ref();
-    let split = linear && field.is_none() && hits.iter().all(|h| h.sigma[0] == h.sigma[1] && det.pixel_xy(h.plane));
+    let split = linear && iso;
     ws.xref.clear();
     for s in &ws.sites {
         ws.xref.push(seed_at(s.z));
@@ -322,24 +375,35 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
             let start = ch.rows.len() as u32;
             if s.hit >= 0 {
                 let hit = &hits[s.hit as usize];
-                let kind = pl.kind.expect("hit on a measuring plane");
-                let Some(c) = cross(pl, xr[0], xr[1], s.z, xr[2], xr[3]) else {
-                    return fail(Status::ParallelPlane);
-                };
-                let mut hv = [0.0; 2];
-                let mut dh = [[0.0; 4]; 2];
-                let k = measure(kind, &c, &mut hv, &mut dh);
                 ws.hit_row[s.hit as usize] = start as i32;
-                for r in 0..k {
-                    let mut h = Vecd::<D>::zeros();
-                    for i in 0..4 {
-                        h[i] = dh[r][i];
+                if iso {
+                    // (u, v) = R^T (x - o) is linear in (x, y): rows (R_xk, R_yk, 0, 0)
+                    let r = &pl.rot;
+                    for k in 0..2 {
+                        let mut h = Vecd::<D>::zeros();
+                        h[0] = r[(0, k)];
+                        h[1] = r[(1, k)];
+                        ch.rows.push(Row::new(h, hit.sigma[k] * hit.sigma[k], hit.m[k] + r[(0, k)] * pl.origin.x + r[(1, k)] * pl.origin.y));
                     }
-                    let mut res = hit.m[r] - hv[r];
-                    if kind == MeasKind::Azimuthal {
-                        res = wrap_angle(res);
+                } else {
+                    let kind = pl.kind.expect("hit on a measuring plane");
+                    let Some(c) = cross(pl, xr[0], xr[1], s.z, xr[2], xr[3]) else {
+                        return fail(Status::ParallelPlane);
+                    };
+                    let mut hv = [0.0; 2];
+                    let mut dh = [[0.0; 4]; 2];
+                    let k = measure(kind, &c, &mut hv, &mut dh);
+                    for r in 0..k {
+                        let mut h = Vecd::<D>::zeros();
+                        for i in 0..4 {
+                            h[i] = dh[r][i];
+                        }
+                        let mut res = hit.m[r] - hv[r];
+                        if kind == MeasKind::Azimuthal {
+                            res = wrap_angle(res);
+                        }
+                        ch.rows.push(Row::new(h, hit.sigma[r] * hit.sigma[r], res + h.dot(xr)));
                     }
-                    ch.rows.push(Row::new(h, hit.sigma[r] * hit.sigma[r], res + h.dot(xr)));
                 }
             }
             ch.site_rows.push((start, ch.rows.len() as u32));

@@ -216,8 +216,11 @@ def test_free_rigid_telescope_has_nine_zero_modes_named():
         align(geo, hits, iterations=1)
     msg = str(e.value)
     assert "9" in msg
+    # the nine eigenvectors are an arbitrary basis of a degenerate space; the space itself
+    # contains each named global mode
+    span = next(line for line in msg.splitlines() if line.startswith("Together they contain"))
     for mode in ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz", "Szx", "Szy", "Szz"):
-        assert mode in msg, (mode, msg)
+        assert f"{mode} (1.00)" in span, (mode, msg)
     assert "fix" in msg and "lagrange" in msg
     # the spectrum: exactly nine (near-)zero eigenvalues
     res = align(geo, hits, iterations=1, config=AlignConfig(eigenvalue_cut=1e-9))

@@ -596,7 +596,7 @@ def solve(M, b, params: Sequence, *, constraints: Sequence[Constraint] = (),
         dropped = w < eigenvalue_cut
         bad = zero & ~dropped
     if np.any(bad):
-        _raise_unconstrained(np.flatnonzero(bad), w, E, describe, thresh, eigenvalue_cut, names)
+        _raise_unconstrained(np.flatnonzero(bad), w, E, describe, thresh, eigenvalue_cut, names, mvecs)
 
     dropped_idx = [int(k) for k in np.flatnonzero(dropped)]
     dropped_desc = [describe(k)[0] for k in dropped_idx]
@@ -690,7 +690,7 @@ def _bordered(Msc: np.ndarray, bsc: np.ndarray, Ghat: np.ndarray, rc: np.ndarray
     return u, 0.5 * (Cu + Cu.T), lam
 
 
-def _raise_unconstrained(idx, w, E, describe, thresh, cut, names) -> None:
+def _raise_unconstrained(idx, w, E, describe, thresh, cut, names, mvecs: _ModeSet) -> None:
     descs, matches = [], []
     for k in idx:
         d, m = describe(int(k))
@@ -703,7 +703,16 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names) -> None:
         a = names[int(np.argmax(np.abs(E[:, k])))].rsplit(".", 1)[0]
         if a not in dominant:
             dominant.append(a)
-    named = []
+    # Zero eigenvalues are degenerate: within their space the eigenvectors are an
+    # arbitrary (rounding-dependent) basis, so the per-mode names above are one reading
+    # of it. What does not depend on the basis is which named global modes lie in the
+    # space: |P v| for each unit v, P the projector onto the modes' span.
+    inside = []
+    if mvecs:
+        basis, _ = np.linalg.qr(E[:, np.asarray(idx)])   # E's columns: unit, not orthogonal
+        ov = np.clip(np.linalg.norm(basis.T @ mvecs.V, axis=0), 0.0, 1.0)
+        inside = [(mvecs.names[j], float(ov[j])) for j in np.argsort(-ov, kind="stable") if ov[j] >= _MATCH_GOOD]
+    named = [x for x, _ in inside]
     for m in matches:
         for x in m:
             if x not in named:
@@ -721,7 +730,11 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names) -> None:
         f"add Lagrange constraints on the named global modes (constraints: lagrange: {lag}), "
         "add survey penalties on the parameters involved, or set an eigenvalue cut that drops "
         "these modes.")
-    msg = head + "\n  " + "\n  ".join(descs) + "\n" + remedies
+    span = ""
+    if inside:
+        span = ("Together they contain the global modes " + ", ".join(f"{x} ({o:.2f})" for x, o in inside)
+                + " (overlap of each with their span).\n")
+    msg = head + "\n  " + "\n  ".join(descs) + "\n" + span + remedies
     raise UnconstrainedModesError(msg, descs, w[np.asarray(idx)], E[:, np.asarray(idx)], matches)
 
 
