@@ -520,6 +520,10 @@ impl<const D: usize> Workspace<D> {
     /// are those of the hits and kinks alone (the seed's parameters count out of
     /// the ndf, and global detector moves are exact zero modes).
     fn remove_prior(&mut self) -> Option<()> {
+        if self.sm.is_split() {
+            self.prior_k = crate::kalman::remove_prior_split(&self.chain, &mut self.sm, &mut self.prior_g)?;
+            return Some(());
+        }
         let n = self.sites.len();
         let diff = self.chain.c0 - self.sm.c[0];
         self.prior_k = crate::kalman::spd_solve(&diff, &Matd::<D>::identity())?;
@@ -680,6 +684,24 @@ mod tests {
             }
         }
         assert!((a.chi2 - b.chi2).abs() < 1e-10 * b.chi2, "chi2 {} vs {}", a.chi2, b.chi2);
+        // the prior's removal per projection against the D = 4 form
+        let mut ws4 = ws.clone();
+        ws4.chain.split = None;
+        smooth(&ws4.chain, &mut ws4.sm).unwrap();
+        assert!(!ws4.sm.is_split());
+        ws4.remove_prior().unwrap();
+        assert!(ws.sm.is_split());
+        let kmax = ws4.prior_k.amax();
+        assert!((ws.prior_k - ws4.prior_k).amax() < 1e-9 * kmax, "K {} vs {}", ws.prior_k, ws4.prior_k);
+        let gmax = ws4.prior_g.iter().map(|g| g.amax()).fold(0.0, f64::max);
+        for (g, g4) in ws.prior_g.iter().zip(&ws4.prior_g) {
+            assert!((g - g4).amax() < 1e-10 * gmax, "g {g} vs {g4}");
+        }
+        for k in 0..ws.sites.len() {
+            assert!((ws.sm.x[k] - ws4.sm.x[k]).amax() < 1e-12 * ws4.sm.x[k].amax().max(1.0), "x {k}");
+        }
+        assert!((ws.sm.chi2 - ws4.sm.chi2).abs() < 1e-9 * ws4.sm.chi2, "chi2 {} vs {}", ws.sm.chi2, ws4.sm.chi2);
+        assert!((ws.sm.chi2 - r.chi2).abs() == 0.0);
         // anisotropic hits, or one plane tilted: no split
         let mut aniso = hits.clone();
         aniso[3].sigma[1] *= 2.0;

@@ -160,6 +160,8 @@ pub struct Smoothed<const D: usize> {
     x_filt: Vec<Vecd<D>>,
     c_filt: Vec<Matd<D>>,
     proj: Vec<ProjSite>,
+    /// the axes if the last `smooth` took the split path
+    split: Option<(f64, f64)>,
     pub x: Vec<Vecd<D>>,
     pub c: Vec<Matd<D>>,
     /// smoother gains A_s = C_s F_s^T (C_{s+1}^s)^-1
@@ -201,6 +203,7 @@ fn smooth_paths<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, split: boo
     out.a.resize(n.saturating_sub(1), Matd::<D>::zeros());
     out.chi2 = 0.0;
     out.n_rows = ch.rows.len();
+    out.split = None;
 
     let straight = D >= 4 && ch.straight_dz.len() == n - 1 && ch.straight_dz.iter().all(|d| d.is_finite());
     if let (true, true, Some(axes)) = (straight && D == 4, split, ch.split) {
@@ -431,14 +434,17 @@ struct ProjSite {
     lam: [f64; 2],
     bp: [f64; 2],
     bt: [f64; 2],
-    /// predicted and filtered (p, t, C_pp, C_pt, C_tt)
+    /// predicted, filtered and smoothed (p, t, C_pp, C_pt, C_tt)
     pred: [[f64; 2]; 5],
     filt: [[f64; 2]; 5],
+    smo: [[f64; 2]; 5],
+    /// the smoother gain to the next site: rows (1, -dz), (a10, a11)
+    gain: [[f64; 2]; 2],
 }
 
 impl Default for ProjSite {
     fn default() -> Self {
-        ProjSite { g: [0.0; 2], m: [0.0; 2], v: [1.0; 2], lam: [0.0; 2], bp: [0.0; 2], bt: [0.0; 2], pred: [[0.0; 2]; 5], filt: [[0.0; 2]; 5] }
+        ProjSite { g: [0.0; 2], m: [0.0; 2], v: [1.0; 2], lam: [0.0; 2], bp: [0.0; 2], bt: [0.0; 2], pred: [[0.0; 2]; 5], filt: [[0.0; 2]; 5], smo: [[0.0; 2]; 5], gain: [[0.0; 2]; 2] }
     }
 }
 
@@ -626,6 +632,7 @@ fn smooth_split<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f
         put2(cm, 2, 2, rot2(cc, ss, cs, sm[4]), true);
     };
     let mut sm = out.proj[n - 1].filt;
+    out.proj[n - 1].smo = sm;
     put(&mut out.x[n - 1], &mut out.c[n - 1], &sm);
     for si in (0..n - 1).rev() {
         let dz = ch.straight_dz[si];
@@ -661,8 +668,97 @@ fn smooth_split<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f
         put2(a, 2, 0, rot2(cc, ss, cs, a10), false);
         put2(a, 2, 2, rot2(cc, ss, cs, a11), false);
         put(&mut out.x[si], &mut out.c[si], &sm);
+        out.proj[si].smo = sm;
+        out.proj[si].gain = [a10, a11];
     }
+    out.split = Some((c, s));
     Ok(())
+}
+
+impl<const D: usize> Smoothed<D> {
+    /// Whether the last `smooth` took the split path (`smooth_split`).
+    pub fn is_split(&self) -> bool {
+        self.split.is_some()
+    }
+}
+
+/// The removal of the prior (x0, C0) from split-path results (see the fit's
+/// `Workspace::remove_prior` for the D = 4 form): per projection, with 2 x 2
+/// blocks, K = (C0 - C_00)^-1, the products Pi_s = A_0 ... A_{s-1}, the state
+/// corrections C_s Pi_s^T d0 and the vectors g_a = Pi_s C_s h_a of every row, rotated
+/// back to (x, y). Updates `sm.x` and `sm.chi2`, fills `prior_g` (one per row) and
+/// returns K (D x D); None if C0 - C_00 is not positive definite.
+pub fn remove_prior_split<const D: usize>(ch: &Chain<D>, sm: &mut Smoothed<D>, prior_g: &mut Vec<Vecd<D>>) -> Option<Matd<D>> {
+    let (c, s) = sm.split?;
+    let n = ch.n_sites();
+    let (x0, c0) = (&ch.x0, &ch.c0);
+    let (a0, c0pt, b0) = (c0[(0, 0)], c0[(0, 2)], c0[(2, 2)]);
+    let xp0 = [[c * x0[0] + s * x0[1], c * x0[1] - s * x0[0]], [c * x0[2] + s * x0[3], c * x0[3] - s * x0[2]]];
+    let [sp, st, spp, spt, stt] = sm.proj[0].smo;
+    let (dpp, dpt, dtt) = (lanes!(|i| a0 - spp[i]), lanes!(|i| c0pt - spt[i]), lanes!(|i| b0 - stt[i]));
+    let det = lanes!(|i| dpp[i] * dtt[i] - dpt[i] * dpt[i]);
+    if !(dpp[0] > 0.0 && dpp[1] > 0.0 && det[0] > 0.0 && det[1] > 0.0) {
+        return None;
+    }
+    let (kpp, kpt, ktt) = (lanes!(|i| dtt[i] / det[i]), lanes!(|i| -dpt[i] / det[i]), lanes!(|i| dpp[i] / det[i]));
+    let (rp, rt) = (lanes!(|i| sp[i] - xp0[0][i]), lanes!(|i| st[i] - xp0[1][i]));
+    let mut u = [lanes!(|i| kpp[i] * rp[i] + kpt[i] * rt[i]), lanes!(|i| kpt[i] * rp[i] + ktt[i] * rt[i])];
+    // Pi per projection, row-major (00, 01, 10, 11)
+    let mut pi = [[1.0; 2], [0.0; 2], [0.0; 2], [1.0; 2]];
+    let rot = |p: [f64; 2], t: [f64; 2]| -> Vecd<D> {
+        let mut v = Vecd::<D>::zeros();
+        v[0] = c * p[0] - s * p[1];
+        v[1] = s * p[0] + c * p[1];
+        v[2] = c * t[0] - s * t[1];
+        v[3] = s * t[0] + c * t[1];
+        v
+    };
+    prior_g.clear();
+    let mut dx0 = [[0.0; 2]; 2];
+    for si in 0..n {
+        if si > 0 {
+            let dz = ch.straight_dz[si - 1];
+            let [a10, a11] = sm.proj[si - 1].gain;
+            let [p00, p01, p10, p11] = pi;
+            pi = [lanes!(|i| p00[i] + p01[i] * a10[i]), lanes!(|i| p01[i] * a11[i] - p00[i] * dz), lanes!(|i| p10[i] + p11[i] * a10[i]), lanes!(|i| p11[i] * a11[i] - p10[i] * dz)];
+            u = [lanes!(|i| u[0][i] + a10[i] * u[1][i]), lanes!(|i| a11[i] * u[1][i] - dz * u[0][i])];
+        }
+        let [_, _, cpp, cpt, ctt] = sm.proj[si].smo;
+        let dx = [lanes!(|i| cpp[i] * u[0][i] + cpt[i] * u[1][i]), lanes!(|i| cpt[i] * u[0][i] + ctt[i] * u[1][i])];
+        if si == 0 {
+            dx0 = dx;
+        }
+        sm.x[si] += rot(dx[0], dx[1]);
+        let (ra, rb) = ch.site_rows[si];
+        for row in &ch.rows[ra as usize..rb as usize] {
+            // h on (x, y) only (`split_prepare`): its components along the axes
+            let hp = [c * row.h[0] + s * row.h[1], c * row.h[1] - s * row.h[0]];
+            let (w0, w1) = (lanes!(|i| cpp[i] * hp[i]), lanes!(|i| cpt[i] * hp[i]));
+            let [p00, p01, p10, p11] = pi;
+            prior_g.push(rot(lanes!(|i| p00[i] * w0[i] + p01[i] * w1[i]), lanes!(|i| p10[i] * w0[i] + p11[i] * w1[i])));
+        }
+    }
+    // chi2 without the prior: minus r^T (C0 + C'_00)^-1 r, r = x'_0 - x0 (as in the D = 4 form)
+    let (r0p, r0t) = (lanes!(|i| rp[i] + dx0[0][i]), lanes!(|i| rt[i] + dx0[1][i]));
+    for i in 0..2 {
+        // C'_00 = C_00 + C_00 K C_00
+        let (cpp, cpt, ctt) = (spp[i], spt[i], stt[i]);
+        let (kc00, kc01, kc10, kc11) = (kpp[i] * cpp + kpt[i] * cpt, kpp[i] * cpt + kpt[i] * ctt, kpt[i] * cpp + ktt[i] * cpt, kpt[i] * cpt + ktt[i] * ctt);
+        let mpp = a0 + cpp + cpp * kc00 + cpt * kc10;
+        let mpt = c0pt + cpt + cpp * kc01 + cpt * kc11;
+        let mtt = b0 + ctt + cpt * kc01 + ctt * kc11;
+        let dm = mpp * mtt - mpt * mpt;
+        if !(mpp > 0.0 && dm > 0.0) {
+            return None;
+        }
+        sm.chi2 -= (mtt * r0p[i] * r0p[i] - 2.0 * mpt * r0p[i] * r0t[i] + mpp * r0t[i] * r0t[i]) / dm;
+    }
+    let (cc, ss, cs) = (c * c, s * s, c * s);
+    let mut k = Matd::<D>::zeros();
+    put2(&mut k, 0, 0, rot2(cc, ss, cs, kpp), true);
+    put2(&mut k, 0, 2, rot2(cc, ss, cs, kpt), true);
+    put2(&mut k, 2, 2, rot2(cc, ss, cs, ktt), true);
+    Some(k)
 }
 
 /// A B for fixed-size square matrices, written out so that it inlines (nalgebra's
