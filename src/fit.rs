@@ -409,11 +409,7 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
             ch.site_rows.push((start, ch.rows.len() as u32));
             if si + 1 < n {
                 let z1 = ws.sites[si + 1].z;
-                let (xp, f) = propagate(xr, s.z, z1, field);
-                // the straight line is linear: b = 0 exactly
-                ch.b.push(if field.is_none() { Vecd::<D>::zeros() } else { xp - f * xr });
-                ch.straight_dz.push(if field.is_none() { z1 - s.z } else { f64::NAN });
-                let mut q = Matd::<D>::zeros();
+                let mut qt = [[0.0; 2]; 2];
                 if cfg.material && s.material && pl.x_over_x0 > 0.0 {
                     // Highland costs a log and square roots: reuse it while its inputs repeat
                     // (a straight reference crossing parallel planes of equal thickness)
@@ -425,35 +421,33 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
                         let cosi = nrm.dot(&d).abs() / d.norm();
                         hl_q = slope_noise(xr[2], xr[3], highland_theta0(key[0], cfg.mass, pl.x_over_x0 / cosi.max(1e-6)));
                     }
-                    let qt = hl_q;
+                    qt = hl_q;
+                }
+                if field.is_none() {
+                    // the straight line: F from dz, b = 0 exactly, Q = (F G) Q_t (F G)^T
+                    // from Q_t (the chain leaves F and Q out, `Chain::transport`)
+                    ch.b.push(Vecd::<D>::zeros());
+                    ch.straight_dz.push(z1 - s.z);
+                    ch.qt.push([qt[0][0], qt[0][1], qt[1][1]]);
+                } else {
+                    let (xp, f) = propagate(xr, s.z, z1, field);
+                    ch.b.push(xp - f * xr);
                     // Q = (F G) Q_theta (F G)^T, G the slope columns
-                    if field.is_none() {
-                        // F G = (dz 1, 1): blocks dz^2 Q_t, dz Q_t, Q_t
-                        let dz = z1 - s.z;
-                        for a in 0..2 {
-                            for b in 0..2 {
-                                q[(a, b)] = dz * dz * qt[a][b];
-                                q[(a, 2 + b)] = dz * qt[a][b];
-                                q[(2 + a, b)] = dz * qt[a][b];
-                                q[(2 + a, 2 + b)] = qt[a][b];
-                            }
-                        }
-                    } else {
-                        for r in 0..D {
-                            for c in 0..D {
-                                let mut acc = 0.0;
-                                for a in 0..2 {
-                                    for b in 0..2 {
-                                        acc += f[(r, 2 + a)] * qt[a][b] * f[(c, 2 + b)];
-                                    }
+                    let mut q = Matd::<D>::zeros();
+                    for r in 0..D {
+                        for c in 0..D {
+                            let mut acc = 0.0;
+                            for a in 0..2 {
+                                for b in 0..2 {
+                                    acc += f[(r, 2 + a)] * qt[a][b] * f[(c, 2 + b)];
                                 }
-                                q[(r, c)] = acc;
                             }
+                            q[(r, c)] = acc;
                         }
                     }
+                    ch.f.push(f);
+                    ch.q.push(q);
                 }
-                ch.f.push(f);
-                ch.q.push(q);
             }
         }
         ch.x0 = ws.xref[0];

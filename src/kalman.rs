@@ -60,15 +60,19 @@ pub struct Chain<const D: usize> {
     /// per site: range into `rows`
     pub site_rows: Vec<(u32, u32)>,
     pub rows: Vec<Row<D>>,
-    /// transports s -> s+1 (n - 1 of each)
+    /// transports s -> s+1 (n - 1 of each): x_{s+1} = F x_s + b + w, cov(w) = Q.
+    /// A chain of straight-line transports (`straight_dz`) may leave F and Q out (f and
+    /// q empty): `transport` builds them from dz and Q_t.
     pub f: Vec<Matd<D>>,
     pub b: Vec<Vecd<D>>,
     pub q: Vec<Matd<D>>,
     /// per transport: dz if F is the straight-line transport (x += tx dz, y += ty dz)
-    /// AND Q is a kink at its start, Q = F G Q_t G^T F^T with G the slope columns
-    /// (so Q_t = Q[2..4, 2..4]); NaN for a general F or Q. Lets the filter and the
-    /// smoother use the sparse forms (see `smooth`).
+    /// AND Q is a kink at its start, Q = F G Q_t G^T F^T with G the slope columns;
+    /// NaN for a general F or Q. Lets the filter and the smoother use the sparse
+    /// forms (see `smooth`).
     pub straight_dz: Vec<f64>,
+    /// per straight transport: the kink covariance Q_t as (xx, xy, yy)
+    pub qt: Vec<[f64; 3]>,
     /// Some((c, s)): the builder's word that the chain falls apart into independent
     /// projections along e0 = (c, s) and e1 = (-s, c) (see `split_basis`), which
     /// `smooth` then fits separately
@@ -86,6 +90,7 @@ impl<const D: usize> Default for Chain<D> {
             b: Vec::new(),
             q: Vec::new(),
             straight_dz: Vec::new(),
+            qt: Vec::new(),
             split: None,
             x0: Vecd::<D>::zeros(),
             c0: Matd::<D>::identity(),
@@ -101,6 +106,7 @@ impl<const D: usize> Chain<D> {
         self.b.clear();
         self.q.clear();
         self.straight_dz.clear();
+        self.qt.clear();
         self.split = None;
     }
 
@@ -136,6 +142,22 @@ impl<const D: usize> Chain<D> {
     pub fn n_sites(&self) -> usize {
         self.site_rows.len()
     }
+    /// Whether every transport is a straight line with its kink (dz and Q_t given).
+    pub fn is_straight(&self) -> bool {
+        let m = self.n_sites().saturating_sub(1);
+        D >= 4 && self.straight_dz.len() == m && self.qt.len() == m && self.straight_dz.iter().all(|d| d.is_finite())
+    }
+    /// F_s and Q_s of transport s (built from dz and Q_t where the chain leaves them out).
+    pub fn transport(&self, s: usize) -> (Matd<D>, Matd<D>) {
+        if s < self.f.len() {
+            return (self.f[s], self.q[s]);
+        }
+        let dz = self.straight_dz[s];
+        let mut f = Matd::<D>::identity();
+        f[(0, 2)] = dz;
+        f[(1, 3)] = dz;
+        (f, straight_q(dz, self.qt[s]))
+    }
     pub fn rows_of(&self, s: usize) -> &[Row<D>] {
         let (a, b) = self.site_rows[s];
         &self.rows[a as usize..b as usize]
@@ -168,6 +190,23 @@ pub struct Smoothed<const D: usize> {
     pub a: Vec<Matd<D>>,
     pub chi2: f64,
     pub n_rows: usize,
+}
+
+/// Q = (F G) Q_t (F G)^T of a straight-line transport over dz (F G = (dz I, I)):
+/// blocks dz^2 Q_t, dz Q_t, Q_t.
+#[inline(always)]
+pub fn straight_q<const D: usize>(dz: f64, qt: [f64; 3]) -> Matd<D> {
+    let mut q = Matd::<D>::zeros();
+    let qt = [[qt[0], qt[1]], [qt[1], qt[2]]];
+    for a in 0..2 {
+        for b in 0..2 {
+            q[(a, b)] = dz * dz * qt[a][b];
+            q[(a, 2 + b)] = dz * qt[a][b];
+            q[(2 + a, b)] = dz * qt[a][b];
+            q[(2 + a, 2 + b)] = qt[a][b];
+        }
+    }
+    q
 }
 
 fn symmetrise<const D: usize>(m: &mut Matd<D>) {
@@ -205,7 +244,7 @@ fn smooth_paths<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, split: boo
     out.n_rows = ch.rows.len();
     out.split = None;
 
-    let straight = D >= 4 && ch.straight_dz.len() == n - 1 && ch.straight_dz.iter().all(|d| d.is_finite());
+    let straight = ch.is_straight();
     if let (true, true, Some(axes)) = (straight && D == 4, split, ch.split) {
         if split_prepare(ch, &mut out.proj, axes) {
             return smooth_split(ch, out, axes);
@@ -325,7 +364,7 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
                 fc[(0, j)] += dz * cf[(2, j)];
                 fc[(1, j)] += dz * cf[(3, j)];
             }
-            let q = &ch.q[s - 1];
+            let q = straight_q::<D>(dz, ch.qt[s - 1]);
             let mut cp = Matd::<D>::zeros();
             for i in 0..D {
                 for j in i..D {
@@ -349,8 +388,8 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
         let mut a = Matd::<D>::identity();
         a[(0, 2)] = -dz;
         a[(1, 3)] = -dz;
-        let q = &ch.q[s - 1];
-        if q[(2, 2)] != 0.0 || q[(3, 3)] != 0.0 || q[(2, 3)] != 0.0 {
+        let [qxx, qxy, qyy] = ch.qt[s - 1];
+        if qxx != 0.0 || qyy != 0.0 || qxy != 0.0 {
             let mut fg = SMatrix::<f64, D, 2>::zeros();
             fg[(0, 0)] = dz;
             fg[(1, 1)] = dz;
@@ -360,7 +399,8 @@ fn smooth_straight<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Resu
             // rows 2, 3 of A: minus Q_t X^T
             for r in 0..2 {
                 for col in 0..D {
-                    a[(2 + r, col)] -= q[(2 + r, 2)] * xg[(col, 0)] + q[(2 + r, 3)] * xg[(col, 1)];
+                    let (q0, q1) = if r == 0 { (qxx, qxy) } else { (qxy, qyy) };
+                    a[(2 + r, col)] -= q0 * xg[(col, 0)] + q1 * xg[(col, 1)];
                 }
             }
         }
@@ -462,7 +502,7 @@ impl Default for ProjSite {
 /// costs as much as the split smoother itself, so `smooth` does not run it).
 pub fn split_basis<const D: usize>(ch: &Chain<D>) -> Option<(f64, f64)> {
     let c0 = &ch.c0;
-    if D != 4 || ch.straight_dz.len() + 1 != ch.n_sites() || ch.straight_dz.iter().any(|d| !d.is_finite()) {
+    if D != 4 || !ch.is_straight() {
         return None;
     }
     if c0[(0, 0)] != c0[(1, 1)] || c0[(2, 2)] != c0[(3, 3)] || c0[(0, 2)] != c0[(1, 3)] || c0[(0, 1)] != 0.0 || c0[(0, 3)] != 0.0 || c0[(1, 2)] != 0.0 || c0[(2, 3)] != 0.0 {
@@ -470,11 +510,10 @@ pub fn split_basis<const D: usize>(ch: &Chain<D>) -> Option<(f64, f64)> {
     }
     // the principal axes of the first kink covariance
     let (mut c, mut s) = (1.0, 0.0);
-    if let Some(q) = ch.q.iter().find(|q| q[(2, 2)] + q[(3, 3)] > 0.0) {
-        (s, c) = (0.5 * (2.0 * q[(2, 3)]).atan2(q[(2, 2)] - q[(3, 3)])).sin_cos();
+    if let Some(q) = ch.qt.iter().find(|q| q[0] + q[2] > 0.0) {
+        (s, c) = (0.5 * (2.0 * q[1]).atan2(q[0] - q[2])).sin_cos();
     }
-    for q in &ch.q {
-        let (a, b, o) = (q[(2, 2)], q[(3, 3)], q[(2, 3)]);
+    for &[a, o, b] in &ch.qt {
         // e0^T Q_t e1 must vanish (to rounding)
         if ((b - a) * c * s + o * (c * c - s * s)).abs() > 1e-13 * (a + b) {
             return None;
@@ -503,8 +542,7 @@ fn split_prepare<const D: usize>(ch: &Chain<D>, proj: &mut Vec<ProjSite>, (c, s)
     proj.resize(n, ProjSite::default());
     let cs2 = 2.0 * c * s;
     let (cc, ss) = (c * c, s * s);
-    for (k, q) in ch.q.iter().enumerate() {
-        let (a, b, o) = (q[(2, 2)], q[(3, 3)], q[(2, 3)]);
+    for (k, &[a, o, b]) in ch.qt.iter().enumerate() {
         let bv = &ch.b[k];
         let ps = &mut proj[k];
         ps.lam = [cc * a + cs2 * o + ss * b, ss * a - cs2 * o + cc * b];
@@ -960,7 +998,8 @@ mod tests {
         let n = ch.n_sites();
         // noise parametrisation w_s = L_s z_s, L_s from the non-zero eigenvalues of Q_s
         let mut ls: Vec<DMatrix<f64>> = Vec::new();
-        for q in &ch.q {
+        for s in 0..n.saturating_sub(1) {
+            let q = ch.transport(s).1;
             let e = SymmetricEigen::new(DMatrix::from_column_slice(D, D, q.as_slice()));
             let cols: Vec<usize> = (0..D).filter(|&i| e.eigenvalues[i] > 1e-12 * e.eigenvalues.amax()).collect();
             let mut l = DMatrix::zeros(D, cols.len());
@@ -978,7 +1017,7 @@ mod tests {
         }
         let mut off = D;
         for s in 0..n - 1 {
-            let f = DMatrix::from_column_slice(D, D, ch.f[s].as_slice());
+            let f = DMatrix::from_column_slice(D, D, ch.transport(s).0.as_slice());
             let mut tn = &f * &t[s];
             let l = &ls[s];
             tn.view_mut((0, off), (D, l.ncols())).copy_from(l);
@@ -1059,6 +1098,7 @@ mod tests {
             ch.f.push(f);
             ch.b[s] = Vecd::<D>::zeros();
             ch.straight_dz.push(dz);
+            ch.qt.push([qt[(0, 0)], qt[(0, 1)], qt[(1, 1)]]);
         }
         ch
     }
@@ -1191,21 +1231,13 @@ mod tests {
         }
         ch.rows = rows;
         for k in 0..n.saturating_sub(1) {
-            let dz = ch.straight_dz[k];
             let th2 = if k % 3 == 2 { 0.0 } else { 1e-3 * (0.5 + rng.random::<f64>()) };
-            let mut q = Matd::<4>::zeros();
-            let qt = [[th2 * (1.0 + t.0 * t.0), th2 * t.0 * t.1], [th2 * t.0 * t.1, th2 * (1.0 + t.1 * t.1)]];
-            for a in 0..2 {
-                for b in 0..2 {
-                    q[(a, b)] = dz * dz * qt[a][b];
-                    q[(a, 2 + b)] = dz * qt[a][b];
-                    q[(2 + a, b)] = dz * qt[a][b];
-                    q[(2 + a, 2 + b)] = qt[a][b];
-                }
-            }
-            ch.q[k] = q;
+            ch.qt[k] = [th2 * (1.0 + t.0 * t.0), th2 * t.0 * t.1, th2 * (1.0 + t.1 * t.1)];
             ch.b[k] = rnd(rng, 0.3);
         }
+        // F and Q left out: `transport` builds them
+        ch.f.clear();
+        ch.q.clear();
         ch.c0 = Matd::<4>::from_diagonal(&Vecd::<4>::new(2.0, 2.0, 0.5, 0.5));
         ch.c0[(0, 2)] = 0.3;
         ch.c0[(2, 0)] = 0.3;
@@ -1248,9 +1280,7 @@ mod tests {
             assert!(split_basis(&bad).is_none());
             if n > 2 {
                 let mut bad = ch.clone();
-                let o = 0.3 * bad.q[1][(2, 2)];
-                bad.q[1][(2, 3)] += o;
-                bad.q[1][(3, 2)] += o;
+                bad.qt[1][1] += 0.3 * bad.qt[1][0];
                 assert!(split_basis(&bad).is_none());
             }
             let mut bad = ch.clone();

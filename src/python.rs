@@ -603,8 +603,9 @@ fn export_fitted<const D: usize>(py: Python<'_>, det: &Detector, ws: &Workspace<
     dict.set_item("site_z", Array1::from_iter(ws.sites.iter().map(|s| s.z)).into_pyarray(py))?;
     dict.set_item("site_plane", Array1::from_iter(ws.sites.iter().map(|s| s.plane as i64)).into_pyarray(py))?;
     dict.set_item("states", Array2::from_shape_fn((n, D), |(s, i)| ws.sm.x[s][i]).into_pyarray(py))?;
-    dict.set_item("F", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| ws.chain.f[s][(i, j)]).into_pyarray(py))?;
-    dict.set_item("Q", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| ws.chain.q[s][(i, j)]).into_pyarray(py))?;
+    let tr: Vec<_> = (0..n.saturating_sub(1)).map(|s| ws.chain.transport(s)).collect();
+    dict.set_item("F", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| tr[s].0[(i, j)]).into_pyarray(py))?;
+    dict.set_item("Q", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| tr[s].1[(i, j)]).into_pyarray(py))?;
     // the affine part of the transports: x_{s+1} = F_s x_s + b_s + w_s
     dict.set_item("b", Array2::from_shape_fn((n.saturating_sub(1), D), |(s, i)| ws.chain.b[s][i]).into_pyarray(py))?;
     let sites = ws.row_sites();
