@@ -573,6 +573,11 @@ impl<const D: usize> Workspace<D> {
 
     /// H C H^T over all rows from the global covariance (into self.hch).
     pub fn compute_hch(&mut self) {
+        if self.sm.is_split() {
+            // the prior's term included, per projection
+            crate::kalman::hch_split(&self.chain, &self.sm, &mut self.hch, &mut self.hch_buf);
+            return;
+        }
         hch(&self.chain, &self.sm, &mut self.hch, &mut self.hch_buf);
         let nr = self.chain.rows.len();
         for a in 0..nr {
@@ -696,6 +701,14 @@ mod tests {
         }
         assert!((ws.sm.chi2 - ws4.sm.chi2).abs() < 1e-9 * ws4.sm.chi2, "chi2 {} vs {}", ws.sm.chi2, ws4.sm.chi2);
         assert!((ws.sm.chi2 - r.chi2).abs() == 0.0);
+        // H C H^T with the prior removed, per projection against the D = 4 form
+        ws.compute_hch();
+        ws4.compute_hch();
+        let hmax = ws4.hch.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(hmax > 0.0 && ws.hch.len() == ws4.hch.len());
+        for (k, (x, y)) in ws.hch.iter().zip(&ws4.hch).enumerate() {
+            assert!((x - y).abs() < 1e-9 * hmax, "HCH[{k}] {x} vs {y}");
+        }
         // anisotropic hits, or one plane tilted: no split
         let mut aniso = hits.clone();
         aniso[3].sigma[1] *= 2.0;

@@ -184,6 +184,8 @@ pub struct Smoothed<const D: usize> {
     proj: Vec<ProjSite>,
     /// the axes if the last `smooth` took the split path
     split: Option<(f64, f64)>,
+    /// whether `remove_prior_split` ran on these results
+    prior_removed: bool,
     pub x: Vec<Vecd<D>>,
     pub c: Vec<Matd<D>>,
     /// smoother gains A_s = C_s F_s^T (C_{s+1}^s)^-1
@@ -243,6 +245,7 @@ fn smooth_paths<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, split: boo
     out.chi2 = 0.0;
     out.n_rows = ch.rows.len();
     out.split = None;
+    out.prior_removed = false;
 
     let straight = ch.is_straight();
     if let (true, true, Some(axes)) = (straight && D == 4, split, ch.split) {
@@ -480,11 +483,15 @@ struct ProjSite {
     smo: [[f64; 2]; 5],
     /// the smoother gain to the next site: rows (1, -dz), (a10, a11)
     gain: [[f64; 2]; 2],
+    /// after `remove_prior_split`: w = Pi_s C_s e_p (the position column of C_{0,s}),
+    /// (p, t) components, and K w
+    pw: [[f64; 2]; 2],
+    kw: [[f64; 2]; 2],
 }
 
 impl Default for ProjSite {
     fn default() -> Self {
-        ProjSite { g: [0.0; 2], m: [0.0; 2], v: [1.0; 2], lam: [0.0; 2], bp: [0.0; 2], bt: [0.0; 2], pred: [[0.0; 2]; 5], filt: [[0.0; 2]; 5], smo: [[0.0; 2]; 5], gain: [[0.0; 2]; 2] }
+        ProjSite { g: [0.0; 2], m: [0.0; 2], v: [1.0; 2], lam: [0.0; 2], bp: [0.0; 2], bt: [0.0; 2], pred: [[0.0; 2]; 5], filt: [[0.0; 2]; 5], smo: [[0.0; 2]; 5], gain: [[0.0; 2]; 2], pw: [[0.0; 2]; 2], kw: [[0.0; 2]; 2] }
     }
 }
 
@@ -710,6 +717,7 @@ fn smooth_split<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f
         out.proj[si].gain = [a10, a11];
     }
     out.split = Some((c, s));
+    out.prior_removed = false;
     Ok(())
 }
 
@@ -767,15 +775,20 @@ pub fn remove_prior_split<const D: usize>(ch: &Chain<D>, sm: &mut Smoothed<D>, p
             dx0 = dx;
         }
         sm.x[si] += rot(dx[0], dx[1]);
+        // w = Pi C e_p: g_a = Pi C h_a is hp_a w per projection (h on (x, y) only)
+        let [p00, p01, p10, p11] = pi;
+        let w = [lanes!(|i| p00[i] * cpp[i] + p01[i] * cpt[i]), lanes!(|i| p10[i] * cpp[i] + p11[i] * cpt[i])];
+        let ps = &mut sm.proj[si];
+        ps.pw = w;
+        ps.kw = [lanes!(|i| kpp[i] * w[0][i] + kpt[i] * w[1][i]), lanes!(|i| kpt[i] * w[0][i] + ktt[i] * w[1][i])];
         let (ra, rb) = ch.site_rows[si];
         for row in &ch.rows[ra as usize..rb as usize] {
             // h on (x, y) only (`split_prepare`): its components along the axes
             let hp = [c * row.h[0] + s * row.h[1], c * row.h[1] - s * row.h[0]];
-            let (w0, w1) = (lanes!(|i| cpp[i] * hp[i]), lanes!(|i| cpt[i] * hp[i]));
-            let [p00, p01, p10, p11] = pi;
-            prior_g.push(rot(lanes!(|i| p00[i] * w0[i] + p01[i] * w1[i]), lanes!(|i| p10[i] * w0[i] + p11[i] * w1[i])));
+            prior_g.push(rot(lanes!(|i| hp[i] * w[0][i]), lanes!(|i| hp[i] * w[1][i])));
         }
     }
+    sm.prior_removed = true;
     // chi2 without the prior: minus r^T (C0 + C'_00)^-1 r, r = x'_0 - x0 (as in the D = 4 form)
     let (r0p, r0t) = (lanes!(|i| rp[i] + dx0[0][i]), lanes!(|i| rt[i] + dx0[1][i]));
     for i in 0..2 {
@@ -937,6 +950,66 @@ pub fn hch<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, 
                     for k in 0..D {
                         val += g[k] * cb[k];
                     }
+                    out[a * nr + b] = val;
+                    out[b * nr + a] = val;
+                }
+            }
+        }
+    }
+}
+
+/// `hch` for split-path results (`Smoothed::is_split`), with the seed prior removed
+/// when `remove_prior_split` ran (then the same as `hch` plus the fit's
+/// g_a^T K g_b term). The cross covariances are diagonal in the split basis, so
+/// (H C H^T)_ab = sum_k hp_a,k hp_b,k c_k(i, j) with hp the rows' components along
+/// the axes and c_k(i, j) = e_p^T A_k,i ... A_k,j-1 C_k,j e_p of projection k (plus
+/// w_k,i^T K_k w_k,j): one 2-vector recursion per projection and site instead of one
+/// D-vector per row. `ch_buf` holds the rows' hp.
+pub fn hch_split<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, ch_buf: &mut Vec<Vecd<D>>) {
+    let (c, s) = sm.split.expect("hch_split of results not on the split path");
+    let nr = ch.rows.len();
+    out.clear();
+    out.resize(nr * nr, 0.0);
+    ch_buf.clear();
+    for row in &ch.rows {
+        let mut hp = Vecd::<D>::zeros();
+        hp[0] = c * row.h[0] + s * row.h[1];
+        hp[1] = c * row.h[1] - s * row.h[0];
+        ch_buf.push(hp);
+    }
+    let prior = sm.prior_removed;
+    let n = ch.n_sites();
+    for i in 0..n {
+        let (ra, rb) = ch.site_rows[i];
+        if ra == rb {
+            continue;
+        }
+        let pi = &sm.proj[i];
+        // g = e_p^T A_i ... A_{j-1}, per projection
+        let mut g = [[1.0; 2], [0.0; 2]];
+        for j in i..n {
+            let pj = &sm.proj[j];
+            if j > i {
+                let [a10, a11] = sm.proj[j - 1].gain;
+                let dz = ch.straight_dz[j - 1];
+                g = [lanes!(|k| g[0][k] + g[1][k] * a10[k]), lanes!(|k| g[1][k] * a11[k] - g[0][k] * dz)];
+            }
+            let (ja, jb) = ch.site_rows[j];
+            if ja == jb {
+                continue;
+            }
+            let [_, _, cpp, cpt, _] = pj.smo;
+            let mut cv = lanes!(|k| g[0][k] * cpp[k] + g[1][k] * cpt[k]);
+            if prior {
+                cv = lanes!(|k| cv[k] + pi.pw[0][k] * pj.kw[0][k] + pi.pw[1][k] * pj.kw[1][k]);
+            }
+            for a in ra as usize..rb as usize {
+                let ha = &ch_buf[a];
+                let (wa0, wa1) = (ha[0] * cv[0], ha[1] * cv[1]);
+                let b0 = if j == i { a } else { ja as usize };
+                for b in b0..jb as usize {
+                    let hb = &ch_buf[b];
+                    let val = wa0 * hb[0] + wa1 * hb[1];
                     out[a * nr + b] = val;
                     out[b * nr + a] = val;
                 }
@@ -1268,6 +1341,15 @@ mod tests {
                 }
             }
             assert!((a.chi2 - b.chi2).abs() < 1e-10 * b.chi2.max(1.0));
+            // H C H^T from the projections against the D = 4 recursion
+            let (mut ha, mut hb, mut buf) = (Vec::new(), Vec::new(), Vec::new());
+            hch_split(&ch, &a, &mut ha, &mut buf);
+            hch(&ch, &b, &mut hb, &mut buf);
+            let hmax = hb.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(hmax > 0.0);
+            for (k, (x, y)) in ha.iter().zip(&hb).enumerate() {
+                assert!((x - y).abs() < 1e-10 * hmax, "seed {seed}: HCH[{k}] {x} vs {y}");
+            }
             // what breaks the split: unequal pixel variances, a row across the axes, a kink
             // with other axes, an anisotropic prior
             let mut bad = ch.clone();
