@@ -9,7 +9,7 @@ DEPS := $(VENV)/.deps-stamp
 EXT := $(VENV)/.ext-stamp
 RUST_SRC := $(wildcard src/*.rs) Cargo.toml pyproject.toml
 
-.PHONY: test demo bench build rust-test py-test clean
+.PHONY: test demo bench bench-large build rust-test py-test clean
 
 $(VPY):
 	$(PYTHON) -m venv $(VENV)
@@ -39,9 +39,16 @@ test: build rust-test py-test
 demo: build
 	$(VPY) -m kfalign.demo --out demo-out
 
+# Figures, not tests (benchmarks/README.md). bench_acts needs `.venv/bin/pip install
+# pyacts` and says so otherwise; the 20 000-module tracker takes minutes: bench-large.
 bench: build
 	$(VPY) benchmarks/bench_fit.py
 	$(VPY) benchmarks/bench_align.py
+	$(VPY) benchmarks/bench_acts.py
+	$(VPY) benchmarks/bench_scaling.py
+
+bench-large: build
+	$(VPY) benchmarks/bench_large.py
 
 clean:
 	rm -rf $(VENV) target demo-out
