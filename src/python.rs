@@ -12,7 +12,7 @@ use pyo3::types::{PyDict, PyList};
 use rayon::prelude::*;
 
 use crate::alignment::{accumulate_many, AlignSpec, VertexOptions, NDOF};
-use crate::fit::{fit_track, FitConfig, Hit, Status, TrackResult, Workspace};
+use crate::fit::{fit_track, FitConfig, Hit, Status, Workspace};
 use crate::geometry::{Bounds, Detector, MeasKind, Plane};
 use crate::kalman::Matd;
 use crate::sparse_solve::SparseLdlt;
@@ -123,51 +123,35 @@ impl PyDetector {
         let nt = off.len() - 1;
         let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let det = &self.det;
-        let out = py.detach(|| -> Result<(Vec<TrackOut>, Vec<[f64; 6]>), String> {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
-            Ok(pool.install(|| {
-                if det.field.is_some() {
-                    run_fit::<5>(det, &hits, &off, &p, &q, &cfg, global_cov)
-                } else {
-                    run_fit::<4>(det, &hits, &off, &p, &q, &cfg, global_cov)
-                }
-            }))
-        });
-        let (out, hit_out) = out.map_err(PyRuntimeError::new_err)?;
         let d = self.state_dim();
         let nh = hits.len();
-        let mut status = Array1::<i32>::zeros(nt);
-        let mut chi2 = Array1::<f64>::zeros(nt);
-        let mut ndf = Array1::<i32>::zeros(nt);
-        let mut niter = Array1::<i32>::zeros(nt);
-        let mut z = Array1::<f64>::zeros(nt);
-        let mut state = Array2::<f64>::zeros((nt, d));
-        let mut cov = Array3::<f64>::zeros((nt, d, d));
-        let mut hchk = Array1::<f64>::zeros(nt);
-        let mut res = Array2::<f64>::from_elem((nh, 2), f64::NAN);
-        let mut pull = Array2::<f64>::from_elem((nh, 2), f64::NAN);
-        let mut rdiag = Array2::<f64>::from_elem((nh, 2), f64::NAN);
-        for (t, o) in out.iter().enumerate() {
-            status[t] = o.res.status as i32;
-            chi2[t] = o.res.chi2;
-            ndf[t] = o.res.ndf;
-            niter[t] = o.res.niter as i32;
-            z[t] = o.z;
-            hchk[t] = o.hch_check;
-            for i in 0..d {
-                state[[t, i]] = o.state[i];
-                for j in 0..d {
-                    cov[[t, i, j]] = o.cov[i * d + j];
+        let mut o = FitArrays {
+            status: Array1::<i32>::zeros(nt),
+            chi2: Array1::<f64>::zeros(nt),
+            ndf: Array1::<i32>::zeros(nt),
+            niter: Array1::<i32>::zeros(nt),
+            z: Array1::<f64>::from_elem(nt, f64::NAN),
+            state: Array2::<f64>::from_elem((nt, d), f64::NAN),
+            cov: Array3::<f64>::from_elem((nt, d, d), f64::NAN),
+            hchk: Array1::<f64>::from_elem(nt, f64::NAN),
+            res: Array2::<f64>::from_elem((nh, 2), f64::NAN),
+            pull: Array2::<f64>::from_elem((nh, 2), f64::NAN),
+            rdiag: Array2::<f64>::from_elem((nh, 2), f64::NAN),
+        };
+        let sink = FitSink::new(&mut o);
+        py.detach(|| -> Result<(), String> {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
+            pool.install(|| {
+                if det.field.is_some() {
+                    run_fit::<5>(det, &hits, &off, &p, &q, &cfg, global_cov, &sink)
+                } else {
+                    run_fit::<4>(det, &hits, &off, &p, &q, &cfg, global_cov, &sink)
                 }
-            }
-        }
-        for (row, h) in hit_out.iter().enumerate() {
-            for c in 0..2 {
-                res[[row, c]] = h[c];
-                pull[[row, c]] = h[2 + c];
-                rdiag[[row, c]] = h[4 + c];
-            }
-        }
+            });
+            Ok(())
+        })
+        .map_err(PyRuntimeError::new_err)?;
+        let FitArrays { status, chi2, ndf, niter, z, state, cov, hchk, res, pull, rdiag } = o;
         let dict = PyDict::new(py);
         dict.set_item("status", status.into_pyarray(py))?;
         dict.set_item("chi2", chi2.into_pyarray(py))?;
@@ -512,18 +496,71 @@ impl PyDetector {
     }
 }
 
-#[derive(Clone, Copy)]
-struct TrackOut {
-    res: TrackResult,
-    z: f64,
-    state: [f64; 5],
-    cov: [f64; 25],
-    hch_check: f64,
+/// The output arrays of `Detector.fit`, allocated (NaN where a track fails) before
+/// the workers write into them.
+struct FitArrays {
+    status: Array1<i32>,
+    chi2: Array1<f64>,
+    ndf: Array1<i32>,
+    niter: Array1<i32>,
+    z: Array1<f64>,
+    state: Array2<f64>,
+    cov: Array3<f64>,
+    hchk: Array1<f64>,
+    res: Array2<f64>,
+    pull: Array2<f64>,
+    rdiag: Array2<f64>,
 }
 
-/// Residuals, pulls and R_kk of every hit of the fitted track in `ws`, into `out`
-/// (per hit: residual u, v; pull u, v; R_kk u, v; NaN where not measured).
-fn hit_outputs<const D: usize>(ws: &Workspace<D>, out: &mut [[f64; 6]]) {
+/// Raw views of `FitArrays` (C-contiguous, freshly allocated) for the worker
+/// threads: track t writes only row t of the per-track arrays and rows
+/// offsets[t]..offsets[t+1] of the per-hit ones, so the writes never overlap.
+struct FitSink {
+    status: *mut i32,
+    chi2: *mut f64,
+    ndf: *mut i32,
+    niter: *mut i32,
+    z: *mut f64,
+    state: *mut f64,
+    cov: *mut f64,
+    hchk: *mut f64,
+    res: *mut f64,
+    pull: *mut f64,
+    rdiag: *mut f64,
+}
+
+// SAFETY: see FitSink: disjoint writes per track, and the arrays outlive the workers
+// (run_fit returns before they are moved).
+unsafe impl Sync for FitSink {}
+unsafe impl Send for FitSink {}
+
+impl FitSink {
+    fn new(o: &mut FitArrays) -> FitSink {
+        fn ptr<T, D: numpy::ndarray::Dimension>(a: &mut numpy::ndarray::Array<T, D>) -> *mut T {
+            assert!(a.is_standard_layout());
+            a.as_mut_ptr()
+        }
+        FitSink {
+            status: ptr(&mut o.status),
+            chi2: ptr(&mut o.chi2),
+            ndf: ptr(&mut o.ndf),
+            niter: ptr(&mut o.niter),
+            z: ptr(&mut o.z),
+            state: ptr(&mut o.state),
+            cov: ptr(&mut o.cov),
+            hchk: ptr(&mut o.hchk),
+            res: ptr(&mut o.res),
+            pull: ptr(&mut o.pull),
+            rdiag: ptr(&mut o.rdiag),
+        }
+    }
+}
+
+/// Residuals, pulls and R_kk of every hit of the fitted track in `ws` into the
+/// per-hit arrays from row `h0` (the track's first hit) on.
+///
+/// SAFETY: rows h0.. of the track's hits are written by this track only.
+unsafe fn hit_outputs<const D: usize>(ws: &Workspace<D>, sink: &FitSink, h0: usize) {
     for (s, site) in ws.sites.iter().enumerate() {
         if site.hit < 0 {
             continue;
@@ -532,51 +569,48 @@ fn hit_outputs<const D: usize>(ws: &Workspace<D>, out: &mut [[f64; 6]]) {
         for (c, row) in (a..b).enumerate() {
             let (r, rkk) = ws.residual(row as usize, s);
             let v = ws.chain.rows[row as usize].v;
-            let o = &mut out[site.hit as usize];
-            o[c] = r;
+            let k = (h0 + site.hit as usize) * 2 + c;
+            *sink.res.add(k) = r;
             // a coordinate that the track alone determines has R_kk ~ 0 and no pull
-            o[2 + c] = if rkk > 1e-12 * v { r / rkk.sqrt() } else { 0.0 };
-            o[4 + c] = rkk.max(0.0);
+            *sink.pull.add(k) = if rkk > 1e-12 * v { r / rkk.sqrt() } else { 0.0 };
+            *sink.rdiag.add(k) = rkk.max(0.0);
         }
     }
 }
 
-/// Fit every track; the per-track results and the per-hit outputs (in hit order)
-/// are written in place by the worker threads (no per-track allocation).
-fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, global: bool) -> (Vec<TrackOut>, Vec<[f64; 6]>) {
+/// Fit every track, the results written by the worker threads straight into the
+/// output arrays (no per-track allocation, no copies).
+#[allow(clippy::too_many_arguments)]
+fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, global: bool, sink: &FitSink) {
     let nt = off.len() - 1;
-    let failed = TrackResult { status: Status::Numerical, chi2: 0.0, ndf: 0, niter: 0 };
-    let mut outs = vec![TrackOut { res: failed, z: f64::NAN, state: [f64::NAN; 5], cov: [f64::NAN; 25], hch_check: f64::NAN }; nt];
-    let mut hit_out = vec![[f64::NAN; 6]; off[nt]];
-    let mut slices: Vec<&mut [[f64; 6]]> = Vec::with_capacity(nt);
-    let mut rest: &mut [[f64; 6]] = &mut hit_out;
-    for t in 0..nt {
-        let (a, b) = std::mem::take(&mut rest).split_at_mut(off[t + 1] - off[t]);
-        slices.push(a);
-        rest = b;
-    }
-    outs.par_iter_mut().zip(slices.into_par_iter()).enumerate().with_min_len(64).for_each_init(Workspace::<D>::default, |ws, (t, (o, hs))| {
+    (0..nt).into_par_iter().with_min_len(64).for_each_init(Workspace::<D>::default, |ws, t| {
         let th = &hits[off[t]..off[t + 1]];
         let res = fit_track::<D>(det, th, p[t], q[t], cfg, ws);
-        o.res = res;
-        if matches!(res.status, Status::Ok | Status::NotConverged) {
-            o.z = ws.sites[0].z;
-            let c0 = ws.state_covariance(0);
-            for i in 0..D {
-                o.state[i] = ws.sm.x[0][i];
-                for j in 0..D {
-                    o.cov[i * D + j] = c0[(i, j)];
+        // SAFETY: index t (and t's rows of state, cov and of the hits) belongs to this
+        // track alone; the arrays have nt (hits: off[nt]) rows of the sizes used here.
+        unsafe {
+            *sink.status.add(t) = res.status as i32;
+            *sink.chi2.add(t) = res.chi2;
+            *sink.ndf.add(t) = res.ndf;
+            *sink.niter.add(t) = res.niter as i32;
+            if matches!(res.status, Status::Ok | Status::NotConverged) {
+                *sink.z.add(t) = ws.sites[0].z;
+                let c0 = ws.state_covariance(0);
+                for i in 0..D {
+                    *sink.state.add(t * D + i) = ws.sm.x[0][i];
+                    for j in 0..D {
+                        *sink.cov.add((t * D + i) * D + j) = c0[(i, j)];
+                    }
                 }
-            }
-            hit_outputs(ws, hs);
-            if global {
-                ws.compute_hch();
-                let nr = ws.chain.rows.len();
-                o.hch_check = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
+                hit_outputs(ws, sink, off[t]);
+                if global {
+                    ws.compute_hch();
+                    let nr = ws.chain.rows.len();
+                    *sink.hchk.add(t) = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
+                }
             }
         }
     });
-    (outs, hit_out)
 }
 
 #[allow(clippy::too_many_arguments)]
