@@ -552,6 +552,11 @@ impl<const D: usize> Workspace<D> {
 
     /// Covariance of the smoothed state at site s, the seed prior removed.
     pub fn state_covariance(&self, s: usize) -> Matd<D> {
+        if s == 0 {
+            if let Some(c) = self.sm.split_c00() {
+                return c;
+            }
+        }
         let mut pi = Matd::<D>::identity();
         for k in 0..s {
             pi *= self.sm.a[k];
@@ -701,6 +706,8 @@ mod tests {
         }
         assert!((ws.sm.chi2 - ws4.sm.chi2).abs() < 1e-9 * ws4.sm.chi2, "chi2 {} vs {}", ws.sm.chi2, ws4.sm.chi2);
         assert!((ws.sm.chi2 - r.chi2).abs() == 0.0);
+        let c4 = ws4.state_covariance(0);
+        assert!((ws.state_covariance(0) - c4).amax() < 1e-10 * c4.amax(), "C'_00");
         // H C H^T with the prior removed, per projection against the D = 4 form
         ws.compute_hch();
         ws4.compute_hch();

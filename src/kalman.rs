@@ -184,8 +184,10 @@ pub struct Smoothed<const D: usize> {
     proj: Vec<ProjSite>,
     /// the axes if the last `smooth` took the split path
     split: Option<(f64, f64)>,
-    /// whether `remove_prior_split` ran on these results
+    /// whether `remove_prior_split` ran on these results, and then C'_00 (the state
+    /// covariance at site 0 without the prior) per projection: (pp, pt, tt)
     prior_removed: bool,
+    c00: [[f64; 2]; 3],
     pub x: Vec<Vecd<D>>,
     pub c: Vec<Matd<D>>,
     /// smoother gains A_s = C_s F_s^T (C_{s+1}^s)^-1
@@ -726,6 +728,21 @@ impl<const D: usize> Smoothed<D> {
     pub fn is_split(&self) -> bool {
         self.split.is_some()
     }
+
+    /// After `remove_prior_split`: the state covariance at site 0 without the prior,
+    /// C_00 + C_00 K C_00, from its projections.
+    pub fn split_c00(&self) -> Option<Matd<D>> {
+        let (c, s) = self.split?;
+        if !self.prior_removed {
+            return None;
+        }
+        let (cc, ss, cs) = (c * c, s * s, c * s);
+        let mut m = Matd::<D>::zeros();
+        put2(&mut m, 0, 0, rot2(cc, ss, cs, self.c00[0]), true);
+        put2(&mut m, 0, 2, rot2(cc, ss, cs, self.c00[1]), true);
+        put2(&mut m, 2, 2, rot2(cc, ss, cs, self.c00[2]), true);
+        Some(m)
+    }
 }
 
 /// The removal of the prior (x0, C0) from split-path results (see the fit's
@@ -795,9 +812,11 @@ pub fn remove_prior_split<const D: usize>(ch: &Chain<D>, sm: &mut Smoothed<D>, p
         // C'_00 = C_00 + C_00 K C_00
         let (cpp, cpt, ctt) = (spp[i], spt[i], stt[i]);
         let (kc00, kc01, kc10, kc11) = (kpp[i] * cpp + kpt[i] * cpt, kpp[i] * cpt + kpt[i] * ctt, kpt[i] * cpp + ktt[i] * cpt, kpt[i] * cpt + ktt[i] * ctt);
-        let mpp = a0 + cpp + cpp * kc00 + cpt * kc10;
-        let mpt = c0pt + cpt + cpp * kc01 + cpt * kc11;
-        let mtt = b0 + ctt + cpt * kc01 + ctt * kc11;
+        let c00 = [cpp + cpp * kc00 + cpt * kc10, cpt + cpp * kc01 + cpt * kc11, ctt + cpt * kc01 + ctt * kc11];
+        for (k, v) in c00.into_iter().enumerate() {
+            sm.c00[k][i] = v;
+        }
+        let (mpp, mpt, mtt) = (a0 + c00[0], c0pt + c00[1], b0 + c00[2]);
         let dm = mpp * mtt - mpt * mpt;
         if !(mpp > 0.0 && dm > 0.0) {
             return None;
