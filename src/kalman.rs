@@ -643,8 +643,11 @@ fn smooth_split<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f
             let dz = ch.straight_dz[si - 1];
             let tr = &out.proj[si - 1];
             let [p, t, cpp, cpt, ctt] = st;
+            // the sums ordered for a short dependency chain (the filter's recursion is
+            // latency-bound): ctt enters through one multiply and two adds
             let ctl = lanes!(|i| ctt[i] + tr.lam[i]);
-            st = [lanes!(|i| p[i] + dz * t[i] + tr.bp[i]), lanes!(|i| t[i] + tr.bt[i]), lanes!(|i| cpp[i] + dz * (2.0 * cpt[i] + dz * ctl[i])), lanes!(|i| cpt[i] + dz * ctl[i]), ctl];
+            let (dz2, dz_2) = (dz * dz, 2.0 * dz);
+            st = [lanes!(|i| p[i] + dz * t[i] + tr.bp[i]), lanes!(|i| t[i] + tr.bt[i]), lanes!(|i| (cpp[i] + dz_2 * cpt[i]) + dz2 * ctl[i]), lanes!(|i| cpt[i] + dz * ctl[i]), ctl];
         }
         let ps = &mut out.proj[si];
         ps.pred = st;
@@ -657,9 +660,15 @@ fn smooth_split<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f
             }
             let inv = lanes!(|i| 1.0 / sres[i]);
             let r = lanes!(|i| ps.m[i] - g[i] * p[i]);
-            let k1 = lanes!(|i| g[i] * cpt[i] * inv[i]);
-            let vinv = lanes!(|i| v[i] * inv[i]);
-            st = [lanes!(|i| p[i] + g[i] * cpp[i] * inv[i] * r[i]), lanes!(|i| t[i] + k1[i] * r[i]), lanes!(|i| cpp[i] * vinv[i]), lanes!(|i| cpt[i] * vinv[i]), lanes!(|i| ctt[i] - k1[i] * g[i] * cpt[i])];
+            let k1 = lanes!(|i| (g[i] * cpt[i]) * inv[i]);
+            // numerators formed while the division runs: one multiply after it
+            st = [
+                lanes!(|i| p[i] + (g[i] * cpp[i]) * inv[i] * r[i]),
+                lanes!(|i| t[i] + k1[i] * r[i]),
+                lanes!(|i| (cpp[i] * v[i]) * inv[i]),
+                lanes!(|i| (cpt[i] * v[i]) * inv[i]),
+                lanes!(|i| ctt[i] - (g[i] * g[i] * cpt[i] * cpt[i]) * inv[i]),
+            ];
             chi2 = lanes!(|i| chi2[i] + r[i] * r[i] * inv[i]);
         }
         if !(st[2][0] > 0.0 && st[2][1] > 0.0 && st[4][0] > 0.0 && st[4][1] > 0.0) {
