@@ -111,7 +111,7 @@ fn main() {
 /// of every row, and the H C H^T blocks of all row pairs on top.
 fn flops(n: usize) -> (f64, f64) {
     let n = n as f64;
-    let per_site = 27.0 + 6.0 + 10.0 + 12.0 + 52.0 + 36.0 + 96.0 + 76.0;
+    let per_site = 27.0 + 6.0 + 10.0 + 12.0 + 52.0 + 36.0 + 96.0 + 42.0;
     let per_step = 22.0 + 24.0 + 88.0 + 16.0 + 30.0;
     let fit = per_site * n + per_step * (n - 1.0) + 140.0;
     let hch = 20.0 * n * (n - 1.0) + 39.0 * n;

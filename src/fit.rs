@@ -502,9 +502,11 @@ impl<const D: usize> Workspace<D> {
         let r = &self.chain.rows[row];
         let x = &self.sm.x[site];
         let res = r.m - r.dot(x);
-        let g = &self.prior_g[row];
-        let rkk = r.v - r.dot(&r.c_h(&self.sm.c[site])) - g.dot(&(self.prior_k * g));
-        (res, rkk)
+        let hch = self.sm.split_row_hch(&r.h, site).unwrap_or_else(|| {
+            let g = &self.prior_g[row];
+            r.dot(&r.c_h(&self.sm.c[site])) + g.dot(&(self.prior_k * g))
+        });
+        (res, r.v - hch)
     }
 
     /// The seed prior (x0, C0) at site 0 only starts the filter: its information is
@@ -706,6 +708,12 @@ mod tests {
         }
         assert!((ws.sm.chi2 - ws4.sm.chi2).abs() < 1e-9 * ws4.sm.chi2, "chi2 {} vs {}", ws.sm.chi2, ws4.sm.chi2);
         assert!((ws.sm.chi2 - r.chi2).abs() == 0.0);
+        // residuals and R_kk from the projections against the D = 4 form
+        for (row, &site) in ws4.row_sites().iter().enumerate() {
+            let ((r, rkk), (r4, rkk4)) = (ws.residual(row, site), ws4.residual(row, site));
+            assert!((r - r4).abs() < 1e-9 * 0.005 && (rkk - rkk4).abs() < 1e-9 * rkk4, "row {row}: ({r}, {rkk}) vs ({r4}, {rkk4})");
+            assert!(rkk > 0.0 && rkk < ws.chain.rows[row].v);
+        }
         let c4 = ws4.state_covariance(0);
         assert!((ws.state_covariance(0) - c4).amax() < 1e-10 * c4.amax(), "C'_00");
         // H C H^T with the prior removed, per projection against the D = 4 form

@@ -738,6 +738,20 @@ impl<const D: usize> Smoothed<D> {
         self.split.is_some()
     }
 
+    /// After `remove_prior_split`: h C'_s h^T (the prior removed) of a row h on (x, y)
+    /// at site s, from the projections: sum_k hp_k^2 (C_k,pp + w_k^T K_k w_k).
+    #[inline]
+    pub fn split_row_hch(&self, h: &Vecd<D>, s: usize) -> Option<f64> {
+        let (c, sn) = self.split?;
+        if !self.prior_removed {
+            return None;
+        }
+        let ps = &self.proj[s];
+        let hp = [c * h[0] + sn * h[1], c * h[1] - sn * h[0]];
+        let d = lanes!(|i| ps.smo[2][i] + ps.pw[0][i] * ps.kw[0][i] + ps.pw[1][i] * ps.kw[1][i]);
+        Some(hp[0] * hp[0] * d[0] + hp[1] * hp[1] * d[1])
+    }
+
     /// After `remove_prior_split`: the state covariance at site 0 without the prior,
     /// C_00 + C_00 K C_00, from its projections.
     pub fn split_c00(&self) -> Option<Matd<D>> {
