@@ -1006,9 +1006,12 @@ pub fn hch<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, 
 /// (H C H^T)_ab = sum_k hp_a,k hp_b,k c_k(i, j) with hp the rows' components along
 /// the axes and c_k(i, j) = e_p^T A_k,i ... A_k,j-1 C_k,j e_p of projection k (plus
 /// w_k,i^T K_k w_k,j): one 2-vector recursion per projection and site instead of one
-/// D-vector per row. `ch_buf` holds the rows' hp.
+/// D-vector per row. `ch_buf` holds the rows' hp. Results not on the split path go
+/// to `hch` (no prior term, as there).
 pub fn hch_split<const D: usize>(ch: &Chain<D>, sm: &Smoothed<D>, out: &mut Vec<f64>, ch_buf: &mut Vec<Vecd<D>>) {
-    let (c, s) = sm.split.expect("hch_split of results not on the split path");
+    let Some((c, s)) = sm.split else {
+        return hch(ch, sm, out, ch_buf);
+    };
     let nr = ch.rows.len();
     out.clear();
     out.resize(nr * nr, 0.0);
