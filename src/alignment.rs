@@ -11,9 +11,9 @@ use nalgebra::{Matrix3, Vector3};
 
 use crate::fit::Workspace;
 use crate::kalman::Vecd;
-use crate::geometry::{MeasKind, Plane};
 
-pub const NDOF: usize = 6;
+
+pub use crate::derivative::{derivative, NDOF};
 
 /// What may move: per plane its alignable, per alignable its frame and the
 /// index of each of its six dofs among the free parameters (-1: not free).
@@ -24,80 +24,8 @@ pub struct AlignSpec {
     pub frame_axes: Vec<Matrix3<f64>>,
     pub par_index: Vec<[i32; NDOF]>,
     pub n_par: usize,
-}
-
-/// d r / d(Tx, Ty, Tz, Rx, Ry, Rz) of the measured coordinate(s) of a plane
-/// crossed by the (fixed) track state (x, y, tx, ty) at z, for a small rigid
-/// move of the plane in the alignable frame (o, Q) per the contract:
-/// p' = o + Q (dR (Q^T (p - o)) + t). The crossing point q moves in the plane's
-/// local frame by -R^T P Delta, with Delta = Q (t + w x Q^T (q - o)) the
-/// displacement of the plane at q and P = I - d n^T / (n.d) the projection
-/// along the track onto the plane; r = m - h, so D = dh/d(u,v) R^T P Delta'.
-pub fn derivative(plane: &Plane, kind: MeasKind, s: [f64; 4], z: f64, o: &Vector3<f64>, q_axes: &Matrix3<f64>, out: &mut [[f64; NDOF]; 2]) -> Option<usize> {
-    let c = crate::geometry::cross(plane, s[0], s[1], z, s[2], s[3])?;
-    let n = plane.normal();
-    let d = Vector3::new(s[2], s[3], 1.0);
-    let nd = n.dot(&d);
-    // rows u, v of R^T P (2 x 3)
-    let rt = plane.rot.transpose();
-    let mut jp = [[0.0; 3]; 2];
-    for r in 0..2 {
-        let rr = rt.row(r);
-        let rd = rr.dot(&d.transpose());
-        for k in 0..3 {
-            jp[r][k] = rr[k] - rd * n[k] / nd;
-        }
-    }
-    // dDelta/d(t, w) = Q [I | -[l]x], l = Q^T (q - o)
-    let l = q_axes.transpose() * (c.point - o);
-    let mut ddelta = [[0.0; NDOF]; 3];
-    for i in 0..3 {
-        for k in 0..3 {
-            ddelta[i][k] = q_axes[(i, k)];
-        }
-        // Q (w x l) = Q [-l]x w ; [-l]x = [[0, l2, -l1], [-l2, 0, l0], [l1, -l0, 0]]
-        let m = [[0.0, l[2], -l[1]], [-l[2], 0.0, l[0]], [l[1], -l[0], 0.0]];
-        for k in 0..3 {
-            let mut acc = 0.0;
-            for j in 0..3 {
-                acc += q_axes[(i, j)] * m[j][k];
-            }
-            ddelta[i][3 + k] = acc;
-        }
-    }
-    // d(u,v)/dalpha = +(R^T P) dDelta/dalpha  (r = m - h and h moves by -R^T P Delta)
-    let mut duv = [[0.0; NDOF]; 2];
-    for r in 0..2 {
-        for k in 0..NDOF {
-            duv[r][k] = (0..3).map(|i| jp[r][i] * ddelta[i][k]).sum();
-        }
-    }
-    let (u, v) = (c.uv[0], c.uv[1]);
-    let nrow = match kind {
-        MeasKind::Pixel => {
-            *out = duv;
-            2
-        }
-        MeasKind::Strip => {
-            out[0] = duv[0];
-            1
-        }
-        MeasKind::Radial => {
-            let rr = (u * u + v * v).sqrt().max(1e-12);
-            for k in 0..NDOF {
-                out[0][k] = (u * duv[0][k] + v * duv[1][k]) / rr;
-            }
-            1
-        }
-        MeasKind::Azimuthal => {
-            let r2 = (u * u + v * v).max(1e-24);
-            for k in 0..NDOF {
-                out[0][k] = (u * duv[1][k] - v * duv[0][k]) / r2;
-            }
-            1
-        }
-    };
-    Some(nrow)
+    /// the gradient's treatment of the scattering (theory section 8)
+    pub gradient: crate::scatterers::Gradient,
 }
 
 /// Normal equations and bookkeeping summed over tracks.
@@ -664,7 +592,7 @@ pub fn accumulate_many<const D: usize>(
                                     if vf.ndf > 0 && vf.chi2 / vf.ndf as f64 > vo.max_chi2_ndf {
                                         vin.push((2, vf.chi2, vf.ndf, ng_ as i32, v));
                                     } else {
-                                        let ok = accumulate_vertex(&det.planes, spec, &mut wss[..ng_], &refs, &vf, local, &mut scratch, &mut slot, &mut acc);
+                                        let ok = accumulate_vertex(det, spec, &mut wss[..ng_], &refs, &vf, local, &mut scratch, &mut slot, &mut acc);
                                         if ok {
                                             vin.push((0, vf.chi2, vf.ndf, ng_ as i32, v));
                                             as_vertex = true;
@@ -685,7 +613,7 @@ pub fn accumulate_many<const D: usize>(
                     if !as_vertex {
                         // single tracks (or the tracks of a rejected vertex)
                         for &j in &good {
-                            if !accumulate_track(&det.planes, spec, &mut wss[j], local, &mut scratch, &mut acc) {
+                            if !accumulate_track(det, spec, &mut wss[j], local, &mut scratch, &mut acc) {
                                 inf[first + pos_track[j]].0 = 7;
                             }
                         }
@@ -715,7 +643,7 @@ pub fn accumulate_many<const D: usize>(
 /// C' = J C_theta J^T is never formed: E C' E^T = (E J) C_theta (E J)^T.
 #[allow(clippy::too_many_arguments)]
 fn accumulate_vertex<const D: usize>(
-    planes: &[Plane],
+    det: &crate::geometry::Detector,
     spec: &AlignSpec,
     wss: &mut [Workspace<D>],
     refs: &[crate::vertex::TrackRef<D>],
@@ -741,7 +669,7 @@ fn accumulate_vertex<const D: usize>(
             let ds = &all_ds[i];
             let (u, p) = &ub[i];
             let delta = p - refs[i].cin;
-            accumulate_track_with(planes, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)));
+            accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)));
             let dp = vf.p_new[i] - refs[i].p;
             for (a, &(sa, la)) in scratch.span.iter().enumerate() {
                 if la == 0 {
@@ -782,7 +710,7 @@ fn accumulate_vertex<const D: usize>(
     for i in 0..nt {
         let ds = &all_ds[i];
         // (a track without derivatives adds its chi2 only; its hits still enter r')
-        accumulate_track(planes, spec, &mut wss[i], local, scratch, acc);
+        accumulate_track(det, spec, &mut wss[i], local, scratch, acc);
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {
                 continue;
@@ -878,15 +806,15 @@ fn pair_block(l1: usize, l2: usize, rows1: (usize, usize), rows2: (usize, usize)
 /// Add one fitted track (in `ws`) to `acc`. `local`: drop the cross terms
 /// between different sites (the 'local' method, for comparison).
 /// Returns false if a derivative could not be formed (track parallel to a plane).
-pub fn accumulate_track<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: &mut Workspace<D>, local: bool, scratch: &mut RowDerivs, acc: &mut Accum) -> bool {
-    accumulate_track_with(planes, spec, ws, local, scratch, acc, None)
+pub fn accumulate_track<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpec, ws: &mut Workspace<D>, local: bool, scratch: &mut RowDerivs, acc: &mut Accum) -> bool {
+    accumulate_track_with(det, spec, ws, local, scratch, acc, None)
 }
 
 /// `accumulate_track`, with `extra` = (D_p rows, Delta): H C H^T_ab += D_a Delta D_b^T
 /// for the rows of this track before M is formed (a vertex's same-track part).
 #[allow(clippy::too_many_arguments)]
 pub fn accumulate_track_with<const D: usize>(
-    planes: &[Plane],
+    det: &crate::geometry::Detector,
     spec: &AlignSpec,
     ws: &mut Workspace<D>,
     local: bool,
@@ -909,7 +837,7 @@ pub fn accumulate_track_with<const D: usize>(
         let mut dd = [[0.0; NDOF]; 2];
         let mut have = false;
         if al >= 0 {
-            let pl = &planes[site.plane];
+            let pl = &det.planes[site.plane];
             let x = ws.sm.x[s];
             match derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd) {
                 Some(_) => have = true,
@@ -943,6 +871,11 @@ pub fn accumulate_track_with<const D: usize>(
         return true;
     }
     let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
+    // the kinks that move with their sensors, and the marginal correction (section 8)
+    let bacc = &mut acc.b;
+    if !crate::scatterers::gradient_terms(&det.planes, det.field.as_ref(), spec, ws, &res, spec.gradient, &mut |p, extra, expect| bacc[p] += extra - expect) {
+        return false;
+    }
     ws.compute_hch();
     if let Some((dp, delta)) = extra {
         let t: Vec<Vecd<D>> = dp.iter().map(|d| delta * d).collect();
@@ -1013,23 +946,6 @@ pub fn accumulate_track_with<const D: usize>(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::geometry::{measure, Bounds};
-
-    fn rot(a: f64, b: f64, c: f64) -> Matrix3<f64> {
-        nalgebra::Rotation3::from_euler_angles(a, b, c).into_inner()
-    }
-
-    /// The contract's move p' = o + Q (dR (Q^T (p - o)) + t) applied to a plane.
-    fn moved(pl: &Plane, o: &Vector3<f64>, q: &Matrix3<f64>, d: &[f64; 6]) -> Plane {
-        let dr = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), d[5]).into_inner()
-            * nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), d[4]).into_inner()
-            * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), d[3]).into_inner();
-        let t = Vector3::new(d[0], d[1], d[2]);
-        let mut p = pl.clone();
-        p.origin = o + q * (dr * (q.transpose() * (pl.origin - o)) + t);
-        p.rot = q * dr * q.transpose() * pl.rot;
-        p
-    }
 
     /// A layout of `dims.len()` alignables, parameters numbered by alignable (or interleaved).
     fn layout(dims: &[usize], interleaved: bool) -> BlockLayout {
@@ -1054,7 +970,7 @@ mod tests {
             })
             .collect();
         let nal = dims.len();
-        let spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); nal], frame_axes: vec![Matrix3::identity(); nal], par_index, n_par: n };
+        let spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); nal], frame_axes: vec![Matrix3::identity(); nal], par_index, n_par: n, gradient: Default::default() };
         BlockLayout::new(&spec).unwrap()
     }
 
@@ -1127,44 +1043,9 @@ mod tests {
 
     #[test]
     fn block_layout_rejects_shared_parameters() {
-        let mut spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); 2], frame_axes: vec![Matrix3::identity(); 2], par_index: vec![[0, 1, -1, -1, -1, -1], [2, 1, -1, -1, -1, -1]], n_par: 3 };
+        let mut spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); 2], frame_axes: vec![Matrix3::identity(); 2], par_index: vec![[0, 1, -1, -1, -1, -1], [2, 1, -1, -1, -1, -1]], n_par: 3, gradient: Default::default() };
         assert!(BlockLayout::new(&spec).unwrap_err().contains("parameter 1 belongs to two"));
         spec.par_index[1][1] = -1;
         assert!(BlockLayout::new(&spec).is_ok());
-    }
-
-    #[test]
-    fn derivatives_match_finite_differences_of_moved_planes() {
-        let state = [7.0, 11.0, 0.15, 0.22];
-        let z = 98.0;
-        for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
-            let pl = Plane::new(Vector3::new(0.5, -0.3, 100.0), rot(0.1, -0.2, 0.4), Some(kind), [0.01, 0.01], 0.0, Bounds::None);
-            // frames: the plane's own (local), a global frame at another origin, a rotated one
-            let frames = [(pl.origin, pl.rot), (Vector3::new(3.0, 1.0, 80.0), Matrix3::identity()), (Vector3::new(-2.0, 4.0, 120.0), rot(0.3, 0.1, -1.2))];
-            for (o, q) in frames.iter() {
-                let mut dd = [[0.0; NDOF]; 2];
-                let nr = derivative(&pl, kind, state, z, o, q, &mut dd).unwrap();
-                let h = |p: &Plane| {
-                    let c = crate::geometry::cross(p, state[0], state[1], z, state[2], state[3]).unwrap();
-                    let mut hv = [0.0; 2];
-                    let mut dh = [[0.0; 4]; 2];
-                    measure(kind, &c, &mut hv, &mut dh);
-                    hv
-                };
-                for k in 0..NDOF {
-                    let eps = 1e-6;
-                    let mut dp = [0.0; 6];
-                    dp[k] = eps;
-                    let mut dm = [0.0; 6];
-                    dm[k] = -eps;
-                    let (hp, hm) = (h(&moved(&pl, o, q, &dp)), h(&moved(&pl, o, q, &dm)));
-                    for r in 0..nr {
-                        // r = m - h: dr/dalpha = -dh/dalpha
-                        let fd = -(hp[r] - hm[r]) / (2.0 * eps);
-                        assert!((fd - dd[r][k]).abs() < 1e-6 * (1.0 + fd.abs()), "{kind:?} dof {k} row {r}: fd {fd} vs {}", dd[r][k]);
-                    }
-                }
-            }
-        }
     }
 }

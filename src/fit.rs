@@ -78,6 +78,8 @@ pub struct Workspace<const D: usize> {
     /// per plane: the number of the last track that crossed it (`stamp`)
     plane_stamp: Vec<u32>,
     stamp: u32,
+    /// buffers of the moving-scatterer gradient (`scatterers`)
+    pub ms: crate::scatterers::Scratch<D>,
 }
 
 impl<const D: usize> Default for Workspace<D> {
@@ -94,6 +96,7 @@ impl<const D: usize> Default for Workspace<D> {
             prior_k: Matd::<D>::zeros(),
             plane_stamp: Vec::new(),
             stamp: 0,
+            ms: Default::default(),
         }
     }
 }

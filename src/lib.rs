@@ -6,15 +6,20 @@
 //! - `propagation`: transport (straight line, RK4 in a constant field), multiple scattering
 //! - `kalman`: filter, smoother, global covariance, H C H^T
 //! - `fit`: the track fit on a detector (seeding, material, iterations)
-//! - `alignment`: alignment derivatives and the accumulation of the normal equations
+//! - `derivative`: the rigid-body alignment derivative of a measurement and of its crossing
+//! - `alignment`: the accumulation of the normal equations
+//! - `scatterers`: the gradient of kinks that move with their sensors, and its marginal
+//!   correction (theory section 8)
 //! - `vertex`: vertex and mass constraints applied without refitting the tracks
 //! - `sparse_solve`: sparse LDL^T (faer) of the bordered alignment system
 
 pub mod alignment;
+pub mod derivative;
 pub mod fit;
 pub mod geometry;
 pub mod kalman;
 pub mod propagation;
+pub mod scatterers;
 pub mod sparse_solve;
 pub mod vertex;
 

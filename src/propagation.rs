@@ -54,6 +54,31 @@ pub fn straight<const D: usize>(x: &Vecd<D>, dz: f64) -> (Vecd<D>, Matd<D>) {
     (out, f)
 }
 
+/// dx/dz of a state (the equations of motion) and its Jacobian: the straight line
+/// (tx, ty, 0, 0) without a field or for D = 4.
+pub fn motion<const D: usize>(x: &Vecd<D>, b: Option<&Vector3<f64>>) -> (Vecd<D>, Matd<D>) {
+    let mut f = Vecd::<D>::zeros();
+    let mut df = Matd::<D>::zeros();
+    match b {
+        Some(b) if D == 5 => {
+            let (g, dg) = rhs(&[x[0], x[1], x[2], x[3], x[4]], b);
+            for r in 0..5 {
+                f[r] = g[r];
+                for c in 0..5 {
+                    df[(r, c)] = dg[(r, c)];
+                }
+            }
+        }
+        _ => {
+            f[0] = x[2];
+            f[1] = x[3];
+            df[(0, 2)] = 1.0;
+            df[(1, 3)] = 1.0;
+        }
+    }
+    (f, df)
+}
+
 /// Right-hand side ds/dz of the equations of motion and its Jacobian.
 fn rhs(s: &[f64; 5], b: &Vector3<f64>) -> ([f64; 5], SMatrix<f64, 5, 5>) {
     let (tx, ty, qop) = (s[2], s[3], s[4]);

@@ -174,7 +174,7 @@ impl PyDetector {
     /// are not accumulated. Deterministic for any number of threads. sparse: M block-sparse,
     /// returned as the CSR arrays M_indptr, M_indices, M_data of the full symmetric M (each
     /// parameter must then belong to one alignable dof) instead of the dense M.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, fit=None, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false))]
+    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, fit=None, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false, gradient="marginal"))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
         &self,
@@ -200,7 +200,11 @@ impl PyDetector {
         mother_mass: Option<f64>,
         daughter_masses: Option<Vec<f64>>,
         sparse: bool,
+        gradient: &str,
     ) -> PyResult<Bound<'py, PyDict>> {
+        let Some(gradient) = crate::scatterers::Gradient::from_name(gradient) else {
+            return Err(PyValueError::new_err(format!("gradient {gradient:?}: one of {:?} expected", crate::scatterers::Gradient::NAMES)));
+        };
         let hits = self.hits(&plane, &m, &sigma)?;
         let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
         let nt = off.len() - 1;
@@ -212,7 +216,8 @@ impl PyDetector {
             return Err(PyValueError::new_err("groups must rise strictly from 0 to the number of tracks"));
         }
         let vtx = vertex_max_chi2_ndf.map(|cut| VertexOptions { fit: vertex_config(beamspot, mother_mass, daughter_masses), max_chi2_ndf: cut });
-        let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
+        let mut spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
+        spec.gradient = gradient;
         let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
         let det = &self.det;
         let out = py.detach(|| -> Result<_, String> {
@@ -475,6 +480,7 @@ impl PyDetector {
             frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
             par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
             n_par,
+            gradient: Default::default(),
         })
     }
 

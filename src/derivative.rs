@@ -1,0 +1,306 @@
+//! The rigid-body alignment derivative of a measurement (theory section 4), and
+//! of the crossing point along the track (section 8: a sensor's kink moves with it).
+//!
+//! Written once over a scalar type: `f64` for the derivative itself, `Dual` for
+//! its derivative along a direction in the track state (the marginal gradient
+//! needs dD/dx, section 8), so that both are the same formulas.
+
+use std::ops::{Add, Div, Mul, Neg, Sub};
+
+use nalgebra::{Matrix3, Vector3};
+
+use crate::geometry::{MeasKind, Plane};
+
+pub const NDOF: usize = 6;
+
+/// The arithmetic the derivative needs.
+pub trait Sc: Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Neg<Output = Self> + Mul<f64, Output = Self> + Add<f64, Output = Self> {
+    fn c(v: f64) -> Self;
+    fn val(self) -> f64;
+    fn sqrt(self) -> Self;
+}
+
+impl Sc for f64 {
+    #[inline(always)]
+    fn c(v: f64) -> f64 {
+        v
+    }
+    #[inline(always)]
+    fn val(self) -> f64 {
+        self
+    }
+    #[inline(always)]
+    fn sqrt(self) -> f64 {
+        f64::sqrt(self)
+    }
+}
+
+/// A value and its derivative along one direction (forward-mode differentiation).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Dual {
+    pub v: f64,
+    pub d: f64,
+}
+
+impl Add for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn add(self, o: Dual) -> Dual {
+        Dual { v: self.v + o.v, d: self.d + o.d }
+    }
+}
+impl Add<f64> for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn add(self, o: f64) -> Dual {
+        Dual { v: self.v + o, d: self.d }
+    }
+}
+impl Sub for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn sub(self, o: Dual) -> Dual {
+        Dual { v: self.v - o.v, d: self.d - o.d }
+    }
+}
+impl Mul for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn mul(self, o: Dual) -> Dual {
+        Dual { v: self.v * o.v, d: self.d * o.v + self.v * o.d }
+    }
+}
+impl Mul<f64> for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn mul(self, o: f64) -> Dual {
+        Dual { v: self.v * o, d: self.d * o }
+    }
+}
+impl Div for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn div(self, o: Dual) -> Dual {
+        let q = self.v / o.v;
+        Dual { v: q, d: (self.d - q * o.d) / o.v }
+    }
+}
+impl Neg for Dual {
+    type Output = Dual;
+    #[inline(always)]
+    fn neg(self) -> Dual {
+        Dual { v: -self.v, d: -self.d }
+    }
+}
+impl Sc for Dual {
+    #[inline(always)]
+    fn c(v: f64) -> Dual {
+        Dual { v, d: 0.0 }
+    }
+    #[inline(always)]
+    fn val(self) -> f64 {
+        self.v
+    }
+    #[inline(always)]
+    fn sqrt(self) -> Dual {
+        let r = self.v.sqrt();
+        Dual { v: r, d: 0.5 * self.d / r }
+    }
+}
+
+/// d r / d(Tx, Ty, Tz, Rx, Ry, Rz) of the measured coordinate(s) of a plane
+/// crossed by the (fixed) track state (x, y, tx, ty) at z, for a small rigid
+/// move of the plane in the alignable frame (o, Q) per the contract:
+/// p' = o + Q (dR (Q^T (p - o)) + t). The crossing point q moves in the plane's
+/// local frame by -R^T P Delta, with Delta = Q (t + w x Q^T (q - o)) the
+/// displacement of the plane at q and P = I - d n^T / (n.d) the projection
+/// along the track onto the plane; r = m - h, so D = dh/d(u,v) R^T P Delta'.
+///
+/// `dz` (if given) receives dz_cross / dalpha = n.Delta' / (n.d): how far the
+/// crossing point, and with it the plane's kink, moves along the track (in z).
+/// `kind` None: a pure scatterer, only `dz`. Returns the number of rows, None if
+/// the track runs parallel to the plane.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+pub fn derivative_g<T: Sc>(plane: &Plane, kind: Option<MeasKind>, s: [T; 4], z: f64, o: &Vector3<f64>, q_axes: &Matrix3<f64>, out: &mut [[T; NDOF]; 2], dz: Option<&mut [T; NDOF]>) -> Option<usize> {
+    let r = &plane.rot;
+    let n = [r[(0, 2)], r[(1, 2)], r[(2, 2)]];
+    let (tx, ty) = (s[2], s[3]);
+    let nd = tx * n[0] + ty * n[1] + n[2];
+    // |n.d| < 1e-9 |d| without the square root (as `geometry::cross`)
+    let ndv = nd.val();
+    if ndv * ndv < 1e-18 * (1.0 + tx.val() * tx.val() + ty.val() * ty.val()) {
+        return None;
+    }
+    let inv_nd = T::c(1.0) / nd;
+    let d = [tx, ty, T::c(1.0)];
+    // crossing point relative to the plane's origin: q = rel + d s, s = -n.rel / n.d
+    let rel = [s[0] + (-plane.origin.x), s[1] + (-plane.origin.y), T::c(z - plane.origin.z)];
+    let sp = -(rel[0] * n[0] + rel[1] * n[1] + rel[2] * n[2]) * inv_nd;
+    let q = [rel[0] + d[0] * sp, rel[1] + d[1] * sp, rel[2] + sp];
+    // rows u, v of R^T P (2 x 3)
+    let mut jp = [[T::c(0.0); 3]; 2];
+    for (row, jr) in jp.iter_mut().enumerate() {
+        let rd = d[0] * r[(0, row)] + d[1] * r[(1, row)] + r[(2, row)];
+        for k in 0..3 {
+            jr[k] = -(rd * inv_nd * n[k]) + r[(k, row)];
+        }
+    }
+    // dDelta/d(t, w) = Q [I | -[l]x], l = Q^T (q + origin - o)
+    let po = plane.origin - o;
+    let qa = [q[0] + po.x, q[1] + po.y, q[2] + po.z];
+    let l: [T; 3] = std::array::from_fn(|k| qa[0] * q_axes[(0, k)] + qa[1] * q_axes[(1, k)] + qa[2] * q_axes[(2, k)]);
+    let zero = T::c(0.0);
+    // [-l]x = [[0, l2, -l1], [-l2, 0, l0], [l1, -l0, 0]]
+    let m = [[zero, l[2], -l[1]], [-l[2], zero, l[0]], [l[1], -l[0], zero]];
+    let mut ddelta = [[zero; NDOF]; 3];
+    for i in 0..3 {
+        for k in 0..3 {
+            ddelta[i][k] = T::c(q_axes[(i, k)]);
+            ddelta[i][3 + k] = m[0][k] * q_axes[(i, 0)] + m[1][k] * q_axes[(i, 1)] + m[2][k] * q_axes[(i, 2)];
+        }
+    }
+    if let Some(dz) = dz {
+        for k in 0..NDOF {
+            dz[k] = (ddelta[0][k] * n[0] + ddelta[1][k] * n[1] + ddelta[2][k] * n[2]) * inv_nd;
+        }
+    }
+    let Some(kind) = kind else {
+        return Some(0);
+    };
+    // d(u,v)/dalpha = +(R^T P) dDelta/dalpha  (r = m - h and h moves by -R^T P Delta)
+    let mut duv = [[zero; NDOF]; 2];
+    for row in 0..2 {
+        for k in 0..NDOF {
+            duv[row][k] = jp[row][0] * ddelta[0][k] + jp[row][1] * ddelta[1][k] + jp[row][2] * ddelta[2][k];
+        }
+    }
+    let u = q[0] * r[(0, 0)] + q[1] * r[(1, 0)] + q[2] * r[(2, 0)];
+    let v = q[0] * r[(0, 1)] + q[1] * r[(1, 1)] + q[2] * r[(2, 1)];
+    let nrow = match kind {
+        MeasKind::Pixel => {
+            *out = duv;
+            2
+        }
+        MeasKind::Strip => {
+            out[0] = duv[0];
+            1
+        }
+        MeasKind::Radial => {
+            let rr2 = u * u + v * v;
+            let rr = if rr2.val() > 1e-24 { rr2.sqrt() } else { T::c(1e-12) };
+            for k in 0..NDOF {
+                out[0][k] = (u * duv[0][k] + v * duv[1][k]) / rr;
+            }
+            1
+        }
+        MeasKind::Azimuthal => {
+            let r2 = u * u + v * v;
+            let r2 = if r2.val() > 1e-24 { r2 } else { T::c(1e-24) };
+            for k in 0..NDOF {
+                out[0][k] = (u * duv[1][k] - v * duv[0][k]) / r2;
+            }
+            1
+        }
+    };
+    Some(nrow)
+}
+
+/// `derivative_g` in f64, without the crossing shift.
+pub fn derivative(plane: &Plane, kind: MeasKind, s: [f64; 4], z: f64, o: &Vector3<f64>, q_axes: &Matrix3<f64>, out: &mut [[f64; NDOF]; 2]) -> Option<usize> {
+    derivative_g(plane, Some(kind), s, z, o, q_axes, out, None)
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::geometry::{measure, Bounds};
+
+    pub fn rot(a: f64, b: f64, c: f64) -> Matrix3<f64> {
+        nalgebra::Rotation3::from_euler_angles(a, b, c).into_inner()
+    }
+
+    /// The contract's move p' = o + Q (dR (Q^T (p - o)) + t) applied to a plane.
+    pub fn moved(pl: &Plane, o: &Vector3<f64>, q: &Matrix3<f64>, d: &[f64; 6]) -> Plane {
+        let dr = nalgebra::Rotation3::from_axis_angle(&Vector3::z_axis(), d[5]).into_inner()
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), d[4]).into_inner()
+            * nalgebra::Rotation3::from_axis_angle(&Vector3::x_axis(), d[3]).into_inner();
+        let t = Vector3::new(d[0], d[1], d[2]);
+        let mut p = pl.clone();
+        p.origin = o + q * (dr * (q.transpose() * (pl.origin - o)) + t);
+        p.rot = q * dr * q.transpose() * pl.rot;
+        p
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences_of_moved_planes() {
+        let state = [7.0, 11.0, 0.15, 0.22];
+        let z = 98.0;
+        for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
+            let pl = Plane::new(Vector3::new(0.5, -0.3, 100.0), rot(0.1, -0.2, 0.4), Some(kind), [0.01, 0.01], 0.0, Bounds::None);
+            // frames: the plane's own (local), a global frame at another origin, a rotated one
+            let frames = [(pl.origin, pl.rot), (Vector3::new(3.0, 1.0, 80.0), Matrix3::identity()), (Vector3::new(-2.0, 4.0, 120.0), rot(0.3, 0.1, -1.2))];
+            for (o, q) in frames.iter() {
+                let mut dd = [[0.0; NDOF]; 2];
+                let mut dz = [0.0; NDOF];
+                let nr = derivative_g(&pl, Some(kind), state, z, o, q, &mut dd, Some(&mut dz)).unwrap();
+                let h = |p: &Plane| {
+                    let c = crate::geometry::cross(p, state[0], state[1], z, state[2], state[3]).unwrap();
+                    let mut hv = [0.0; 2];
+                    let mut dh = [[0.0; 4]; 2];
+                    measure(kind, &c, &mut hv, &mut dh);
+                    (hv, c.dz)
+                };
+                for k in 0..NDOF {
+                    let eps = 1e-6;
+                    let mut dp = [0.0; 6];
+                    dp[k] = eps;
+                    let mut dm = [0.0; 6];
+                    dm[k] = -eps;
+                    let ((hp, zp), (hm, zm)) = (h(&moved(&pl, o, q, &dp)), h(&moved(&pl, o, q, &dm)));
+                    for r in 0..nr {
+                        // r = m - h: dr/dalpha = -dh/dalpha
+                        let fd = -(hp[r] - hm[r]) / (2.0 * eps);
+                        assert!((fd - dd[r][k]).abs() < 1e-6 * (1.0 + fd.abs()), "{kind:?} dof {k} row {r}: fd {fd} vs {}", dd[r][k]);
+                    }
+                    // the crossing moves along the track by the z shift
+                    let fdz = (zp - zm) / (2.0 * eps);
+                    assert!((fdz - dz[k]).abs() < 1e-6 * (1.0 + fdz.abs()), "{kind:?} dof {k}: dz fd {fdz} vs {}", dz[k]);
+                }
+            }
+        }
+    }
+
+    /// The Dual instance is the derivative of the f64 one along a state direction.
+    #[test]
+    fn dual_derivative_is_the_directional_derivative() {
+        let state = [7.0, 11.0, 0.15, 0.22];
+        let dir = [0.3, -0.7, 0.002, 0.004];
+        let z = 98.0;
+        for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
+            let pl = Plane::new(Vector3::new(0.5, -0.3, 100.0), rot(0.1, -0.2, 0.4), Some(kind), [0.01, 0.01], 0.0, Bounds::None);
+            let (o, q) = (Vector3::new(-2.0, 4.0, 120.0), rot(0.3, 0.1, -1.2));
+            let sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: state[i], d: dir[i] });
+            let mut dd = [[Dual::default(); NDOF]; 2];
+            let mut dz = [Dual::default(); NDOF];
+            let nr = derivative_g(&pl, Some(kind), sd, z, &o, &q, &mut dd, Some(&mut dz)).unwrap();
+            let at = |e: f64| {
+                let s: [f64; 4] = std::array::from_fn(|i| state[i] + e * dir[i]);
+                let mut out = [[0.0; NDOF]; 2];
+                let mut dz = [0.0; NDOF];
+                derivative_g(&pl, Some(kind), s, z, &o, &q, &mut out, Some(&mut dz)).unwrap();
+                (out, dz)
+            };
+            let eps = 1e-5;
+            let ((p, zp), (m, zm)) = (at(eps), at(-eps));
+            for k in 0..NDOF {
+                for r in 0..nr {
+                    let fd = (p[r][k] - m[r][k]) / (2.0 * eps);
+                    assert!((fd - dd[r][k].d).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} dof {k} row {r}: {fd} vs {}", dd[r][k].d);
+                }
+                let fd = (zp[k] - zm[k]) / (2.0 * eps);
+                assert!((fd - dz[k].d).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} dz dof {k}: {fd} vs {}", dz[k].d);
+            }
+        }
+    }
+}
