@@ -45,6 +45,7 @@ def main():
     hdr = f"{'setup':28s} {'tracks':>7s} {'params':>6s} {'fit 1T':>8s} {'fit+acc 1T':>11s} {'fit+acc {}T'.format(nthreads):>11s} {'acc/fit':>8s}"
     print(hdr)
     print("-" * len(hdr))
+    grad_rows = []
     for name, geo, dofs, kw in setups:
         n = min(a.tracks, 30000)
         hits, _ = S.simulate_tracks(geo, n, seed=3, **kw)
@@ -59,6 +60,21 @@ def main():
         t1 = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=1)) / nt
         tn = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=nthreads)) / nt
         print(f"{name:28s} {nt:7d} {len(params):6d} {1e6 * t_fit:8.2f} {1e6 * t1:11.2f} {1e6 * tn:11.2f} {t1 / t_fit:8.2f}")
+        grad_rows.append((name, det, args, spec, len(params), nt))
+
+    # the gradient's treatment of the scattering (theory section 8), side by side at 1 thread:
+    # rounds alternate between the modes, best of 5 rounds each
+    print(f"\nfit + accumulation by gradient, us per track at 1 thread (best of 5 alternating rounds)")
+    print(f"{'setup':28s} {'fixed':>8s} {'profile':>8s} {'marginal':>9s} {'marg/fixed':>11s}")
+    for name, det, args, spec, npar, nt in grad_rows:
+        best = {g: float("inf") for g in ("fixed", "profile", "marginal")}
+        for _ in range(5):
+            for g in best:
+                t = time.perf_counter()
+                det.accumulate(*args, *spec, npar, threads=1, gradient=g)
+                best[g] = min(best[g], (time.perf_counter() - t) / nt)
+        print(f"{name:28s} {1e6 * best['fixed']:8.2f} {1e6 * best['profile']:8.2f} {1e6 * best['marginal']:9.2f} "
+              f"{best['marginal'] / best['fixed']:11.3f}")
 
     # vertices: the same tracks accumulated alone and in vertices of at most 15 tracks
     from kfalign.align import LocalBackend, VertexOptions

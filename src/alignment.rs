@@ -669,8 +669,8 @@ fn accumulate_vertex<const D: usize>(
             let ds = &all_ds[i];
             let (u, p) = &ub[i];
             let delta = p - refs[i].cin;
-            accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)));
             let dp = vf.p_new[i] - refs[i].p;
+            accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp)));
             for (a, &(sa, la)) in scratch.span.iter().enumerate() {
                 if la == 0 {
                     continue;
@@ -710,7 +710,8 @@ fn accumulate_vertex<const D: usize>(
     for i in 0..nt {
         let ds = &all_ds[i];
         // (a track without derivatives adds its chi2 only; its hits still enter r')
-        accumulate_track(det, spec, &mut wss[i], local, scratch, acc);
+        let dp = vf.p_new[i] - refs[i].p;
+        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, None, Some((&refs[i], &dp)));
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {
                 continue;
@@ -807,11 +808,13 @@ fn pair_block(l1: usize, l2: usize, rows1: (usize, usize), rows2: (usize, usize)
 /// between different sites (the 'local' method, for comparison).
 /// Returns false if a derivative could not be formed (track parallel to a plane).
 pub fn accumulate_track<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpec, ws: &mut Workspace<D>, local: bool, scratch: &mut RowDerivs, acc: &mut Accum) -> bool {
-    accumulate_track_with(det, spec, ws, local, scratch, acc, None)
+    accumulate_track_with(det, spec, ws, local, scratch, acc, None, None)
 }
 
 /// `accumulate_track`, with `extra` = (D_p rows, Delta): H C H^T_ab += D_a Delta D_b^T
-/// for the rows of this track before M is formed (a vertex's same-track part).
+/// for the rows of this track before M is formed (a vertex's same-track part); `vtx` =
+/// (reference, dp): the track's reference state moved by dp in its vertex, for the
+/// moving-scatterer term (`scatterers::gradient_terms`).
 #[allow(clippy::too_many_arguments)]
 pub fn accumulate_track_with<const D: usize>(
     det: &crate::geometry::Detector,
@@ -821,6 +824,7 @@ pub fn accumulate_track_with<const D: usize>(
     scratch: &mut RowDerivs,
     acc: &mut Accum,
     extra: Option<(&[Vecd<D>], &crate::kalman::Matd<D>)>,
+    vtx: Option<(&crate::vertex::TrackRef<D>, &Vecd<D>)>,
 ) -> bool {
     scratch.span.clear();
     scratch.idx.clear();
@@ -873,7 +877,7 @@ pub fn accumulate_track_with<const D: usize>(
     let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
     // the kinks that move with their sensors, and the marginal correction (section 8)
     let bacc = &mut acc.b;
-    if !crate::scatterers::gradient_terms(&det.planes, det.field.as_ref(), spec, ws, &res, spec.gradient, &mut |p, extra, expect| bacc[p] += extra - expect) {
+    if !crate::scatterers::gradient_terms(&det.planes, det.field.as_ref(), spec, ws, &res, spec.gradient, vtx, &mut |p, extra, expect| bacc[p] += extra - expect) {
         return false;
     }
     ws.compute_hch();

@@ -31,6 +31,7 @@ use crate::fit::Workspace;
 use crate::geometry::Plane;
 use crate::kalman::{mat_mul, Matd, Vecd};
 use crate::propagation::motion;
+use crate::vertex::TrackRef;
 
 /// What the alignment gradient holds: `Fixed`, the scattering held where the fit
 /// put it (the gradient of earlier versions); `Profile`, the exact gradient of the
@@ -89,19 +90,63 @@ fn has_kink<const D: usize>(ws: &Workspace<D>, s: usize) -> bool {
 /// the fitted track in `ws`, per free parameter: `sink(p, extra, expectation)`, to be
 /// added to b as extra - expectation. `res`: the residual of every chain row at the
 /// fitted states. Returns false if a crossing cannot be formed (track parallel to a
-/// plane).
-pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, res: &[f64], mode: Gradient, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+/// plane). `vtx`: the track's vertex reference and the change of its reference state
+/// by the vertex fit: the kinks and residuals of the profile term are then those after
+/// the vertex update (x_s + C'_{s,ref} F^T C_in^-1 dp, r + D_p dp); the marginal
+/// correction stays the track's own.
+#[allow(clippy::too_many_arguments)]
+pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, res: &[f64], mode: Gradient, vtx: Option<(&TrackRef<D>, &Vecd<D>)>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
     if mode == Gradient::Fixed || ws.sites.is_empty() {
         return true;
     }
     let mut sc = std::mem::take(&mut ws.ms);
-    let ok = terms(planes, field, spec, ws, res, mode, &mut sc, sink);
+    let ok = match vtx {
+        None => terms(planes, field, spec, ws, &ws.sm.x, res, mode, &mut sc, sink),
+        Some((r, dp)) => match vertex_shifted(ws, r, dp, res) {
+            Some((xs, rs)) => terms(planes, field, spec, ws, &xs, &rs, mode, &mut sc, sink),
+            None => false,
+        },
+    };
     ws.ms = sc;
     ok
 }
 
+/// The states and residuals of a track after the vertex update of its reference state
+/// by dp (theory section 6): x'_s = x_s + C'_{s,r} F^T C_in^-1 dp, r'_a = r_a + D_a dp.
+fn vertex_shifted<const D: usize>(ws: &Workspace<D>, r: &TrackRef<D>, dp: &Vecd<D>, res: &[f64]) -> Option<(Vec<Vecd<D>>, Vec<f64>)> {
+    let ds = crate::vertex::residual_derivs(r)?;
+    let rs: Vec<f64> = res.iter().zip(&ds).map(|(v, d)| v + d.dot(dp)).collect();
+    let (sm, n, k) = (&ws.sm, ws.sites.len(), r.site);
+    let u = r.f_tot.tr_mul(&crate::kalman::spd_solve(&r.cin, dp)?);
+    // C_{s,k} u: C_s mu_s with mu_s = A_{s-1}^T mu_{s-1} above k, A_s v_{s+1} below
+    let mut xs = sm.x.clone();
+    let mut v = vec![Vecd::<D>::zeros(); n];
+    let mut mu = u;
+    v[k] = sm.c[k] * u;
+    for s in k + 1..n {
+        mu = sm.a[s - 1].tr_mul(&mu);
+        v[s] = sm.c[s] * mu;
+    }
+    for s in (0..k).rev() {
+        v[s] = sm.a[s] * v[s + 1];
+    }
+    // the prior's part C_{s,0} K C_{0,k} u = C_s Pi_s^T kappa, kappa = K A_0 ... A_{k-1} C_k u
+    let mut w = sm.c[k] * u;
+    for s in (0..k).rev() {
+        w = sm.a[s] * w;
+    }
+    let mut mu = ws.prior_k * w;
+    for s in 0..n {
+        if s > 0 {
+            mu = sm.a[s - 1].tr_mul(&mu);
+        }
+        xs[s] += v[s] + sm.c[s] * mu;
+    }
+    Some((xs, rs))
+}
+
 #[allow(clippy::too_many_arguments)]
-fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, res: &[f64], mode: Gradient, sc: &mut Scratch<D>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, xs: &[Vecd<D>], res: &[f64], mode: Gradient, sc: &mut Scratch<D>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
     let n = ws.sites.len();
     let (ch, sm) = (&ws.chain, &ws.sm);
     let straight = ch.is_straight();
@@ -123,7 +168,7 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         let al = al as usize;
         let mut dz = [0.0; NDOF];
         let mut dummy = [[0.0; NDOF]; 2];
-        if derivative_g(&planes[site.plane], None, state4(&sm.x[s]), site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut dummy, Some(&mut dz)).is_none() {
+        if derivative_g(&planes[site.plane], None, state4(&xs[s]), site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut dummy, Some(&mut dz)).is_none() {
             return false;
         }
         for k in 0..NDOF {
@@ -136,7 +181,7 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
             continue;
         }
         any = true;
-        let (x0, x1) = (&sm.x[s], &sm.x[s + 1]);
+        let (x0, x1) = (&xs[s], &xs[s + 1]);
         if straight {
             let th = [x1[2] - x0[2], x1[3] - x0[3]];
             sc.theta[s] = th;
@@ -627,7 +672,7 @@ mod tests {
                 (0..nr).map(|a| ws.residual(a, sites[a]).0).collect()
             };
             let mut expect = vec![0.0; npar];
-            assert!(gradient_terms(&det.planes, None, &spec, &mut ws, &res, Gradient::Marginal, &mut |p, _, e| expect[p] += e));
+            assert!(gradient_terms(&det.planes, None, &spec, &mut ws, &res, Gradient::Marginal, None, &mut |p, _, e| expect[p] += e));
             let np = t.p_hat.len();
             let w = DMatrix::from_diagonal(&DVector::from_iterator(nr, t.dense.v.iter().map(|v| 1.0 / v)));
             let pr = t.dense.prior(np);

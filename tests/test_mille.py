@@ -1,5 +1,8 @@
 """Millepede-II records: the binary layout, round trips, and pede's normal equations
-rebuilt from the records read back against kfalign's accumulated b and M."""
+rebuilt from the records read back against kfalign's accumulated b and M.
+
+The records carry the measurement derivatives (the kinks held where the fit put
+them), so pede's system is kfalign's with `gradient: fixed` (theory section 8.4)."""
 import argparse
 import json
 import struct
@@ -170,26 +173,26 @@ def _cases(name):
         geo = S.telescope(n_planes=8)
         truth = moves.random_misalignment(geo, {"Tx": 0.03, "Ty": 0.03, "Rz": 1e-3}, seed=5, exclude=("mod00", "mod07"))
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=1.0)
-        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"], fix=["mod00", "mod07"])
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00", "mod07"])
     elif name == "tilted":
         # tilted pixels, all six dofs, scattering: Lagrange constraints on global modes, a survey penalty
         geo = S.telescope(n_planes=7, tilt=(0.2, -0.1))
         truth = moves.random_misalignment(geo, {"Tx": 0.02, "Ty": 0.02, "Rz": 1e-3}, seed=5, exclude=("mod00", "mod06"))
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=2.0, divergence=0.05)
-        cfg = AlignConfig(fix=["mod00", "mod06"], lagrange=[{"alignables": "all", "modes": ["Tz", "Rx", "Ry", "Szz"]}],
+        cfg = AlignConfig(gradient="fixed", fix=["mod00", "mod06"], lagrange=[{"alignables": "all", "modes": ["Tz", "Rx", "Ry", "Szz"]}],
                           survey=[{"alignables": "mod03", "dofs": ["Tx"], "value": 0.01, "sigma": 0.05}])
     elif name == "velo":
         # R and phi sensors (non-linear measurements, iterated fits) in module alignables
         geo = scenarios.with_alignables(S.velo(n_stations=5), "modules")
         truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=5)
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 1500, seed=6, kind="vertex")
-        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"],
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"],
                           lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Rz", "Szx", "Szy"]}])
     elif name == "field":
         geo = S.telescope(n_planes=8, field=(0.0, 1.0, 0.0))
         truth = moves.random_misalignment(geo, {"Tx": 0.03, "Ty": 0.03}, seed=5, exclude=("mod00", "mod07"))
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=2.0)
-        cfg = AlignConfig(dofs=["Tx", "Ty"], fix=["mod00", "mod03", "mod07"])
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty"], fix=["mod00", "mod03", "mod07"])
     return geo, hits, cfg
 
 
@@ -208,7 +211,7 @@ def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     cur = moves.apply_deltas(geo, start or {}, frames=frames)
     acc = LocalBackend(geo, hits, cfg.fit).accumulate(cur, _spec_arrays(cur, geo.alignables, frames, params), n,
-                                                       res.chi2_ndf_cut, False)
+                                                       res.chi2_ndf_cut, False, gradient="fixed")
     assert acc["tracks"] == res.tracks_used
     C, g, chi2, corr = _pede_system(path, n)
     # the local fit of every record at the written (fitted) track: no correction
@@ -374,7 +377,7 @@ def test_alignables_with_too_few_hits_are_fixed_as_in_align(tmp_path):
     cols = {c: getattr(hits, c)[keep] for c in ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q",
                                                  "vertex")}
     hits = Hits(**cols)
-    cfg = AlignConfig(dofs=["Tx", "Ty"], fix=["mod00", "mod06"])
+    cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty"], fix=["mod00", "mod06"])
     res = mille.write_mille(geo, hits, tmp_path / "mp2.bin", config=cfg, double=True)
     ref = align(geo, hits, config=cfg, iterations=1)
     assert res.fixed_low_hits == ref.fixed_low_hits == ["mod03"]
@@ -406,21 +409,21 @@ def _vertex_case(name):
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 700, seed=6, kind="vertex",
                                     tracks_per_vertex=(2, 12))
         bs = {"x": 0.0, "y": 0.0, "sigma_x": 0.03, "sigma_y": 0.05} if name == "velo_beamspot" else None
-        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"], vertex=VertexOptions(max_chi2_ndf=1e6, beam_spot=bs))
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], vertex=VertexOptions(max_chi2_ndf=1e6, beam_spot=bs))
     elif name == "telescope_field_backward":
         # vertices downstream of a telescope in a field: backward tracks, reference site last
         geo = S.telescope(n_planes=7, half_size=(40.0, 40.0), field=(0.0, 1.0, 0.0))
         hits, _ = S.simulate_tracks(geo, 200, seed=3, kind="vertex", beam_spot_center=(0.5, -0.3, 180.0),
                                     beam_spot=(0.05, 0.05, 1.0), tracks_per_vertex=(2, 5), eta_range=(2.6, 3.4),
                                     backward_fraction=1.0, momentum=(1.0, 3.0))
-        cfg = AlignConfig(dofs=["Tx", "Ty"], fix=["mod00"],
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty"], fix=["mod00"],
                           vertex=VertexOptions(max_chi2_ndf=1e6, beam_spot={"x": 0.5, "y": -0.3, "sigma_x": 0.05,
                                                                              "sigma_y": 0.05}))
     elif name == "decay_mass":
         geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
         hits, _ = S.simulate_tracks(geo, 400, seed=2, kind="decay", beam_spot_center=(0, 0, -150),
                                     eta_range=(2.5, 3.2), momentum=(20, 60))
-        cfg = AlignConfig(dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
     return geo, hits, cfg
 
 
@@ -428,7 +431,7 @@ def _kfalign_vertex_acc(geo, hits, cfg, res):
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     be = LocalBackend(geo, hits, cfg.fit, vertex=cfg.vertex)
     return be.accumulate(geo, _spec_arrays(geo, geo.alignables, frames, res.parameters), len(res.parameters),
-                         res.chi2_ndf_cut, False)
+                         res.chi2_ndf_cut, False, gradient="fixed")
 
 
 @pytest.mark.parametrize("case", ["velo", "velo_beamspot", "velo_field", "telescope_field_backward", "decay_mass"])
@@ -460,7 +463,7 @@ def test_vertex_records_give_kfalign_vertex_normal_equations(tmp_path, case):
     # the vertex adds information: the single-track system differs
     single = LocalBackend(geo, hits, cfg.fit).accumulate(
         geo, _spec_arrays(geo, geo.alignables, {a.name: moves.alignable_frame(geo, a) for a in geo.alignables},
-                          res.parameters), n, res.chi2_ndf_cut, False)
+                          res.parameters), n, res.chi2_ndf_cut, False, gradient="fixed")
     assert np.abs(single["b"] - acc["b"]).max() > 1e-6 * np.abs(acc["b"]).max()
 
 

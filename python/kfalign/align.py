@@ -95,6 +95,9 @@ SPARSE_METHODS = ("ldlt", "direct", "minres")
 VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
 
 
+GRADIENTS = ("marginal", "profile", "fixed")
+
+
 @dataclass
 class AlignConfig:
     """Everything the alignment can be told (the YAML config has the same keys)."""
@@ -106,7 +109,10 @@ class AlignConfig:
     survey: list = field(default_factory=list)  # [{alignables: spec, dofs: [...], value: 0 | {dof: v}, sigma: s | {dof: s}}]
     max_iterations: int = 10
     delta_chi2_per_dof: float = 4.0
-    max_mode_chi2: float = 25.0
+    # converged only when no eigenmode of M and no parameter moves by more than its
+    # error in the last step (a weak mode, e.g. a z-scale, still moving is not converged)
+    max_mode_chi2: float = 1.0
+    max_step_sigma: float = 1.0
     # tracks above are outliers, not accumulated; None: adaptive, max(10, 5 x the median
     # chi2/ndf of the previous iteration's tracks) so that a grossly misaligned start keeps its tracks
     max_chi2_ndf: Optional[float] = None
@@ -118,6 +124,10 @@ class AlignConfig:
     # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
     sparse: Optional[bool] = None
     sparse_method: str = "ldlt"  # ldlt (sparse LDL^T, faer) | direct (sparse LU, SuperLU) | minres
+    # the gradient's treatment of the scattering (theory section 8): marginal (unbiased: the
+    # kinks move with their sensors, less the expectation of the gradient at the truth) |
+    # profile (the exact gradient of the refitted chi2) | fixed (the scattering held: biased)
+    gradient: str = "marginal"
     fit: FitOptions = field(default_factory=FitOptions)
     vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 
@@ -145,9 +155,9 @@ class AlignConfig:
             "constraints": {"fix": "fix", "lagrange": "lagrange", "survey": "survey"},
             "cuts": {"track_chi2_ndf": "max_chi2_ndf", "min_hits": "min_hits"},
             "convergence": {"max_iterations": "max_iterations", "delta_chi2_per_dof": "delta_chi2_per_dof",
-                            "max_mode_chi2": "max_mode_chi2"},
+                            "max_mode_chi2": "max_mode_chi2", "max_step_sigma": "max_step_sigma"},
             "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local",
-                       "sparse": "sparse", "method": "sparse_method"},
+                       "sparse": "sparse", "method": "sparse_method", "gradient": "gradient"},
         }
         for sec, keys in sections.items():
             sub = d.get(sec) or {}
@@ -168,6 +178,8 @@ class AlignConfig:
             setattr(c.fit, k, v)
         if int(c.max_iterations) < 1:
             raise InputError(f"{src}: convergence.max_iterations must be >= 1")
+        if c.gradient not in GRADIENTS:
+            raise InputError(f"{src}: solver.gradient must be one of {', '.join(GRADIENTS)}, got {c.gradient!r}")
         if c.sparse_method not in SPARSE_METHODS:
             raise InputError(f"{src}: solver.method must be one of {', '.join(SPARSE_METHODS)}, "
                              f"got {c.sparse_method!r}")
@@ -397,10 +409,11 @@ class LocalBackend:
         return float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
 
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                   sparse: bool = False) -> dict:
+                   sparse: bool = False, gradient: str = "marginal") -> dict:
         det = build_detector(geometry)
         return det.accumulate(*self.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local,
-                              threads=self.threads, sparse=sparse, **self.core_kw, **self.vertex_kw)
+                              threads=self.threads, sparse=sparse, gradient=gradient, **self.core_kw,
+                              **self.vertex_kw)
 
 
 def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hits, log):
@@ -420,15 +433,15 @@ def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hit
     return params
 
 
-def _accumulate(backend, geometry, spec, n_par, cut, local, sparse) -> dict:
+def _accumulate(backend, geometry, spec, n_par, cut, local, sparse, gradient="marginal") -> dict:
     if not sparse:
-        return backend.accumulate(geometry, spec, n_par, cut, local)
+        return backend.accumulate(geometry, spec, n_par, cut, local, gradient=gradient)
     import inspect
 
     if "sparse" not in inspect.signature(backend.accumulate).parameters:
         raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
                          f"({n_par} parameters); run it in one process or set solver: sparse: false")
-    return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True)
+    return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True, gradient=gradient)
 
 
 def sparse_normal_matrix(acc: dict, n_par: int):
@@ -583,13 +596,13 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             cut = max(10.0, 5.0 * median_chi2_ndf)
         spec = _spec_arrays(cur, alignables, frames, params)
         sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
-        acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse)
+        acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
         low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits, config.min_hits, log)
         if low_params is not None:
             params = low_params
             spec = _spec_arrays(cur, alignables, frames, params)
-            acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse)
+            acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the alignables of the run (the config's may replace the geometry's) define the sets and frames
         cons, surv = _constraints(geometry, geo_al, alignables, params, config, fixed)
@@ -645,8 +658,10 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             f"delta chi2 {rec['delta_chi2']:.2f} ({rec['delta_chi2'] / max(rec['n_free'], 1):.3f}/dof), "
             f"largest step {rec['largest_step']} = {rec['largest_step_over_error']:.2f} sigma, "
             f"max mode chi2 {mode_chi2:.2f}, {rec['seconds']:.1f} s")
-        converged = (sol.delta_chi2 / max(sol.n_free, 1) < config.delta_chi2_per_dof
-                     and mode_chi2 < config.max_mode_chi2)
+        step_sigma = rec["largest_step_over_error"]
+        converged = bool(sol.delta_chi2 / max(sol.n_free, 1) < config.delta_chi2_per_dof
+                         and mode_chi2 < config.max_mode_chi2
+                         and not (step_sigma >= config.max_step_sigma))
         result = AlignResult(deltas={n: v.copy() for n, v in deltas.items()}, parameters=params,
                              covariance=sol.covariance, history=history, solution=sol, converged=converged,
                              fixed_low_hits=fixed_low_hits, geometry=geo_al, nominal=nominal, frames=frames,

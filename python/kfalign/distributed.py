@@ -172,11 +172,12 @@ def _fit_part(p: _Prepared, geometry: Geometry, core_kw: dict, threads: int) -> 
 
 
 def _accumulate_part(p: _Prepared, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                     core_kw: dict, threads: int, vertex_kw: Optional[dict], sparse: bool = False) -> dict:
+                     core_kw: dict, threads: int, vertex_kw: Optional[dict], sparse: bool = False,
+                     gradient: str = "marginal") -> dict:
     det = build_detector(geometry)
     kw = {} if vertex_kw is None else {"groups": p.groups, **vertex_kw}
     return det.accumulate(*p.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local, threads=threads,
-                          sparse=sparse, **core_kw, **kw)
+                          sparse=sparse, gradient=gradient, **core_kw, **kw)
 
 
 # --------------------------------------------------------------------------
@@ -429,7 +430,7 @@ class DaskBackend:
         return float(np.median(x)) if len(x) else 1.0
 
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                   sparse: bool = False) -> dict:
+                   sparse: bool = False, gradient: str = "marginal") -> dict:
         """The summed normal equations, as LocalBackend.accumulate. sparse: M as CSR arrays
         (M_indptr, M_indices, M_data), the partitions' sparse M added in partition order."""
         spec = tuple(np.asarray(a) for a in spec)
@@ -461,7 +462,7 @@ class DaskBackend:
                     entries.setdefault(k, []).append(v)
 
         self._map_ordered(_accumulate_part, (geometry, spec, n_par, float(max_chi2_ndf), bool(local), self.core_kw,
-                                             self.threads, self._vertex_kw, bool(sparse)), "accumulate", add)
+                                             self.threads, self._vertex_kw, bool(sparse), str(gradient)), "accumulate", add)
         if sparse:
             M = tot.pop("M").tocsr()
             M.sort_indices()
