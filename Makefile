@@ -17,7 +17,7 @@ $(VPY):
 $(DEPS): $(VPY) pyproject.toml
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML tqdm matplotlib pytest pykalman scipy \
-		dask distributed uproot awkward
+		dask distributed uproot awkward "SQLAlchemy>=2,<3" "psycopg[binary]>=3.1"
 	touch $(DEPS)
 
 # maturin develop reuses target/ (a no-op rebuild takes seconds).

@@ -121,7 +121,8 @@ class AlignConfig:
     fit: FitOptions = field(default_factory=FitOptions)
     vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 
-    KEYS = ("dofs", "alignables", "constraints", "cuts", "convergence", "solver", "fit", "vertex")
+    # update: the update decision of `align --db` (kfalign.conditions.UpdatePolicy), read there
+    KEYS = ("dofs", "alignables", "constraints", "cuts", "convergence", "solver", "fit", "vertex", "update")
 
     @classmethod
     def from_dict(cls, d: dict, src: str = "config") -> "AlignConfig":
@@ -232,7 +233,10 @@ class AlignResult:
     def write(self, path) -> None:
         """The contract's constants JSON (delta, error, parameters, covariance), and beside it
         PATH.history.json: the iterations and the last eigen-analysis (for reports and --resume)."""
-        write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance)
+        from .digests import geometry_ref
+
+        write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance,
+                        geometry=geometry_ref(self.geometry))
         sol = self.solution
         eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
                  "weak_modes": list(sol.weak_modes), "dropped_modes": list(sol.dropped_modes)}

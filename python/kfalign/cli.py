@@ -1,4 +1,4 @@
-"""Command line: `kfalign simulate`, `kfalign fit`, `kfalign align`, `kfalign report`, `kfalign mille`."""
+"""Command line: `kfalign simulate`, `kfalign fit`, `kfalign align`, `kfalign report`, `kfalign mille`, `kfalign db`."""
 from __future__ import annotations
 
 import argparse
@@ -80,6 +80,15 @@ def cmd_align(a) -> int:
 
         c = read_constants(a.start)
         start = {n: [v["delta"].get(d, 0.0) for d in DOFS] for n, v in c["alignables"].items()}
+    ops = None
+    if not a.db and (a.tag or a.run is not None):
+        raise InputError("--tag and --run belong to --db (the conditions store)")
+    if a.db:  # conditions store: start from the constants in use, store the result (conditions_cli)
+        from .conditions_cli import AlignRun
+
+        ops = AlignRun(a, geo, cfg)
+        print(ops.describe_start())
+        start = start if a.start else ops.start
     bar = None
     if not a.no_progress:
         from tqdm import tqdm
@@ -118,7 +127,17 @@ def cmd_align(a) -> int:
     for w in sol.weak_modes[:3]:
         print(f"weak mode: {w}")
     print(f"wrote {a.out}" + (f" and {a.aligned_geometry}" if a.aligned_geometry else ""))
+    if ops is not None:
+        from .conditions_cli import describe_decision
+
+        print(describe_decision(ops.record(res), a.tag, a.run))
     return 0
+
+
+def _simulate(a) -> int:
+    from . import runs, scenarios
+
+    return runs.run(a) if a.runs else scenarios.run(a)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,6 +171,9 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--dask", default=None, metavar="ADDRESS",
                     help="fit and accumulate on a Dask cluster: a scheduler address, or local[:N]")
     al.add_argument("--no-progress", action="store_true")
+    from . import conditions_cli
+
+    conditions_cli.add_align_arguments(al)
     al.set_defaults(func=cmd_align)
 
     from . import mille, report, scenarios
@@ -160,7 +182,9 @@ def build_parser() -> argparse.ArgumentParser:
                                         "optionally misaligned (truth.json)")
     scenarios.add_base_arguments(s)
     scenarios.add_arguments(s)
-    s.set_defaults(func=scenarios.run)
+    s.add_argument("--runs", default=None, metavar="SPEC",
+                   help="a scenario over runs (kfalign.runs: runs, base, steps, drift): one folder of hits per run")
+    s.set_defaults(func=_simulate)
 
     r = sub.add_parser("report", help="HTML report of an alignment: residuals, constants, pulls, convergence")
     report.add_arguments(r)
@@ -169,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     mp = sub.add_parser("mille", help="write Millepede-II binary records and pede steering files")
     mille.add_arguments(mp)
     mp.set_defaults(func=mille.run)
+
+    conditions_cli.add_db_parser(sub)
     return p
 
 

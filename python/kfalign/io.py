@@ -1060,6 +1060,9 @@ def write_hits(hits: Hits, path) -> None:
 # alignment constants
 
 
+_DIGEST_RE = re.compile(r"^sha256:[0-9a-f]{64}$")
+
+
 class _ConstantsChecker:
     def __init__(self, src):
         self.src = src
@@ -1159,7 +1162,23 @@ class _ConstantsChecker:
             for i in range(n):
                 if cov[i, i] < 0:
                     self.fail(f"covariance[{i}][{i}]", f"variance of {params[i]} must be >= 0, got {_fmt(cov[i, i])}")
-        return {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov}
+        geo = doc.get("geometry")
+        if geo is not None:
+            geo = self.geometry(geo)
+        return {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov,
+                "geometry": geo}
+
+    def geometry(self, g) -> dict:
+        """The optional ``geometry`` key: {name, digest} of the nominal geometry the constants belong to."""
+        if not isinstance(g, dict):
+            self.fail("geometry", f"must be a mapping {{name, digest}}, got {_typename(g)} {_short(g)}")
+        dig = g.get("digest")
+        if not isinstance(dig, str) or not _DIGEST_RE.match(dig):
+            self.fail("geometry.digest", f"must be 'sha256:' and 64 hex digits, got {_short(dig)}")
+        name = g.get("name")
+        if name is not None and not isinstance(name, str):
+            self.fail("geometry.name", f"must be a string, got {_typename(name)} {_short(name)}")
+        return {"name": name, "digest": dig}
 
 
 def read_constants(path) -> dict:
@@ -1188,12 +1207,13 @@ def _dof_values(where, x, path):
     return dict(zip(DOFS, (float(v) for v in arr)))
 
 
-def write_constants(path, alignables: dict, parameters=None, covariance=None) -> None:
+def write_constants(path, alignables: dict, parameters=None, covariance=None, geometry=None) -> None:
     """Write alignment constants (JSON), atomically (temporary file + os.replace).
 
     ``alignables``: {name: {"delta": {dof: value} or 6 values, "error": likewise
     or None/absent}}. The data are validated as read_constants would, so what is
     written can be read back; every dof is written (missing ones as 0).
+    ``geometry``: optional {name, digest} of the nominal geometry (kfalign.digests).
     """
     src = str(path)
     al = {}
@@ -1210,6 +1230,8 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None) ->
         doc["parameters"] = [str(p) for p in parameters]
     if covariance is not None:
         doc["covariance"] = np.asarray(covariance, dtype=np.float64).tolist()
+    if geometry is not None:
+        doc["geometry"] = geometry
     checked = _ConstantsChecker(src).check(doc)
     out = {
         "format": CONSTANTS_FORMAT,
@@ -1222,5 +1244,7 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None) ->
         out["parameters"] = checked["parameters"]
     if checked["covariance"] is not None:
         out["covariance"] = checked["covariance"].tolist()
+    if checked["geometry"] is not None:
+        out["geometry"] = {k: v for k, v in checked["geometry"].items() if v is not None}
     text = _json_pretty(out) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode("utf-8")))

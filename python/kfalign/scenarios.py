@@ -245,6 +245,25 @@ def module_alignables(geometry: Geometry) -> list:
     return groups
 
 
+_HALF_RE = re.compile(r"^(?P<half>[LR])[0-9]")
+
+
+def half_alignables(geometry: Geometry) -> list:
+    """The two VELO halves as alignables "Left" (modules named L..) and "Right" (R..), frame
+    global: origin at the mean position of the half's sensors, global axes."""
+    halves = {"L": [], "R": []}
+    for m in geometry.modules:
+        mt = _HALF_RE.match(m.name or "")
+        if mt is None:
+            raise InputError(f"--alignables halves: module {m.id} ({m.name!r}) is not named L.. or R.. "
+                             "(a VELO-like detector's halves)")
+        halves[mt.group("half")].append(m.id)
+    if not halves["L"] or not halves["R"]:
+        raise InputError("--alignables halves: the detector needs modules named L.. and R..")
+    return [Alignable(name="Left", modules=halves["L"], frame="global"),
+            Alignable(name="Right", modules=halves["R"], frame="global")]
+
+
 def with_alignables(geometry: Geometry, which: Optional[str]) -> Geometry:
     """A copy of ``geometry`` with its alignables replaced: "sensors" (one per module
     plane, local frame: the contract's default), "modules" (module_alignables), or None
@@ -257,8 +276,10 @@ def with_alignables(geometry: Geometry, which: Optional[str]) -> Geometry:
         als = default_alignables(geometry.modules)
     elif which == "modules":
         als = module_alignables(geometry)
+    elif which == "halves":
+        als = half_alignables(geometry)
     else:
-        raise InputError(f"--alignables: expected 'modules' or 'sensors', got {which!r}")
+        raise InputError(f"--alignables: expected 'modules', 'sensors' or 'halves', got {which!r}")
     g = copy.deepcopy(geometry)
     old = {a.name: a for a in geometry.alignables}
     owner = {}
@@ -330,9 +351,10 @@ def add_arguments(parser) -> None:
                              "e.g. \"{random: {Tx: 0.02, Ty: 0.02}, exclude: [mod00]}\"")
     parser.add_argument("--misalign-seed", type=int, default=None,
                         help="seed of the random scenarios (default: derived from --seed)")
-    parser.add_argument("--alignables", choices=("modules", "sensors"), default=None,
+    parser.add_argument("--alignables", choices=("modules", "sensors", "halves"), default=None,
                         help="modules: one alignable per module (VELO: R and phi sensors together, global frame); "
-                             "sensors: one per sensor plane (default: the detector's own alignables)")
+                             "sensors: one per sensor plane; halves: the VELO halves Left and Right "
+                             "(default: the detector's own alignables)")
     parser.add_argument("--tracks-per-vertex", default=None, metavar="N|LO,HI",
                         help="tracks per primary vertex, fixed or uniform in LO..HI (kind vertex; default 5,20)")
     parser.add_argument("--vertices-per-event", type=int, default=None,
