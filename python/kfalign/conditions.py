@@ -644,7 +644,7 @@ class ConditionsStore:
 
     def put(self, tag: str, run: int, constants: dict, deploy: bool = True, until: Optional[int] = None,
             geometry: Optional[dict] = None, provenance: Optional[dict] = None, decision: Optional[dict] = None,
-            src: str = "constants", _fail_after_payload: bool = False) -> Entry:
+            src: str = "constants", _after_payload=None) -> Entry:
         """Store ``constants`` (read_constants' dict) for ``tag`` made for ``run``; with ``deploy``
         as the IOV [run, until] (until None: open, closing the open IOV before it).
 
@@ -706,8 +706,8 @@ class ConditionsStore:
                 chi2=prov.get("chi2"), ndf=prov.get("ndf"), tracks=prov.get("tracks"), seconds=prov.get("seconds"),
                 decision=None if decision is None else json.dumps(decision, default=float),
                 deployed=bool(deploy), created_at=now)).inserted_primary_key[0]
-            if _fail_after_payload:  # tests: a write that dies halfway
-                raise RuntimeError("simulated failure in the middle of a put")
+            if _after_payload is not None:  # tests: a write that fails or is killed halfway
+                _after_payload()
             if deploy:
                 if to_close is not None:
                     conn.execute(i.update().where(i.c.id == to_close).values(last_run=run - 1))

@@ -212,7 +212,12 @@ def cmd_history(a) -> int:
                     print(f"    {p[0] + '.' + p[1]:24s} {_cell(*r['values'][p], p[1])}")
     if a.plot:
         _refuse_overwrite(a.plot, [_db_path(a.db)], "--plot")
-        plot_history(entries, sets, a.plot, title=f"tag {a.tag}")
+        truth = None
+        if a.truth:
+            from .runs import read_truths
+
+            truth = read_truths(a.truth)
+        plot_history(entries, sets, a.plot, title=f"tag {a.tag}", truth=truth)
         print(f"wrote {a.plot}")
     return 0
 
@@ -269,7 +274,7 @@ def plot_history(entries, sets, path, title="", truth=None) -> None:
                 if xs:
                     ax.plot(xs, ys, "-", color=col, lw=1.0, alpha=0.7)
                 if truth:
-                    tr = sorted(truth)
+                    tr = [r for r in sorted(truth) if n in truth[r]]
                     ax.plot(tr, [s * truth[r][n][DOFS.index(dof)] for r in tr], "x", color=col, ms=6, alpha=0.8,
                             label=f"{n} truth" if k == 0 else None)
             ax.set_xlabel("run")
@@ -373,6 +378,8 @@ def add_db_parser(sub) -> None:
                    help="an alignable set: names or glob patterns, comma-separated; repeat for several sets "
                         "(one row of plots each; default: all)")
     h.add_argument("--plot", default=None, metavar="FILE", help="PNG: each dof against run with error bars")
+    h.add_argument("--truth", default=None, metavar="RUNS_JSON",
+                   help="the runs.json of `kfalign simulate --runs`: the true deltas on the plot")
     h.set_defaults(func=cmd_history)
 
     d = dsub.add_parser("diff", help="per-alignable differences between the constants of two runs, in units of "

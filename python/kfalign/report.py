@@ -567,14 +567,15 @@ def _fmt(x, scale=1.0, digits=3) -> str:
 
 
 def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report", max_tracks=None,
-                config=None, threads=None) -> str:
+                config=None, threads=None, extra=None) -> str:
     """Write out_dir/index.html (with its PNGs and summary.json); returns the path of index.html.
 
     geometry: a Geometry or a geometry file (the NOMINAL geometry); hits: a Hits or a
     Parquet file; constants_path: the alignment's constants file; truth_path:
     optional true deltas (a constants file, errors not needed); max_tracks: fit only
     the first N tracks; config: the align config (a path or an AlignConfig) whose
-    alignables replace the geometry's, when the alignment used one.
+    alignables replace the geometry's, when the alignment used one. extra: (html, [png],
+    summary) of a further section (the conditions of `report --db`, conditions_cli).
     """
     from .fit import fit
     from .io import read_constants, read_geometry, read_hits
@@ -671,16 +672,18 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
         "vertices": None if verts is None else {"n": int(len(verts[0])), "status": verts[2]},
         "plots": plots, "skipped": skipped,
     }
+    if extra is not None:
+        summary["conditions"] = extra[2]
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     path = os.path.join(out_dir, "index.html")
     weak = list(eigen.get("weak_modes") or [])
     with open(path, "w", encoding="utf-8") as f:
-        f.write(_html(summary, rows, weak, time.perf_counter() - t0))
+        f.write(_html(summary, rows, weak, time.perf_counter() - t0, extra[0] if extra else ""))
     return path
 
 
-def _html(s, rows, weak, seconds) -> str:
+def _html(s, rows, weak, seconds, extra="") -> str:
     e = html.escape
     out = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'><title>kfalign alignment report</title>",
            "<style>body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}"
@@ -728,6 +731,8 @@ def _html(s, rows, weak, seconds) -> str:
         if name == "eigenvalues.png" and weak:
             out.append("<p>Weakest modes:</p><ul id='weak-modes'>"
                        + "".join(f"<li><code>{e(w)}</code></li>" for w in weak) + "</ul>")
+    if extra:
+        out.append(extra)
     if s["skipped"]:
         out.append("<h2>Skipped</h2><ul id='skipped'>" + "".join(f"<li>{e(x)}</li>" for x in s["skipped"]) + "</ul>")
     out.append(f"<p class='note'>Made by kfalign report in {seconds:.1f} s.</p></body></html>")
@@ -740,20 +745,40 @@ def _html(s, rows, weak, seconds) -> str:
 
 def add_arguments(parser) -> None:
     """The options of `kfalign report`."""
-    parser.add_argument("--geometry", required=True, help="the NOMINAL geometry the alignment started from")
-    parser.add_argument("--hits", required=True, help="hits table (Parquet)")
-    parser.add_argument("--constants", required=True,
+    parser.add_argument("--geometry", default=None, help="the NOMINAL geometry the alignment started from")
+    parser.add_argument("--hits", default=None, help="hits table (Parquet)")
+    parser.add_argument("--constants", default=None,
                         help="constants of kfalign align (its .history.json and .vertices.parquet are used if present)")
     parser.add_argument("--truth", default=None, help="true deltas (constants JSON, e.g. simulate's truth.json)")
     parser.add_argument("--out", required=True, help="report folder: index.html, PNGs, summary.json")
     parser.add_argument("--config", default=None, help="the align --config, if it defined the alignables")
     parser.add_argument("--max-tracks", type=int, default=None, help="fit only the first N tracks (default all)")
     parser.add_argument("--threads", type=int, default=None, help="worker threads of the fits (default all cores)")
+    parser.add_argument("--db", default=None, metavar="URL",
+                        help="conditions store: add the trend plots and the deployed updates of --tag "
+                             "(alone, without --geometry/--hits/--constants: a conditions report)")
+    parser.add_argument("--tag", default=None, help="tag in --db")
 
 
 def run(args) -> int:
+    have = [args.geometry, args.hits, args.constants]
+    if args.db or args.tag:
+        if not (args.db and args.tag):
+            raise InputError("kfalign report: --db and --tag go together")
+        from . import conditions_cli
+
+        if not any(have):
+            path = conditions_cli.conditions_page(args.db, args.tag, args.out)
+            print(f"conditions of tag {args.tag!r} -> {path}")
+            return 0
+    if not all(have):
+        raise InputError("kfalign report: needs --geometry, --hits and --constants (or --db and --tag)")
+    extra = None
+    if args.db:
+        os.makedirs(args.out, exist_ok=True)
+        extra = conditions_cli.report_section(args.db, args.tag, args.out)
     path = make_report(args.geometry, args.hits, args.constants, truth_path=args.truth, out_dir=args.out,
-                       max_tracks=args.max_tracks, config=args.config, threads=args.threads)
+                       max_tracks=args.max_tracks, config=args.config, threads=args.threads, extra=extra)
     with open(os.path.join(args.out, "summary.json")) as f:
         s = json.load(f)
     print(f"chi2/ndf {s['chi2_ndf_before']:.4g} before, {s['chi2_ndf_after']:.4g} after alignment "

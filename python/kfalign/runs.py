@@ -8,11 +8,14 @@ sum of scenarios (kfalign.scenarios; each one a mapping such as
     base: {random: {Tx: 0.005}}   # every run (optional)
     steps:                        # added from that run on (optional)
       6: {halves: {alignables: "R*", T: [0.008, 0, 0]}}
-    drift:                        # added (run - first) times: a linear drift (optional)
-      halves: {alignables: "R*", T: [0.0002, 0, 0]}
+    drift:                        # a linear drift (optional; or a list of such entries)
+      from: 7                     # first run that moves (default first + 1)
+      to: 12                      # last run that moves (default last)
+      halves: {alignables: "R*", T: [0.002, 0, 0]}   # the motion per run
 
-truth(run) = base + sum of the steps at runs <= run + (run - first) x drift (a
-small-motion superposition, moves.add_deltas). Random scenarios draw with the
+truth(run) = base + the steps at runs <= run + n x each drift, n = the number of
+runs from `from` to min(run, to) (0 before `from`): a small-motion superposition
+(moves.add_deltas). Random scenarios draw with the
 misalignment seed (each section its own stream), so every run sees the same
 random part. The tracks of run r are simulated with the seed (seed, r).
 
@@ -72,11 +75,22 @@ def load_runs_spec(text_or_path) -> tuple:
         if not first <= rk <= last:
             raise InputError(f"{src}: steps: run {rk} is outside runs [{first}, {last}]")
         st[rk] = v
-    for k in ("base", "drift"):
-        if spec.get(k) is not None and not isinstance(spec[k], Mapping):
-            raise InputError(f"{src}: {k}: must be a mapping of scenarios")
-    return {"first": first, "last": last, "base": spec.get("base") or {}, "steps": st,
-            "drift": spec.get("drift") or {}}, src
+    if spec.get("base") is not None and not isinstance(spec["base"], Mapping):
+        raise InputError(f"{src}: base: must be a mapping of scenarios")
+    d = spec.get("drift") or []
+    d = [d] if isinstance(d, Mapping) else d
+    if not isinstance(d, list) or not all(isinstance(x, Mapping) for x in d):
+        raise InputError(f"{src}: drift: must be a mapping (from, to and scenarios) or a list of them")
+    drifts = []
+    for k, x in enumerate(d):
+        w = f"{src}: drift" + (f"[{k}]" if isinstance(spec.get("drift"), list) else "")
+        a, b = x.get("from", first + 1), x.get("to", last)
+        if not all(isinstance(v, int) and not isinstance(v, bool) for v in (a, b)) or not first <= a <= b <= last:
+            raise InputError(f"{w}: from/to must be run numbers with {first} <= from <= to <= {last}, "
+                             f"got from {a!r}, to {b!r}")
+        drifts.append({"from": a, "to": b, "scenario": {kk: v for kk, v in x.items() if kk not in ("from", "to")},
+                       "where": w})
+    return {"first": first, "last": last, "base": spec.get("base") or {}, "steps": st, "drifts": drifts}, src
 
 
 def _seed(*k) -> int:
@@ -89,12 +103,14 @@ def run_truths(geometry, spec: dict, seed: int = 0, source: str = "--runs") -> d
 
     first, last = spec["first"], spec["last"]
     base = misalign(geometry, spec["base"], seed=_seed(seed, 0), source=f"{source}: base")
-    drift = misalign(geometry, spec["drift"], seed=_seed(seed, 1), source=f"{source}: drift")
+    drifts = [(x["from"], x["to"], misalign(geometry, x["scenario"], seed=_seed(seed, 1, k), source=x["where"]))
+              for k, x in enumerate(spec["drifts"])]
     steps = {r: misalign(geometry, s, seed=_seed(seed, 2, r), source=f"{source}: steps.{r}")
              for r, s in sorted(spec["steps"].items())}
     out = {}
     for r in range(first, last + 1):
-        parts = [base, {n: (r - first) * v for n, v in drift.items()}] + [s for k, s in steps.items() if k <= r]
+        parts = [base] + [{n: max(0, min(r, b) - a + 1) * v for n, v in dd.items()} for a, b, dd in drifts]
+        parts += [s for k, s in steps.items() if k <= r]
         out[r] = moves.add_deltas(*parts)
     return out
 
@@ -132,8 +148,11 @@ def simulate_runs(geometry, spec: dict, n_tracks: int, out: str, seed: int = 0, 
 
 def read_truths(path) -> dict:
     """run -> {alignable: (6,) array} from a runs.json."""
-    with open(path) as f:
-        doc = json.load(f)
+    from .io import _load_document
+
+    doc = _load_document(path)
+    if not isinstance(doc, dict) or not isinstance(doc.get("truth"), dict):
+        raise InputError(f"{path}: not a runs.json of kfalign simulate --runs (no 'truth' mapping)")
     return {int(r): {n: np.array([v[d] for d in DOFS]) for n, v in t.items()} for r, t in doc["truth"].items()}
 
 
