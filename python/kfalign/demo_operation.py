@@ -32,15 +32,17 @@ SCENARIO = {
     "steps": {16: {"halves": {"alignables": "Right", "T": [0.0, 0.005, 0.0]}}},
 }
 
-CONFIG = {
-    "dofs": ["Tx", "Ty", "Rz"],
-    "constraints": {"fix": ["Left"]},
-    "update": {
-        "max_chi2_ndf": None,
-        "dofs": [{"alignables": "Right", "dofs": ["Tx", "Ty"], "limit": LIMIT},
-                 {"alignables": "Right", "dofs": ["Rz"], "sigma": 5}],
-    },
-}
+def config(limit: float = LIMIT) -> dict:
+    """The align config of every run, with its update rule (limit in mm on the right half's Tx, Ty)."""
+    return {
+        "dofs": ["Tx", "Ty", "Rz"],
+        "constraints": {"fix": ["Left"]},
+        "update": {
+            "max_chi2_ndf": None,
+            "dofs": [{"alignables": "Right", "dofs": ["Tx", "Ty"], "limit": float(limit)},
+                     {"alignables": "Right", "dofs": ["Rz"], "sigma": 5}],
+        },
+    }
 
 
 def expected_deployments(truths: dict, limit: float = LIMIT, dofs=("Tx", "Ty"), alignable="Right") -> list:
@@ -81,8 +83,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenario", default=None, help="a runs scenario file instead of the built-in drift")
     ap.add_argument("--db", default=None, help="store URL (default OUT/conditions.sqlite)")
+    ap.add_argument("--limit", type=float, default=1e3 * LIMIT, help="deployment limit on Tx, Ty in um (default 3)")
     ap.add_argument("--threads", type=int, default=None)
     a = ap.parse_args(argv)
+    limit = 1e-3 * a.limit
     t0 = time.perf_counter()
     os.makedirs(a.out, exist_ok=True)
     scen = a.scenario
@@ -92,7 +96,7 @@ def main(argv=None) -> int:
             yaml.safe_dump(SCENARIO, f, sort_keys=False)
     cfg = os.path.join(a.out, "align.yaml")
     with open(cfg, "w") as f:
-        yaml.safe_dump(CONFIG, f, sort_keys=False)
+        yaml.safe_dump(config(limit), f, sort_keys=False)
     db = a.db or os.path.join(a.out, "conditions.sqlite")
     if a.db is None and os.path.exists(db):
         os.remove(db)  # a fresh store for every demo run
@@ -132,9 +136,9 @@ def main(argv=None) -> int:
               f"{1e3 * c['delta']['Ty']:7.2f} +-{1e3 * c['error']['Ty']:5.2f} {1e3 * ch.get('Right.Tx', 0.0):9.2f} "
               f"{1e3 * ch.get('Right.Ty', 0.0):9.2f} {dec['chi2_ndf']:8.1f}  {what}")
     deployed = [r for r in sorted(entries) if entries[r].deployed]
-    expected = expected_deployments(truths)
+    expected = expected_deployments(truths, limit)
     print(f"\ndeployed updates at runs {', '.join(map(str, deployed))}; "
-          f"runs where the true drift since the last update exceeds {1e3 * LIMIT:g} um: "
+          f"runs where the true drift since the last update exceeds {a.limit:g} um: "
           f"{', '.join(map(str, expected))} ({'the same' if deployed == expected else 'DIFFERENT'})")
     plot = os.path.join(a.out, "history.png")
     rj = os.path.join(a.out, "runs.json")
