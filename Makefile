@@ -9,7 +9,7 @@ DEPS := $(VENV)/.deps-stamp
 EXT := $(VENV)/.ext-stamp
 RUST_SRC := $(wildcard src/*.rs) Cargo.toml pyproject.toml
 
-.PHONY: test demo bench bench-large build rust-test py-test clean
+.PHONY: test demo demo-ops bench bench-large build rust-test py-test clean
 
 $(VPY):
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,10 @@ test: build rust-test py-test
 demo: build
 	$(VPY) -m kfalign.demo --out demo-out
 
+# Alignment as an operation: 20 runs of a drifting VELO half aligned into a conditions store.
+demo-ops: build
+	$(VPY) -m kfalign.demo_operation --out ops-out
+
 # Figures, not tests (benchmarks/README.md). bench_acts needs `.venv/bin/pip install
 # pyacts` and says so otherwise; the 20 000-module tracker takes minutes: bench-large.
 bench: build
@@ -51,4 +55,4 @@ bench-large: build
 	$(VPY) benchmarks/bench_large.py
 
 clean:
-	rm -rf $(VENV) target demo-out
+	rm -rf $(VENV) target demo-out ops-out

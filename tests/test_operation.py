@@ -177,3 +177,13 @@ def test_report_with_db(two_runs, tmp_path, capsys):
     assert "--db and --tag go together" in capsys.readouterr().err
     assert main(["report", "--out", str(tmp_path / "r3")]) == 2
     assert "needs --geometry, --hits and --constants" in capsys.readouterr().err
+
+
+def test_example_files_are_the_demos():
+    """docs/conditions.md runs the demo by hand with these files: they must be the demo's own."""
+    from kfalign.io import _load_document
+
+    ex = os.path.join(os.path.dirname(__file__), "..", "examples")
+    assert _load_document(os.path.join(ex, "drift-runs.yaml")) == demo_operation.SCENARIO
+    assert _load_document(os.path.join(ex, "align-ops.yaml")) == demo_operation.config()
+    assert C.UpdatePolicy.from_config(os.path.join(ex, "align-ops.yaml")).dofs[0]["limit"]["Tx"] == 0.003

@@ -286,7 +286,7 @@ def test_simulate_options_and_errors(tmp_path):
     assert (a.misalign, a.alignables, a.tracks_per_vertex, a.vertices_per_event, a.misalign_seed) == \
         ("random: {Tx: 1}", "sensors", "5,20", 2, 3)
     with pytest.raises(SystemExit):
-        p.parse_args(["--out", "x", "--alignables", "halves"])
+        p.parse_args(["--out", "x", "--alignables", "stations"])
     cases = [
         (["--detector", "nosuch"], "nosuch"),
         (["--kind", "cosmic"], "cosmic"),

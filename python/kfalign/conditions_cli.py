@@ -275,8 +275,8 @@ def plot_history(entries, sets, path, title="", truth=None) -> None:
                     ax.plot(xs, ys, "-", color=col, lw=1.0, alpha=0.7)
                 if truth:
                     tr = [r for r in sorted(truth) if n in truth[r]]
-                    ax.plot(tr, [s * truth[r][n][DOFS.index(dof)] for r in tr], "x", color=col, ms=6, alpha=0.8,
-                            label=f"{n} truth" if k == 0 else None)
+                    ax.plot(tr, [s * truth[r][n][DOFS.index(dof)] for r in tr], "x", color="k", ms=6, alpha=0.7,
+                            label="truth" if k == 0 else None)
             ax.set_xlabel("run")
             ax.set_ylabel(f"{dof} ({unit})")
             ax.set_title(f"{label}: {dof}", fontsize=10)

@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     print()
     print(f"{'run':>3s} {'true Tx':>8s} {'true Ty':>8s} {'fitted Tx':>15s} {'fitted Ty':>15s} "
           f"{'change Tx':>9s} {'change Ty':>9s} {'chi2/ndf':>8s}  decision")
-    print(f"{'':3s} {'(um)':>8s} {'(um)':>8s} {'(um)':>15s} {'(um)':>15s} {'(um)':>9s} {'(um)':>9s}")
+    print(f"{'':3s} {'(um)':>8s} {'(um)':>8s} {'(um)':>15s} {'(um)':>15s} {'(um)':>9s} {'(um)':>9s} {'(change)':>8s}")
     for r in sorted(truths):
         e = entries[r]
         t = truths[r]["Right"]
