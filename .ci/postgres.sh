@@ -3,7 +3,7 @@
 # temporary folder (no TCP port), exports KFALIGN_TEST_PG_URL and stops the server
 # and removes the folder when the calling shell exits. Run as root, the server runs
 # as the user postgres (initdb refuses root).
-kfalign_pg_bin() { ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1; }
+kfalign_pg_bin() { ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1 || true; }
 if [ -z "$(kfalign_pg_bin)" ]; then
     echo "postgres.sh: installing Debian's postgresql"
     apt-get update -q >/dev/null

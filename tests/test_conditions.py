@@ -397,6 +397,8 @@ def test_decision_named_dofs_sigma_and_limit():
     assert d["deploy"] and d["reasons"] == ["B.Tx: |change| 0.0055 > limit 0.005"]
     assert {x["parameter"] for x in d["named"]} == {"B.Tx", "B.Ty"}
     assert not C.decide(old, new, pol([{"alignables": "B", "limit": 0.006}]))["deploy"]
+    typo = C.decide(old, new, pol([{"alignables": "Bee", "limit": 1e-9}]))
+    assert not typo["deploy"] and "update.dofs[0] (Bee: " in typo["warnings"][0]
     assert not C.decide(old, new, pol([{"alignables": "B", "limit": {"Tx": 0.006, "Ty": 1e-6}}]))["deploy"]
     # the unnamed 20-sigma move of A.Ty only counts through a named rule or the chi2
     assert C.decide(old, new, pol([{"alignables": "*", "dofs": ["Ty"], "sigma": 10}]))["deploy"]

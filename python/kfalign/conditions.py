@@ -267,10 +267,13 @@ def decide(old: Optional[dict], new: dict, policy: Optional[UpdatePolicy] = None
         reasons.append(f"chi2/ndf {chi2_ndf:.4g} > {policy.max_chi2_ndf:.4g} (ndf {ndf})")
     pulls = [(f"{a}.{d}", dv / e) for a, d, dv, e in changes if e > 0]
     imax = int(np.argmax([abs(p) for _, p in pulls])) if pulls else None
-    named = []
+    named, warnings = [], []
     names = list(dict.fromkeys(a for a, _, _, _ in changes))
     by = {(a, d): (dv, e) for a, d, dv, e in changes}
     for k, rule in enumerate(policy.dofs):
+        if not any((a, d) in by for a in _match(names, rule["alignables"]) for d in rule["dofs"]):
+            warnings.append(f"update.dofs[{k}] ({rule['alignables']}: {', '.join(rule['dofs'])}) names no free "
+                            "parameter of the new constants")
         for a in _match(names, rule["alignables"]):
             for d in rule["dofs"]:
                 if (a, d) not in by:
@@ -288,7 +291,7 @@ def decide(old: Optional[dict], new: dict, policy: Optional[UpdatePolicy] = None
                 named.append(rec)
     return {"deploy": bool(reasons), "reasons": reasons, "chi2": chi2, "ndf": ndf, "chi2_ndf": chi2_ndf,
             "max_pull": None if imax is None else {"parameter": pulls[imax][0], "pull": pulls[imax][1]},
-            "named": named, "policy": policy.to_dict()}
+            "named": named, "warnings": warnings, "policy": policy.to_dict()}
 
 
 # --------------------------------------------------------------------------------------
@@ -483,8 +486,8 @@ class ConditionsStore:
                 conn.execute(self.t_meta.update().where(self.t_meta.c.key == "schema_version")
                              .values(value=str(v)))
 
-        try:
-            with self.engine.connect().execution_options(kfalign_write=True) as conn:
+        try:  # opening a store that must exist reads only (a read-only SQLite file opens)
+            with self.engine.connect().execution_options(kfalign_write=create) as conn:
                 with conn.begin():
                     init(conn)
         except InputError:

@@ -474,6 +474,11 @@ class AlignRun:
 
 
 def describe_decision(dec, tag, run) -> str:
+    warn = "".join(f"\nwarning: {w}" for w in dec.get("warnings") or [])
+    return _describe_decision(dec, tag, run) + warn
+
+
+def _describe_decision(dec, tag, run) -> str:
     figs = f"chi2 {dec['chi2']:.4g} / ndf {dec['ndf']}"
     if dec.get("max_pull"):
         figs += f", largest change {dec['max_pull']['parameter']} = {dec['max_pull']['pull']:.2f} sigma"

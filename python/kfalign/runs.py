@@ -48,7 +48,11 @@ def load_runs_spec(text_or_path) -> tuple:
     """(spec, source) from a file or inline YAML, checked: runs, base, steps, drift."""
     from .scenarios import load_spec
 
-    spec, src = load_spec(text_or_path)
+    try:
+        spec, src = load_spec(text_or_path)
+    except InputError as e:
+        raise InputError(str(e).replace("--misalign", "--runs", 1)) from None
+    src = "--runs" if src == "--misalign" else src
     bad = [k for k in spec if k not in _KEYS]
     if bad:
         raise InputError(f"{src}: unknown key(s) {bad}; a runs scenario has {', '.join(_KEYS)}")
