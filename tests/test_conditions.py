@@ -210,12 +210,14 @@ def test_killed_writer_leaves_nothing(url, tmp_path):
 
 
 _WRITER = textwrap.dedent("""
-    import json, sys, time
+    import json, os, sys, time
     sys.path.insert(0, sys.argv[1])
     from kfalign import conditions as C
     from kfalign.errors import InputError
-    url, who, start_at, n = sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), int(sys.argv[5])
-    while time.time() < start_at:
+    url, who, sync, n = sys.argv[2], int(sys.argv[3]), sys.argv[4], int(sys.argv[5])
+    open(f"{sync}.ready{who}", "w").close()     # imported: wait for the other process
+    t0 = time.time()
+    while not os.path.exists(f"{sync}.go") and time.time() - t0 < 120:
         time.sleep(0.001)
     s = C.open_store(url)   # both processes may create the schema at once
     done = {"shared": [], "refused": [], "own": []}
@@ -238,13 +240,18 @@ _WRITER = textwrap.dedent("""
 """)
 
 
-def test_two_processes_write_at_once(url):
+def test_two_processes_write_at_once(url, tmp_path):
     """Two processes create the store and write to one tag (and one each) at the same time:
     no overlapping IOVs, no half entries, every successful put is there and nothing else."""
     n = 25
-    start_at = time.time() + 1.5
-    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, PY, url, str(who), str(start_at), str(n)],
+    sync = str(tmp_path / "sync")
+    procs = [subprocess.Popen([sys.executable, "-c", _WRITER, PY, url, str(who), sync, str(n)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for who in (0, 1)]
+    t0 = time.time()
+    while not all(os.path.exists(f"{sync}.ready{w}") for w in (0, 1)):
+        assert all(p.poll() is None for p in procs) and time.time() - t0 < 120
+        time.sleep(0.01)
+    open(f"{sync}.go", "w").close()  # both start at once, the store not yet created
     results = []
     for p in procs:
         out, err = p.communicate(timeout=300)
