@@ -350,8 +350,8 @@ def add_db_parser(sub) -> None:
     url_help = "SQLAlchemy URL (postgresql+psycopg://...) or a path (SQLite file)"
 
     p = dsub.add_parser("put", help="store a constants file as a new IOV [SINCE, open) (or [SINCE, UNTIL])")
-    p.add_argument("--db", required=True, help=url_help + "; created if missing")
-    p.add_argument("--tag", required=True)
+    p.add_argument("--db", required=True, metavar="URL", help=url_help + "; created if missing")
+    p.add_argument("--tag", required=True, help="the tag: one series of constants with its IOVs")
     p.add_argument("--since", required=True, type=_run_arg, help="first run of the IOV")
     p.add_argument("--until", type=_run_arg, default=None, help="last run (default: open, closing the previous IOV)")
     p.add_argument("--geometry", default=None,
@@ -360,20 +360,20 @@ def add_db_parser(sub) -> None:
     p.set_defaults(func=cmd_put)
 
     g = dsub.add_parser("get", help="write the constants valid for a run")
-    g.add_argument("--db", required=True, help=url_help)
-    g.add_argument("--tag", required=True)
+    g.add_argument("--db", required=True, metavar="URL", help=url_help)
+    g.add_argument("--tag", required=True, help="the tag: one series of constants with its IOVs")
     g.add_argument("--run", required=True, type=_run_arg)
     g.add_argument("--out", required=True, help="constants file to write")
     g.set_defaults(func=cmd_get)
 
     li = dsub.add_parser("list", help="the tags, their geometry and IOVs")
-    li.add_argument("--db", required=True, help=url_help)
+    li.add_argument("--db", required=True, metavar="URL", help=url_help)
     li.add_argument("--tag", default=None, help="only this tag, with all its IOVs")
     li.set_defaults(func=cmd_list)
 
     h = dsub.add_parser("history", help="every entry of a tag (deployed or not), optionally plotted")
-    h.add_argument("--db", required=True, help=url_help)
-    h.add_argument("--tag", required=True)
+    h.add_argument("--db", required=True, metavar="URL", help=url_help)
+    h.add_argument("--tag", required=True, help="the tag: one series of constants with its IOVs")
     h.add_argument("--alignables", action="append", default=None, metavar="SEL",
                    help="an alignable set: names or glob patterns, comma-separated; repeat for several sets "
                         "(one row of plots each; default: all)")
@@ -384,8 +384,8 @@ def add_db_parser(sub) -> None:
 
     d = dsub.add_parser("diff", help="per-alignable differences between the constants of two runs, in units of "
                                      "their errors")
-    d.add_argument("--db", required=True, help=url_help)
-    d.add_argument("--tag", required=True)
+    d.add_argument("--db", required=True, metavar="URL", help=url_help)
+    d.add_argument("--tag", required=True, help="the tag: one series of constants with its IOVs")
     d.add_argument("--runs", required=True, nargs=2, type=_run_arg, metavar=("R1", "R2"))
     d.set_defaults(func=cmd_diff)
 
