@@ -292,6 +292,10 @@ def test_schema_version_checked(tmp_path):
         c.execute(sa.text("UPDATE kfalign_meta SET value = '99' WHERE key = 'schema_version'"))
     with pytest.raises(InputError, match="schema version 99 is newer"):
         C.open_store(p)
+    with eng.begin() as c:
+        c.execute(sa.text("UPDATE kfalign_meta SET value = '0' WHERE key = 'schema_version'"))
+    with pytest.raises(InputError, match="schema version 0 has no migration to 1"):
+        C.open_store(p)
     other = tmp_path / "other.sqlite"
     with sa.create_engine(f"sqlite:///{other}").begin() as c:
         c.execute(sa.text("CREATE TABLE kfalign_iov (x int)"))
@@ -475,3 +479,29 @@ def test_geometry_digest(tmp_path):
     h = copy.deepcopy(g)
     h.alignables = h.alignables[:-1]
     assert geometry_digest(h) != d
+
+
+def test_migration_runs_at_open(tmp_path, monkeypatch):
+    """An older store is migrated step by step when opened (and its version updated)."""
+    import sqlalchemy as sa
+
+    p = tmp_path / "c.sqlite"
+    s = C.open_store(p)
+    s.put("T", 1, constants(0.01))
+    s.close()
+    ran = []
+
+    def v1_to_v2(conn):
+        conn.execute(sa.text("ALTER TABLE kfalign_payload ADD COLUMN note TEXT"))
+        ran.append(1)
+
+    monkeypatch.setattr(C, "SCHEMA_VERSION", 2)
+    monkeypatch.setitem(C.MIGRATIONS, 1, v1_to_v2)
+    s = C.open_store(p)
+    assert ran == [1] and s.get("T", 1).constants["alignables"]["A"]["delta"]["Tx"] == 0.01
+    s.close()
+    with sa.create_engine(f"sqlite:///{p}").connect() as c:
+        assert c.execute(sa.text("SELECT value FROM kfalign_meta WHERE key = 'schema_version'")).scalar() == "2"
+        assert "note" in [col["name"] for col in sa.inspect(c).get_columns("kfalign_payload")]
+    C.open_store(p).close()
+    assert ran == [1]  # once
