@@ -166,6 +166,10 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
             continue;
         }
         let al = al as usize;
+        if !moves_crossing(&planes[site.plane], &spec.frame_axes[al], &spec.par_index[al]) {
+            sc.dz.push(None);
+            continue;
+        }
         let mut dz = [0.0; NDOF];
         let mut dummy = [[0.0; NDOF]; 2];
         if derivative_g(&planes[site.plane], None, state4(&xs[s]), site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut dummy, Some(&mut dz)).is_none() {
@@ -348,6 +352,19 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         }
     }
     true
+}
+
+/// Whether a free dof of the alignable (frame axes Q) can move the crossing point along
+/// the track: a translation with a component along the plane's normal n, or a rotation
+/// about an axis other than n (dz = n.Q (t + w x l) / n.d, zero for every l only if
+/// Q^T n is along w). Saves the crossing derivative where it vanishes (e.g. Tx, Ty, Rz of
+/// planes normal to z in an unrotated frame).
+#[inline]
+fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) -> bool {
+    let n = plane.normal();
+    let m = q.tr_mul(&n); // the normal in the frame's axes
+    let tol = 1e-15;
+    (0..3).any(|k| par[k] >= 0 && m[k].abs() > tol) || (0..3).any(|k| par[3 + k] >= 0 && (0..3).any(|j| j != k && m[j].abs() > tol))
 }
 
 /// F_s^T v.
