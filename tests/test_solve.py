@@ -253,8 +253,9 @@ def test_telescope_translation_mode_raises_and_names_it():
     msg = str(err)
     assert "1 unconstrained mode" in msg
     assert "Tx (1.00)" in msg and "mod0" in msg
-    assert "constraints: fix:" in msg and "constraints: lagrange: [Tx]" in msg
-    assert "survey" in msg and "eigenvalue cut" in msg
+    assert "constraints: {fix: [" in msg
+    assert "constraints: {lagrange: [{alignables: all, modes: [Tx]}]}" in msg
+    assert "constraints: {survey: [" in msg and "solver: {eigenvalue_cut: " in msg
     # the mode vector is the uniform translation
     v = err.vectors[:, 0]
     assert abs(abs(v @ np.ones(6)) / np.sqrt(6) - 1) <= 1e-10

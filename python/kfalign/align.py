@@ -332,7 +332,8 @@ def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
     lag = list(geo_c.get("lagrange", []) or []) + list(config.lagrange or [])
     for i, spec in enumerate(lag):
         if not isinstance(spec, dict):
-            raise InputError(f"constraints.lagrange[{i}]: must be a mapping with alignables and modes")
+            raise InputError(f"constraints.lagrange[{i}]: must be a mapping with alignables and modes, "
+                             f"got {spec!r}; e.g. constraints: {{lagrange: [{{alignables: all, modes: [Tx, Ty]}}]}}")
         names = moves.select_alignables(nominal, spec.get("alignables", "all"))
         names = [n for n in names if n not in fixed]
         modes = spec.get("modes", list(moves.ALL_MODES))
@@ -427,7 +428,7 @@ def _accumulate(backend, geometry, spec, n_par, cut, local, sparse) -> dict:
 
     if "sparse" not in inspect.signature(backend.accumulate).parameters:
         raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
-                         f"({n_par} parameters); run it in one process or set solver: sparse: false")
+                         f"({n_par} parameters); run it in one process or add to the config: solver: {sparse: false}")
     return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True)
 
 

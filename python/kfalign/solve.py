@@ -60,6 +60,8 @@ _NEG_GROSS_RTOL = 1e-4
 _UNSCALED_SPECTRUM_MAX_N = 3000
 #: a named global mode (or combination) matches when its overlap reaches this
 _MATCH_GOOD = 0.95
+#: overlaps below this are not listed in a weak mode's description (they round to 0.0x)
+_OVERLAP_SHOWN = 0.05
 
 
 # ----------------------------------------------------------------------------
@@ -400,8 +402,11 @@ def _match_modes(e: np.ndarray, modes: _ModeSet) -> tuple[str, list[str]]:
             parts = ", ".join(f"{nm[i]} {cos[i]:.2f}" for i in best)
             return (f"matches {'+'.join(nm[i] for i in best)} ({best_ov:.2f}; single overlaps "
                     f"{parts})"), [nm[i] for i in best]
-    top = ", ".join(f"{nm[i]} ({cos[i]:.2f})" for i in order[:3])
-    return f"no named global mode matches well (best overlaps: {top})", []
+    top = [i for i in order[:3] if cos[i] >= _OVERLAP_SHOWN]
+    if not top:
+        return "no named global mode overlaps it", []
+    return ("no named global mode matches well (best overlaps: "
+            + ", ".join(f"{nm[i]} ({cos[i]:.2f})" for i in top) + ")"), []
 
 
 def _describe(e: np.ndarray, names: list[str], w: float, chi2: float | None,
@@ -697,19 +702,13 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names, mvecs: _ModeSe
         descs.append(d)
         matches.append(m)
     nm = len(idx)
-    # remedies
-    dominant = []
-    for k in idx:
-        a = names[int(np.argmax(np.abs(E[:, k])))].rsplit(".", 1)[0]
-        if a not in dominant:
-            dominant.append(a)
     # Zero eigenvalues are degenerate: within their space the eigenvectors are an
     # arbitrary (rounding-dependent) basis, so the per-mode names above are one reading
     # of it. What does not depend on the basis is which named global modes lie in the
     # space: |P v| for each unit v, P the projector onto the modes' span.
+    basis, _ = np.linalg.qr(E[:, np.asarray(idx)])   # E's columns: unit, not orthogonal
     inside = []
     if mvecs:
-        basis, _ = np.linalg.qr(E[:, np.asarray(idx)])   # E's columns: unit, not orthogonal
         ov = np.clip(np.linalg.norm(basis.T @ mvecs.V, axis=0), 0.0, 1.0)
         inside = [(mvecs.names[j], float(ov[j])) for j in np.argsort(-ov, kind="stable") if ov[j] >= _MATCH_GOOD]
     named = [x for x, _ in inside]
@@ -724,18 +723,76 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names, mvecs: _ModeSe
     else:
         head = (f"{nm} unconstrained mode{'s' if nm != 1 else ''} with eigenvalue <= zero_tol * max = "
                 f"{thresh:.3g} survive the eigenvalue cut {cut:.3g} (the cut is too low):")
-    lag = f"[{', '.join(named)}]" if named else "[the global modes above]"
-    remedies = (
-        "Remedies: fix alignables (constraints: fix: [" + ", ".join(dominant[:3]) + "]), "
-        f"add Lagrange constraints on the named global modes (constraints: lagrange: {lag}), "
-        "add survey penalties on the parameters involved, or set an eigenvalue cut that drops "
-        "these modes.")
     span = ""
     if inside:
         span = ("Together they contain the global modes " + ", ".join(f"{x} ({o:.2f})" for x, o in inside)
                 + " (overlap of each with their span).\n")
-    msg = head + "\n  " + "\n  ".join(descs) + "\n" + span + remedies
+    msg = head + "\n  " + "\n  ".join(descs) + "\n" + span + _remedies(basis, names, w, idx, thresh, named, mvecs)
     raise UnconstrainedModesError(msg, descs, w[np.asarray(idx)], E[:, np.asarray(idx)], matches)
+
+
+def _rank(A: np.ndarray, tol: float = 1e-3) -> int:
+    if A.size == 0:
+        return 0
+    sv = np.linalg.svd(A, compute_uv=False)
+    return int(np.sum(sv > tol))
+
+
+def _remedies(basis: np.ndarray, names: list, w: np.ndarray, idx, thresh: float, named: list,
+              mvecs: "_ModeSet") -> str:
+    """Remedies in the exact syntax of the --config YAML (one flow-style line each, to
+    paste into the config), each chosen so that it removes all the modes in ``basis``
+    (n x k, orthonormal): fixing (or surveying) a set of parameters removes them when
+    the modes restricted to those parameters have rank k; Lagrange constraints on named
+    global modes when k of them span the modes."""
+    k = basis.shape[1]
+    alignable = [p.rsplit(".", 1)[0] for p in names]
+    order = np.argsort(-np.abs(basis).max(axis=1), kind="stable")
+    chosen: list = []      # alignables, in the order they add rank
+    rows: list = []
+    for i in order:
+        a = alignable[int(i)]
+        if a in chosen:
+            continue
+        cand = rows + [j for j, b in enumerate(alignable) if b == a]
+        if _rank(basis[cand]) > _rank(basis[rows]):
+            chosen.append(a)
+            rows = cand
+            if _rank(basis[rows]) >= k:
+                break
+    out = ["Remedies (each line is a --config YAML section that removes these modes; merge it into "
+           "the config's own constraints/solver section):"]
+
+    def flow(xs):
+        return "[" + ", ".join(xs) + "]"
+
+    if chosen and _rank(basis[rows]) >= k:
+        out.append(f"  fix alignables:     constraints: {{fix: {flow(chosen)}}}")
+        moved = [names[j] for j in rows if np.max(np.abs(basis[j])) > 1e-3]
+        dofs = [d for d in ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz") if any(p.endswith("." + d) for p in moved)]
+        sig = ", ".join(f"{d}: {0.1 if d.startswith('T') else 0.001}" for d in dofs)
+        out.append(f"  survey penalties:   constraints: {{survey: [{{alignables: {flow(chosen)}, dofs: {flow(dofs)}, "
+                   f"value: 0.0, sigma: {{{sig}}}}}]}}   (sigma in mm and rad: your survey's precision)")
+    if mvecs and named:
+        sel: list = []
+        # translations, rotations about z and shearings read best; Rx, Ry over transverse
+        # parameters only are shearings too
+        pref = ("Tx", "Ty", "Tz", "Rz", "Szx", "Szy", "Szz", "Rx", "Ry")
+        for m in sorted(named, key=lambda x: pref.index(x) if x in pref else len(pref)):
+            if m not in mvecs.names:
+                continue
+            cand = sel + [m]
+            V = mvecs.V[:, [mvecs.names.index(x) for x in cand]]
+            if _rank(basis.T @ V, 0.1) > len(sel):
+                sel = cand
+            if len(sel) >= k:
+                break
+        if len(sel) >= k:
+            out.append(f"  Lagrange:           constraints: {{lagrange: [{{alignables: all, modes: {flow(sel)}}}]}}")
+    cut = 10.0 * thresh if thresh > 0 else 1e-12
+    out.append(f"  eigenvalue cut:     solver: {{eigenvalue_cut: {cut:.1e}}}   (drops them: the constants are "
+               f"then arbitrary along these modes)")
+    return "\n".join(out)
 
 
 def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
@@ -789,7 +846,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     full_rhs = np.concatenate([rhs, g])
     notes = []
     singular = ("the alignment system is singular: unconstrained modes; add constraints (fix, lagrange, "
-                "survey), or run the dense solver (solver: sparse: false) for the eigen-analysis naming them")
+                "survey), or run the dense solver (config: solver: {sparse: false}) for the eigen-analysis "
+                "naming them")
     if method == "direct":
         try:
             lu = spla.splu(Ks)
@@ -860,7 +918,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     res = K @ sol - full_rhs
     if not np.all(np.isfinite(sol)) or np.linalg.norm(res) > 1e-6 * max(np.linalg.norm(full_rhs), 1e-300):
         raise InputError("the alignment system is (nearly) singular: unconstrained modes; add constraints "
-                         "(fix, lagrange, survey), or run the dense solver for the eigen-analysis")
+                         "(fix, lagrange, survey), or run the dense solver (config: solver: {sparse: false}) "
+                         "for the eigen-analysis naming them")
     err = np.full(n, np.nan)
     if errors == "all":
         block = 256
