@@ -213,6 +213,7 @@ class AlignResult:
     track_status: dict = field(default_factory=dict)  # reason -> count in the last iteration
     vertex_status: dict = field(default_factory=dict)  # vertices used / rejected (reason) in the last iteration
     vertices: dict = field(default_factory=dict, repr=False)  # per-vertex arrays of the last iteration
+    gauge: Optional[dict] = field(default=None, repr=False)  # the constraints it was solved in (kfalign.compare)
 
     @property
     def errors(self) -> np.ndarray:
@@ -232,7 +233,8 @@ class AlignResult:
     def write(self, path) -> None:
         """The contract's constants JSON (delta, error, parameters, covariance), and beside it
         PATH.history.json: the iterations and the last eigen-analysis (for reports and --resume)."""
-        write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance)
+        write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance,
+                        gauge=self.gauge)
         sol = self.solution
         eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
                  "weak_modes": list(sol.weak_modes), "dropped_modes": list(sol.dropped_modes)}
@@ -344,7 +346,8 @@ def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
         val = spec.get("value", 0.0)
         for mname, row in zip(mnames, G):
             v = float(val.get(mname, 0.0)) if isinstance(val, dict) else float(val)
-            cons.append(solver.Constraint(name=f"{mname} of {spec.get('alignables', 'all')}", row=row, value=v))
+            cons.append(solver.Constraint(name=f"{mname} of {spec.get('alignables', 'all')}", row=row, value=v,
+                                          mode=mname, members=tuple(names)))
     surv = []
     pindex = {p: i for i, p in enumerate(params)}
     sv = list(geo_c.get("survey", []) or []) + list(config.survey or [])
@@ -363,6 +366,14 @@ def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
                 s = float(sig.get(d)) if isinstance(sig, dict) else float(sig)
                 surv.append(solver.Survey(param_index=pindex[(n, d)], value=v, sigma=s))
     return cons, surv
+
+
+def _gauge(alignables, frames, params, fixed, geometry, config, cons, surv) -> dict:
+    """The record of the gauge (kfalign.compare) written with the constants."""
+    from .compare import gauge_record
+
+    lag = list((geometry.constraints or {}).get("lagrange", []) or []) + list(config.lagrange or [])
+    return gauge_record(alignables, frames, params, fixed, lag, cons, surv)
 
 
 class LocalBackend:
@@ -652,6 +663,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                              covariance=sol.covariance, history=history, solution=sol, converged=converged,
                              fixed_low_hits=fixed_low_hits, geometry=geo_al, nominal=nominal, frames=frames,
                              track_status=counts, vertex_status=vcounts,
+                             gauge=_gauge(alignables, frames, params, fixed, geometry, config, cons, surv),
                              vertices={k: acc[k] for k in ("vertex_status", "vertex_chi2", "vertex_ndf",
                                                            "vertex_ntracks", "vertex_position") if k in acc})
         if out:

@@ -166,6 +166,14 @@ def build_parser() -> argparse.ArgumentParser:
     report.add_arguments(r)
     r.set_defaults(func=report.run)
 
+    from . import compare
+
+    cp = sub.add_parser("compare", help="compare alignment constants with a simulation's truth, in the gauge "
+                                        "that the alignment's constraints fix",
+                        description=compare.__doc__.split("\n\n")[0])
+    compare.add_arguments(cp)
+    cp.set_defaults(func=compare.run)
+
     mp = sub.add_parser("mille", help="write Millepede-II binary records and pede steering files")
     mille.add_arguments(mp)
     mp.set_defaults(func=mille.run)

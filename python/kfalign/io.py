@@ -1159,7 +1159,10 @@ class _ConstantsChecker:
             for i in range(n):
                 if cov[i, i] < 0:
                     self.fail(f"covariance[{i}][{i}]", f"variance of {params[i]} must be >= 0, got {_fmt(cov[i, i])}")
-        return {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov}
+        out = {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov}
+        if doc.get("gauge") is not None:  # extension: the gauge the alignment was solved in (kfalign.compare)
+            out["gauge"] = doc["gauge"]
+        return out
 
 
 def read_constants(path) -> dict:
@@ -1188,12 +1191,14 @@ def _dof_values(where, x, path):
     return dict(zip(DOFS, (float(v) for v in arr)))
 
 
-def write_constants(path, alignables: dict, parameters=None, covariance=None) -> None:
+def write_constants(path, alignables: dict, parameters=None, covariance=None, gauge=None) -> None:
     """Write alignment constants (JSON), atomically (temporary file + os.replace).
 
     ``alignables``: {name: {"delta": {dof: value} or 6 values, "error": likewise
     or None/absent}}. The data are validated as read_constants would, so what is
-    written can be read back; every dof is written (missing ones as 0).
+    written can be read back; every dof is written (missing ones as 0). ``gauge``: the
+    record of the constraints the alignment was solved in (kfalign.compare.gauge_record),
+    written under the key ``gauge`` (an extension of the format).
     """
     src = str(path)
     al = {}
@@ -1222,5 +1227,7 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None) ->
         out["parameters"] = checked["parameters"]
     if checked["covariance"] is not None:
         out["covariance"] = checked["covariance"].tolist()
+    if gauge is not None:
+        out["gauge"] = gauge
     text = _json_pretty(out) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode("utf-8")))

@@ -97,6 +97,8 @@ class Constraint:
     name: str
     row: np.ndarray
     value: float = 0.0
+    mode: str = ""           # the global mode it constrains (Tx, ..., Szz), when it is one
+    members: tuple = ()      # the alignables of the mode's set
 
 
 @dataclass
