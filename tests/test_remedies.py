@@ -135,3 +135,22 @@ def test_lagrange_syntax_error_shows_working_syntax(tmp_path, velo, capsys):
     example = err.split("e.g. ", 1)[1].strip()
     fixed = merge({"dofs": ["Tx", "Ty", "Rz"]}, yaml.safe_load(example))
     assert run_align(tmp_path, velo, fixed, ("--vertex-constraint",), capsys)[0] == 0
+
+
+@pytest.fixture(scope="module")
+def rigid(tmp_path_factory):
+    from kfalign import simulate as S
+    from kfalign.io import write_geometry, write_hits
+
+    d = tmp_path_factory.mktemp("rigid")
+    geo = S.telescope(n_planes=8, x_over_x0=0.0)
+    hits, _ = S.simulate_tracks(geo, 3000, seed=9, divergence=0.05)
+    write_geometry(geo, d / "geometry.yaml")
+    write_hits(hits, d / "hits.parquet")
+    return d
+
+
+def test_nine_modes_of_a_free_rigid_telescope(tmp_path, rigid, capsys):
+    rem = check_all_remedies(tmp_path, rigid, {}, (), capsys,
+                             ["fix alignables", "survey penalties", "Lagrange", "eigenvalue cut"], 9)
+    assert "modes: [Tx, Ty, Tz, Rz, Szx, Szy, Szz, Rx, Ry]" in rem["Lagrange"]

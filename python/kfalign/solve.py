@@ -733,11 +733,11 @@ def _raise_unconstrained(idx, w, E, describe, thresh, cut, names, mvecs: _ModeSe
     raise UnconstrainedModesError(msg, descs, w[np.asarray(idx)], E[:, np.asarray(idx)], matches)
 
 
-def _rank(A: np.ndarray, tol: float = 1e-3) -> int:
+def _rank(A: np.ndarray, tol: float = 1e-3, rel: bool = False) -> int:
     if A.size == 0:
         return 0
     sv = np.linalg.svd(A, compute_uv=False)
-    return int(np.sum(sv > tol))
+    return int(np.sum(sv > (tol * sv[0] if rel else tol)))
 
 
 def _remedies(basis: np.ndarray, names: list, w: np.ndarray, idx, thresh: float, named: list,
@@ -785,7 +785,9 @@ def _remedies(basis: np.ndarray, names: list, w: np.ndarray, idx, thresh: float,
                 continue
             cand = sel + [m]
             V = mvecs.V[:, [mvecs.names.index(x) for x in cand]]
-            if _rank(basis.T @ V, 0.1) > len(sel):
+            # independent within the modes' span (a rotation over transverse translations is
+            # nearly a shearing, but its Lagrange row on the rotation dofs is not)
+            if _rank(basis.T @ V, 1e-6, rel=True) > len(sel):
                 sel = cand
             if len(sel) >= k:
                 break
