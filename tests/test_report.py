@@ -183,7 +183,7 @@ def test_command_line(run, tmp_path, capsys):
     assert a.truth is None and a.config is None
     assert R.run(a) == 0
     line = capsys.readouterr().out
-    assert "chi2/ndf" in line and "index.html" in line and "200 tracks" in line
+    assert "chi2/ndf" in line and "index.html" in line and "200 of 1500 tracks" in line  # a sample, said so
     assert (tmp_path / "cli" / "index.html").exists()
     with pytest.raises(SystemExit):
         p.parse_args(["--geometry", "g"])
@@ -201,3 +201,63 @@ def test_hits_of_failed_tracks_are_left_out():
     perm = rng.permutation(200)
     res = SimpleNamespace(tracks={"event": ev, "track": tr}, hits={"event": ev[k][perm], "track": tr[k][perm]}, ok=ok)
     np.testing.assert_array_equal(R._ok_hit_mask(res), ok[k][perm])
+
+
+def test_side_by_side_with_labels_sample_and_collective_modes(run, tmp_path):
+    """Two alignments on one page (issue 12, item 5): one headline row and one summary block
+    each, the sample size said, the collective-mode table with one column per alignment."""
+    d = run["dir"]
+    geo, hits = run["geo"], run["hits"]
+    res = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(fix=["mod00", "mod07"]))
+    res.write(tmp_path / "txty.json")
+    lines = []
+    index = R.make_report(str(d / "g.yaml"), str(d / "h.parquet"), [str(d / "c.json"), str(tmp_path / "txty.json")],
+                          str(d / "truth.json"), out_dir=str(tmp_path / "rep"), labels=["Tx Ty Rz", "Tx Ty"],
+                          max_tracks=400, log=lines.append)
+    text = open(index, encoding="utf-8").read()
+    s = json.load(open(tmp_path / "rep" / "summary.json"))
+    assert [a["label"] for a in s["alignments"]] == ["Tx Ty Rz", "Tx Ty"]
+    assert s["tracks"] == 400 and s["tracks_total"] == 1500 and s["sample"] is True
+    assert "400 of 1500 (sample)" in text and "id='sample'" in text
+    assert len(re.findall(r"<tr><td>Tx Ty(?: Rz)?</td><td>400 of 1500", text)) == 2
+    assert [r["dof"] for r in s["alignments"][1]["dofs"]] == ["Tx", "Ty"]
+    modes = re.findall(r"<tr class='mode' data-set='all' data-mode='(\w+)'>(.*?)</tr>", text)
+    assert {m for m, _ in modes} >= {"Tx", "Ty", "Szx", "Szy"}
+    assert all(row.count("<td>") == 5 for _, row in modes)   # set, mode, one cell per alignment, unit
+    assert any("fitting 400 of 1500 tracks" in x for x in lines)
+    with pytest.raises(InputError, match="one per file"):
+        R.make_report(str(d / "g.yaml"), str(d / "h.parquet"), [str(d / "c.json")], out_dir=str(tmp_path / "r2"),
+                      labels=["a", "b"])
+
+
+def test_report_compares_in_the_gauge(tmp_path):
+    """A truth with a global translation: the report's pulls are those of the gauge-fixed
+    truth (the raw truth would give pulls of tens), as kfalign compare computes them."""
+    from kfalign import compare as C
+
+    geo = S.telescope(n_planes=8)
+    names = [a.name for a in geo.alignables]
+    truth = moves.add_deltas(moves.random_misalignment(geo, {"Tx": 0.02, "Ty": 0.02}, seed=1),
+                             moves.rigid_set_motion(geo, names, T=[0.05, -0.04, 0.0]))
+    hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 1500, seed=2)
+    cfg = AlignConfig(lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Szx", "Szy"]}])
+    res = align(geo, hits, dofs=["Tx", "Ty"], config=cfg)
+    res.write(tmp_path / "c.json")
+    write_constants(tmp_path / "t.json", {n: {"delta": list(v)} for n, v in truth.items()})
+    R.make_report(geo, hits, tmp_path / "c.json", tmp_path / "t.json", out_dir=tmp_path / "rep")
+    s = json.load(open(tmp_path / "rep" / "summary.json"))
+    want = C.compare(str(tmp_path / "c.json"), str(tmp_path / "t.json"))
+    assert s["chi2_diff"]["chi2"] == pytest.approx(want["chi2"], rel=1e-12)
+    assert [r["pull_rms"] for r in s["dofs"]] == pytest.approx([r["pull_rms"] for r in want["dofs"]], rel=1e-12)
+    assert all(r["pull_rms"] < 3 for r in s["dofs"])
+    raw = R.summary_rows(json.load(open(tmp_path / "c.json")),
+                         {"alignables": {n: {"delta": dict(zip(DOFS, v))} for n, v in truth.items()}})
+    assert max(r["pull_rms"] for r in raw) > 10
+
+
+def test_weak_mode_lines_without_empty_overlaps():
+    old = "mode 3: w=0.1: +0.5 a.Tx; no named global mode matches well (best overlaps: Tx (0.00), Ty (0.00), Rz (0.00))"
+    assert R.clean_weak_mode(old) == "mode 3: w=0.1: +0.5 a.Tx; no named global mode overlaps it"
+    mixed = "mode 1: w=2: x; no named global mode matches well (best overlaps: Szx (0.62), Tx (0.03))"
+    assert R.clean_weak_mode(mixed) == "mode 1: w=2: x; no named global mode matches well (best overlaps: Szx (0.62))"
+    assert R.clean_weak_mode("mode 0: w=1: x; matches Tx (0.99)") == "mode 0: w=1: x; matches Tx (0.99)"

@@ -20,6 +20,7 @@ import copy
 import html
 import json
 import math
+import re
 import os
 import time
 from typing import Optional
@@ -290,14 +291,22 @@ def _groups(stats):
 _COORD = {"radial": "r", "azimuthal": "φ"}
 
 
-def _plot_modules(out_dir, before, after, field, title, ylabel_fmt, fname, plots, ref=None):
+_COLORS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:pink")
+
+
+def _after_label(labels, i) -> str:
+    return "after alignment" if len(labels) == 1 else f"after: {labels[i]}"
+
+
+def _plot_modules(out_dir, before, afters, labels, field, title, ylabel_fmt, fname, plots, ref=None):
     keys = _groups(before)
     fig, axes = _figure(9.0, 2.6 + 2.4 * len(keys), nrows=len(keys), sharex=True)
+    series = [(before, "before alignment (nominal geometry)", dict(marker="o", mfc="none", color="0.55", ls="none"))]
+    for i, st in enumerate(afters):
+        series.append((st, _after_label(labels, i), dict(marker="os^dv<"[i % 6], color=_COLORS[i % 6], ls="none")))
     for ax, (meas, c) in zip(axes[:, 0], keys):
         scale, unit = (1.0, "") if field == "pull_width" else _meas_scale(meas)
-        for stats, lab, kw in ((before, "before alignment (nominal geometry)",
-                                dict(marker="o", mfc="none", color="0.55", ls="none")),
-                               (after, "after alignment", dict(marker="o", color="tab:blue", ls="none"))):
+        for stats, lab, kw in series:
             sel = [s for s in stats if (s["measurement"], s["coord"]) == (meas, c) and s["n"]]
             ax.plot([s["z"] for s in sel], [scale * s[field] for s in sel], label=lab, ms=5, **kw)
         if ref is not None:
@@ -312,17 +321,19 @@ def _plot_modules(out_dir, before, after, field, title, ylabel_fmt, fname, plots
     _save(fig, out_dir, fname, plots)
 
 
-def _plot_track_chi2(out_dir, res_before, res_after, plots):
+def _plot_track_chi2(out_dir, res_before, res_afters, labels, plots):
     fig, axes = _figure(8.0, 4.5)
     ax = axes[0, 0]
-    vals = [_chi2_ndf(res_before), _chi2_ndf(res_after)]
+    vals = [_chi2_ndf(res_before)] + [_chi2_ndf(r) for r in res_afters]
     allv = np.concatenate(vals)
     allv = allv[np.isfinite(allv) & (allv > 0)]
     lo = min(0.05, float(allv.min())) if len(allv) else 0.05
     hi = max(20.0, float(allv.max())) if len(allv) else 20.0
     bins = np.geomspace(lo, hi * 1.001, 61)
-    for v, lab, kw in ((vals[0], "before alignment", dict(color="0.55", histtype="step", lw=1.5)),
-                       (vals[1], "after alignment", dict(color="tab:blue", histtype="step", lw=1.5))):
+    series = [(vals[0], "before alignment", dict(color="0.55", histtype="step", lw=1.5))]
+    series += [(v, _after_label(labels, i), dict(color=_COLORS[i % 6], histtype="step", lw=1.5))
+               for i, v in enumerate(vals[1:])]
+    for v, lab, kw in series:
         v = v[np.isfinite(v)]
         ax.hist(np.clip(v, lo, None), bins=bins,
                 label=f"{lab}: {len(v)} tracks, median {np.median(v):.3g}" if len(v) else lab, **kw)
@@ -335,79 +346,91 @@ def _plot_track_chi2(out_dir, res_before, res_after, plots):
     _save(fig, out_dir, "track_chi2.png", plots)
 
 
-def _plot_parameters(out_dir, geometry, constants, truth, plots):
+def _grid(ndofs):
+    ncols = 2 if ndofs > 1 else 1
+    nrows = (ndofs + ncols - 1) // ncols
+    fig, axes = _figure(10.0 if ncols == 2 else 8.0, 1.0 + 3.0 * nrows, nrows=nrows, ncols=ncols)
+    for k in range(ndofs, nrows * ncols):
+        axes[k // ncols, k % ncols].set_visible(False)
+    return fig, [axes[k // ncols, k % ncols] for k in range(ndofs)]
+
+
+def _free_dofs(alignments) -> list:
+    return [d for d in DOFS if any(fd == d for a in alignments for _, fd in _free(a["constants"]))]
+
+
+def _plot_parameters(out_dir, geometry, alignments, plots):
     z = _alignable_z(geometry)
-    free = set(_free(constants))
-    dofs = [d for d in DOFS if any(fd == d for _, fd in free)]
+    dofs = _free_dofs(alignments)
     if not dofs:
-        dofs = [d for d in DOFS if any(e["delta"][d] != 0 for e in constants["alignables"].values())]
+        dofs = [d for d in DOFS if any(e["delta"][d] != 0 for a in alignments
+                                       for e in a["constants"]["alignables"].values())]
     if not dofs:
         return False
-    ncols = 2 if len(dofs) > 1 else 1
-    nrows = (len(dofs) + ncols - 1) // ncols
-    fig, axes = _figure(10.0 if ncols == 2 else 8.0, 1.0 + 3.0 * nrows, nrows=nrows, ncols=ncols)
-    for k, dof in enumerate(dofs):
-        ax = axes[k // ncols, k % ncols]
+    fig, axes = _grid(len(dofs))
+    many = len(alignments) > 1
+    for k, (ax, dof) in enumerate(zip(axes, dofs)):
         scale, unit = _dof_scale(dof)
-        names = [n for n in constants["alignables"] if (n, dof) in free or not free]
-        if truth is not None:
-            tn = [n for n in truth["alignables"] if n in z]
-            ax.plot([z[n] for n in tn], [scale * truth["alignables"][n]["delta"][dof] for n in tn], "x",
-                    color="tab:red", ms=7, label="truth")
-        y = [scale * constants["alignables"][n]["delta"][dof] for n in names]
-        e = [scale * ((constants["alignables"][n].get("error") or {}).get(dof, 0.0)) for n in names]
-        ax.errorbar([z[n] for n in names], y, yerr=e, fmt="o", ms=4, color="tab:blue", capsize=2,
-                    label="estimate ± error")
+        for i, a in enumerate(alignments):
+            constants, truth = a["constants"], a["truth"]
+            free = set(_free(constants))
+            col = _COLORS[i % 6]
+            names = [n for n in constants["alignables"] if (n, dof) in free or not free]
+            if truth is not None:
+                tn = [n for n in truth["alignables"] if n in z]
+                ax.plot([z[n] for n in tn], [scale * truth["alignables"][n]["delta"][dof] for n in tn], "x",
+                        color=col if many else "tab:red", ms=7,
+                        label=f"truth, gauge of {a['label']}" if many else "truth (in the alignment's gauge)")
+            y = [scale * constants["alignables"][n]["delta"][dof] for n in names]
+            e = [scale * ((constants["alignables"][n].get("error") or {}).get(dof, 0.0)) for n in names]
+            ax.errorbar([z[n] + 1.5 * i for n in names], y, yerr=e, fmt="o", ms=4, color=col, capsize=2,
+                        label=f"{a['label']}: estimate ± error" if many else "estimate ± error")
         ax.axhline(0, color="k", lw=0.6)
         ax.set_xlabel("alignable z (mm)")
         ax.set_ylabel(f"{dof} ({unit})")
         ax.set_title(f"{dof}", fontsize=10)
         ax.grid(alpha=0.3)
         if k == 0:
-            ax.legend(fontsize=9)
-    for k in range(len(dofs), nrows * ncols):
-        axes[k // ncols, k % ncols].set_visible(False)
-    fig.suptitle("Alignment parameters against z" + (" (with truth)" if truth is not None else ""))
+            ax.legend(fontsize=8)
+    has_truth = any(a["truth"] is not None for a in alignments)
+    fig.suptitle("Alignment parameters against z" + (" (with truth)" if has_truth else ""))
     _save(fig, out_dir, "parameters.png", plots)
     return True
 
 
-def _plot_differences(out_dir, geometry, constants, truth, plots):
+def _plot_differences(out_dir, geometry, alignments, plots):
     """estimate - truth against z for the free parameters, with the errors."""
     z = _alignable_z(geometry)
-    free = _free(constants)
-    dofs = [d for d in DOFS if any(fd == d for _, fd in free)]
+    dofs = _free_dofs(alignments)
     if not dofs:
         return False
-    ncols = 2 if len(dofs) > 1 else 1
-    nrows = (len(dofs) + ncols - 1) // ncols
-    fig, axes = _figure(10.0 if ncols == 2 else 8.0, 1.0 + 3.0 * nrows, nrows=nrows, ncols=ncols)
-    for k, dof in enumerate(dofs):
-        ax = axes[k // ncols, k % ncols]
+    fig, axes = _grid(len(dofs))
+    many = len(alignments) > 1
+    for k, (ax, dof) in enumerate(zip(axes, dofs)):
         scale, unit = _dof_scale(dof)
-        names = [n for n, d in free if d == dof]
-        diff = [scale * (constants["alignables"][n]["delta"][dof]
-                         - truth["alignables"].get(n, {"delta": {}})["delta"].get(dof, 0.0)) for n in names]
-        err = [scale * constants["alignables"][n]["error"][dof] for n in names]
-        ax.errorbar([z[n] for n in names], diff, yerr=err, fmt="o", ms=4, color="tab:purple", capsize=2,
-                    label="estimate − truth ± error")
+        for i, a in enumerate(alignments):
+            constants, truth = a["constants"], a["truth"]
+            names = [n for n, d in _free(constants) if d == dof]
+            diff = [scale * (constants["alignables"][n]["delta"][dof]
+                             - truth["alignables"].get(n, {"delta": {}})["delta"].get(dof, 0.0)) for n in names]
+            err = [scale * constants["alignables"][n]["error"][dof] for n in names]
+            ax.errorbar([z[n] + 1.5 * i for n in names], diff, yerr=err, fmt="o", ms=4,
+                        color=_COLORS[i % 6] if many else "tab:purple", capsize=2,
+                        label=f"{a['label']}: estimate − truth ± error" if many else "estimate − truth ± error")
         ax.axhline(0, color="k", lw=0.6)
         ax.set_xlabel("alignable z (mm)")
         ax.set_ylabel(f"{dof} estimate − truth ({unit})")
         ax.set_title(dof, fontsize=10)
         ax.grid(alpha=0.3)
         if k == 0:
-            ax.legend(fontsize=9)
-    for k in range(len(dofs), nrows * ncols):
-        axes[k // ncols, k % ncols].set_visible(False)
-    fig.suptitle("Alignment parameters: estimate − truth against z")
+            ax.legend(fontsize=8)
+    fig.suptitle("Alignment parameters: estimate − truth (in the alignment's gauge) against z")
     _save(fig, out_dir, "differences.png", plots)
     return True
 
 
-def _plot_pulls(out_dir, constants, truth, plots):
-    free = _free(constants)
-    dofs = [d for d in DOFS if any(fd == d for _, fd in free)]
+def _plot_pulls(out_dir, alignments, plots):
+    dofs = _free_dofs(alignments)
     if not dofs:
         return False
     ncols = min(3, len(dofs))
@@ -416,23 +439,34 @@ def _plot_pulls(out_dir, constants, truth, plots):
     lim = 5.0
     bins = np.linspace(-lim, lim, 21)
     xg = np.linspace(-lim, lim, 200)
+    many = len(alignments) > 1
     for k, dof in enumerate(dofs):
         ax = axes[k // ncols, k % ncols]
-        names = [n for n, d in free if d == dof]
-        est = np.array([constants["alignables"][n]["delta"][dof] for n in names])
-        err = np.array([constants["alignables"][n]["error"][dof] for n in names])
-        tv = np.array([truth["alignables"].get(n, {"delta": {}})["delta"].get(dof, 0.0) for n in names])
-        pull = (est - tv) / err
-        rms = float(np.sqrt(np.mean(pull ** 2)))
-        ax.hist(np.clip(pull, -lim, lim), bins=bins, color="tab:blue", alpha=0.7,
-                label=f"N = {len(pull)}\nmean = {np.mean(pull):.2f}\nrms = {rms:.2f}")
+        npar = 0
+        for i, a in enumerate(alignments):
+            constants, truth = a["constants"], a["truth"]
+            names = [n for n, d in _free(constants) if d == dof]
+            if not names:
+                continue
+            est = np.array([constants["alignables"][n]["delta"][dof] for n in names])
+            err = np.array([constants["alignables"][n]["error"][dof] for n in names])
+            tv = np.array([truth["alignables"].get(n, {"delta": {}})["delta"].get(dof, 0.0) for n in names])
+            pull = (est - tv) / err
+            npar = max(npar, len(pull))
+            rms = float(np.sqrt(np.mean(pull ** 2)))
+            stats = f"N = {len(pull)}\nmean = {np.mean(pull):.2f}\nrms = {rms:.2f}"
+            if many:
+                ax.hist(np.clip(pull, -lim, lim), bins=bins, histtype="step", lw=1.5, color=_COLORS[i % 6],
+                        label=f"{a['label']}: mean {np.mean(pull):.2f}, rms {rms:.2f}")
+            else:
+                ax.hist(np.clip(pull, -lim, lim), bins=bins, color="tab:blue", alpha=0.7, label=stats)
         w = bins[1] - bins[0]
-        ax.plot(xg, len(pull) * w * np.exp(-0.5 * xg ** 2) / np.sqrt(2 * np.pi), color="k", lw=1.2,
+        ax.plot(xg, npar * w * np.exp(-0.5 * xg ** 2) / np.sqrt(2 * np.pi), color="k", lw=1.2,
                 label="unit Gaussian")
         ax.set_xlabel(f"({dof} estimate − truth) / error")
         ax.set_ylabel("parameters per bin")
         ax.set_title(dof, fontsize=10)
-        ax.legend(fontsize=8, loc="upper left")
+        ax.legend(fontsize=7 if many else 8, loc="upper left")
     for k in range(len(dofs), nrows * ncols):
         axes[k // ncols, k % ncols].set_visible(False)
     fig.suptitle("Pulls of the alignment parameters (free parameters; outer bins: overflow)")
@@ -440,56 +474,78 @@ def _plot_pulls(out_dir, constants, truth, plots):
     return True
 
 
-def _plot_history(out_dir, history, plots):
-    it = [h.get("iteration", i + 1) for i, h in enumerate(history)]
-    c = [h.get("chi2_ndf", float("nan")) for h in history]
-    d = [h.get("delta_chi2", float("nan")) for h in history]
-    nf = [max(int(h.get("n_free", 1) or 1), 1) for h in history]
+def _plot_history(out_dir, histories, labels, plots):
     fig, axes = _figure(8.0, 6.0, nrows=2, sharex=True)
+    many = len(histories) > 1
+    allc, its = [], []
+    anyd = False
+    for i, (history, lab) in enumerate(zip(histories, labels)):
+        if not history:
+            continue
+        it = [h.get("iteration", j + 1) for j, h in enumerate(history)]
+        its += it
+        c = [h.get("chi2_ndf", float("nan")) for h in history]
+        allc += c
+        d = np.array([h.get("delta_chi2", float("nan")) for h in history], float)
+        nf = np.array([max(int(h.get("n_free", 1) or 1), 1) for h in history])
+        col = _COLORS[i % 6]
+        axes[0, 0].plot(it, c, "o-", color=col, label=lab if many else None)
+        pre = f"{lab}: " if many else ""
+        axes[1, 0].plot(it, np.where(d > 0, d, np.nan), "o-", color=col if many else "tab:orange",
+                        label=pre + "Δχ² (expected decrease)")
+        axes[1, 0].plot(it, np.where(d > 0, d / nf, np.nan), "s--", color=col if many else "tab:green",
+                        label=pre + "Δχ² / free parameters")
+        anyd = anyd or bool(np.any(d > 0))
     ax = axes[0, 0]
-    ax.plot(it, c, "o-", color="tab:blue")
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     ax.set_ylabel("track χ²/ndf")
     ax.set_title("χ²/ndf of the tracks at the start of each iteration", fontsize=10)
     ax.grid(alpha=0.3)
-    if np.nanmax(c, initial=0) > 20 * max(np.nanmin(c, initial=1), 1e-9):
+    if many:
+        ax.legend(fontsize=8)
+    if np.nanmax(allc, initial=0) > 20 * max(np.nanmin(allc, initial=1), 1e-9):
         ax.set_yscale("log")
     ax = axes[1, 0]
-    dd = np.array(d, float)
-    ax.plot(it, np.where(dd > 0, dd, np.nan), "o-", color="tab:orange", label="Δχ² (expected decrease)")
-    ax.plot(it, np.where(dd > 0, dd / np.array(nf), np.nan), "s--", color="tab:green", label="Δχ² / free parameters")
-    if np.any(dd > 0):
+    if anyd:
         ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("Δχ²")
     ax.set_title("expected χ² decrease of each iteration's step", fontsize=10)
     ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=9)
-    ax.set_xticks(it)
+    ax.legend(fontsize=8)
+    ax.set_xticks(sorted(set(its)))
     fig.suptitle("Convergence")
     _save(fig, out_dir, "convergence.png", plots)
 
 
-def _plot_eigen(out_dir, eigen, plots):
-    w = np.asarray(eigen.get("eigenvalues") or [], float)
-    mc = np.asarray(eigen.get("mode_chi2") or [], float)
-    if not len(w):
+def _plot_eigen(out_dir, eigens, labels, plots):
+    data = [(np.asarray(e.get("eigenvalues") or [], float), np.asarray(e.get("mode_chi2") or [], float), lab, i)
+            for i, (e, lab) in enumerate(zip(eigens, labels))]
+    data = [x for x in data if len(x[0])]
+    if not data:
         return False
-    two = len(mc) == len(w)
+    two = any(len(mc) == len(w) for w, mc, _, _ in data)
+    many = len(eigens) > 1
     fig, axes = _figure(8.0, 6.0 if two else 4.0, nrows=2 if two else 1, sharex=True)
+    n_np = 0
+    for w, mc, lab, i in data:
+        idx = np.arange(len(w))
+        pos = w > 0
+        n_np += int((~pos).sum())
+        axes[0, 0].semilogy(idx[pos], w[pos], "o", ms=4, color=_COLORS[i % 6], label=lab if many else None)
+        if two and len(mc) == len(w):
+            ok = mc > 0
+            axes[1, 0].semilogy(idx[ok], mc[ok], "o", ms=4, color=_COLORS[i % 6] if many else "tab:orange",
+                                label=lab if many else None)
     ax = axes[0, 0]
-    idx = np.arange(len(w))
-    pos = w > 0
-    ax.semilogy(idx[pos], w[pos], "o", ms=4, color="tab:blue")
     ax.set_ylabel("eigenvalue")
-    n_np = int((~pos).sum())
     ax.set_title("Eigenvalue spectrum of the alignment matrix (ascending)"
                  + (f"; {n_np} ≤ 0 not shown" if n_np else ""), fontsize=10)
     ax.grid(alpha=0.3, which="both")
+    if many:
+        ax.legend(fontsize=8)
     if two:
         ax = axes[1, 0]
-        ok = mc > 0
-        ax.semilogy(idx[ok], mc[ok], "o", ms=4, color="tab:orange")
         ax.set_ylabel("mode χ²")
         ax.set_title("χ² of each eigenmode in the last step", fontsize=10)
         ax.grid(alpha=0.3, which="both")
@@ -499,29 +555,40 @@ def _plot_eigen(out_dir, eigen, plots):
     return True
 
 
-def _plot_vertices(out_dir, chi2, ndf, plots):
-    ok = np.isfinite(chi2) & np.isfinite(ndf) & (ndf > 0)
-    chi2, ndf = chi2[ok], ndf[ok]
-    if not len(chi2):
+def _plot_vertices(out_dir, verts, labels, plots):
+    data = []
+    for i, (v, lab) in enumerate(zip(verts, labels)):
+        if v is None:
+            continue
+        chi2, ndf = v[0], v[1]
+        ok = np.isfinite(chi2) & np.isfinite(ndf) & (ndf > 0)
+        if ok.any():
+            data.append((chi2[ok], ndf[ok], lab, i))
+    if not data:
         return False
+    many = len(verts) > 1
     fig, axes = _figure(10.0, 4.0, ncols=2)
-    ax = axes[0, 0]
-    v = chi2 / ndf
     hi = 5.0
-    ax.hist(np.clip(v, 0, hi), bins=np.linspace(0, hi, 51), color="tab:blue", alpha=0.8,
-            label=f"{len(v)} vertices, median {np.median(v):.2f}")
+    for chi2, ndf, lab, i in data:
+        v = chi2 / ndf
+        pre = f"{lab}: " if many else ""
+        kw = dict(histtype="step", lw=1.5, color=_COLORS[i % 6]) if many else dict(color="tab:blue", alpha=0.8)
+        axes[0, 0].hist(np.clip(v, 0, hi), bins=np.linspace(0, hi, 51),
+                        label=f"{pre}{len(v)} vertices, median {np.median(v):.2f}", **kw)
+        p = chi2_sf(chi2, ndf)
+        axes[0, 1].hist(p, bins=np.linspace(0, 1, 21), label=pre.rstrip(": ") or None, **kw)
+    ax = axes[0, 0]
     ax.set_xlabel("vertex χ²/ndf (last bin: overflow)")
     ax.set_ylabel("vertices per bin")
     ax.set_title("vertex χ²/ndf", fontsize=10)
-    ax.legend(fontsize=9)
+    ax.legend(fontsize=8)
     ax = axes[0, 1]
-    p = chi2_sf(chi2, ndf)
-    ax.hist(p, bins=np.linspace(0, 1, 21), color="tab:blue", alpha=0.8)
-    ax.axhline(len(p) / 20, color="k", lw=1, ls="--", label="flat (expected)")
+    n_max = max(len(d[0]) for d in data)
+    ax.axhline(n_max / 20, color="k", lw=1, ls="--", label="flat (expected)")
     ax.set_xlabel("vertex χ² probability")
     ax.set_ylabel("vertices per bin")
     ax.set_title("vertex χ² probability", fontsize=10)
-    ax.legend(fontsize=9)
+    ax.legend(fontsize=8)
     fig.suptitle("Vertex fits")
     _save(fig, out_dir, "vertices.png", plots)
     return True
@@ -560,28 +627,65 @@ _EXPLAIN = {
 }
 
 
+
+
 def _fmt(x, scale=1.0, digits=3) -> str:
     if x is None or not np.isfinite(x):
         return "–"
     return f"{scale * x:.{digits}g}"
 
 
+_OVERLAP = re.compile(r"(\w+) \((\d\.\d\d)\)")
+
+
+def clean_weak_mode(line: str) -> str:
+    """A weak-mode description without overlaps that round to 0.00-0.04 (files written
+    before the solver stopped listing them)."""
+    m = re.search(r"no named global mode matches well \(best overlaps: ([^)]*\)(?:, [^)]*\))*)\)", line)
+    if not m:
+        return line
+    keep = [f"{n} ({v})" for n, v in _OVERLAP.findall(m.group(1)) if float(v) >= 0.05]
+    new = ("no named global mode matches well (best overlaps: " + ", ".join(keep) + ")" if keep
+           else "no named global mode overlaps it")
+    return line[:m.start()] + new + line[m.end():]
+
+
+def _labels(paths, labels) -> list:
+    if labels is None:
+        if len(paths) == 1:
+            return ["alignment"]
+        stems = [os.path.splitext(os.path.basename(p))[0] for p in paths]
+        return stems if len(set(stems)) == len(stems) else [f"{i + 1}: {s}" for i, s in enumerate(stems)]
+    labels = [str(x) for x in labels]
+    if len(labels) != len(paths):
+        raise InputError(f"--labels: {len(labels)} label(s) for {len(paths)} constants file(s); give one per file")
+    if len(set(labels)) != len(labels):
+        raise InputError(f"--labels: the labels must differ, got {labels}")
+    return labels
+
+
 def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report", max_tracks=None,
-                config=None, threads=None) -> str:
+                config=None, threads=None, labels=None, progress=False, log=None) -> str:
     """Write out_dir/index.html (with its PNGs and summary.json); returns the path of index.html.
 
     geometry: a Geometry or a geometry file (the NOMINAL geometry); hits: a Hits or a
-    Parquet file; constants_path: the alignment's constants file; truth_path:
-    optional true deltas (a constants file, errors not needed); max_tracks: fit only
-    the first N tracks; config: the align config (a path or an AlignConfig) whose
-    alignables replace the geometry's, when the alignment used one.
+    Parquet file; constants_path: the alignment's constants file, or a list of them shown
+    side by side (``labels``: one name each); truth_path: optional true deltas (a
+    constants file, errors not needed), compared with each alignment in the gauge its
+    constraints fix (kfalign.compare); max_tracks: fit only the first N tracks (the page
+    says that it shows a sample); config: the align config (a path or an AlignConfig)
+    whose alignables replace the geometry's, when the alignment used one; progress: a
+    progress bar for the fits; log: callable for progress lines (default: none).
     """
+    from . import compare as cmp
     from .fit import fit
     from .io import read_constants, read_geometry, read_hits
 
+    say = log or (lambda s: None)
     t0 = time.perf_counter()
     geo = read_geometry(geometry) if not isinstance(geometry, Geometry) else geometry
     geo_src = geo.source or (geometry if isinstance(geometry, (str, os.PathLike)) else "the geometry")
+    cfg = None
     if config is not None:
         from .align import AlignConfig
 
@@ -590,14 +694,13 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
             geo = copy.copy(geo)
             geo.alignables = copy.deepcopy(cfg.alignables)
     if isinstance(hits, (str, os.PathLike)):
+        say(f"report: reading {hits}")
         hits = read_hits(hits, geometry=geo)
-    constants_path = str(constants_path)
-    constants = read_constants(constants_path)
+    paths = [str(p) for p in constants_path] if isinstance(constants_path, (list, tuple)) else [str(constants_path)]
+    if not paths:
+        raise InputError("--constants: give at least one constants file")
+    labels = _labels(paths, labels)
     names = {a.name for a in geo.alignables}
-    unknown = [n for n in constants["alignables"] if n not in names]
-    if unknown:
-        raise InputError(f"{constants_path}: alignable(s) {', '.join(unknown[:5])} not in the alignables of "
-                         f"{geo_src} (was the alignment run with a --config that defines alignables? pass it too)")
     truth = None
     if truth_path is not None:
         truth_path = str(truth_path)
@@ -605,10 +708,28 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
         unknown = [n for n in truth["alignables"] if n not in names]
         if unknown:
             raise InputError(f"{truth_path}: alignable(s) {', '.join(unknown[:5])} not in the alignables of {geo_src}")
-    hist = _read_history(constants_path + ".history.json")
-    verts = _read_vertices(constants_path + ".vertices.parquet")
+    alignments = []
+    for path, label in zip(paths, labels):
+        constants = read_constants(path)
+        unknown = [n for n in constants["alignables"] if n not in names]
+        if unknown:
+            raise InputError(f"{path}: alignable(s) {', '.join(unknown[:5])} not in the alignables of "
+                             f"{geo_src} (was the alignment run with a --config that defines alignables? pass it too)")
+        a = {"label": label, "path": path, "constants": constants, "hist": _read_history(path + ".history.json"),
+             "verts": _read_vertices(path + ".vertices.parquet"), "truth": None, "compare": None}
+        if truth is not None and constants.get("parameters"):
+            # the truth in the gauge of this alignment: its record, else the geometry (and config)
+            use_cfg = cfg if constants.get("gauge") is None else None
+            r = cmp.compare(constants, truth, geometry=geo, config=use_cfg)
+            a["truth"] = r.pop("truth")
+            a["compare"] = r
+        elif truth is not None:
+            a["truth"] = truth
+        alignments.append(a)
 
     out_dir = str(out_dir)
+    if os.path.abspath(out_dir) in {os.path.abspath(p) for p in paths + [truth_path or ""]}:
+        raise InputError(f"{out_dir}: is an input; choose another report folder")
     try:
         os.makedirs(out_dir, exist_ok=True)
     except OSError as e:
@@ -618,70 +739,112 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
         if os.path.exists(p):
             os.remove(p)
 
+    n_total = int(len(np.unique(np.stack([hits.event, hits.track], axis=1), axis=0))) if len(hits) else 0
     hits = _subset(hits, max_tracks)
-    deltas = {n: [e["delta"][d] for d in DOFS] for n, e in constants["alignables"].items()}
-    aligned = moves.apply_deltas(geo, deltas)
-    res_b = fit(geo, hits, threads=threads)
-    res_a = fit(aligned, hits, threads=threads)
-    st_b, st_a = module_stats(res_b, geo), module_stats(res_a, geo)
+    n_sample = int(len(np.unique(np.stack([hits.event, hits.track], axis=1), axis=0))) if len(hits) else 0
+    sample = f"{n_sample} of {n_total} tracks (--max-tracks)" if n_sample < n_total else f"all {n_total} tracks"
+    say(f"report: fitting {sample} in the nominal geometry (before)")
+    res_b = fit(geo, hits, threads=threads, progress=progress)
+    st_b = module_stats(res_b, geo)
+    res_as, st_as = [], []
+    for a in alignments:
+        say(f"report: fitting {sample} in the geometry of {a['label']} ({a['path']})")
+        deltas = {n: [e["delta"][d] for d in DOFS] for n, e in a["constants"]["alignables"].items()}
+        r = fit(moves.apply_deltas(geo, deltas), hits, threads=threads, progress=progress)
+        res_as.append(r)
+        st_as.append(module_stats(r, geo))
+    say("report: plots")
 
     plots: list = []
     skipped: list = []
-    _plot_modules(out_dir, st_b, st_a, "mean", "Residual mean per module", "mean residual {coord} ({unit})",
+    _plot_modules(out_dir, st_b, st_as, labels, "mean", "Residual mean per module", "mean residual {coord} ({unit})",
                   "residual_mean.png", plots, ref=0.0)
-    _plot_modules(out_dir, st_b, st_a, "width", "Residual width per module", "residual rms {coord} ({unit})",
+    _plot_modules(out_dir, st_b, st_as, labels, "width", "Residual width per module", "residual rms {coord} ({unit})",
                   "residual_width.png", plots)
-    _plot_modules(out_dir, st_b, st_a, "pull_width", "Pull width per module", "pull rms {coord}",
+    _plot_modules(out_dir, st_b, st_as, labels, "pull_width", "Pull width per module", "pull rms {coord}",
                   "pull_width.png", plots, ref=1.0)
-    _plot_track_chi2(out_dir, res_b, res_a, plots)
-    if not _plot_parameters(out_dir, geo, constants, truth, plots):
+    _plot_track_chi2(out_dir, res_b, res_as, labels, plots)
+    if not _plot_parameters(out_dir, geo, alignments, plots):
         skipped.append("alignment parameters: the constants have no free or non-zero parameters")
     if truth is None:
         skipped.append("pulls of the alignment parameters: no --truth given")
-    elif _plot_differences(out_dir, geo, constants, truth, plots):
-        _plot_pulls(out_dir, constants, truth, plots)
+    elif _plot_differences(out_dir, geo, alignments, plots):
+        _plot_pulls(out_dir, alignments, plots)
     else:
         skipped.append("pulls of the alignment parameters: no parameter has an error > 0")
-    history = (hist or {}).get("history") or []
-    eigen = (hist or {}).get("eigen") or {}
-    if hist is None:
-        skipped.append(f"convergence and eigenvalues: {constants_path}.history.json not found")
-    else:
-        if history:
-            _plot_history(out_dir, history, plots)
+    hists = [a["hist"] for a in alignments]
+    with_hist = [(h, lab) for h, lab in zip(hists, labels) if h is not None]
+    for a in alignments:
+        if a["hist"] is None:
+            skipped.append(f"convergence and eigenvalues{' of ' + a['label'] if len(labels) > 1 else ''}: "
+                           f"{a['path']}.history.json not found")
+    if with_hist:
+        hl = [(h.get("history") or [], lab) for h, lab in with_hist]
+        if any(x for x, _ in hl):
+            _plot_history(out_dir, [x for x, _ in hl], [lab for _, lab in hl], plots)
         else:
             skipped.append("convergence: the history file lists no iteration")
-        if not _plot_eigen(out_dir, eigen, plots):
+        if not _plot_eigen(out_dir, [h.get("eigen") or {} for h, _ in with_hist], [lab for _, lab in with_hist], plots):
             skipped.append("eigenvalue spectrum: the history file has no eigenvalues")
-    if verts is None:
-        skipped.append(f"vertex χ²: {constants_path}.vertices.parquet not found")
-    elif not _plot_vertices(out_dir, verts[0], verts[1], plots):
+    verts = [a["verts"] for a in alignments]
+    for a in alignments:
+        if a["verts"] is None:
+            skipped.append(f"vertex χ²{' of ' + a['label'] if len(labels) > 1 else ''}: "
+                           f"{a['path']}.vertices.parquet not found")
+    if any(v is not None for v in verts) and not _plot_vertices(out_dir, verts, labels, plots):
         skipped.append("vertex χ²: no vertex with ndf > 0")
 
-    rows = summary_rows(constants, truth)
-    full = _full_chi2(constants, truth) if truth is not None else None
+    per = []
+    for a, r_a in zip(alignments, res_as):
+        c = a["compare"]
+        rows = summary_rows(a["constants"], a["truth"])
+        full = None if c is None or c["chi2"] is None else {"chi2": c["chi2"], "ndf": c["ndf"]}
+        if full is None and a["truth"] is not None:
+            f2 = _full_chi2(a["constants"], a["truth"])
+            full = None if f2 is None else {"chi2": f2[0], "ndf": f2[1]}
+        hist = a["hist"] or {}
+        per.append({
+            "label": a["label"], "constants": a["path"], "fitted_after": int(r_a.ok.sum()),
+            "chi2_ndf_after": _total_chi2_ndf(r_a), "iterations": len(hist.get("history") or []),
+            "converged": hist.get("converged"), "free_parameters": len(_free(a["constants"])),
+            "dofs": rows, "chi2_diff": full,
+            "modes": None if c is None else c["modes"],
+            "gauge": None if c is None else {**c["gauge"], "source": c["gauge_source"]},
+            "warnings": [] if c is None else c["warnings"],
+            "weak_modes": [clean_weak_mode(w) for w in ((hist.get("eigen") or {}).get("weak_modes") or [])],
+            "vertices": None if a["verts"] is None else {"n": int(len(a["verts"][0])), "status": a["verts"][2]},
+        })
+    first = per[0]
     summary = {
-        "geometry": str(geo_src), "hits": str(hits.source or "hits"), "constants": constants_path,
-        "truth": truth_path, "tracks": int(len(res_a.tracks["status"])),
-        "fitted_before": int(res_b.ok.sum()), "fitted_after": int(res_a.ok.sum()),
-        "chi2_ndf_before": _total_chi2_ndf(res_b), "chi2_ndf_after": _total_chi2_ndf(res_a),
-        "iterations": len(history), "converged": (hist or {}).get("converged"),
-        "free_parameters": len(_free(constants)), "dofs": rows,
-        "chi2_diff": None if full is None else {"chi2": full[0], "ndf": full[1]},
-        "vertices": None if verts is None else {"n": int(len(verts[0])), "status": verts[2]},
-        "plots": plots, "skipped": skipped,
+        "geometry": str(geo_src), "hits": str(hits.source or "hits"), "constants": paths[0] if len(paths) == 1 else paths,
+        "truth": truth_path, "tracks": n_sample, "tracks_total": n_total, "sample": n_sample < n_total,
+        "fitted_before": int(res_b.ok.sum()), "chi2_ndf_before": _total_chi2_ndf(res_b),
+        **{k: first[k] for k in ("fitted_after", "chi2_ndf_after", "iterations", "converged", "free_parameters",
+                                 "dofs", "chi2_diff", "modes", "vertices")},
+        "alignments": per, "plots": plots, "skipped": skipped,
     }
     with open(os.path.join(out_dir, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1)
     path = os.path.join(out_dir, "index.html")
-    weak = list(eigen.get("weak_modes") or [])
     with open(path, "w", encoding="utf-8") as f:
-        f.write(_html(summary, rows, weak, time.perf_counter() - t0))
+        f.write(_html(summary, time.perf_counter() - t0))
+    say(f"report: {len(plots)} plots -> {path}")
     return path
 
 
-def _html(s, rows, weak, seconds) -> str:
+def _mode_cell(m) -> str:
+    from .compare import _mode_unit, _scale
+
+    s = _scale(_mode_unit(m["mode"]))
+    if m["fixed_by_gauge"]:
+        return f"{s * m['value']:.3g} (fixed by the constraints)"
+    return f"{s * m['value']:.3g} ± {s * m['error']:.3g} (pull {m['pull']:.2f})"
+
+
+def _html(s, seconds) -> str:
     e = html.escape
+    per = s["alignments"]
+    many = len(per) > 1
     out = ["<!DOCTYPE html>", "<html><head><meta charset='utf-8'><title>kfalign alignment report</title>",
            "<style>body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}"
            "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:3px 8px;text-align:right}"
@@ -689,49 +852,112 @@ def _html(s, rows, weak, seconds) -> str:
            "p.note{color:#444}code{background:#f4f4f4}</style></head><body>",
            "<h1>Alignment report</h1>",
            "<table id='inputs'>"]
-    for k in ("geometry", "hits", "constants", "truth"):
+    for k in ("geometry", "hits", "truth"):
         out.append(f"<tr><th>{k}</th><td><code>{e(str(s[k])) if s[k] else '–'}</code></td></tr>")
+    for a in per:
+        out.append(f"<tr><th>constants{': ' + e(a['label']) if many else ''}</th>"
+                   f"<td><code>{e(a['constants'])}</code></td></tr>")
     out.append("</table>")
-    conv = {None: "unknown (no history)", True: "yes", False: "no"}[s["converged"]]
-    out.append("<table id='headline'><tr><th>tracks</th><th>fitted before</th><th>fitted after</th>"
+    if s["sample"]:
+        out.append(f"<p id='sample'><b>The residual, χ² and vertex-free plots and the χ²/ndf below show a sample: "
+                   f"the first {s['tracks']} of the {s['tracks_total']} tracks of the hits file (--max-tracks)."
+                   f"</b> The constants were determined by the alignment from its own tracks.</p>")
+    conv = {None: "unknown (no history)", True: "yes", False: "no"}
+    out.append("<table id='headline'><tr>" + ("<th>alignment</th>" if many else "")
+               + "<th>tracks fitted here</th><th>fitted before</th><th>fitted after</th>"
                "<th>χ²/ndf before</th><th>χ²/ndf after</th><th>iterations</th><th>converged</th>"
                "<th>free parameters</th></tr>")
-    out.append(f"<tr><td>{s['tracks']}</td><td>{s['fitted_before']}</td><td>{s['fitted_after']}</td>"
-               f"<td>{_fmt(s['chi2_ndf_before'], digits=4)}</td><td>{_fmt(s['chi2_ndf_after'], digits=4)}</td>"
-               f"<td>{s['iterations']}</td><td>{conv}</td><td>{s['free_parameters']}</td></tr></table>")
+    tracks = f"{s['tracks']} of {s['tracks_total']} (sample)" if s["sample"] else f"{s['tracks']}"
+    for a in per:
+        out.append("<tr>" + (f"<td>{e(a['label'])}</td>" if many else "")
+                   + f"<td>{tracks}</td><td>{s['fitted_before']}</td><td>{a['fitted_after']}</td>"
+                   f"<td>{_fmt(s['chi2_ndf_before'], digits=4)}</td><td>{_fmt(a['chi2_ndf_after'], digits=4)}</td>"
+                   f"<td>{a['iterations']}</td><td>{conv[a['converged']]}</td><td>{a['free_parameters']}</td></tr>")
+    out.append("</table>")
     out.append("<h2>Summary per degree of freedom</h2>")
-    if rows:
-        out.append("<table id='summary'><tr><th>dof</th><th>free parameters</th><th>rms(estimate − truth)</th>"
+    if any(a["dofs"] for a in per):
+        out.append("<table id='summary'><tr>" + ("<th>alignment</th>" if many else "")
+                   + "<th>dof</th><th>free parameters</th><th>rms(estimate − truth)</th>"
                    "<th>median error</th><th>pull mean</th><th>pull rms</th><th>unit</th></tr>")
-        for r in rows:
-            scale, unit = _dof_scale(r["dof"])
-            out.append(f"<tr class='dof' data-dof='{r['dof']}'><td>{r['dof']}</td><td>{r['n']}</td>"
-                       f"<td>{_fmt(r['rms_diff'], scale)}</td><td>{_fmt(r['median_error'], scale)}</td>"
-                       f"<td>{_fmt(r['pull_mean'])}</td><td>{_fmt(r['pull_rms'])}</td><td>{unit}</td></tr>")
+        for a in per:
+            for r in a["dofs"]:
+                scale, unit = _dof_scale(r["dof"])
+                lab = f"<td>{e(a['label'])}</td>" if many else ""
+                out.append(f"<tr class='dof' data-dof='{r['dof']}'>{lab}<td>{r['dof']}</td><td>{r['n']}</td>"
+                           f"<td>{_fmt(r['rms_diff'], scale)}</td><td>{_fmt(r['median_error'], scale)}</td>"
+                           f"<td>{_fmt(r['pull_mean'])}</td><td>{_fmt(r['pull_rms'])}</td><td>{unit}</td></tr>")
         out.append("</table>")
-        if s["chi2_diff"]:
-            c = s["chi2_diff"]
-            out.append(f"<p>Full covariance: χ²(estimate − truth) = {c['chi2']:.4g} for {c['ndf']} independent "
-                       f"parameters (χ²/ndf = {c['chi2'] / max(c['ndf'], 1):.3g}; good: about 1).</p>")
+        for a in per:
+            c = a["chi2_diff"]
+            if c:
+                out.append(f"<p class='chi2'>{e(a['label']) + ': ' if many else ''}full covariance: "
+                           f"χ²(estimate − truth) = {c['chi2']:.4g} for {c['ndf']} independent parameters "
+                           f"(χ²/ndf = {c['chi2'] / max(c['ndf'], 1):.3g}; good: about 1).</p>")
         if s["truth"] is None:
             out.append("<p class='note'>No truth given: only the errors are shown.</p>")
+        else:
+            gs = [a["gauge"] for a in per if a["gauge"]]
+            if gs:
+                out.append("<p class='note'>The truth is compared in the gauge of each alignment: moved along the "
+                           "global modes that its constraints fix (Lagrange conditions, fixed alignables) until it "
+                           "meets them, as the estimate does (<code>kfalign compare</code>). "
+                           + " ".join(f"{e(a['label']) + ': ' if many else ''}moved along "
+                                      + (", ".join(e(k) for k in a["gauge"]["mode_coefficients"]) or "nothing")
+                                      + "." for a in per if a["gauge"]) + "</p>")
+            for a in per:
+                for w in a["warnings"]:
+                    out.append(f"<p class='note warning'>{e(a['label']) + ': ' if many else ''}{e(w)}</p>")
     else:
         out.append("<p>No free parameter (no error &gt; 0) in the constants.</p>")
+    if any(a["modes"] for a in per):
+        out.append("<h2>Collective modes of estimate − truth</h2>")
+        keys = []
+        for a in per:
+            for m in a["modes"] or []:
+                if (m["set"], m["mode"]) not in keys:
+                    keys.append((m["set"], m["mode"]))
+        out.append("<table id='modes'><tr><th>set</th><th>mode</th>"
+                   + "".join(f"<th>{e(a['label']) if many else 'value ± error (pull)'}</th>" for a in per)
+                   + "<th>unit</th></tr>")
+        from .compare import _mode_unit
+
+        for k in keys:
+            cells = []
+            for a in per:
+                m = next((x for x in a["modes"] or [] if (x["set"], x["mode"]) == k), None)
+                cells.append("–" if m is None else _mode_cell(m))
+            out.append(f"<tr class='mode' data-set='{e(k[0])}' data-mode='{k[1]}'><td>{e(k[0])}</td><td>{k[1]}</td>"
+                       + "".join(f"<td>{e(c)}</td>" for c in cells) + f"<td>{_mode_unit(k[1])}</td></tr>")
+        out.append("</table>")
+        out.append("<p class='note'>The mean translations (Tx, Ty, Tz), rotations (Rx, Ry, Rz), z-shearings (Szx, "
+                   "Szy) and z-scale (Szz) of estimate − truth over each set, with their errors from the full "
+                   "covariance. Good: pulls of about 1 or less; the modes the constraints fix are 0 by "
+                   "construction. Shearings and the z-scale in 1e-6 (1 µm per m).</p>")
     for name in s["plots"]:
         title = name[:-4].replace("_", " ")
         out.append(f"<h2>{e(title[0].upper() + title[1:])}</h2>")
         out.append(f"<img src='{e(name)}' alt='{e(title)}'>")
-        out.append(f"<p class='note'>{e(_EXPLAIN.get(name, ''))}</p>")
-        if name == "vertices.png" and s.get("vertices") and s["vertices"]["status"]:
-            out.append("<p>Vertices by status: " + ", ".join(f"{e(k)}: {v}" for k, v in s["vertices"]["status"].items())
-                       + ".</p>")
-        if name == "eigenvalues.png" and weak:
-            out.append("<p>Weakest modes:</p><ul id='weak-modes'>"
-                       + "".join(f"<li><code>{e(w)}</code></li>" for w in weak) + "</ul>")
+        note = _EXPLAIN.get(name, "")
+        if s["sample"] and name in _SAMPLED:
+            note += f" (Sample: {s['tracks']} of {s['tracks_total']} tracks.)"
+        out.append(f"<p class='note'>{e(note)}</p>")
+        if name == "vertices.png":
+            for a in per:
+                if a.get("vertices") and a["vertices"]["status"]:
+                    out.append("<p>" + (f"{e(a['label'])}: v" if many else "V") + "ertices by status: "
+                               + ", ".join(f"{e(k)}: {v}" for k, v in a["vertices"]["status"].items()) + ".</p>")
+        if name == "eigenvalues.png":
+            for a in per:
+                if a["weak_modes"]:
+                    out.append(f"<p>Weakest modes{' of ' + e(a['label']) if many else ''}:</p><ul id='weak-modes'>"
+                               + "".join(f"<li><code>{e(w)}</code></li>" for w in a["weak_modes"]) + "</ul>")
     if s["skipped"]:
         out.append("<h2>Skipped</h2><ul id='skipped'>" + "".join(f"<li>{e(x)}</li>" for x in s["skipped"]) + "</ul>")
     out.append(f"<p class='note'>Made by kfalign report in {seconds:.1f} s.</p></body></html>")
     return "\n".join(out) + "\n"
+
+
+_SAMPLED = ("residual_mean.png", "residual_width.png", "pull_width.png", "track_chi2.png")
 
 
 # --------------------------------------------------------------------------------------
@@ -742,20 +968,41 @@ def add_arguments(parser) -> None:
     """The options of `kfalign report`."""
     parser.add_argument("--geometry", required=True, help="the NOMINAL geometry the alignment started from")
     parser.add_argument("--hits", required=True, help="hits table (Parquet)")
-    parser.add_argument("--constants", required=True,
-                        help="constants of kfalign align (its .history.json and .vertices.parquet are used if present)")
-    parser.add_argument("--truth", default=None, help="true deltas (constants JSON, e.g. simulate's truth.json)")
+    parser.add_argument("--constants", required=True, nargs="+", metavar="C",
+                        help="constants of kfalign align (C.history.json and C.vertices.parquet beside it are used "
+                             "if present); several files: shown side by side")
+    parser.add_argument("--labels", nargs="+", default=None, metavar="LABEL",
+                        help="one name per constants file, e.g. 'tracks' 'tracks + vertices' (default: the file names)")
+    parser.add_argument("--truth", default=None,
+                        help="true deltas (constants JSON, e.g. simulate's truth.json), compared in each "
+                             "alignment's gauge")
     parser.add_argument("--out", required=True, help="report folder: index.html, PNGs, summary.json")
-    parser.add_argument("--config", default=None, help="the align --config, if it defined the alignables")
-    parser.add_argument("--max-tracks", type=int, default=None, help="fit only the first N tracks (default all)")
+    parser.add_argument("--config", default=None,
+                        help="the align --config, if it defined the alignables (or for constants without a gauge record)")
+    parser.add_argument("--max-tracks", type=int, default=None,
+                        help="fit only the first N tracks for the plots (default all; the page says it is a sample)")
     parser.add_argument("--threads", type=int, default=None, help="worker threads of the fits (default all cores)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress lines or bars")
 
 
 def run(args) -> int:
+    import sys
+
+    quiet = getattr(args, "no_progress", False)
     path = make_report(args.geometry, args.hits, args.constants, truth_path=args.truth, out_dir=args.out,
-                       max_tracks=args.max_tracks, config=args.config, threads=args.threads)
+                       max_tracks=args.max_tracks, config=args.config, threads=args.threads,
+                       labels=getattr(args, "labels", None), progress=not quiet,
+                       log=None if quiet else (lambda s: print(s, file=sys.stderr, flush=True)))
     with open(os.path.join(args.out, "summary.json")) as f:
         s = json.load(f)
-    print(f"chi2/ndf {s['chi2_ndf_before']:.4g} before, {s['chi2_ndf_after']:.4g} after alignment "
-          f"({s['tracks']} tracks); {len(s['plots'])} plots, {len(s['skipped'])} skipped -> {path}")
+    sample = f"{s['tracks']} of {s['tracks_total']} tracks" if s["sample"] else f"{s['tracks']} tracks"
+    after = ", ".join(f"{a['chi2_ndf_after']:.4g}" + (f" ({a['label']})" if len(s["alignments"]) > 1 else "")
+                      for a in s["alignments"])
+    print(f"chi2/ndf {s['chi2_ndf_before']:.4g} before, {after} after alignment ({sample}); "
+          f"{len(s['plots'])} plots, {len(s['skipped'])} skipped -> {path}")
+    for a in s["alignments"]:
+        c = a["chi2_diff"]
+        if c:
+            print(f"{a['label']}: chi2/ndf(estimate - truth, in the alignment's gauge) = "
+                  f"{c['chi2'] / max(c['ndf'], 1):.3g} ({c['ndf']} parameters)")
     return 0
