@@ -11,6 +11,7 @@ import time
 import numpy as np
 
 from . import moves, scenarios
+from .compare import compare
 from . import simulate as S
 from .align import AlignConfig, VertexOptions, align
 from .geometry import DOFS
@@ -20,39 +21,23 @@ DOF_KINDS = ("Tx", "Ty", "Rz")
 MODES = ["Tx", "Ty", "Rz", "Szx", "Szy"]
 
 
-def constrained_truth(geo, truth, params):
-    """The truth without its part along the global modes that the Lagrange constraints fix
-    (no track sees them): what the alignment can recover."""
-    names = [a.name for a in geo.alignables]
-    t = np.array([truth[n][DOFS.index(d)] for n, d in params])
-    nm, G = moves.mode_constraints(geo, names, params, MODES)
-    mv = moves.mode_vectors(geo, names, params)
-    V = np.column_stack([mv[n] for n in nm])
-    return t - V @ np.linalg.solve(G @ V, G @ t), len(nm)
-
-
-def table(geo, res, truth):
-    """Per dof kind: rms(estimate - truth), median error, pull rms, with the constrained truth."""
-    params = res.parameters
-    t, n_modes = constrained_truth(geo, truth, params)
-    e = np.array([res.deltas[n][DOFS.index(d)] for n, d in params])
-    err = res.errors
-    rows = {}
-    for kind in DOF_KINDS:
-        sel = np.array([d == kind for _, d in params])
-        d = e[sel] - t[sel]
-        rows[kind] = (np.sqrt(np.mean(d**2)), np.median(err[sel]), np.sqrt(np.mean((d / err[sel]) ** 2)))
-    dd = e - t
-    chi2 = float(dd @ np.linalg.pinv(res.covariance, rcond=1e-10, hermitian=True) @ dd) / (len(e) - n_modes)
-    return rows, chi2
+def table(res_path, truth_path):
+    """Per dof kind: rms(estimate - truth), median error, pull rms, and the full-covariance
+    chi2/ndf, with the truth in the alignment's gauge (kfalign.compare, from the gauge the
+    constants file records)."""
+    r = compare(res_path, truth_path)
+    rows = {d["dof"]: (d["rms_diff"], d["median_error"], d["pull_rms"]) for d in r["dofs"]}
+    return rows, r["chi2_ndf"]
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--tracks", type=int, default=200_000)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--out", default="demo-out")
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--tracks", type=int, default=200_000, help="tracks simulated (default 200000)")
+    ap.add_argument("--seed", type=int, default=1, help="seed of the misalignment and the simulation (default 1)")
+    ap.add_argument("--out", default="demo-out", help="output folder (default demo-out)")
+    ap.add_argument("--threads", type=int, default=None, help="worker threads (default all cores)")
+    ap.add_argument("--report-tracks", type=int, default=50_000,
+                    help="tracks fitted for the report's plots (a sample; default 50000)")
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     t0 = time.perf_counter()
@@ -75,12 +60,12 @@ def main(argv=None) -> int:
         out = os.path.join(a.out, "constants.json" if vo is None else "constants-vertex.json")
         res = align(geo, hits, dofs=list(DOF_KINDS), config=cfg, threads=a.threads, out=out,
                     log=lambda s: print("  " + s))
-        results[label] = (res, time.perf_counter() - t1)
+        results[label] = (res, time.perf_counter() - t1, out)
     print()
     print(f"{'alignment':18s} {'dof':4s} {'rms(est-truth)':>15s} {'median error':>13s} {'pull rms':>9s} "
           f"{'chi2/ndf':>9s} {'iter':>5s} {'time':>7s}")
-    for label, (res, dt) in results.items():
-        rows, chi2 = table(geo, res, truth)
+    for label, (res, dt, out) in results.items():
+        rows, chi2 = table(out, os.path.join(a.out, "truth.json"))
         for i, (kind, (rms, med, pr)) in enumerate(rows.items()):
             unit, scale = ("um", 1e3) if kind.startswith("T") else ("urad", 1e6)
             tail = f"{chi2:9.2f} {len(res.history):5d} {dt:6.1f}s" if i == 0 else ""
@@ -88,17 +73,11 @@ def main(argv=None) -> int:
                   f"{pr:9.2f} {tail}")
     from .report import make_report
 
-    # the report compares with the truth the constraints allow to measure
-    res = results["tracks + vertices"][0]
-    tc, _ = constrained_truth(geo, truth, res.parameters)
-    tdict = {n: {"delta": {d: 0.0 for d in DOFS}} for n in truth}
-    for (n, d), v in zip(res.parameters, tc):
-        tdict[n]["delta"][d] = float(v)
-    write_constants(os.path.join(a.out, "truth-constrained.json"), tdict)
+    # both alignments side by side; the report compares each with the truth in its own gauge
     page = make_report(os.path.join(a.out, "geometry.yaml"), os.path.join(a.out, "hits.parquet"),
-                       os.path.join(a.out, "constants-vertex.json"),
-                       truth_path=os.path.join(a.out, "truth-constrained.json"),
-                       out_dir=os.path.join(a.out, "report"), max_tracks=50_000, threads=a.threads)
+                       [out for _, _, out in results.values()], truth_path=os.path.join(a.out, "truth.json"),
+                       labels=list(results), out_dir=os.path.join(a.out, "report"),
+                       max_tracks=min(a.report_tracks, a.tracks), threads=a.threads)
     print(f"\nreport: {page}   (total {time.perf_counter() - t0:.0f} s)")
     return 0
 
