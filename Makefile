@@ -15,6 +15,7 @@ $(VPY):
 	$(PYTHON) -m venv $(VENV)
 
 $(DEPS): $(VPY) pyproject.toml
+	@echo "make: installing the Python dependencies into $(VENV) (pip; a minute or two the first time)"
 	$(VPY) -m pip install -q --upgrade pip
 	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML tqdm matplotlib pytest pykalman scipy \
 		dask distributed uproot awkward
@@ -22,12 +23,16 @@ $(DEPS): $(VPY) pyproject.toml
 
 # maturin develop reuses target/ (a no-op rebuild takes seconds).
 $(EXT): $(DEPS) $(RUST_SRC)
-	$(VENV)/bin/maturin develop --release -q
+	@echo "make: building the Rust extension kfalign._core (maturin develop --release): about 7 minutes on 2 cores"
+	@echo "      the first time, seconds when target/ is up to date; cargo's progress follows"
+	$(VENV)/bin/maturin develop --release
 	touch $(EXT)
 
 build: $(EXT)
 
 rust-test:
+	@echo "make: building and running the Rust tests (cargo test, profile rtest): the first build takes about"
+	@echo "      7 minutes on 2 cores, reruns seconds"
 	cargo test --profile rtest -q
 
 py-test: build
@@ -36,8 +41,9 @@ py-test: build
 test: build rust-test py-test
 
 # The VELO alignment demo: simulate, misalign, align without and with vertices, report.
+# DEMO_ARGS passes options on, e.g. make demo DEMO_ARGS="--tracks 20000" (python -m kfalign.demo --help).
 demo: build
-	$(VPY) -m kfalign.demo --out demo-out
+	$(VPY) -m kfalign.demo --out demo-out $(DEMO_ARGS)
 
 # Figures, not tests (benchmarks/README.md). bench_acts needs `.venv/bin/pip install
 # pyacts` and says so otherwise; the 20 000-module tracker takes minutes: bench-large.

@@ -122,10 +122,16 @@ def cmd_align(a) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="kfalign", description="Kalman-filter track fit and detector alignment")
-    sub = p.add_subparsers(dest="command", required=True)
+    from . import __version__
 
-    f = sub.add_parser("fit", help="fit the tracks of a hits table")
+    p = argparse.ArgumentParser(prog="kfalign", description="Kalman-filter track fit and detector alignment "
+                                "(Hulsbergen, NIM A 600 (2009) 471). 'kfalign COMMAND --help' for a command's options.")
+    p.add_argument("--version", action="version", version=f"kfalign {__version__}", help="print the version and exit")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    f = sub.add_parser("fit", help="fit the tracks of a hits table",
+                       description="Fit every track of a hits table (Kalman filter + smoother) and write the "
+                                   "tracks and the residuals with their pulls.")
     f.add_argument("--geometry", required=True, help="geometry file (YAML or JSON)")
     f.add_argument("--hits", required=True, help="hits table (Parquet)")
     f.add_argument("--out", required=True, help="output folder: tracks.parquet, residuals.parquet")
@@ -135,8 +141,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.set_defaults(func=cmd_fit)
 
-    al = sub.add_parser("align", help="align the detector with the tracks of a hits table")
-    al.add_argument("--geometry", required=True)
+    al = sub.add_parser("align", help="align the detector with the tracks of a hits table",
+                        description="Closed-form minimum-chi2 alignment with the global covariance of the track "
+                                    "fit: iterations of fit, accumulation and solve, with constraints from the "
+                                    "config; writes the constants (with the gauge they were solved in).")
+    al.add_argument("--geometry", required=True, help="the NOMINAL geometry file (YAML or JSON)")
     al.add_argument("--hits", required=True, nargs="+", help="hits table(s): Parquet or ROOT")
     al.add_argument("--out", required=True, help="alignment constants (JSON), rewritten after every iteration")
     al.add_argument("--dofs", default=None, help="restrict the free dofs of every alignable, e.g. Tx,Ty,Rz")
@@ -145,24 +154,28 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--start", default=None, help="constants file to start from")
     al.add_argument("--resume", action="store_true", help="continue from the constants in --out")
     al.add_argument("--aligned-geometry", default=None, help="also write the aligned geometry here")
-    al.add_argument("--threads", type=int, default=None)
+    al.add_argument("--threads", type=int, default=None, help="worker threads (default: all cores)")
     al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
     al.add_argument("--vertex-constraint", action="store_true",
                     help="fit tracks of one (event, vertex) with a common vertex (options: config 'vertex:')")
     al.add_argument("--dask", default=None, metavar="ADDRESS",
                     help="fit and accumulate on a Dask cluster: a scheduler address, or local[:N]")
-    al.add_argument("--no-progress", action="store_true")
+    al.add_argument("--no-progress", action="store_true", help="no progress bar (the iteration lines are printed)")
     al.set_defaults(func=cmd_align)
 
     from . import mille, report, scenarios
 
     s = sub.add_parser("simulate", help="simulate tracks through a built-in detector or a geometry file, "
-                                        "optionally misaligned (truth.json)")
+                                        "optionally misaligned (truth.json)",
+                       description="Simulate tracks through a built-in detector or a geometry file moved by a "
+                                   "misalignment scenario; writes the nominal geometry, the hits and the true deltas.")
     scenarios.add_base_arguments(s)
     scenarios.add_arguments(s)
     s.set_defaults(func=scenarios.run)
 
-    r = sub.add_parser("report", help="HTML report of an alignment: residuals, constants, pulls, convergence")
+    r = sub.add_parser("report", help="HTML report of an alignment: residuals, constants, pulls, convergence",
+                       description="An HTML page of plots and tables that shows whether one or several "
+                                   "alignments worked (with --truth: compared in each alignment's gauge).")
     report.add_arguments(r)
     r.set_defaults(func=report.run)
 
@@ -174,7 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_arguments(cp)
     cp.set_defaults(func=compare.run)
 
-    mp = sub.add_parser("mille", help="write Millepede-II binary records and pede steering files")
+    mp = sub.add_parser("mille", help="write Millepede-II binary records and pede steering files",
+                        description="Write Millepede-II binary records (per track or per vertex) and the "
+                                    "parameter, constraint and steering files for pede.")
     mille.add_arguments(mp)
     mp.set_defaults(func=mille.run)
     return p

@@ -313,7 +313,9 @@ def add_base_arguments(parser) -> None:
     """The options `kfalign simulate` had before scenarios (for a parser built from scratch)."""
     parser.add_argument("--detector", default="telescope", help="telescope | velo | velo-pixel (default telescope)")
     parser.add_argument("--geometry", default=None, help="a geometry file instead of a built-in detector")
-    parser.add_argument("--tracks", type=int, default=10000, help="tracks to generate (default 10000)")
+    parser.add_argument("--tracks", type=int, default=10000,
+                        help="tracks to generate (default 10000); those that leave the acceptance are dropped "
+                             "(the command says how many)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the simulation (default 0)")
     parser.add_argument("--planes", type=int, default=12, help="telescope planes (default 12)")
     parser.add_argument("--field", type=float, default=None,
@@ -420,6 +422,12 @@ def run(args) -> int:
     write_hits(hits, os.path.join(out, "hits.parquet"))
     write_constants(os.path.join(out, "truth.json"),
                     {n: {"delta": [float(x) for x in deltas[n]]} for n in deltas})
-    print(f"simulated {truth.n_tracks} tracks ({len(hits)} hits) through {geo.name} "
-          f"({len(geo.alignables)} alignables, {_describe(deltas)}) in {dt:.2f} s -> {out}")
+    n_gen = int(len(truth.gen_accepted))
+    n_out = int(truth.n_tracks)
+    left = ""
+    if n_out < n_gen:
+        left = (f"; {n_gen - n_out} of the {n_gen} generated tracks ({100.0 * (n_gen - n_out) / n_gen:.0f}%) "
+                f"left the acceptance (too few measured coordinates or not measurable) and were dropped")
+    print(f"simulated {n_out} tracks ({len(hits)} hits) through {geo.name} "
+          f"({len(geo.alignables)} alignables, {_describe(deltas)}) in {dt:.2f} s -> {out}{left}")
     return 0
