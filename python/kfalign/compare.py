@@ -418,8 +418,13 @@ def format_table(r: dict) -> str:
                     for x in g["lagrange"] if isinstance(x, dict))
     out.append(f"gauge ({r['gauge_source']}): fixed {g['fixed'] or 'none'}; Lagrange {lag or 'none'}")
     if g["mode_coefficients"]:
+        big = max(abs(_scale(_mode_unit(m.split()[0])) * v) for m, v in g["mode_coefficients"].items())
+
+        def num(x):
+            return "0" if abs(x) <= 1e-9 * max(big, 1e-300) else f"{x:+.3g}"
+
         out.append("truth moved along " + ", ".join(
-            f"{m} {_scale(_mode_unit(m.split()[0])) * v:+.3g} {_mode_unit(m.split()[0])}"
+            f"{m} {num(_scale(_mode_unit(m.split()[0])) * v)} {_mode_unit(m.split()[0])}"
             for m, v in g["mode_coefficients"].items()))
     if r["chi2"] is not None:
         out.append(f"chi2/ndf of (estimate - truth), full covariance: {r['chi2']:.1f} / {r['ndf']} = "
