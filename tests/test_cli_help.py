@@ -54,3 +54,24 @@ def test_simulate_says_how_many_tracks_left_the_acceptance(tmp_path, capsys):
     m = re.search(r"simulated (\d+) tracks .*; (\d+) of the 2000 generated tracks \(\d+%\) left the acceptance", out)
     assert m, out
     assert int(m.group(1)) + int(m.group(2)) == 2000 and int(m.group(2)) > 0
+
+
+def test_make_says_what_it_builds_before_the_long_builds():
+    import shutil
+    import subprocess
+
+    make = shutil.which("make")
+    if make is None:
+        pytest.skip("no make")
+    root = Path(__file__).resolve().parents[1]
+    # -n -B: print every recipe line (echo lines included) without running anything
+    out = subprocess.run([make, "-n", "-B", "-C", str(root), "build", "rust-test"], capture_output=True,
+                         text=True, timeout=60).stdout
+    lines = out.splitlines()
+    i_build = next(i for i, x in enumerate(lines) if "maturin develop" in x and "echo" not in x)
+    i_cargo = next(i for i, x in enumerate(lines) if x.startswith("cargo test"))
+    before_build = "\n".join(x for x in lines[:i_build] if x.startswith("echo"))
+    before_cargo = "\n".join(x for x in lines[i_build:i_cargo] if x.startswith("echo"))
+    assert "building the Rust extension" in before_build and "minutes" in before_build, out
+    assert "building and running the Rust tests" in before_cargo and "minutes" in before_cargo, out
+    assert " -q" not in lines[i_build]   # maturin's (cargo's) own progress is shown

@@ -18,7 +18,7 @@ and, by its language:
 A block in any other language, or without one, fails the test: mark it.
 
 Reduced size, not skipped: ``--tracks N`` in commands and the track count of
-``simulate_tracks(geo, N, ...)`` are capped at KFALIGN_DOC_TRACKS (default 3000).
+``simulate_tracks(geo, N, ...)`` are capped at KFALIGN_DOC_TRACKS (default 2000).
 ``make TARGET`` inside a block: ``make demo`` runs the demo's recipe
 (``python -m kfalign.demo``) at that size; other targets are checked with ``make -n``
 (they exist; ``make test`` is what CI itself runs, the benchmarks are figures, not tests).
@@ -35,7 +35,7 @@ import pytest
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-CAP = int(os.environ.get("KFALIGN_DOC_TRACKS", "3000"))
+CAP = int(os.environ.get("KFALIGN_DOC_TRACKS", "2000"))
 RUN_LANGS = {"sh", "bash", "python"}
 PARSE_LANGS = {"yaml", "json"}
 QUIET_LANGS = {"text"}

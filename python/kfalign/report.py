@@ -832,12 +832,20 @@ def make_report(geometry, hits, constants_path, truth_path=None, out_dir="report
     return path
 
 
+def _coef(label, v) -> str:
+    from .compare import _mode_unit, _scale
+
+    u = _mode_unit(label.split()[0])
+    x = _scale(u) * v
+    return f"{x:+.3g} {u}" if abs(x) >= 5e-4 else f"0 {u}"
+
+
 def _mode_cell(m) -> str:
     from .compare import _mode_unit, _scale
 
     s = _scale(_mode_unit(m["mode"]))
     if m["fixed_by_gauge"]:
-        return f"{s * m['value']:.3g} (fixed by the constraints)"
+        return "0 (fixed by the constraints)"
     return f"{s * m['value']:.3g} ± {s * m['error']:.3g} (pull {m['pull']:.2f})"
 
 
@@ -871,7 +879,7 @@ def _html(s, seconds) -> str:
     for a in per:
         out.append("<tr>" + (f"<td>{e(a['label'])}</td>" if many else "")
                    + f"<td>{tracks}</td><td>{s['fitted_before']}</td><td>{a['fitted_after']}</td>"
-                   f"<td>{_fmt(s['chi2_ndf_before'], digits=4)}</td><td>{_fmt(a['chi2_ndf_after'], digits=4)}</td>"
+                   f"<td>{s['chi2_ndf_before']:.3f}</td><td>{a['chi2_ndf_after']:.3f}</td>"
                    f"<td>{a['iterations']}</td><td>{conv[a['converged']]}</td><td>{a['free_parameters']}</td></tr>")
     out.append("</table>")
     out.append("<h2>Summary per degree of freedom</h2>")
@@ -901,8 +909,9 @@ def _html(s, seconds) -> str:
                 out.append("<p class='note'>The truth is compared in the gauge of each alignment: moved along the "
                            "global modes that its constraints fix (Lagrange conditions, fixed alignables) until it "
                            "meets them, as the estimate does (<code>kfalign compare</code>). "
-                           + " ".join(f"{e(a['label']) + ': ' if many else ''}moved along "
-                                      + (", ".join(e(k) for k in a["gauge"]["mode_coefficients"]) or "nothing")
+                           + " ".join(f"{e(a['label']) + ': t' if many else 'T'}he truth was moved along "
+                                      + (", ".join(f"{e(k)} ({_coef(k, v)})"
+                                                   for k, v in a["gauge"]["mode_coefficients"].items()) or "nothing")
                                       + "." for a in per if a["gauge"]) + "</p>")
             for a in per:
                 for w in a["warnings"]:
