@@ -867,9 +867,10 @@ def _html(s, seconds) -> str:
                    f"<td><code>{e(a['constants'])}</code></td></tr>")
     out.append("</table>")
     if s["sample"]:
-        out.append(f"<p id='sample'><b>The residual, χ² and vertex-free plots and the χ²/ndf below show a sample: "
-                   f"the first {s['tracks']} of the {s['tracks_total']} tracks of the hits file (--max-tracks)."
-                   f"</b> The constants were determined by the alignment from its own tracks.</p>")
+        out.append(f"<p id='sample'><b>The track fits on this page (the headline's χ²/ndf, the residual, pull and "
+                   f"track-χ² plots) use a sample: the first {s['tracks']} of the {s['tracks_total']} tracks of the "
+                   f"hits file (--max-tracks).</b> The constants, their errors and the vertex χ² are the alignment's, "
+                   f"from all its tracks.</p>")
     conv = {None: "unknown (no history)", True: "yes", False: "no"}
     out.append("<table id='headline'><tr>" + ("<th>alignment</th>" if many else "")
                + "<th>tracks fitted here</th><th>fitted before</th><th>fitted after</th>"
