@@ -154,3 +154,14 @@ def test_nine_modes_of_a_free_rigid_telescope(tmp_path, rigid, capsys):
     rem = check_all_remedies(tmp_path, rigid, {}, (), capsys,
                              ["fix alignables", "survey penalties", "Lagrange", "eigenvalue cut"], 9)
     assert "modes: [Tx, Ty, Tz, Rz, Szx, Szy, Szz, Rx, Ry]" in rem["Lagrange"]
+
+
+def test_sparse_singular_remedy_gives_the_eigen_analysis(tmp_path, telescope, capsys):
+    # the sparse solver cannot name modes; its message points to the dense solver in config syntax
+    config = {"dofs": ["Tx", "Ty"], "solver": {"sparse": True}}
+    rc, err = run_align(tmp_path, telescope, config, (), capsys)
+    assert rc == 2 and "singular" in err
+    m = re.search(r"config: (solver: \{sparse: false\})", err)
+    assert m, err
+    rc2, err2 = run_align(tmp_path, telescope, merge(config, yaml.safe_load(m.group(1))), (), capsys)
+    assert rc2 == 2 and "4 unconstrained modes" in err2 and "Remedies" in err2   # now named, with remedies

@@ -439,7 +439,7 @@ def _accumulate(backend, geometry, spec, n_par, cut, local, sparse) -> dict:
 
     if "sparse" not in inspect.signature(backend.accumulate).parameters:
         raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
-                         f"({n_par} parameters); run it in one process or add to the config: solver: {sparse: false}")
+                         f"({n_par} parameters); run it in one process or add to the config: solver: {{sparse: false}}")
     return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True)
 
 
