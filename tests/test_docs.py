@@ -11,7 +11,8 @@ and, by its language:
   the block is written to NAME in the folder first, for the commands after it; a YAML
   block with ``modules`` is read as a geometry, one with only align-config keys is
   validated as an align config;
-- ``text``: not run (output listings, command synopses, schemas with ellipses);
+- ``text`` (and ``math``, ``latex`` for formulas): not run (output listings, command
+  synopses, schemas with ellipses);
 - ``<!-- doc-test: not-run: REASON -->`` before a fence: not run; the reason is required
   (used for ``pip install .``, a 7-minute build that CI does through ``make``).
 
@@ -38,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CAP = int(os.environ.get("KFALIGN_DOC_TRACKS", "2000"))
 RUN_LANGS = {"sh", "bash", "python"}
 PARSE_LANGS = {"yaml", "json"}
-QUIET_LANGS = {"text"}
+QUIET_LANGS = {"text", "math", "latex"}
 
 FENCE = re.compile(r"^(\s*)```(\S*)\s*$")
 FILE_MARK = re.compile(r"<!--\s*file:\s*(\S+)\s*-->")
@@ -138,8 +139,8 @@ def test_document_blocks_run_as_written(doc, tmp_path):
         if lang in QUIET_LANGS:
             continue
         assert lang in RUN_LANGS | PARSE_LANGS, (
-            f"{where}: unmarked block; use sh, bash, python, yaml, json, or text for what is not run "
-            f"(tests/test_docs.py)")
+            f"{where}: unmarked block; use sh, bash, python, yaml, json, or text (math) for what is not "
+            f"run (the conventions: tests/test_docs.py)")
         if lang in PARSE_LANGS:
             if fname:
                 (tmp_path / fname).write_text(text)

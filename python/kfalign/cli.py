@@ -183,7 +183,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     cp = sub.add_parser("compare", help="compare alignment constants with a simulation's truth, in the gauge "
                                         "that the alignment's constraints fix",
-                        description=compare.__doc__.split("\n\n")[0])
+                        description="Express the truth in the gauge the alignment's constraints fix (moved "
+                                    "along the global modes until it meets the Lagrange conditions and the fixed "
+                                    "alignables, as recorded in the constants file) and print the chi2/ndf of "
+                                    "estimate - truth with the full covariance, per-dof rms, median error and pulls, "
+                                    "and the pulls of the collective modes.")
     compare.add_arguments(cp)
     cp.set_defaults(func=compare.run)
 
