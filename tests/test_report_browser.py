@@ -45,6 +45,7 @@ window.addEventListener('load', function () {
 
 def browse(index_path, tmp_path):
     """Load the page in headless Chromium: (probe result, console lines of Chromium's log)."""
+    assert CHROMIUM, "CI=true but no chromium on the PATH (.ci/run installs Debian's chromium)"
     folder = os.path.dirname(os.path.abspath(index_path))
     probe = os.path.join(folder, "_probe.html")
     text = open(index_path, encoding="utf-8").read()

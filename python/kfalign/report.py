@@ -1006,9 +1006,9 @@ def run(args) -> int:
     with open(os.path.join(args.out, "summary.json")) as f:
         s = json.load(f)
     sample = f"{s['tracks']} of {s['tracks_total']} tracks" if s["sample"] else f"{s['tracks']} tracks"
-    after = ", ".join(f"{a['chi2_ndf_after']:.4g}" + (f" ({a['label']})" if len(s["alignments"]) > 1 else "")
+    after = ", ".join(f"{a['chi2_ndf_after']:.3f}" + (f" ({a['label']})" if len(s["alignments"]) > 1 else "")
                       for a in s["alignments"])
-    print(f"chi2/ndf {s['chi2_ndf_before']:.4g} before, {after} after alignment ({sample}); "
+    print(f"chi2/ndf {s['chi2_ndf_before']:.3f} before, {after} after alignment ({sample}); "
           f"{len(s['plots'])} plots, {len(s['skipped'])} skipped -> {path}")
     for a in s["alignments"]:
         c = a["chi2_diff"]
