@@ -213,3 +213,15 @@ def test_cli_compare_errors(aligned, capsys, tmp_path):
     assert "has no gauge record" in capsys.readouterr().err
     assert cli.main(["compare", str(d / "c.json"), str(d / "truth.json"), "--json", str(d / "truth.json")]) == 2
     assert "is an input" in capsys.readouterr().err
+
+
+def test_one_half_anchored_moves_the_whole_detector():
+    # Lagrange rows on L* only (the halves linked by tracks or vertices): the unseen motion is
+    # the whole detector's, so a global translation of the truth projects to zero everywhere
+    geo = velo()
+    params = params_of(geo, dofs=("Tx", "Ty"))
+    gauge = C.gauge_from_config(geo, params, AlignConfig(lagrange=[{"alignables": "L*", "modes": ["Tx", "Ty"]}]))
+    t = truth_dict(moves.rigid_set_motion(geo, "all", T=[0.02, -0.01, 0.0]))
+    tp, info = C.gauge_fixed_truth(estimate_dict(geo, params), t, gauge)
+    assert np.max(np.abs(tvec(tp, params))) < 1e-12
+    assert set(info["modes"]) == {"Tx", "Ty"}
