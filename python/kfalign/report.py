@@ -1,17 +1,20 @@
 """`kfalign report`: an HTML page of plots that shows whether an alignment worked.
 
 Inputs: the nominal geometry, the hits, the constants written by the alignment
-(``C``) and optionally the true deltas (``--truth``, e.g. the truth.json of
-``kfalign simulate``). Optional inputs found beside the constants are used
-when present and skipped otherwise:
+(``C``; several files are shown side by side, with ``--labels``) and optionally
+the true deltas (``--truth``, e.g. the truth.json of ``kfalign simulate``),
+compared with each alignment in the gauge its constraints fix (kfalign.compare:
+the same chi2, pulls and collective-mode table as ``kfalign compare``). With
+``--max-tracks`` the fits use a sample, and the page says so. Optional inputs
+found beside the constants are used when present and skipped otherwise:
 
 - ``C.history.json`` (written by ``kfalign align``): chi2/ndf and expected
   chi2 decrease per iteration, the eigenvalue spectrum and the weakest modes;
 - ``C.vertices.parquet`` (columns chi2, ndf): vertex-fit chi2 distributions.
 
-Every track is fitted twice: in the nominal geometry ("before") and in the
-nominal geometry moved by the constants ("after", ``moves.apply_deltas`` with
-the nominal frames). Units on the plots: um for mm quantities, urad for
+Every track is fitted in the nominal geometry ("before") and in the nominal
+geometry moved by each alignment's constants ("after", ``moves.apply_deltas``
+with the nominal frames). Units on the plots: um for mm quantities, urad for
 angles (azimuthal residuals and rotations).
 """
 from __future__ import annotations
