@@ -423,9 +423,12 @@ def format_table(r: dict) -> str:
         def num(x):
             return "0" if abs(x) <= 1e-9 * max(big, 1e-300) else f"{x:+.3g}"
 
-        out.append("truth moved along " + ", ".join(
-            f"{m} {num(_scale(_mode_unit(m.split()[0])) * v)} {_mode_unit(m.split()[0])}"
-            for m, v in g["mode_coefficients"].items()))
+        if big < 5e-4:   # below a thousandth of a um / urad
+            out.append("truth not moved: it meets the constraints already")
+        else:
+            out.append("truth moved along " + ", ".join(
+                f"{m} {num(_scale(_mode_unit(m.split()[0])) * v)} {_mode_unit(m.split()[0])}"
+                for m, v in g["mode_coefficients"].items()))
     if r["chi2"] is not None:
         out.append(f"chi2/ndf of (estimate - truth), full covariance: {r['chi2']:.1f} / {r['ndf']} = "
                    f"{r['chi2_ndf']:.2f}")
