@@ -416,7 +416,8 @@ def format_table(r: dict) -> str:
 
     lag = "; ".join(f"{_l(x.get('modes', 'all modes'))} of {_l(x.get('alignables', 'all'))}"
                     for x in g["lagrange"] if isinstance(x, dict))
-    out.append(f"gauge ({r['gauge_source']}): fixed {g['fixed'] or 'none'}; Lagrange {lag or 'none'}")
+    out.append(f"gauge ({r['gauge_source']}): fixed {_l(g['fixed']) if g['fixed'] else 'none'}; "
+               f"Lagrange {lag or 'none'}")
     if g["mode_coefficients"]:
         big = max(abs(_scale(_mode_unit(m.split()[0])) * v) for m, v in g["mode_coefficients"].items())
 
