@@ -1165,8 +1165,11 @@ class _ConstantsChecker:
         geo = doc.get("geometry")
         if geo is not None:
             geo = self.geometry(geo)
-        return {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov,
-                "geometry": geo}
+        out = {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov,
+               "geometry": geo}
+        if doc.get("gauge") is not None:  # extension: the gauge the alignment was solved in (kfalign.compare)
+            out["gauge"] = doc["gauge"]
+        return out
 
     def geometry(self, g) -> dict:
         """The optional ``geometry`` key: {name, digest} of the nominal geometry the constants belong to."""
@@ -1207,13 +1210,15 @@ def _dof_values(where, x, path):
     return dict(zip(DOFS, (float(v) for v in arr)))
 
 
-def write_constants(path, alignables: dict, parameters=None, covariance=None, geometry=None) -> None:
+def write_constants(path, alignables: dict, parameters=None, covariance=None, geometry=None, gauge=None) -> None:
     """Write alignment constants (JSON), atomically (temporary file + os.replace).
 
     ``alignables``: {name: {"delta": {dof: value} or 6 values, "error": likewise
     or None/absent}}. The data are validated as read_constants would, so what is
     written can be read back; every dof is written (missing ones as 0).
     ``geometry``: optional {name, digest} of the nominal geometry (kfalign.digests).
+    ``gauge``: the record of the constraints the alignment was solved in
+    (kfalign.compare.gauge_record), written under the key ``gauge`` (an extension).
     """
     src = str(path)
     al = {}
@@ -1246,5 +1251,7 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None, ge
         out["covariance"] = checked["covariance"].tolist()
     if checked["geometry"] is not None:
         out["geometry"] = {k: v for k, v in checked["geometry"].items() if v is not None}
+    if gauge is not None:
+        out["gauge"] = gauge
     text = _json_pretty(out) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode("utf-8")))
