@@ -130,6 +130,9 @@ def test_document_blocks_run_as_written(doc, tmp_path):
     src = str(ROOT / "python")
     env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env["MPLBACKEND"] = "Agg"
+    # the commands are written for the repository root: its example files and CI helpers
+    for name in ("examples", ".ci"):
+        (tmp_path / name).symlink_to(ROOT / name, target_is_directory=True)
     rel = doc.relative_to(ROOT)
     for line, lang, text, fname, not_run in blocks(doc):
         where = f"{rel}:{line} ({lang or 'no language'})"

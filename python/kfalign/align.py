@@ -113,6 +113,10 @@ class AlignConfig:
     # error in the last step (a weak mode, e.g. a z-scale, still moving is not converged)
     max_mode_chi2: float = 1.0
     max_step_sigma: float = 1.0
+    # secant (Anderson) acceleration of the iterations once the steps are within a few
+    # errors: a mode that converges linearly (the marginal gradient's expectation moves
+    # with the geometry, which M does not see) is extrapolated to its limit
+    accelerate: bool = True
     # tracks above are outliers, not accumulated; None: adaptive, max(10, 5 x the median
     # chi2/ndf of the previous iteration's tracks) so that a grossly misaligned start keeps its tracks
     max_chi2_ndf: Optional[float] = None
@@ -156,7 +160,8 @@ class AlignConfig:
             "constraints": {"fix": "fix", "lagrange": "lagrange", "survey": "survey"},
             "cuts": {"track_chi2_ndf": "max_chi2_ndf", "min_hits": "min_hits"},
             "convergence": {"max_iterations": "max_iterations", "delta_chi2_per_dof": "delta_chi2_per_dof",
-                            "max_mode_chi2": "max_mode_chi2", "max_step_sigma": "max_step_sigma"},
+                            "max_mode_chi2": "max_mode_chi2", "max_step_sigma": "max_step_sigma",
+                            "accelerate": "accelerate"},
             "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local",
                        "sparse": "sparse", "method": "sparse_method", "gradient": "gradient"},
         }
@@ -227,6 +232,7 @@ class AlignResult:
     vertex_status: dict = field(default_factory=dict)  # vertices used / rejected (reason) in the last iteration
     vertices: dict = field(default_factory=dict, repr=False)  # per-vertex arrays of the last iteration
     gauge: Optional[dict] = field(default=None, repr=False)  # the constraints it was solved in (kfalign.compare)
+    last_step: Optional[tuple] = field(default=None, repr=False)  # (params, Newton step, applied step): --resume
 
     @property
     def errors(self) -> np.ndarray:
@@ -253,7 +259,7 @@ class AlignResult:
         sol = self.solution
         eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
                  "weak_modes": list(sol.weak_modes), "dropped_modes": list(sol.dropped_modes)}
-        _write_sidecar(path, self.history, self.converged, eigen, self.fixed_low_hits)
+        _write_sidecar(path, self.history, self.converged, eigen, self.fixed_low_hits, self.last_step)
         if self.vertices and len(self.vertices.get("vertex_status", [])):
             import pyarrow as pa
             import pyarrow.parquet as pq
@@ -291,14 +297,30 @@ class AlignResult:
         return "\n".join(lines)
 
 
+def _step_record(last):
+    """The previous iteration's Newton and applied steps (the accelerator's state), for --resume."""
+    params, newton, applied = last
+    return {"parameters": [f"{a}.{d}" for a, d in params], "newton": [float(x) for x in newton],
+            "applied": [float(x) for x in applied]}
+
+
+def _step_from_record(rec):
+    try:
+        params = [tuple(p.rsplit(".", 1)) for p in rec["parameters"]]
+        return params, np.asarray(rec["newton"], float), np.asarray(rec["applied"], float)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
 def _sidecar_path(path) -> str:
     return str(path) + ".history.json"
 
 
-def _write_sidecar(path, history, converged, eigen=None, fixed_low_hits=()) -> None:
+def _write_sidecar(path, history, converged, eigen=None, fixed_low_hits=(), last_step=None) -> None:
     tmp = _sidecar_path(path) + f".tmp{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump({"history": history, "converged": converged, "eigen": eigen or {},
+                   **({"last_step": _step_record(last_step)} if last_step is not None else {}),
                    "fixed_low_hits": list(fixed_low_hits)}, f, indent=1, default=float)
     os.replace(tmp, _sidecar_path(path))
 
@@ -429,6 +451,33 @@ class LocalBackend:
         return det.accumulate(*self.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local,
                               threads=self.threads, sparse=sparse, gradient=gradient, **self.core_kw,
                               **self.vertex_kw)
+
+
+def _accelerated_step(sol, params, prev, enabled: bool, linear_sigma: float = 3.0, max_factor: float = 20.0):
+    """The step to apply: the Newton step f_k, or once it is within `linear_sigma` errors
+    of every parameter (the linear regime) the Anderson(1) / secant step of the fixed-point
+    iteration, f_k - gamma (dx + df) with df = f_k - f_{k-1}, dx the previous applied step
+    and gamma = <df, f_k> / <df, df> in the metric of the errors: a mode converging
+    linearly with ratio rho is moved to its limit f_k / (1 - rho). Constraint rows stay
+    satisfied (every term lies in their null space). Returns (step, accelerated)."""
+    f = np.asarray(sol.delta, float)
+    if not enabled or prev is None or prev[0] != list(params) or not np.all(np.isfinite(f)):
+        return f, False
+    err = np.asarray(sol.errors, float)
+    ok = np.isfinite(err) & (err > 0)
+    if not ok.any() or np.max(np.abs(f[ok]) / err[ok]) > linear_sigma:
+        return f, False
+    w = np.where(ok, 1.0 / np.where(ok, err, 1.0) ** 2, 0.0)
+    df = f - prev[1]
+    den = float(np.sum(w * df * df))
+    if not den > 0:
+        return f, False
+    gamma = float(np.sum(w * df * f)) / den
+    cand = f - gamma * (prev[2] + df)
+    norm = lambda v: float(np.sqrt(np.sum(w * v * v)))  # noqa: E731
+    if not np.all(np.isfinite(cand)) or norm(cand) > max_factor * max(norm(f), 1e-300):
+        return f, False
+    return cand, True
 
 
 def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hits, log):
@@ -574,6 +623,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     nominal = geometry
     alignables, geo_al, names, fix, frames, deltas = setup_run(geometry, config, start)
     history: list = []
+    resumed_step = None
     if resume and out and os.path.exists(out):
         prev = read_constants(out)
         for n, a in prev["alignables"].items():
@@ -581,7 +631,10 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                 deltas[n] = np.array([a["delta"].get(d, 0.0) for d in DOFS])
         if os.path.exists(_sidecar_path(out)):
             with open(_sidecar_path(out)) as f:
-                history = json.load(f).get("history", [])
+                side = json.load(f)
+            history = side.get("history", [])
+            if side.get("last_step") is not None:
+                resumed_step = _step_from_record(side["last_step"])
         log(f"resuming from {out} after {len(history)} iteration(s)")
 
     if vertex_constraint and config.vertex is None:
@@ -597,6 +650,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     sol = None
     converged = False
     start_it = len(history)
+    prev_step = resumed_step  # (params, Newton step, applied step) of the previous iteration
     for it in range(start_it, start_it + config.max_iterations):
         t0 = time.perf_counter()
         params = [(a.name, d) for a in alignables if a.name not in fixed for d in a.dofs]
@@ -630,8 +684,10 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             sol = solver.solve(acc["M"], acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
                                eigenvalue_cut=config.eigenvalue_cut, precondition=config.precondition,
                                mode_vectors=modev)
+        applied, accelerated = _accelerated_step(sol, params, prev_step, config.accelerate)
+        prev_step = (list(params), np.asarray(sol.delta, float), applied)
         step = {n: np.zeros(6) for n in names}
-        for (n, d), dv in zip(params, sol.delta):
+        for (n, d), dv in zip(params, applied):
             step[n][DOFS.index(d)] = dv
         for n in names:
             if np.any(step[n]):
@@ -665,6 +721,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             "max_mode_chi2": mode_chi2,
             "largest_step": f"{params[imax][0]}.{params[imax][1]}",
             "largest_step_over_error": float(pull_step[imax]) if len(pull_step) else 0.0,
+            "accelerated": accelerated,
             "vertices": vcounts,
             "seconds": time.perf_counter() - t0,
         }
@@ -682,6 +739,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                              fixed_low_hits=fixed_low_hits, geometry=geo_al, nominal=nominal, frames=frames,
                              track_status=counts, vertex_status=vcounts,
                              gauge=_gauge(alignables, frames, params, fixed, geometry, config, cons, surv),
+                             last_step=prev_step,
                              vertices={k: acc[k] for k in ("vertex_status", "vertex_chi2", "vertex_ndf",
                                                            "vertex_ntracks", "vertex_position") if k in acc})
         if out:

@@ -345,8 +345,12 @@ def _run_arg(s):
 
 
 def add_db_parser(sub) -> None:
-    db = sub.add_parser("db", help="the conditions store: alignment constants per tag and interval of validity")
-    dsub = db.add_subparsers(dest="db_command", required=True)
+    db = sub.add_parser("db", help="the conditions store: alignment constants per tag and interval of validity",
+                        description="The conditions store (SQLite file or SQLAlchemy URL): alignment constants per "
+                                    "tag and interval of validity [first run, last run], with provenance and the "
+                                    "update decision (docs/conditions.md).")
+    dsub = db.add_subparsers(dest="db_command", required=True, metavar="COMMAND",
+                             help="put, get, list, history or diff (kfalign db COMMAND --help)")
     url_help = "SQLAlchemy URL (postgresql+psycopg://...) or a path (SQLite file)"
 
     p = dsub.add_parser("put", help="store a constants file as a new IOV [SINCE, open) (or [SINCE, UNTIL])")
