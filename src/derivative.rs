@@ -35,18 +35,19 @@ impl Sc for f64 {
     }
 }
 
-/// A value and its derivative along one direction (forward-mode differentiation).
+/// A value and its derivatives along two directions (forward-mode differentiation; the
+/// marginal gradient takes one direction per measured coordinate of a site).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Dual {
     pub v: f64,
-    pub d: f64,
+    pub d: [f64; 2],
 }
 
 impl Add for Dual {
     type Output = Dual;
     #[inline(always)]
     fn add(self, o: Dual) -> Dual {
-        Dual { v: self.v + o.v, d: self.d + o.d }
+        Dual { v: self.v + o.v, d: [self.d[0] + o.d[0], self.d[1] + o.d[1]] }
     }
 }
 impl Add<f64> for Dual {
@@ -60,21 +61,21 @@ impl Sub for Dual {
     type Output = Dual;
     #[inline(always)]
     fn sub(self, o: Dual) -> Dual {
-        Dual { v: self.v - o.v, d: self.d - o.d }
+        Dual { v: self.v - o.v, d: [self.d[0] - o.d[0], self.d[1] - o.d[1]] }
     }
 }
 impl Mul for Dual {
     type Output = Dual;
     #[inline(always)]
     fn mul(self, o: Dual) -> Dual {
-        Dual { v: self.v * o.v, d: self.d * o.v + self.v * o.d }
+        Dual { v: self.v * o.v, d: [self.d[0] * o.v + self.v * o.d[0], self.d[1] * o.v + self.v * o.d[1]] }
     }
 }
 impl Mul<f64> for Dual {
     type Output = Dual;
     #[inline(always)]
     fn mul(self, o: f64) -> Dual {
-        Dual { v: self.v * o, d: self.d * o }
+        Dual { v: self.v * o, d: [self.d[0] * o, self.d[1] * o] }
     }
 }
 impl Div for Dual {
@@ -82,20 +83,21 @@ impl Div for Dual {
     #[inline(always)]
     fn div(self, o: Dual) -> Dual {
         let q = self.v / o.v;
-        Dual { v: q, d: (self.d - q * o.d) / o.v }
+        let r = 1.0 / o.v;
+        Dual { v: q, d: [(self.d[0] - q * o.d[0]) * r, (self.d[1] - q * o.d[1]) * r] }
     }
 }
 impl Neg for Dual {
     type Output = Dual;
     #[inline(always)]
     fn neg(self) -> Dual {
-        Dual { v: -self.v, d: -self.d }
+        Dual { v: -self.v, d: [-self.d[0], -self.d[1]] }
     }
 }
 impl Sc for Dual {
     #[inline(always)]
     fn c(v: f64) -> Dual {
-        Dual { v, d: 0.0 }
+        Dual { v, d: [0.0; 2] }
     }
     #[inline(always)]
     fn val(self) -> f64 {
@@ -104,7 +106,8 @@ impl Sc for Dual {
     #[inline(always)]
     fn sqrt(self) -> Dual {
         let r = self.v.sqrt();
-        Dual { v: r, d: 0.5 * self.d / r }
+        let h = 0.5 / r;
+        Dual { v: r, d: [self.d[0] * h, self.d[1] * h] }
     }
 }
 
@@ -271,21 +274,23 @@ pub(crate) mod tests {
         }
     }
 
-    /// The Dual instance is the derivative of the f64 one along a state direction.
+    /// The Dual instance is the derivative of the f64 one along two state directions.
     #[test]
     fn dual_derivative_is_the_directional_derivative() {
         let state = [7.0, 11.0, 0.15, 0.22];
         let dir = [0.3, -0.7, 0.002, 0.004];
+        let dir2 = [-0.2, 0.1, 0.003, -0.001];
         let z = 98.0;
         for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
             let pl = Plane::new(Vector3::new(0.5, -0.3, 100.0), rot(0.1, -0.2, 0.4), Some(kind), [0.01, 0.01], 0.0, Bounds::None);
             let (o, q) = (Vector3::new(-2.0, 4.0, 120.0), rot(0.3, 0.1, -1.2));
-            let sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: state[i], d: dir[i] });
+            let sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: state[i], d: [dir[i], dir2[i]] });
             let mut dd = [[Dual::default(); NDOF]; 2];
             let mut dz = [Dual::default(); NDOF];
             let nr = derivative_g(&pl, Some(kind), sd, z, &o, &q, &mut dd, Some(&mut dz)).unwrap();
+            for (t, dirt) in [dir, dir2].iter().enumerate() {
             let at = |e: f64| {
-                let s: [f64; 4] = std::array::from_fn(|i| state[i] + e * dir[i]);
+                let s: [f64; 4] = std::array::from_fn(|i| state[i] + e * dirt[i]);
                 let mut out = [[0.0; NDOF]; 2];
                 let mut dz = [0.0; NDOF];
                 derivative_g(&pl, Some(kind), s, z, &o, &q, &mut out, Some(&mut dz)).unwrap();
@@ -296,10 +301,11 @@ pub(crate) mod tests {
             for k in 0..NDOF {
                 for r in 0..nr {
                     let fd = (p[r][k] - m[r][k]) / (2.0 * eps);
-                    assert!((fd - dd[r][k].d).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} dof {k} row {r}: {fd} vs {}", dd[r][k].d);
+                    assert!((fd - dd[r][k].d[t]).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} dof {k} row {r}: {fd} vs {}", dd[r][k].d[t]);
                 }
                 let fd = (zp[k] - zm[k]) / (2.0 * eps);
-                assert!((fd - dz[k].d).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} dz dof {k}: {fd} vs {}", dz[k].d);
+                assert!((fd - dz[k].d[t]).abs() < 1e-7 * (1.0 + fd.abs()), "{kind:?} dz dof {k}: {fd} vs {}", dz[k].d[t]);
+            }
             }
         }
     }

@@ -263,9 +263,14 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         }
         let al = al as usize;
         let pl = &planes[site.plane];
+        if !state_dependent(pl, &spec.frame_axes[al], &spec.par_index[al]) {
+            continue;
+        }
         let c = &sm.c[s];
         let x = &sm.x[s];
-        for (ri, a) in (ra as usize..rb as usize).enumerate() {
+        // one direction per row (at most two: a pixel's u and v)
+        let mut sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: x[i], d: [0.0; 2] });
+        for (ri, a) in (ra as usize..rb as usize).enumerate().take(2) {
             let row = &ch.rows[a];
             let g = &ws.prior_g[a];
             let kg = k * g;
@@ -282,15 +287,20 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
             } else {
                 t -= sc.f0[s] * c0a;
             }
-            let sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: x[i], d: t[i] });
-            let mut out = [[Dual::default(); NDOF]; 2];
-            if derivative_g(pl, pl.kind, sd, site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut out, None).is_none() {
-                return false;
+            for (i, si) in sd.iter_mut().enumerate() {
+                si.d[ri] = t[i];
             }
+        }
+        let mut out = [[Dual::default(); NDOF]; 2];
+        if derivative_g(pl, pl.kind, sd, site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut out, None).is_none() {
+            return false;
+        }
+        for (ri, a) in (ra as usize..rb as usize).enumerate().take(2) {
+            let v = ch.rows[a].v;
             for kk in 0..NDOF {
                 let p = spec.par_index[al][kk];
                 if p >= 0 {
-                    sink(p as usize, 0.0, out[ri][kk].d / row.v);
+                    sink(p as usize, 0.0, out[ri][kk].d[ri] / v);
                 }
             }
         }
@@ -310,14 +320,14 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
             if let Some(dz) = &sc.dz[s] {
                 // columns 2, 3 (the kink) of the cross covariance, D x 2
                 let (yf, c1f) = if straight {
-                    (yy, sc.pi[s + 1] * sm.c[s + 1])
+                    (yy, kink_columns(&sc.pi[s + 1], &sm.c[s + 1]))
                 } else {
                     let Some((_, finv)) = transport_pair(ws, s) else {
                         return false;
                     };
                     (yy * finv.transpose(), sc.pi[s + 1] * sm.c[s + 1] * finv.transpose())
                 };
-                let c0s = sc.pi[s] * sm.c[s];
+                let c0s = kink_columns(&sc.pi[s], &sm.c[s]);
                 let ypk = yp * k;
                 let mut cov = [[0.0; 2]; D];
                 for (i, ci) in cov.iter_mut().enumerate() {
@@ -365,6 +375,35 @@ fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) 
     let m = q.tr_mul(&n); // the normal in the frame's axes
     let tol = 1e-15;
     (0..3).any(|k| par[k] >= 0 && m[k].abs() > tol) || (0..3).any(|k| par[3 + k] >= 0 && (0..3).any(|j| j != k && m[j].abs() > tol))
+}
+
+/// Whether the measurement derivative of a free dof depends on the track state: not for
+/// a pixel or strip plane whose free dofs are translations within the plane (D is then
+/// the constant projection of the translation), so (B) of the marginal term vanishes.
+#[inline]
+fn state_dependent(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) -> bool {
+    use crate::geometry::MeasKind;
+    if !matches!(plane.kind, Some(MeasKind::Pixel) | Some(MeasKind::Strip)) || (3..NDOF).any(|k| par[k] >= 0) {
+        return true;
+    }
+    let m = q.tr_mul(&plane.normal());
+    (0..3).any(|k| par[k] >= 0 && m[k].abs() > 1e-15)
+}
+
+/// Columns 2, 3 (the slopes) of P C, the others zero.
+#[inline]
+fn kink_columns<const D: usize>(p: &Matd<D>, c: &Matd<D>) -> Matd<D> {
+    let mut o = Matd::<D>::zeros();
+    for j in 2..4 {
+        for i in 0..D {
+            let mut acc = 0.0;
+            for l in 0..D {
+                acc += p[(i, l)] * c[(l, j)];
+            }
+            o[(i, j)] = acc;
+        }
+    }
+    o
 }
 
 /// F_s^T v.
