@@ -301,3 +301,34 @@ def test_bad_inputs():
             {"alignables": "all", "modes": ["Tx"], "value": 1.0}]))
     with pytest.raises(InputError, match="unknown key"):
         AlignConfig.from_dict({"constraint": {}}, "align.yaml")
+
+
+def test_gradient_and_convergence_keys_are_checked():
+    """solver.gradient and the new convergence keys (theory section 8) take only what
+    they mean; the error names the key."""
+    for d, msg in [({"solver": {"gradient": "exact"}}, "solver.gradient must be one of marginal, profile, fixed"),
+                   ({"convergence": {"accelerate": "no"}}, "convergence.accelerate must be true or false"),
+                   ({"convergence": {"max_step_sigma": "one"}}, "convergence.max_step_sigma must be a number"),
+                   ({"convergence": {"max_mode_chi2": -1}}, "convergence.max_mode_chi2 must be a number >= 0")]:
+        with pytest.raises(InputError, match=msg):
+            AlignConfig.from_dict(d, "cfg.yaml")
+    c = AlignConfig.from_dict({"solver": {"gradient": "profile"}, "convergence": {"accelerate": False}})
+    assert (c.gradient, c.accelerate) == ("profile", False)
+
+
+def test_gradients_agree_without_scattering():
+    """Without material there are no kinks: the three gradients are the same b (and M)."""
+    geo = S.telescope(n_planes=6, x_over_x0=0.0)
+    hits, _ = S.simulate_tracks(geo, 300, seed=3)
+    params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")]
+    prep = prepare(geo, hits, FitOptions())
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    det = build_detector(geo)
+    out = {g: det.accumulate(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q, *spec, len(params),
+                             gradient=g) for g in ("fixed", "profile", "marginal")}
+    for g in ("profile", "marginal"):
+        np.testing.assert_allclose(out[g]["b"], out["fixed"]["b"], rtol=0, atol=1e-9 * np.abs(out["fixed"]["b"]).max())
+        np.testing.assert_array_equal(out[g]["M"], out["fixed"]["M"])
+    with pytest.raises(ValueError, match="gradient"):
+        det.accumulate(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q, *spec, len(params), gradient="x")

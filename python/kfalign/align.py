@@ -184,6 +184,12 @@ class AlignConfig:
             setattr(c.fit, k, v)
         if int(c.max_iterations) < 1:
             raise InputError(f"{src}: convergence.max_iterations must be >= 1")
+        if not isinstance(c.accelerate, bool):
+            raise InputError(f"{src}: convergence.accelerate must be true or false, got {c.accelerate!r}")
+        for key, attr in (("max_step_sigma", "max_step_sigma"), ("max_mode_chi2", "max_mode_chi2")):
+            v = getattr(c, attr)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise InputError(f"{src}: convergence.{key} must be a number >= 0, got {v!r}")
         if c.gradient not in GRADIENTS:
             raise InputError(f"{src}: solver.gradient must be one of {', '.join(GRADIENTS)}, got {c.gradient!r}")
         if c.sparse_method not in SPARSE_METHODS:
