@@ -636,6 +636,13 @@ pub fn accumulate_many<const D: usize>(
     Ok((total, info, vinfo))
 }
 
+/// The moving-scatterer term of the material between a track and its vertex into b.
+fn vertex_kinks<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpec, r: &crate::vertex::TrackRef<D>, dp: &Vecd<D>, acc: &mut Accum) {
+    let b = &mut acc.b;
+    // a failure (a kink plane parallel to the track) leaves the term out, as for a track
+    let _ = crate::scatterers::vertex_kink_terms(&det.planes, det.field.as_ref(), spec, r, dp, spec.gradient, &mut |p, extra, expect| b[p] += extra - expect);
+}
+
 /// Accumulate the tracks of an accepted vertex as one object: per track its own
 /// contribution, plus the vertex's (theory section 6): with E = D_alpha^T V^-1 D_p
 /// (alignment parameters x the tracks' reference states),
@@ -671,6 +678,7 @@ fn accumulate_vertex<const D: usize>(
             let delta = p - refs[i].cin;
             let dp = vf.p_new[i] - refs[i].p;
             accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp)));
+            vertex_kinks(det, spec, &refs[i], &dp, acc);
             for (a, &(sa, la)) in scratch.span.iter().enumerate() {
                 if la == 0 {
                     continue;
@@ -712,6 +720,7 @@ fn accumulate_vertex<const D: usize>(
         // (a track without derivatives adds its chi2 only; its hits still enter r')
         let dp = vf.p_new[i] - refs[i].p;
         accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, None, Some((&refs[i], &dp)));
+        vertex_kinks(det, spec, &refs[i], &dp, acc);
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {
                 continue;

@@ -111,6 +111,44 @@ pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f
     ok
 }
 
+/// The moving-scatterer term of the material between a track's reference site and its
+/// vertex (`TrackRef::ext`, e.g. a backward track's last plane): moving kink m by dz
+/// moves the track's state at the vertex by G_m (g(x_m) - g(x_m + w_m)) dz, with the
+/// kink's estimate after the vertex fit w_m = Q_m G_m^T C_in^-1 dp; the vertex term of
+/// the chi2, (p - p')^T C_in^-1 (p - p'), then changes at the rate
+/// -2 (C_in^-1 dp) . G_m (g(x_m) - g(x_m + w_m)) per unit dz.
+#[allow(clippy::too_many_arguments)]
+pub fn vertex_kink_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, r: &TrackRef<D>, dp: &Vecd<D>, mode: Gradient, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+    if mode == Gradient::Fixed || r.ext.is_empty() {
+        return true;
+    }
+    let Some(wdp) = crate::kalman::spd_solve(&r.cin, dp) else {
+        return false;
+    };
+    for k in &r.ext {
+        let al = spec.plane_alignable[k.plane];
+        if al < 0 || !moves_crossing(&planes[k.plane], &spec.frame_axes[al as usize], &spec.par_index[al as usize]) {
+            continue;
+        }
+        let al = al as usize;
+        let mut dz = [0.0; NDOF];
+        let mut dummy = [[0.0; NDOF]; 2];
+        if derivative_g(&planes[k.plane], None, [k.x[0], k.x[1], k.x[2], k.x[3]], k.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut dummy, Some(&mut dz)).is_none() {
+            return false;
+        }
+        let w = k.q * (k.g.tr_mul(&wdp));
+        let shift = k.g * (motion(&k.x, field).0 - motion(&(k.x + w), field).0);
+        let term = -wdp.dot(&shift);
+        for (j, &dzj) in dz.iter().enumerate() {
+            let p = spec.par_index[al][j];
+            if p >= 0 && dzj != 0.0 {
+                sink(p as usize, dzj * term, 0.0);
+            }
+        }
+    }
+    true
+}
+
 /// The states and residuals of a track after the vertex update of its reference state
 /// by dp (theory section 6): x'_s = x_s + C'_{s,r} F^T C_in^-1 dp, r'_a = r_a + D_a dp.
 fn vertex_shifted<const D: usize>(ws: &Workspace<D>, r: &TrackRef<D>, dp: &Vecd<D>, res: &[f64]) -> Option<(Vec<Vecd<D>>, Vec<f64>)> {

@@ -35,6 +35,20 @@ pub struct TrackRef<const D: usize> {
     /// G_m w_m (G_m the transport from m to z0), so p = F x_ref + sum_m G_m w_m + const
     /// and C_in = F C_ref F^T + sum_m G_m Q_m G_m^T. Empty otherwise.
     pub kinks: Vec<(Matd<D>, Matd<D>)>,
+    /// The same material kinks, always recorded, for the moving-scatterer gradient
+    /// (`scatterers::vertex_kink_terms`): plane, the state before the kink and its z, the
+    /// transport of the kink to z0 (G_m) and its covariance Q_m (state space).
+    pub ext: Vec<ExtKink<D>>,
+}
+
+/// A material kink between a track's reference site and its vertex.
+#[derive(Clone, Debug)]
+pub struct ExtKink<const D: usize> {
+    pub plane: usize,
+    pub x: Vecd<D>,
+    pub z: f64,
+    pub g: Matd<D>,
+    pub q: Matd<D>,
 }
 
 /// Extrapolate the fitted track in `ws` to z0 (see module docs).
@@ -96,6 +110,7 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
     // the noise is evaluated on the reference trajectory, as in the track fit's chain
     let mut xr = ws.xref[r];
     let mut kinks: Vec<(Matd<D>, Matd<D>)> = Vec::new();
+    let mut ext: Vec<ExtKink<D>> = Vec::new();
     for (zm, ip) in mats {
         let (xn, f) = propagate(&x, z, zm, field);
         x = xn;
@@ -104,6 +119,9 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
         f_tot = f * f_tot;
         for k in kinks.iter_mut() {
             k.0 = f * k.0;
+        }
+        for k in ext.iter_mut() {
+            k.g = f * k.g;
         }
         z = zm;
         let pl = &det.planes[ip];
@@ -122,6 +140,7 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
         if record {
             kinks.push((Matd::<D>::identity(), qm));
         }
+        ext.push(ExtKink { plane: ip, x, z: zm, g: Matd::<D>::identity(), q: qm });
     }
     let (xn, f) = propagate(&x, z, z0, field);
     x = xn;
@@ -129,6 +148,9 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
     f_tot = f * f_tot;
     for k in kinks.iter_mut() {
         k.0 = f * k.0;
+    }
+    for k in ext.iter_mut() {
+        k.g = f * k.g;
     }
     // y_a for every chain row
     let mut y = Vec::with_capacity(ws.chain.rows.len());
@@ -145,7 +167,7 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
             c[(j, i)] = a;
         }
     }
-    Some(TrackRef { site: r, z0, p: x, cin: c, y, f_tot, kinks })
+    Some(TrackRef { site: r, z0, p: x, cin: c, y, f_tot, kinks, ext })
 }
 
 #[derive(Clone, Debug)]
