@@ -623,3 +623,15 @@ def test_beamspot_whitening():
     assert abs(np.sum((W @ d) ** 2) - d @ np.linalg.solve(cov, d)) < 1e-12 * (d @ np.linalg.solve(cov, d))
     with pytest.raises(ValueError, match="not positive definite"):
         mille._beamspot_whitening(((0.0, 0.0), [[1e-3, 2e-3], [2e-3, 1e-3]]))
+
+
+def test_records_say_which_gradient_pede_solves(tmp_path):
+    """The records hold the measurement derivatives: with the default marginal gradient
+    the result says that pede solves the fixed one (theory section 8)."""
+    geo = S.telescope(n_planes=6)
+    hits, _ = S.simulate_tracks(geo, 200, seed=4)
+    res = mille.write_mille(geo, hits, tmp_path / "m.bin", config=AlignConfig(dofs=["Tx", "Ty"], fix=["mod00", "mod05"]))
+    assert any("pede solves solver.gradient fixed" in n for n in res.notes)
+    res = mille.write_mille(geo, hits, tmp_path / "f.bin", config=AlignConfig(gradient="fixed", dofs=["Tx", "Ty"],
+                                                                             fix=["mod00", "mod05"]))
+    assert not any("pede solves" in n for n in res.notes)

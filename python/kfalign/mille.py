@@ -714,6 +714,9 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         vkw = vo.core_kwargs(geometry)  # names a mass constraint without a field
     if config.local:
         notes.append("solver.local has no meaning for Millepede records (ignored)")
+    if config.gradient != "fixed":
+        notes.append(f"the records carry the measurement derivatives: pede solves solver.gradient fixed, not "
+                     f"{config.gradient!r} (the kinks moving with their sensors, docs/theory.md section 8)")
     alignables, geo_al, names, fix, frames, deltas = A.setup_run(geometry, config, start)
     cur = moves.apply_deltas(geo_al, deltas, frames=frames)
     backend = A.LocalBackend(geometry, hits, config.fit, threads, vertex=vo)
