@@ -35,79 +35,85 @@ impl Sc for f64 {
     }
 }
 
-/// A value and its derivatives along two directions (forward-mode differentiation; the
+/// A value and its derivatives along N directions (forward-mode differentiation; the
 /// marginal gradient takes one direction per measured coordinate of a site).
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Dual {
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Dual<const N: usize> {
     pub v: f64,
-    pub d: [f64; 2],
+    pub d: [f64; N],
 }
 
-impl Add for Dual {
-    type Output = Dual;
-    #[inline(always)]
-    fn add(self, o: Dual) -> Dual {
-        Dual { v: self.v + o.v, d: [self.d[0] + o.d[0], self.d[1] + o.d[1]] }
+impl<const N: usize> Default for Dual<N> {
+    fn default() -> Self {
+        Dual { v: 0.0, d: [0.0; N] }
     }
 }
-impl Add<f64> for Dual {
-    type Output = Dual;
+
+impl<const N: usize> Add for Dual<N> {
+    type Output = Dual<N>;
     #[inline(always)]
-    fn add(self, o: f64) -> Dual {
+    fn add(self, o: Dual<N>) -> Dual<N> {
+        Dual { v: self.v + o.v, d: std::array::from_fn(|i| self.d[i] + o.d[i]) }
+    }
+}
+impl<const N: usize> Add<f64> for Dual<N> {
+    type Output = Dual<N>;
+    #[inline(always)]
+    fn add(self, o: f64) -> Dual<N> {
         Dual { v: self.v + o, d: self.d }
     }
 }
-impl Sub for Dual {
-    type Output = Dual;
+impl<const N: usize> Sub for Dual<N> {
+    type Output = Dual<N>;
     #[inline(always)]
-    fn sub(self, o: Dual) -> Dual {
-        Dual { v: self.v - o.v, d: [self.d[0] - o.d[0], self.d[1] - o.d[1]] }
+    fn sub(self, o: Dual<N>) -> Dual<N> {
+        Dual { v: self.v - o.v, d: std::array::from_fn(|i| self.d[i] - o.d[i]) }
     }
 }
-impl Mul for Dual {
-    type Output = Dual;
+impl<const N: usize> Mul for Dual<N> {
+    type Output = Dual<N>;
     #[inline(always)]
-    fn mul(self, o: Dual) -> Dual {
-        Dual { v: self.v * o.v, d: [self.d[0] * o.v + self.v * o.d[0], self.d[1] * o.v + self.v * o.d[1]] }
+    fn mul(self, o: Dual<N>) -> Dual<N> {
+        Dual { v: self.v * o.v, d: std::array::from_fn(|i| self.d[i] * o.v + self.v * o.d[i]) }
     }
 }
-impl Mul<f64> for Dual {
-    type Output = Dual;
+impl<const N: usize> Mul<f64> for Dual<N> {
+    type Output = Dual<N>;
     #[inline(always)]
-    fn mul(self, o: f64) -> Dual {
-        Dual { v: self.v * o, d: [self.d[0] * o, self.d[1] * o] }
+    fn mul(self, o: f64) -> Dual<N> {
+        Dual { v: self.v * o, d: std::array::from_fn(|i| self.d[i] * o) }
     }
 }
-impl Div for Dual {
-    type Output = Dual;
+impl<const N: usize> Div for Dual<N> {
+    type Output = Dual<N>;
     #[inline(always)]
-    fn div(self, o: Dual) -> Dual {
+    fn div(self, o: Dual<N>) -> Dual<N> {
         let q = self.v / o.v;
         let r = 1.0 / o.v;
-        Dual { v: q, d: [(self.d[0] - q * o.d[0]) * r, (self.d[1] - q * o.d[1]) * r] }
+        Dual { v: q, d: std::array::from_fn(|i| (self.d[i] - q * o.d[i]) * r) }
     }
 }
-impl Neg for Dual {
-    type Output = Dual;
+impl<const N: usize> Neg for Dual<N> {
+    type Output = Dual<N>;
     #[inline(always)]
-    fn neg(self) -> Dual {
-        Dual { v: -self.v, d: [-self.d[0], -self.d[1]] }
+    fn neg(self) -> Dual<N> {
+        Dual { v: -self.v, d: std::array::from_fn(|i| -self.d[i]) }
     }
 }
-impl Sc for Dual {
+impl<const N: usize> Sc for Dual<N> {
     #[inline(always)]
-    fn c(v: f64) -> Dual {
-        Dual { v, d: [0.0; 2] }
+    fn c(v: f64) -> Dual<N> {
+        Dual { v, d: [0.0; N] }
     }
     #[inline(always)]
     fn val(self) -> f64 {
         self.v
     }
     #[inline(always)]
-    fn sqrt(self) -> Dual {
+    fn sqrt(self) -> Dual<N> {
         let r = self.v.sqrt();
         let h = 0.5 / r;
-        Dual { v: r, d: [self.d[0] * h, self.d[1] * h] }
+        Dual { v: r, d: std::array::from_fn(|i| self.d[i] * h) }
     }
 }
 
@@ -284,9 +290,9 @@ pub(crate) mod tests {
         for kind in [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal] {
             let pl = Plane::new(Vector3::new(0.5, -0.3, 100.0), rot(0.1, -0.2, 0.4), Some(kind), [0.01, 0.01], 0.0, Bounds::None);
             let (o, q) = (Vector3::new(-2.0, 4.0, 120.0), rot(0.3, 0.1, -1.2));
-            let sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: state[i], d: [dir[i], dir2[i]] });
-            let mut dd = [[Dual::default(); NDOF]; 2];
-            let mut dz = [Dual::default(); NDOF];
+            let sd: [Dual<2>; 4] = std::array::from_fn(|i| Dual { v: state[i], d: [dir[i], dir2[i]] });
+            let mut dd = [[Dual::<2>::default(); NDOF]; 2];
+            let mut dz = [Dual::<2>::default(); NDOF];
             let nr = derivative_g(&pl, Some(kind), sd, z, &o, &q, &mut dd, Some(&mut dz)).unwrap();
             for (t, dirt) in [dir, dir2].iter().enumerate() {
             let at = |e: f64| {

@@ -291,7 +291,6 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         sc.f0.push(f0);
     }
     let c00k = sm.c[0] * k;
-    let z0 = ws.sites[0].z;
     // (B) each measurement's own derivative along T_a = (C'_aa - F_{a<-0} C'_{0a}) h_a
     for (s, site) in ws.sites.iter().enumerate() {
         let (ra, rb) = ch.site_rows[s];
@@ -304,43 +303,20 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         if !state_dependent(pl, &spec.frame_axes[al], &spec.par_index[al]) {
             continue;
         }
-        let c = &sm.c[s];
-        let x = &sm.x[s];
-        // one direction per row (at most two: a pixel's u and v)
-        let mut sd: [Dual; 4] = std::array::from_fn(|i| Dual { v: x[i], d: [0.0; 2] });
+        // T_a of each row (at most two: a pixel's u and v), then dD/dx along each in one
+        // dual-number pass with one direction per row
+        let mut tt = [Vecd::<D>::zeros(); 2];
+        let nr = ((rb - ra) as usize).min(2);
         for (ri, a) in (ra as usize..rb as usize).enumerate().take(2) {
-            let row = &ch.rows[a];
-            let g = &ws.prior_g[a];
-            let kg = k * g;
-            let caa = row.c_h(c) + c * (sc.pi[s].tr_mul(&kg));
-            let c0a = g + c00k * g;
-            let mut t = caa;
-            if straight {
-                let dz = site.z - z0;
-                t[0] -= c0a[0] + dz * c0a[2];
-                t[1] -= c0a[1] + dz * c0a[3];
-                for i in 2..D {
-                    t[i] -= c0a[i];
-                }
-            } else {
-                t -= sc.f0[s] * c0a;
-            }
-            for (i, si) in sd.iter_mut().enumerate() {
-                si.d[ri] = t[i];
-            }
+            tt[ri] = own_direction(ws, sc, s, a, straight, &c00k);
         }
-        let mut out = [[Dual::default(); NDOF]; 2];
-        if derivative_g(pl, pl.kind, sd, site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut out, None).is_none() {
+        let ok = if nr == 1 {
+            own_terms::<D, 1>(ws, spec, pl, site, s, al, &tt, sink)
+        } else {
+            own_terms::<D, 2>(ws, spec, pl, site, s, al, &tt, sink)
+        };
+        if !ok {
             return false;
-        }
-        for (ri, a) in (ra as usize..rb as usize).enumerate().take(2) {
-            let v = ch.rows[a].v;
-            for kk in 0..NDOF {
-                let p = spec.par_index[al][kk];
-                if p >= 0 {
-                    sink(p as usize, 0.0, out[ri][kk].d[ri] / v);
-                }
-            }
         }
     }
     if !any {
@@ -413,6 +389,52 @@ fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) 
     let m = q.tr_mul(&n); // the normal in the frame's axes
     let tol = 1e-15;
     (0..3).any(|k| par[k] >= 0 && m[k].abs() > tol) || (0..3).any(|k| par[3 + k] >= 0 && (0..3).any(|j| j != k && m[j].abs() > tol))
+}
+
+/// T_a = (C'_aa - F_{a<-0} C'_{0a}) h_a of chain row a at site s: the covariance of the
+/// kinks' part of the state with the measurement (the prior removed).
+#[inline]
+fn own_direction<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, a: usize, straight: bool, c00k: &Matd<D>) -> Vecd<D> {
+    let (sm, row, g) = (&ws.sm, &ws.chain.rows[a], &ws.prior_g[a]);
+    let c = &sm.c[s];
+    let kg = ws.prior_k * g;
+    let mut t = row.c_h(c) + c * (sc.pi[s].tr_mul(&kg));
+    let c0a = g + c00k * g;
+    if straight {
+        let dz = ws.sites[s].z - ws.sites[0].z;
+        t[0] -= c0a[0] + dz * c0a[2];
+        t[1] -= c0a[1] + dz * c0a[3];
+        for i in 2..D {
+            t[i] -= c0a[i];
+        }
+    } else {
+        t -= sc.f0[s] * c0a;
+    }
+    t
+}
+
+/// (B) of the marginal correction at one measuring site: dD/dx . T per row, in one pass
+/// of the derivative on dual numbers with N directions (the site's rows).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn own_terms<const D: usize, const N: usize>(ws: &Workspace<D>, spec: &AlignSpec, pl: &Plane, site: &crate::fit::Site, s: usize, al: usize, tt: &[Vecd<D>; 2], sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+    let x = &ws.sm.x[s];
+    let sd: [Dual<N>; 4] = std::array::from_fn(|i| Dual { v: x[i], d: std::array::from_fn(|r| tt[r][i]) });
+    let mut out = [[Dual::<N>::default(); NDOF]; 2];
+    if derivative_g(pl, pl.kind, sd, site.z, &spec.frame_origin[al], &spec.frame_axes[al], &mut out, None).is_none() {
+        return false;
+    }
+    let (ra, _) = ws.chain.site_rows[s];
+    for ri in 0..N {
+        let v = ws.chain.rows[ra as usize + ri].v;
+        for kk in 0..NDOF {
+            let p = spec.par_index[al][kk];
+            if p >= 0 {
+                sink(p as usize, 0.0, out[ri][kk].d[ri] / v);
+            }
+        }
+    }
+    true
 }
 
 /// Whether the measurement derivative of a free dof depends on the track state: not for
