@@ -62,9 +62,8 @@ impl Gradient {
 pub struct Scratch<const D: usize> {
     /// per site: dz_cross/dalpha of the free dofs (zero elsewhere) if its kink moves
     dz: Vec<Option<[f64; NDOF]>>,
-    /// per moving site s: the state shift at s+1 per unit dz, and theta_s
+    /// per moving site s: the state shift at s+1 per unit dz of its kink
     shift: Vec<Vecd<D>>,
-    theta: Vec<[f64; 2]>,
     /// per site: Pi_s = A_0 ... A_{s-1}, and F_{s<-0} (general transports only)
     pi: Vec<Matd<D>>,
     f0: Vec<Matd<D>>,
@@ -192,11 +191,9 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
     // 1. the kinks that move: dz/dalpha of the crossing, the kink and the state shift
     sc.dz.clear();
     sc.shift.clear();
-    sc.theta.clear();
     let mut any = false;
     for s in 0..n {
         sc.shift.push(Vecd::<D>::zeros());
-        sc.theta.push([0.0; 2]);
         let site = &ws.sites[s];
         let al = spec.plane_alignable[site.plane];
         if s + 1 == n || al < 0 || !has_kink(ws, s) {
@@ -226,7 +223,6 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         let (x0, x1) = (&xs[s], &xs[s + 1]);
         if straight {
             let th = [x1[2] - x0[2], x1[3] - x0[3]];
-            sc.theta[s] = th;
             sc.shift[s][0] = -th[0];
             sc.shift[s][1] = -th[1];
         } else {
@@ -240,7 +236,6 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
             let mut xp = *x0;
             xp[2] += th[0];
             xp[3] += th[1];
-            sc.theta[s] = th;
             sc.shift[s] = f * (motion(x0, field).0 - motion(&xp, field).0);
         }
         sc.dz.push(Some(dz));
@@ -622,6 +617,20 @@ mod tests {
         }
     }
 
+    /// (f(plane al moved by +eps in dof k) - f(moved by -eps)) / (2 eps), the other planes
+    /// where they are.
+    fn central_difference(det: &Detector, spec: &AlignSpec, al: usize, k: usize, eps: f64, f: impl Fn(&[Plane]) -> f64) -> f64 {
+        let mut v = [0.0; 2];
+        for (si, sgn) in [1.0, -1.0].into_iter().enumerate() {
+            let mut d = [0.0; 6];
+            d[k] = sgn * eps;
+            let mut planes = det.planes.clone();
+            planes[al] = moved(&det.planes[al], &spec.frame_origin[al], &spec.frame_axes[al], &d);
+            v[si] = f(&planes);
+        }
+        (v[0] - v[1]) / (2.0 * eps)
+    }
+
     fn spec_for(det: &Detector, gradient: Gradient) -> AlignSpec {
         let n = det.planes.len();
         AlignSpec {
@@ -740,16 +749,9 @@ mod tests {
         for al in 0..det.planes.len() {
             for k in 0..NDOF {
                 let eps = if k < 3 { 1e-5 } else { 3e-6 };
-                let mut tot = [0.0; 2];
-                for (si, sgn) in [1.0, -1.0].into_iter().enumerate() {
-                    let mut d = [0.0; 6];
-                    d[k] = sgn * eps;
-                    let mut planes = det.planes.clone();
-                    planes[al] = moved(&det.planes[al], &spec.frame_origin[al], &spec.frame_axes[al], &d);
-                    tot[si] = tracks.iter().map(|(t, _)| t.dense.min_chi2(&planes, &t.p_hat)).sum::<f64>();
-                }
+                let total = |planes: &[Plane]| tracks.iter().map(|(t, _)| t.dense.min_chi2(planes, &t.p_hat)).sum::<f64>();
                 // b = (1/2) dchi2/dalpha
-                fds[NDOF * al + k] = 0.25 * (tot[0] - tot[1]) / eps;
+                fds[NDOF * al + k] = 0.5 * central_difference(&det, &spec, al, k, eps, total);
             }
         }
         // relative to each component, or to 1e-4 of the largest for those that vanish by
@@ -805,15 +807,7 @@ mod tests {
             for al in 0..det.planes.len() {
                 for k in 0..NDOF {
                     let eps = if k < 3 { 1e-4 } else { 1e-5 };
-                    let mut ld = [0.0; 2];
-                    for (si, sgn) in [1.0, -1.0].into_iter().enumerate() {
-                        let mut d = [0.0; 6];
-                        d[k] = sgn * eps;
-                        let mut planes = det.planes.clone();
-                        planes[al] = moved(&det.planes[al], &spec.frame_origin[al], &spec.frame_axes[al], &d);
-                        ld[si] = logdet(&planes);
-                    }
-                    let num = -0.25 * (ld[0] - ld[1]) / eps;
+                    let num = -0.5 * central_difference(&det, &spec, al, k, eps, &logdet);
                     let p = NDOF * al + k;
                     worst = worst.max((expect[p] - num).abs() / scale);
                     assert!((expect[p] - num).abs() < 1e-4 * scale.max(num.abs()), "plane {al} dof {k}: analytic {} vs numerical {num}", expect[p]);
