@@ -7,7 +7,7 @@ VENV := .venv
 VPY := $(VENV)/bin/python
 DEPS := $(VENV)/.deps-stamp
 EXT := $(VENV)/.ext-stamp
-RUST_SRC := $(wildcard src/*.rs) Cargo.toml pyproject.toml
+RUST_SRC := $(shell find src -name '*.rs') Cargo.toml pyproject.toml
 
 .PHONY: test demo demo-ops bench bench-large build rust-test py-test clean
 

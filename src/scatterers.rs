@@ -172,7 +172,7 @@ fn vertex_shifted<const D: usize>(ws: &Workspace<D>, r: &TrackRef<D>, dp: &Vecd<
     for s in (0..k).rev() {
         w = sm.a[s] * w;
     }
-    let mut mu = ws.prior_k * w;
+    let mut mu = ws.sm.prior.k * w;
     for s in 0..n {
         if s > 0 {
             mu = sm.a[s - 1].tr_mul(&mu);
@@ -270,7 +270,7 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         return true;
     }
     // 3. the marginal correction. Forward: Pi_s and F_{s<-0}.
-    let k = &ws.prior_k;
+    let k = &ws.sm.prior.k;
     sc.pi.clear();
     sc.f0.clear();
     let mut pi = Matd::<D>::identity();
@@ -367,7 +367,7 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
             let row = &ch.rows[a];
             let wh = row.h / row.v;
             yy += wh * row.c_h(&sm.c[s]).transpose();
-            yp += wh * ws.prior_g[a].transpose();
+            yp += wh * ws.sm.prior.g[a].transpose();
         }
     }
     true
@@ -390,9 +390,9 @@ fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) 
 /// kinks' part of the state with the measurement (the prior removed).
 #[inline]
 fn own_direction<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, a: usize, straight: bool, c00k: &Matd<D>) -> Vecd<D> {
-    let (sm, row, g) = (&ws.sm, &ws.chain.rows[a], &ws.prior_g[a]);
+    let (sm, row, g) = (&ws.sm, &ws.chain.rows[a], &ws.sm.prior.g[a]);
     let c = &sm.c[s];
-    let kg = ws.prior_k * g;
+    let kg = ws.sm.prior.k * g;
     let mut t = row.c_h(c) + c * (sc.pi[s].tr_mul(&kg));
     let c0a = g + c00k * g;
     if straight {

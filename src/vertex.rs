@@ -84,7 +84,7 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
     for k in (0..r).rev() {
         c0r = ws.sm.a[k] * c0r;
     }
-    let cr0k = c0r.transpose() * ws.prior_k;
+    let cr0k = c0r.transpose() * ws.sm.prior.k;
     // Extrapolate to z0 through the material in between (kinks as noise).
     let mut x = ws.sm.x[r];
     let mut c = ws.state_covariance(r);
@@ -157,7 +157,7 @@ fn reference_impl<const D: usize>(det: &Detector, ws: &Workspace<D>, z0: f64, p_
     for (k, &(ra, rb)) in ws.chain.site_rows.iter().enumerate() {
         for row in ra..rb {
             let h = ws.chain.rows[row as usize].h;
-            y.push(f_tot * (b[k] * h + cr0k * ws.prior_g[row as usize]));
+            y.push(f_tot * (b[k] * h + cr0k * ws.sm.prior.g[row as usize]));
         }
     }
     for i in 0..D {
