@@ -14,7 +14,6 @@
 //! - `sparse_solve`: sparse LDL^T (faer) of the bordered alignment system
 
 pub mod alignment;
-pub mod derivative;
 pub mod fit;
 pub mod geometry;
 pub mod kalman;

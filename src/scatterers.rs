@@ -26,7 +26,7 @@
 use nalgebra::Vector3;
 
 use crate::alignment::AlignSpec;
-use crate::derivative::{derivative_g, Dual, NDOF};
+use crate::alignment::derivative::{derivative_g, Dual, NDOF};
 use crate::fit::Workspace;
 use crate::geometry::Plane;
 use crate::kalman::{mat_mul, Matd, Vecd};
@@ -493,7 +493,7 @@ fn transpose_times_mat<const D: usize>(ws: &Workspace<D>, s: usize, m: &Matd<D>)
 mod tests {
     use super::*;
     use crate::alignment::{accumulate_track, Accum, RowDerivs};
-    use crate::derivative::tests::{moved, rot};
+    use crate::alignment::derivative::tests::{moved, rot};
     use crate::fit::{fit_track, FitConfig, Hit, Status};
     use crate::geometry::{cross, measure, Bounds, Detector, MeasKind};
     use nalgebra::{DMatrix, DVector};

@@ -1,0 +1,56 @@
+//! Closed-form alignment: derivatives of the residuals with respect to the
+//! alignment parameters and their accumulation over tracks into the normal
+//! equations (theory.md section 4):
+//!
+//!   b = sum D^T V^-1 r,   M = sum D^T V^-1 R V^-1 D,   R = V - H C H^T,
+//!
+//! where C is the global covariance of the track (so M contains the cross
+//! terms between the planes of a track). The Newton step is M delta = -b.
+
+//!
+//! Files: `derivative.rs` (the rigid-body derivative of a measurement and of its
+//! crossing), `normal.rs` (dense and block-sparse b, M), `track.rs` (one track),
+//! `vertex.rs` (the tracks of a vertex), `many.rs` (the parallel driver).
+
+pub mod derivative;
+mod many;
+mod normal;
+mod track;
+mod vertex;
+
+pub use derivative::{derivative, NDOF};
+pub use many::accumulate_many;
+pub use normal::{Accum, BlockLayout, FastHash, FastHasher, SparseM};
+pub use track::{accumulate_track, accumulate_track_with, RowDerivs};
+
+use nalgebra::{Matrix3, Vector3};
+
+/// What may move: per plane its alignable, per alignable its frame and the
+/// index of each of its six dofs among the free parameters (-1: not free).
+#[derive(Clone, Debug)]
+pub struct AlignSpec {
+    pub plane_alignable: Vec<i32>,
+    pub frame_origin: Vec<Vector3<f64>>,
+    pub frame_axes: Vec<Matrix3<f64>>,
+    pub par_index: Vec<[i32; NDOF]>,
+    pub n_par: usize,
+    /// the gradient's treatment of the scattering (theory section 8)
+    pub gradient: crate::scatterers::Gradient,
+}
+
+/// Per-vertex outcome: status (0 used, 1 vertex fit failed, 2 above the vertex chi2/ndf
+/// cut, 3 fewer than two good tracks), chi2, ndf, tracks in the fit, position.
+pub type VertexInfo = (i32, f64, i32, i32, [f64; 3]);
+
+/// The accumulation's sums, per-track (status, chi2, ndf) and per-vertex outcomes.
+pub type AccumOut = (Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>);
+
+/// Vertex options of the accumulation.
+#[derive(Clone, Debug)]
+pub struct VertexOptions {
+    pub fit: crate::vertex::VertexConfig,
+    pub max_chi2_ndf: f64,
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,188 @@
+//! One fitted track into the normal equations: b += D^T V^-1 r (with the
+//! moving-scatterer terms, section 8) and M += D^T V^-1 R V^-1 D, one block per
+//! pair of sites.
+
+use super::normal::Accum;
+use super::{derivative, AlignSpec, NDOF};
+use crate::fit::Workspace;
+use crate::kalman::Vecd;
+
+/// Per-row scratch for one track: the free parameters a row depends on.
+#[derive(Clone, Debug, Default)]
+pub struct RowDerivs {
+    /// (start, len) into idx/val per chain row
+    pub span: Vec<(u32, u32)>,
+    pub idx: Vec<u32>,
+    pub val: Vec<f64>,
+    pub site: Vec<u32>,
+    /// val / v of its row (the rows of E = V^-1 D)
+    pub eval: Vec<f64>,
+}
+
+/// The block sum_{a in rows1, b in rows2} R_ab e_a e_b^T (l1 x l2 of the two sites'
+/// parameters) into blk, R_ab = v_a delta_ab - (H C H^T)_ab. Always inlined: called
+/// with literal sizes, its loops unroll.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn pair_block(l1: usize, l2: usize, rows1: (usize, usize), rows2: (usize, usize), span: &[(u32, u32)], e: &[f64], r: impl Fn(usize, usize) -> f64, blk: &mut [[f64; NDOF]; NDOF]) {
+    for ra in rows1.0..rows1.1 {
+        let ea = &e[span[ra].0 as usize..][..l1];
+        let mut t = [0.0f64; NDOF];
+        for rb in rows2.0..rows2.1 {
+            let w = r(ra, rb);
+            let eb = &e[span[rb].0 as usize..][..l2];
+            for j in 0..l2 {
+                t[j] += w * eb[j];
+            }
+        }
+        for i in 0..l1 {
+            for j in 0..l2 {
+                blk[i][j] += ea[i] * t[j];
+            }
+        }
+    }
+}
+
+/// Add one fitted track (in `ws`) to `acc`. `local`: drop the cross terms
+/// between different sites (the 'local' method, for comparison).
+/// Returns false if a derivative could not be formed (track parallel to a plane).
+pub fn accumulate_track<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpec, ws: &mut Workspace<D>, local: bool, scratch: &mut RowDerivs, acc: &mut Accum) -> bool {
+    accumulate_track_with(det, spec, ws, local, scratch, acc, None, None)
+}
+
+/// `accumulate_track`, with `extra` = (D_p rows, Delta): H C H^T_ab += D_a Delta D_b^T
+/// for the rows of this track before M is formed (a vertex's same-track part); `vtx` =
+/// (reference, dp): the track's reference state moved by dp in its vertex, for the
+/// moving-scatterer term (`scatterers::gradient_terms`).
+#[allow(clippy::too_many_arguments)]
+pub fn accumulate_track_with<const D: usize>(
+    det: &crate::geometry::Detector,
+    spec: &AlignSpec,
+    ws: &mut Workspace<D>,
+    local: bool,
+    scratch: &mut RowDerivs,
+    acc: &mut Accum,
+    extra: Option<(&[Vecd<D>], &crate::kalman::Matd<D>)>,
+    vtx: Option<(&crate::vertex::TrackRef<D>, &Vecd<D>)>,
+) -> bool {
+    scratch.span.clear();
+    scratch.idx.clear();
+    scratch.val.clear();
+    scratch.site.clear();
+    let nr = ws.chain.rows.len();
+    let mut any = false;
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (ra, rb) = ws.chain.site_rows[s];
+        if ra == rb {
+            continue;
+        }
+        let al = spec.plane_alignable[site.plane];
+        let mut dd = [[0.0; NDOF]; 2];
+        let mut have = false;
+        if al >= 0 {
+            let pl = &det.planes[site.plane];
+            let x = ws.sm.x[s];
+            match derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd) {
+                Some(_) => have = true,
+                None => return false,
+            }
+            acc.hits[al as usize] += 1;
+        }
+        for c in 0..(rb - ra) as usize {
+            let start = scratch.idx.len() as u32;
+            if have {
+                // the rows of a site share one parameter list (the M blocks below are per
+                // site pair): with several rows keep zeros too; a single row drops them
+                let single = rb - ra == 1;
+                for k in 0..NDOF {
+                    let p = spec.par_index[al as usize][k];
+                    if p >= 0 && !(single && dd[c][k] == 0.0) {
+                        scratch.idx.push(p as u32);
+                        scratch.val.push(dd[c][k]);
+                        any = true;
+                    }
+                }
+            }
+            scratch.span.push((start, scratch.idx.len() as u32 - start));
+            scratch.site.push(s as u32);
+        }
+    }
+    acc.chi2 += ws.sm.chi2;
+    acc.ndf += nr as i64 - D as i64;
+    acc.tracks += 1;
+    if !any {
+        return true;
+    }
+    let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
+    // the kinks that move with their sensors, and the marginal correction (section 8)
+    let bacc = &mut acc.b;
+    if !crate::scatterers::gradient_terms(&det.planes, det.field.as_ref(), spec, ws, &res, spec.gradient, vtx, &mut |p, extra, expect| bacc[p] += extra - expect) {
+        return false;
+    }
+    ws.compute_hch();
+    if let Some((dp, delta)) = extra {
+        let t: Vec<Vecd<D>> = dp.iter().map(|d| delta * d).collect();
+        for a in 0..nr {
+            for b in 0..nr {
+                ws.hch[a * nr + b] += dp[a].dot(&t[b]);
+            }
+        }
+    }
+
+    // E = V^-1 D (row a scaled by 1/v_a); b += E_a r_a
+    scratch.eval.clear();
+    for a in 0..nr {
+        let (sa, la) = scratch.span[a];
+        let inv_v = 1.0 / ws.chain.rows[a].v;
+        for i in sa..sa + la {
+            let e = scratch.val[i as usize] * inv_v;
+            scratch.eval.push(e);
+            acc.b[scratch.idx[i as usize] as usize] += e * res[a];
+        }
+    }
+    // M += D^T V^-1 R V^-1 D = E^T R E, R = V - H C H^T, one 6x6 (at most) block per
+    // pair of sites: B_12 = sum_{a in site 1, b in site 2} R_ab e_a e_b^T, scattered once.
+    let mut groups: Vec<(usize, usize)> = Vec::new();
+    let mut a = 0;
+    while a < nr {
+        let mut b = a + 1;
+        while b < nr && scratch.site[b] == scratch.site[a] {
+            b += 1;
+        }
+        if scratch.span[a].1 > 0 {
+            groups.push((a, b));
+        }
+        a = b;
+    }
+    let (hch, rows) = (&ws.hch, &ws.chain.rows);
+    let r = |ra: usize, rb: usize| if ra == rb { rows[ra].v } else { 0.0 } - hch[ra * nr + rb];
+    let (span, e) = (&scratch.span[..], &scratch.eval[..]);
+    for (g1, &(a0, a1)) in groups.iter().enumerate() {
+        let (s1, l1) = scratch.span[a0];
+        let (s1, l1) = (s1 as usize, l1 as usize);
+        for &(b0, b1) in &groups[g1..] {
+            if local && scratch.site[b0] != scratch.site[a0] {
+                continue;
+            }
+            let (s2, l2) = scratch.span[b0];
+            let (s2, l2) = (s2 as usize, l2 as usize);
+            let mut blk = [[0.0f64; NDOF]; NDOF];
+            let (r1, r2) = ((a0, a1), (b0, b1));
+            // the common sizes with literal arguments, so the loops unroll (an R sensor
+            // with Tx, Ty, Rz has 2 non-zero derivatives, a phi sensor 3, a pixel plane
+            // with six dofs 6)
+            macro_rules! sizes {
+                ($(($a:literal, $b:literal)),*) => {
+                    match (l1, l2) {
+                        $(($a, $b) => pair_block($a, $b, r1, r2, span, e, r, &mut blk),)*
+                        _ => pair_block(l1, l2, r1, r2, span, e, r, &mut blk),
+                    }
+                };
+            }
+            sizes!((1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2), (3, 3), (6, 6));
+            acc.add_block(&scratch.idx[s1..s1 + l1], &scratch.idx[s2..s2 + l2], &blk, a0 == b0);
+        }
+    }
+    true
+}
+

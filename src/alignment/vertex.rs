@@ -1,0 +1,150 @@
+//! The tracks of an accepted vertex accumulated as one object (theory section 6):
+//! the vertex constraint applied without refitting the tracks.
+
+use super::normal::Accum;
+use super::track::{accumulate_track_with, RowDerivs};
+use super::AlignSpec;
+use crate::fit::Workspace;
+use crate::kalman::Vecd;
+
+/// The moving-scatterer term of the material between a track and its vertex into b.
+fn vertex_kinks<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpec, r: &crate::vertex::TrackRef<D>, dp: &Vecd<D>, acc: &mut Accum) {
+    let b = &mut acc.b;
+    // a failure (a kink plane parallel to the track) leaves the term out, as for a track
+    let _ = crate::scatterers::vertex_kink_terms(&det.planes, det.field.as_ref(), spec, r, dp, spec.gradient, &mut |p, extra, expect| b[p] += extra - expect);
+}
+
+/// Accumulate the tracks of an accepted vertex as one object: per track its own
+/// contribution, plus the vertex's (theory section 6): with E = D_alpha^T V^-1 D_p
+/// (alignment parameters x the tracks' reference states),
+///   b += E (p' - p),   M -= E (C' - blockdiag C_in) E^T,   chi2 += chi2_vtx.
+/// C' = J C_theta J^T is never formed: E C' E^T = (E J) C_theta (E J)^T.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn accumulate_vertex<const D: usize>(
+    det: &crate::geometry::Detector,
+    spec: &AlignSpec,
+    wss: &mut [Workspace<D>],
+    refs: &[crate::vertex::TrackRef<D>],
+    vf: &crate::vertex::VertexFit<D>,
+    local: bool,
+    scratch: &mut RowDerivs,
+    slot: &mut [i32],
+    acc: &mut Accum,
+) -> bool {
+    let nt = wss.len();
+    let m = vf.theta.len();
+    // dr/dp of every row, before anything is added (a failure leaves acc untouched)
+    let Some(all_ds) = refs.iter().map(crate::vertex::residual_derivs).collect::<Option<Vec<_>>>() else {
+        return false;
+    };
+    if let (false, Some((cv, ub))) = (local, &vf.blocks) {
+        // Billoir structure, C'_ij = U_i C_v U_j^T + delta_ij P_i:
+        //   M = sum_i [track i with H C H^T + D_p (P_i - C_in,i) D_p^T] - Y C_v Y^T,
+        //   b += E (p' - p),  with E = D_alpha^T V^-1 D_p and Y = sum_i E_i U_i (params x 3).
+        let mut loc: Vec<usize> = Vec::new();
+        let mut y: Vec<[f64; 3]> = Vec::new();
+        for i in 0..nt {
+            let ds = &all_ds[i];
+            let (u, p) = &ub[i];
+            let delta = p - refs[i].cin;
+            let dp = vf.p_new[i] - refs[i].p;
+            accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp)));
+            vertex_kinks(det, spec, &refs[i], &dp, acc);
+            for (a, &(sa, la)) in scratch.span.iter().enumerate() {
+                if la == 0 {
+                    continue;
+                }
+                let va = wss[i].chain.rows[a].v;
+                let sb = ds[a].dot(&dp) / va;
+                let du = u.transpose() * ds[a] / va; // (D_a U_i)^T / v_a
+                for k in sa..sa + la {
+                    let pidx = scratch.idx[k as usize] as usize;
+                    let val = scratch.val[k as usize];
+                    acc.b[pidx] += val * sb;
+                    if slot[pidx] < 0 {
+                        slot[pidx] = loc.len() as i32;
+                        loc.push(pidx);
+                        y.push([0.0; 3]);
+                    }
+                    let l = slot[pidx] as usize;
+                    for c in 0..3 {
+                        y[l][c] += val * du[c];
+                    }
+                }
+            }
+        }
+        let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
+        acc.add_sym(&loc, |l1, l2| -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
+        for &pidx in &loc {
+            slot[pidx] = -1;
+        }
+        acc.chi2 += vf.chi2;
+        acc.ndf += vf.ndf as i64;
+        return true;
+    }
+    let mut loc: Vec<usize> = Vec::new();
+    // E rows per local parameter: D * nt columns
+    let mut e: Vec<Vec<f64>> = Vec::new();
+    let ok = true;
+    for i in 0..nt {
+        let ds = &all_ds[i];
+        // (a track without derivatives adds its chi2 only; its hits still enter r')
+        let dp = vf.p_new[i] - refs[i].p;
+        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, None, Some((&refs[i], &dp)));
+        vertex_kinks(det, spec, &refs[i], &dp, acc);
+        for (a, &(sa, la)) in scratch.span.iter().enumerate() {
+            if la == 0 {
+                continue;
+            }
+            let va = wss[i].chain.rows[a].v;
+            for k in sa..sa + la {
+                let pidx = scratch.idx[k as usize] as usize;
+                if slot[pidx] < 0 {
+                    slot[pidx] = loc.len() as i32;
+                    loc.push(pidx);
+                    e.push(vec![0.0; D * nt]);
+                }
+                let row = &mut e[slot[pidx] as usize];
+                let w = scratch.val[k as usize] / va;
+                for c in 0..D {
+                    row[D * i + c] += w * ds[a][c];
+                }
+            }
+        }
+    }
+    if ok {
+        let nl = loc.len();
+        let dp: Vec<Vecd<D>> = (0..nt).map(|i| vf.p_new[i] - refs[i].p).collect();
+        for (l, &pidx) in loc.iter().enumerate() {
+            let mut s = 0.0;
+            for i in 0..nt {
+                for c in 0..D {
+                    s += e[l][D * i + c] * dp[i][c];
+                }
+            }
+            acc.b[pidx] += s;
+        }
+        if !local && nl > 0 {
+            // dense C' (mass constraint couples the tracks' momenta): EJ = sum_i E_i J_i (nl x m)
+            let mut ej = nalgebra::DMatrix::<f64>::zeros(nl, m);
+            let mut ecin = nalgebra::DMatrix::<f64>::zeros(nl, nl);
+            for i in 0..nt {
+                let ji = crate::vertex::jacobian::<D>(&vf.theta, i, vf.z0);
+                let ei = nalgebra::DMatrix::<f64>::from_fn(nl, D, |l, c| e[l][D * i + c]);
+                ej += &ei * &ji;
+                let cin = nalgebra::DMatrix::<f64>::from_fn(D, D, |a, b| refs[i].cin[(a, b)]);
+                ecin += &ei * cin * ei.transpose();
+            }
+            let corr = &ej * &vf.cov * ej.transpose();
+
+            acc.add_sym(&loc, |l1, l2| ecin[(l1, l2)] - corr[(l1, l2)]);
+        }
+        acc.chi2 += vf.chi2;
+        acc.ndf += vf.ndf as i64;
+    }
+    for &pidx in &loc {
+        slot[pidx] = -1;
+    }
+    ok
+}
+
