@@ -10,3 +10,33 @@ def best_of(fn, reps=3):
         fn()
         ts.append(time.perf_counter() - t)
     return min(ts)
+
+
+def core_batch(args):
+    """The core's track batch from (plane, m, sigma, offsets, p, q), built once and reused
+    (or the arrays themselves for a build from before the `TrackBatch` bindings, so that
+    a before/after comparison runs the same script: PYTHONPATH=<old checkout>/python)."""
+    import numpy as np
+    from kfalign import _core
+
+    if not hasattr(_core, "TrackBatch"):
+        return tuple(args)
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    i = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+    plane, m, sigma, off, p, q = args
+    return _core.TrackBatch(i(plane), f(m), f(sigma), i(off), f(p), f(q))
+
+
+def core_fit(det, batch, **kw):
+    """det.fit on a `core_batch`."""
+    return det.fit(*batch, **kw) if isinstance(batch, tuple) else det.fit(batch, **kw)
+
+
+def core_accumulate(det, batch, spec, n_par, gradient="marginal", **kw):
+    """det.accumulate on a `core_batch` with the spec arrays (plane_alignable, frame_origin,
+    frame_axes, par_index)."""
+    from kfalign import _core
+
+    if isinstance(batch, tuple):
+        return det.accumulate(*batch, *spec, n_par, gradient=gradient, **kw)
+    return det.accumulate(batch, _core.AlignSpec(*spec, n_par, gradient=gradient), **kw)

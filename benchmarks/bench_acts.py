@@ -39,7 +39,7 @@ import tempfile
 
 import numpy as np
 
-from _common import best_of
+from _common import best_of, core_batch, core_fit
 from kfalign import simulate as S
 from kfalign.fit import FitOptions, build_detector, prepare
 
@@ -292,7 +292,7 @@ def main():
     hits, _ = S.simulate_tracks(geo, a.tracks, seed=a.seed)
     prep = prepare(geo, hits, FitOptions())
     nt = len(prep.event)
-    args = (prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+    args = core_batch((prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q))
 
     try:
         run = ActsRun(acts, ae, geo, prep, a.per_event)
@@ -304,16 +304,16 @@ def main():
         return 0
 
     det = build_detector(geo)
-    out = det.fit(*args, threads=1)
-    det.fit(*args, threads=1, global_cov=True)
+    out = core_fit(det, args, threads=1)
+    core_fit(det, args, threads=1, global_cov=True)
     # interleaved passes, best of each: a load change on the (shared) machine then
     # hits both fitters alike instead of one of them
     t_acts = t_fit = t_gc = np.inf
     for _ in range(a.reps):
         t, acts_out = run.run_once()
         t_acts = min(t_acts, t)
-        t_fit = min(t_fit, best_of(lambda: det.fit(*args, threads=1), 1))
-        t_gc = min(t_gc, best_of(lambda: det.fit(*args, threads=1, global_cov=True), 1))
+        t_fit = min(t_fit, best_of(lambda: core_fit(det, args, threads=1), 1))
+        t_gc = min(t_gc, best_of(lambda: core_fit(det, args, threads=1, global_cov=True), 1))
 
     sites = float(np.mean(np.diff(prep.offsets)))
     niter = float(np.mean(out["niter"]))

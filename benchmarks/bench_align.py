@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from kfalign import moves
-from _common import best_of
+from _common import best_of, core_accumulate, core_batch, core_fit
 from kfalign import simulate as S
 from kfalign.align import AlignConfig, _spec_arrays, align
 from kfalign.fit import FitOptions, build_detector, prepare
@@ -54,11 +54,11 @@ def main():
         frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
         params = [(al.name, d) for al in geo.alignables for d in dofs]
         spec = _spec_arrays(geo, geo.alignables, frames, params)
-        args = (prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+        args = core_batch((prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q))
         nt = len(prep.event)
-        t_fit = best_of(lambda: det.fit(*args, threads=1)) / nt
-        t1 = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=1)) / nt
-        tn = best_of(lambda: det.accumulate(*args, *spec, len(params), threads=nthreads)) / nt
+        t_fit = best_of(lambda: core_fit(det, args, threads=1)) / nt
+        t1 = best_of(lambda: core_accumulate(det, args, spec, len(params), threads=1)) / nt
+        tn = best_of(lambda: core_accumulate(det, args, spec, len(params), threads=nthreads)) / nt
         print(f"{name:28s} {nt:7d} {len(params):6d} {1e6 * t_fit:8.2f} {1e6 * t1:11.2f} {1e6 * tn:11.2f} {t1 / t_fit:8.2f}")
         grad_rows.append((name, det, args, spec, len(params), nt))
 
@@ -71,7 +71,7 @@ def main():
         for _ in range(5):
             for g in best:
                 t = time.perf_counter()
-                det.accumulate(*args, *spec, npar, threads=1, gradient=g)
+                core_accumulate(det, args, spec, npar, threads=1, gradient=g)
                 best[g] = min(best[g], (time.perf_counter() - t) / nt)
         print(f"{name:28s} {1e6 * best['fixed']:8.2f} {1e6 * best['profile']:8.2f} {1e6 * best['marginal']:9.2f} "
               f"{best['marginal'] / best['fixed']:11.3f}")

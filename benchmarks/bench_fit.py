@@ -14,7 +14,7 @@ import os
 
 import numpy as np
 
-from _common import best_of
+from _common import best_of, core_batch, core_fit
 from kfalign import simulate as S
 from kfalign.fit import FitOptions, build_detector, prepare
 from kfalign.kalman import smooth
@@ -74,12 +74,12 @@ def main():
         prep = prepare(geo, hits, FitOptions())
         det = build_detector(geo)
         nt = len(prep.event)
-        args = (prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
-        out = det.fit(*args, threads=1)
+        args = core_batch((prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q))
+        out = core_fit(det, args, threads=1)
         niter = float(np.mean(out["niter"]))
-        t_fit = best_of(lambda: det.fit(*args, threads=1), 5) / nt
-        t_gc1 = best_of(lambda: det.fit(*args, threads=1, global_cov=True), 5) / nt
-        t_gcn = best_of(lambda: det.fit(*args, threads=nthreads, global_cov=True), 5) / nt
+        t_fit = best_of(lambda: core_fit(det, args, threads=1), 5) / nt
+        t_gc1 = best_of(lambda: core_fit(det, args, threads=1, global_cov=True), 5) / nt
+        t_gcn = best_of(lambda: core_fit(det, args, threads=nthreads, global_cov=True), 5) / nt
         t_ref = numpy_reference(geo, prep, min(a.ref_tracks, nt), max(1, int(round(niter))))
         sites = float(np.mean(np.diff(prep.offsets)))
         print(f"{name:26s} {sites:5.1f} {niter:4.2f} {1e6 * t_fit:8.2f} {1e6 * t_gc1:9.2f} {1e6 * t_gcn:9.2f} "

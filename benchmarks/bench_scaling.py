@@ -10,7 +10,7 @@ import resource
 
 import numpy as np
 
-from _common import best_of as best
+from _common import best_of as best, core_batch, core_fit
 from kfalign import moves
 from kfalign import simulate as S
 from kfalign.align import LocalBackend, _spec_arrays
@@ -51,10 +51,10 @@ def main():
         hits, _ = S.simulate_tracks(g, 10000, seed=2)
         p = prepare(g, hits, FitOptions())
         det = build_detector(g)
-        args = (p.plane, p.m, p.sigma, p.offsets, p.p, p.q)
+        args = core_batch((p.plane, p.m, p.sigma, p.offsets, p.p, p.q))
         nt = len(p.event)
-        t_fit = best(lambda: det.fit(*args, threads=1)) / nt
-        t_gc = best(lambda: det.fit(*args, threads=1, global_cov=True)) / nt
+        t_fit = best(lambda: core_fit(det, args, threads=1)) / nt
+        t_gc = best(lambda: core_fit(det, args, threads=1, global_cov=True)) / nt
         nr = 2 * npl
         print(f"{npl:7d} {1e6 * t_fit:8.2f} {1e6 * t_gc:9.2f} {1e6 * (t_gc - t_fit):8.2f} "
               f"{1e9 * (t_gc - t_fit) / nr**2:12.2f} {1e9 * t_fit / npl:9.1f}")

@@ -1,4 +1,5 @@
-//! Detector planes and the contract's measurement models.
+//! Detector planes, crossings of a track with a plane, and the measurement of a
+//! crossing (the models themselves are in `measurement.rs`).
 //!
 //! A plane has origin `o` and rotation `R` whose columns are the local axes
 //! u, v, w (w the normal; the sensor is w = 0). A track state at a site is
@@ -9,33 +10,7 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum MeasKind {
-    Pixel,
-    Strip,
-    Radial,
-    Azimuthal,
-}
-
-impl MeasKind {
-    pub fn from_code(code: i32) -> Option<Option<MeasKind>> {
-        match code {
-            -1 => Some(None),
-            0 => Some(Some(MeasKind::Pixel)),
-            1 => Some(Some(MeasKind::Strip)),
-            2 => Some(Some(MeasKind::Radial)),
-            3 => Some(Some(MeasKind::Azimuthal)),
-            _ => None,
-        }
-    }
-    /// Number of measured coordinates.
-    pub fn dim(self) -> usize {
-        match self {
-            MeasKind::Pixel => 2,
-            _ => 1,
-        }
-    }
-}
+pub use crate::measurement::MeasKind;
 
 /// Acceptance of a plane in its local frame.
 #[derive(Clone, Copy, Debug)]
@@ -216,40 +191,18 @@ pub fn cross_uv(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Opti
     Some((z + s, u, v))
 }
 
-/// Measured value(s) of a crossing and their derivatives d h / d(x, y, tx, ty).
+/// Measured value(s) of a crossing and their derivatives d h / d(x, y, tx, ty)
+/// (the kind's model, `measurement.rs`, chained with d(u, v)/d(x, y, tx, ty)).
 /// Returns the number of coordinates (1 or 2).
 pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4]; 2]) -> usize {
-    let (u, v) = (c.uv[0], c.uv[1]);
-    match kind {
-        MeasKind::Pixel => {
-            *h = [u, v];
-            *dh = c.duv;
-            2
-        }
-        MeasKind::Strip => {
-            h[0] = u;
-            dh[0] = c.duv[0];
-            1
-        }
-        MeasKind::Radial => {
-            let r = (u * u + v * v).sqrt().max(1e-12);
-            h[0] = r;
-            let (ur, vr) = (u / r, v / r);
-            for i in 0..4 {
-                dh[0][i] = ur * c.duv[0][i] + vr * c.duv[1][i];
-            }
-            1
-        }
-        MeasKind::Azimuthal => {
-            let r2 = (u * u + v * v).max(1e-24);
-            h[0] = v.atan2(u);
-            let (ur, vr) = (u / r2, v / r2);
-            for i in 0..4 {
-                dh[0][i] = ur * c.duv[1][i] - vr * c.duv[0][i];
-            }
-            1
+    let (k, hv, g) = kind.measure(c.uv[0], c.uv[1]);
+    for row in 0..k {
+        h[row] = hv[row];
+        for i in 0..4 {
+            dh[row][i] = g[row][0] * c.duv[0][i] + g[row][1] * c.duv[1][i];
         }
     }
+    k
 }
 
 /// Wrap an angle difference into (-pi, pi].

@@ -2,21 +2,27 @@
 //! (W. D. Hulsbergen, NIM A 600 (2009) 471) and the pieces of a closed-form
 //! alignment built on it.
 //!
-//! - `geometry`: planes, frames, measurement models
+//! - `geometry`: planes, frames, crossings; `measurement`: the measurement models
+//!   (one trait, one implementation per type); `dual`: dual numbers for their derivatives
 //! - `propagation`: transport (straight line, RK4 in a constant field), multiple scattering
 //! - `kalman`: filter, smoother, global covariance, H C H^T
-//! - `fit`: the track fit on a detector (seeding, material, iterations)
-//! - `derivative`: the rigid-body alignment derivative of a measurement and of its crossing
-//! - `alignment`: the accumulation of the normal equations
+//! - `fit`: the track fit on a detector (seed, sites, linearisation, iterations)
+//! - `alignment`: the rigid-body derivative, the normal equations (dense, block-sparse),
+//!   their accumulation over tracks and vertices
 //! - `scatterers`: the gradient of kinks that move with their sensors, and its marginal
 //!   correction (theory section 8)
 //! - `vertex`: vertex and mass constraints applied without refitting the tracks
 //! - `sparse_solve`: sparse LDL^T (faer) of the bordered alignment system
+//! - `batch`: the entry points the bindings call (batch fit, exports), returning plain
+//!   structs; `python` (feature "python") only converts arguments and results
 
 pub mod alignment;
+pub mod batch;
+pub mod dual;
 pub mod fit;
 pub mod geometry;
 pub mod kalman;
+pub mod measurement;
 pub mod propagation;
 pub mod scatterers;
 pub mod sparse_solve;

@@ -1,7 +1,11 @@
-//! PyO3 bindings: a `Detector` built from arrays, batch fits over tracks in
-//! parallel (GIL released), and the full residual covariance of one track.
-//! Validation of user input happens in the Python layer, which names files and
-//! rows; here we only check shapes and guard against panics.
+//! PyO3 bindings: each method converts its arguments, calls one entry of the core
+//! (`batch`, `alignment::accumulate_many`, `sparse_solve`) with the GIL released and
+//! a panic guard, and converts the plain result into numpy arrays. Validation of
+//! user input happens in the Python layer, which names files and rows; here the
+//! shapes and indices are checked, so that no input reaches the core unchecked.
+//!
+//! Classes: `Detector` (planes, field), `TrackBatch` (hits of many tracks),
+//! `AlignSpec` (what may move), `VertexOptions`, `FitConfig`, `SparseLdlt`.
 
 use nalgebra::{Matrix3, Vector3};
 use numpy::ndarray::{Array1, Array2, Array3, ShapeBuilder};
@@ -9,14 +13,15 @@ use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
-use rayon::prelude::*;
 
-use crate::alignment::{accumulate_many, AlignSpec, VertexOptions, NDOF};
-use crate::fit::{fit_track, FitConfig, Hit, Status, Workspace};
+use crate::alignment::{accumulate_many, AlignSpec, TrackOutcome, VertexOptions, VertexOutcome, NDOF};
+use crate::batch::{self, FitOutput, TrackModel};
+use crate::by_state_dim;
+use crate::fit::{FitConfig, Tracks};
 use crate::geometry::{Bounds, Detector, MeasKind, Plane};
-use crate::kalman::Matd;
+use crate::scatterers::Gradient;
 use crate::sparse_solve::SparseLdlt;
-use crate::vertex::{constrained, fit_group, linearised_model, mass_constraint, residual_derivs, track_reference_kinks, BeamSpot, MassHypothesis, TrackRef, VertexConfig};
+use crate::vertex::{BeamSpot, MassHypothesis, VertexConfig};
 
 #[pyclass(frozen, name = "Detector", module = "kfalign._core")]
 pub struct PyDetector {
@@ -25,6 +30,149 @@ pub struct PyDetector {
 
 fn shape_err(what: &str, got: &[usize], want: &str) -> PyErr {
     PyValueError::new_err(format!("{what}: shape {got:?}, expected {want}"))
+}
+
+/// Run `f` without the GIL in a pool of `threads` workers (0: all cores), a panic
+/// turned into a RuntimeError: nothing from the core reaches Python as a crash.
+fn run<T: Send>(py: Python<'_>, threads: usize, f: impl FnOnce() -> T + Send) -> PyResult<T> {
+    let cap = 4 * std::thread::available_parallelism().map_or(1, |n| n.get()).max(64);
+    if threads > cap {
+        return Err(PyValueError::new_err(format!("threads: {threads} is more than {cap} (0 uses every core)")));
+    }
+    let out = py.detach(|| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pool.install(f))).map_err(|p| {
+            let msg = p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default();
+            format!("internal error in kfalign's core (please report): {msg}")
+        })
+    });
+    out.map_err(PyRuntimeError::new_err)
+}
+
+/// 1-d, 2-d and 3-d numpy arrays from flat row-major data.
+fn a1<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>) -> Bound<'py, numpy::PyArray1<T>> {
+    Array1::from_vec(v).into_pyarray(py)
+}
+fn a2<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, r: usize, c: usize) -> PyResult<Bound<'py, numpy::PyArray2<T>>> {
+    Ok(Array2::from_shape_vec((r, c), v).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))
+}
+fn a3<'py, T: numpy::Element>(py: Python<'py>, v: Vec<T>, s: (usize, usize, usize)) -> PyResult<Bound<'py, numpy::PyArray3<T>>> {
+    Ok(Array3::from_shape_vec(s, v).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))
+}
+
+/// The hits of many tracks: track t is hits offsets[t]..offsets[t+1]; p [GeV] (NaN:
+/// unknown) and q (0: unknown) per track. Built once, fitted and accumulated many times.
+#[pyclass(frozen, name = "TrackBatch", module = "kfalign._core")]
+pub struct PyTrackBatch(Tracks);
+
+#[pymethods]
+impl PyTrackBatch {
+    #[new]
+    fn new(plane: PyReadonlyArray1<i64>, m: PyReadonlyArray2<f64>, sigma: PyReadonlyArray2<f64>, offsets: PyReadonlyArray1<i64>, p: PyReadonlyArray1<f64>, q: PyReadonlyArray1<f64>) -> PyResult<Self> {
+        let (mv, sv) = (m.as_array(), sigma.as_array());
+        if mv.ncols() != 2 || sv.ncols() != 2 {
+            return Err(PyValueError::new_err("m and sigma must have shape (N, 2)"));
+        }
+        let flat = |a: numpy::ndarray::ArrayView2<f64>| a.iter().copied().collect::<Vec<f64>>();
+        let vec = |a: &PyReadonlyArray1<f64>| a.as_array().to_vec();
+        Tracks::new(&plane.as_array().to_vec(), &flat(mv), &flat(sv), &offsets.as_array().to_vec(), &vec(&p), &vec(&q)).map(PyTrackBatch).map_err(PyValueError::new_err)
+    }
+    #[getter]
+    fn n_tracks(&self) -> usize {
+        self.0.len()
+    }
+    #[getter]
+    fn n_hits(&self) -> usize {
+        self.0.hits.len()
+    }
+    fn __len__(&self) -> usize {
+        self.0.len()
+    }
+}
+
+/// What may move: per plane its alignable (-1: none), per alignable its frame (origin,
+/// axes as columns) and the index of each of its NDOF dofs among the n_par free
+/// parameters (-1: not free); the gradient's treatment of the scattering.
+#[pyclass(frozen, name = "AlignSpec", module = "kfalign._core")]
+pub struct PyAlignSpec(AlignSpec);
+
+#[pymethods]
+impl PyAlignSpec {
+    #[new]
+    #[pyo3(signature = (plane_alignable, frame_origin, frame_axes, par_index, n_par, gradient="marginal"))]
+    fn new(plane_alignable: PyReadonlyArray1<i32>, frame_origin: PyReadonlyArray2<f64>, frame_axes: PyReadonlyArray3<f64>, par_index: PyReadonlyArray2<i64>, n_par: usize, gradient: &str) -> PyResult<Self> {
+        let Some(gradient) = Gradient::from_name(gradient) else {
+            return Err(PyValueError::new_err(format!("gradient {gradient:?}: one of {:?} expected", Gradient::NAMES)));
+        };
+        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
+        let nal = fo.shape()[0];
+        if fo.shape() != [nal, 3] || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
+            return Err(PyValueError::new_err(format!("alignment spec: shapes (P,), (A,3), (A,3,3), (A,{NDOF}) expected")));
+        }
+        if pa.iter().any(|&a| a >= nal as i32) || pi.iter().any(|&i| i >= n_par as i64 || i < -1) {
+            return Err(PyValueError::new_err("alignment spec: index out of range"));
+        }
+        Ok(PyAlignSpec(AlignSpec {
+            plane_alignable: pa.to_vec(),
+            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
+            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
+            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
+            n_par,
+            gradient,
+        }))
+    }
+    #[getter]
+    fn n_par(&self) -> usize {
+        self.0.n_par
+    }
+    #[getter]
+    fn gradient(&self) -> &'static str {
+        self.0.gradient.name()
+    }
+}
+
+/// Vertex options: the vertex chi2/ndf cut (for the accumulation and the export), an
+/// optional beam spot (x, y, sigma_x, sigma_y) and mass constraint.
+#[pyclass(frozen, name = "VertexOptions", module = "kfalign._core")]
+pub struct PyVertexOptions(VertexOptions);
+
+#[pymethods]
+impl PyVertexOptions {
+    #[new]
+    #[pyo3(signature = (max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None))]
+    fn new(max_chi2_ndf: f64, beamspot: Option<(f64, f64, f64, f64)>, mother_mass: Option<f64>, daughter_masses: Option<Vec<f64>>) -> Self {
+        let fit = VertexConfig {
+            beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
+            mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.unwrap_or_default() }),
+            ..VertexConfig::default()
+        };
+        PyVertexOptions(VertexOptions { fit, max_chi2_ndf })
+    }
+}
+
+impl PyDetector {
+    /// The batch, checked against this detector.
+    fn checked<'a>(&self, batch: &'a PyTrackBatch, cfg: &FitConfig) -> PyResult<&'a Tracks> {
+        batch.0.check(&self.det, cfg.max_hits_per_track).map_err(PyValueError::new_err)?;
+        Ok(&batch.0)
+    }
+    fn checked_spec<'a>(&self, spec: &'a PyAlignSpec) -> PyResult<&'a AlignSpec> {
+        if spec.0.plane_alignable.len() != self.det.planes.len() {
+            return Err(PyValueError::new_err(format!("alignment spec: {} planes, the detector has {}", spec.0.plane_alignable.len(), self.det.planes.len())));
+        }
+        Ok(&spec.0)
+    }
+    fn one_track<'a>(&self, batch: &'a PyTrackBatch, track: usize, cfg: &FitConfig) -> PyResult<&'a Tracks> {
+        if track >= batch.0.len() {
+            return Err(PyValueError::new_err(format!("track {track}: the batch has {} tracks", batch.0.len())));
+        }
+        batch.0.check_track(&self.det, track, cfg.max_hits_per_track).map_err(PyValueError::new_err)?;
+        Ok(&batch.0)
+    }
+}
+
+fn cfg_of(fit: Option<PyRef<'_, PyFitConfig>>) -> FitConfig {
+    fit.map(|f| f.0.clone()).unwrap_or_default()
 }
 
 #[pymethods]
@@ -89,11 +237,7 @@ impl PyDetector {
 
     #[getter]
     fn state_dim(&self) -> usize {
-        if self.det.field.is_some() {
-            5
-        } else {
-            4
-        }
+        batch::state_dim(&self.det)
     }
 
     #[getter]
@@ -101,113 +245,55 @@ impl PyDetector {
         self.det.planes.len()
     }
 
-    /// Fit many tracks. Hits of track t are rows offsets[t]..offsets[t+1].
-    /// Returns a dict of numpy arrays (see kfalign.fit).
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, fit=None, threads=0, global_cov=false))]
-    #[allow(clippy::too_many_arguments)]
-    fn fit<'py>(
-        &self,
-        py: Python<'py>,
-        plane: PyReadonlyArray1<i64>,
-        m: PyReadonlyArray2<f64>,
-        sigma: PyReadonlyArray2<f64>,
-        offsets: PyReadonlyArray1<i64>,
-        p: PyReadonlyArray1<f64>,
-        q: PyReadonlyArray1<f64>,
-        fit: Option<PyRef<'_, PyFitConfig>>,
-        threads: usize,
-        global_cov: bool,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        let hits = self.hits(&plane, &m, &sigma)?;
-        let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
-        let nt = off.len() - 1;
-        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
+    /// Fit every track of the batch. Returns a dict of numpy arrays (see kfalign.fit).
+    #[pyo3(signature = (batch, fit=None, threads=0, global_cov=false))]
+    fn fit<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, fit: Option<PyRef<'_, PyFitConfig>>, threads: usize, global_cov: bool) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = cfg_of(fit);
+        let tr = self.checked(&batch, &cfg)?;
         let det = &self.det;
-        let d = self.state_dim();
-        let nh = hits.len();
-        let mut o = FitArrays {
-            status: Array1::<i32>::zeros(nt),
-            chi2: Array1::<f64>::zeros(nt),
-            ndf: Array1::<i32>::zeros(nt),
-            niter: Array1::<i32>::zeros(nt),
-            z: Array1::<f64>::from_elem(nt, f64::NAN),
-            state: Array2::<f64>::from_elem((nt, d), f64::NAN),
-            cov: Array3::<f64>::from_elem((nt, d, d), f64::NAN),
-            hchk: Array1::<f64>::from_elem(nt, f64::NAN),
-            res: Array2::<f64>::from_elem((nh, 2), f64::NAN),
-            pull: Array2::<f64>::from_elem((nh, 2), f64::NAN),
-            rdiag: Array2::<f64>::from_elem((nh, 2), f64::NAN),
-        };
-        let sink = FitSink::new(&mut o);
-        py.detach(|| -> Result<(), String> {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
-            pool.install(|| {
-                if det.field.is_some() {
-                    run_fit::<5>(det, &hits, &off, &p, &q, &cfg, global_cov, &sink)
-                } else {
-                    run_fit::<4>(det, &hits, &off, &p, &q, &cfg, global_cov, &sink)
-                }
-            });
-            Ok(())
-        })
-        .map_err(PyRuntimeError::new_err)?;
-        let FitArrays { status, chi2, ndf, niter, z, state, cov, hchk, res, pull, rdiag } = o;
+        let o: FitOutput = run(py, threads, || by_state_dim!(det, fit_all_of(det, tr, &cfg, global_cov)))?;
+        let (nt, nh, d) = (tr.len(), tr.hits.len(), o.d);
         let dict = PyDict::new(py);
-        dict.set_item("status", status.into_pyarray(py))?;
-        dict.set_item("chi2", chi2.into_pyarray(py))?;
-        dict.set_item("ndf", ndf.into_pyarray(py))?;
-        dict.set_item("niter", niter.into_pyarray(py))?;
-        dict.set_item("z", z.into_pyarray(py))?;
-        dict.set_item("state", state.into_pyarray(py))?;
-        dict.set_item("covariance", cov.into_pyarray(py))?;
-        dict.set_item("residual", res.into_pyarray(py))?;
-        dict.set_item("pull", pull.into_pyarray(py))?;
-        dict.set_item("r_diag", rdiag.into_pyarray(py))?;
+        dict.set_item("status", a1(py, o.status))?;
+        dict.set_item("chi2", a1(py, o.chi2))?;
+        dict.set_item("ndf", a1(py, o.ndf))?;
+        dict.set_item("niter", a1(py, o.niter))?;
+        dict.set_item("z", a1(py, o.z))?;
+        dict.set_item("state", a2(py, o.state, nt, d)?)?;
+        dict.set_item("covariance", a3(py, o.cov, (nt, d, d))?)?;
+        dict.set_item("residual", a2(py, o.residual, nh, 2)?)?;
+        dict.set_item("pull", a2(py, o.pull, nh, 2)?)?;
+        dict.set_item("r_diag", a2(py, o.r_diag, nh, 2)?)?;
         if global_cov {
-            dict.set_item("hch_trace", hchk.into_pyarray(py))?;
+            dict.set_item("hch_trace", a1(py, o.hch_trace))?;
         }
         Ok(dict)
     }
 
     /// Fit every track and accumulate the alignment normal equations b, M over the
     /// free parameters (see `alignment`). Tracks with chi2/ndf above `max_chi2_ndf`
-    /// are not accumulated. Deterministic for any number of threads. sparse: M block-sparse,
-    /// returned as the CSR arrays M_indptr, M_indices, M_data of the full symmetric M (each
-    /// parameter must then belong to one alignable dof) instead of the dense M.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, n_par, max_chi2_ndf=f64::INFINITY, local=false, fit=None, threads=0, groups=None, vertex_max_chi2_ndf=None, beamspot=None, mother_mass=None, daughter_masses=None, sparse=false, gradient="marginal"))]
+    /// are not accumulated. groups (offsets into the tracks) with `vertex`: groups of
+    /// two or more tracks are vertices. Deterministic for any number of threads. sparse:
+    /// M block-sparse, returned as the CSR arrays M_indptr, M_indices, M_data of the
+    /// full symmetric M (each parameter must then belong to one alignable dof).
+    #[pyo3(signature = (batch, spec, max_chi2_ndf=f64::INFINITY, local=false, fit=None, threads=0, groups=None, vertex=None, sparse=false))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
         &self,
         py: Python<'py>,
-        plane: PyReadonlyArray1<i64>,
-        m: PyReadonlyArray2<f64>,
-        sigma: PyReadonlyArray2<f64>,
-        offsets: PyReadonlyArray1<i64>,
-        p: PyReadonlyArray1<f64>,
-        q: PyReadonlyArray1<f64>,
-        plane_alignable: PyReadonlyArray1<i32>,
-        frame_origin: PyReadonlyArray2<f64>,
-        frame_axes: PyReadonlyArray3<f64>,
-        par_index: PyReadonlyArray2<i64>,
-        n_par: usize,
+        batch: PyRef<'_, PyTrackBatch>,
+        spec: PyRef<'_, PyAlignSpec>,
         max_chi2_ndf: f64,
         local: bool,
         fit: Option<PyRef<'_, PyFitConfig>>,
         threads: usize,
         groups: Option<PyReadonlyArray1<i64>>,
-        vertex_max_chi2_ndf: Option<f64>,
-        beamspot: Option<(f64, f64, f64, f64)>,
-        mother_mass: Option<f64>,
-        daughter_masses: Option<Vec<f64>>,
+        vertex: Option<PyRef<'_, PyVertexOptions>>,
         sparse: bool,
-        gradient: &str,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let Some(gradient) = crate::scatterers::Gradient::from_name(gradient) else {
-            return Err(PyValueError::new_err(format!("gradient {gradient:?}: one of {:?} expected", crate::scatterers::Gradient::NAMES)));
-        };
-        let hits = self.hits(&plane, &m, &sigma)?;
-        let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
-        let nt = off.len() - 1;
+        let cfg = cfg_of(fit);
+        let (tr, spec) = (self.checked(&batch, &cfg)?, self.checked_spec(&spec)?);
+        let nt = tr.len();
         let groups: Vec<usize> = match groups {
             Some(g) => g.as_array().iter().map(|&o| o.max(0) as usize).collect(),
             None => (0..=nt).collect(),
@@ -215,198 +301,228 @@ impl PyDetector {
         if groups.first().copied().unwrap_or(0) != 0 || groups.last().copied().unwrap_or(0) != nt || groups.windows(2).any(|w| w[0] >= w[1]) {
             return Err(PyValueError::new_err("groups must rise strictly from 0 to the number of tracks"));
         }
-        let vtx = vertex_max_chi2_ndf.map(|cut| VertexOptions { fit: vertex_config(beamspot, mother_mass, daughter_masses), max_chi2_ndf: cut });
-        let mut spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
-        spec.gradient = gradient;
-        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
+        let vtx = vertex.as_ref().map(|v| &v.0);
         let det = &self.det;
-        let out = py.detach(|| -> Result<_, String> {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
-            let res = pool.install(|| {
-                let (acc, info, vinfo) = if det.field.is_some() {
-                    accumulate_many::<5>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref(), sparse)
-                } else {
-                    accumulate_many::<4>(det, &hits, &off, &p, &q, &groups, &cfg, &spec, max_chi2_ndf, local, vtx.as_ref(), sparse)
-                }?;
-                let csr = acc.sparse.as_ref().map(|s| s.to_csr());
-                Ok::<_, String>((acc, info, vinfo, csr))
-            });
-            Ok(res)
-        });
-        let (mut acc, info, vinfo, csr) = out.map_err(PyRuntimeError::new_err)?.map_err(PyValueError::new_err)?;
+        let (mut acc, info, vinfo, csr) = run(py, threads, || {
+            let (acc, info, vinfo) = by_state_dim!(det, accumulate_many(det, tr, &groups, &cfg, spec, max_chi2_ndf, local, vtx, sparse))?;
+            let csr = acc.sparse.as_ref().map(|s| s.to_csr());
+            Ok::<_, String>((acc, info, vinfo, csr))
+        })?
+        .map_err(PyValueError::new_err)?;
         let dict = PyDict::new(py);
-        dict.set_item("b", Array1::from_vec(std::mem::take(&mut acc.b)).into_pyarray(py))?;
-        acc.sparse = None; // the blocks are in the CSR arrays now
+        dict.set_item("b", a1(py, std::mem::take(&mut acc.b)))?;
         match csr {
             // the full symmetric M as CSR (scipy.sparse.csr_matrix((data, indices, indptr))), int32
             // indices unless the non-zeros exceed them
             Some((indptr, indices, data)) => {
                 if indptr.last().copied().unwrap_or(0) <= i32::MAX as i64 {
-                    dict.set_item("M_indptr", Array1::from_iter(indptr.iter().map(|&x| x as i32)).into_pyarray(py))?;
-                    dict.set_item("M_indices", Array1::from_vec(indices).into_pyarray(py))?;
+                    dict.set_item("M_indptr", a1(py, indptr.iter().map(|&x| x as i32).collect()))?;
+                    dict.set_item("M_indices", a1(py, indices))?;
                 } else {
-                    dict.set_item("M_indptr", Array1::from_vec(indptr).into_pyarray(py))?;
-                    dict.set_item("M_indices", Array1::from_iter(indices.iter().map(|&x| x as i64)).into_pyarray(py))?;
+                    dict.set_item("M_indptr", a1(py, indptr))?;
+                    dict.set_item("M_indices", a1(py, indices.iter().map(|&x| x as i64).collect()))?;
                 }
-                dict.set_item("M_data", Array1::from_vec(data).into_pyarray(py))?;
+                dict.set_item("M_data", a1(py, data))?;
             }
-            None => {
-                dict.set_item("M", Array2::from_shape_vec((n_par, n_par), acc.m).map_err(|e| PyRuntimeError::new_err(e.to_string()))?.into_pyarray(py))?;
-            }
+            None => dict.set_item("M", a2(py, std::mem::take(&mut acc.m), spec.n_par, spec.n_par)?)?,
         }
         dict.set_item("chi2", acc.chi2)?;
         dict.set_item("ndf", acc.ndf)?;
         dict.set_item("tracks", acc.tracks)?;
-        dict.set_item("hits", Array1::from_vec(acc.hits).into_pyarray(py))?;
-        dict.set_item("track_status", Array1::from_iter(info.iter().map(|i| i.0)).into_pyarray(py))?;
-        dict.set_item("track_chi2", Array1::from_iter(info.iter().map(|i| i.1)).into_pyarray(py))?;
-        dict.set_item("track_ndf", Array1::from_iter(info.iter().map(|i| i.2)).into_pyarray(py))?;
-        dict.set_item("vertex_status", Array1::from_iter(vinfo.iter().map(|v| v.0)).into_pyarray(py))?;
-        dict.set_item("vertex_chi2", Array1::from_iter(vinfo.iter().map(|v| v.1)).into_pyarray(py))?;
-        dict.set_item("vertex_ndf", Array1::from_iter(vinfo.iter().map(|v| v.2)).into_pyarray(py))?;
-        dict.set_item("vertex_ntracks", Array1::from_iter(vinfo.iter().map(|v| v.3)).into_pyarray(py))?;
-        dict.set_item("vertex_position", Array2::from_shape_fn((vinfo.len(), 3), |(i, c)| vinfo[i].4[c]).into_pyarray(py))?;
+        dict.set_item("hits", a1(py, std::mem::take(&mut acc.hits)))?;
+        dict.set_item("track_status", a1(py, info.iter().map(|i| i.0 as i32).collect()))?;
+        dict.set_item("track_chi2", a1(py, info.iter().map(|i| i.1).collect()))?;
+        dict.set_item("track_ndf", a1(py, info.iter().map(|i| i.2).collect()))?;
+        dict.set_item("vertex_status", a1(py, vinfo.iter().map(|v| v.0 as i32).collect()))?;
+        dict.set_item("vertex_chi2", a1(py, vinfo.iter().map(|v| v.1).collect()))?;
+        dict.set_item("vertex_ndf", a1(py, vinfo.iter().map(|v| v.2).collect()))?;
+        dict.set_item("vertex_ntracks", a1(py, vinfo.iter().map(|v| v.3).collect()))?;
+        dict.set_item("vertex_position", a2(py, vinfo.iter().flat_map(|v| v.4).collect(), vinfo.len(), 3)?)?;
         Ok(dict)
     }
 
-    /// Fit the tracks of one vertex (hits of track t: offsets[t]..offsets[t+1]), fit their
-    /// common vertex, and return the constrained residuals and H C H^T over all their rows
-    /// (tracks in order, rows in site order) without refitting the tracks.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, beamspot=None, mother_mass=None, daughter_masses=None, fit=None))]
-    #[allow(clippy::too_many_arguments)]
-    fn vertex_fit<'py>(
-        &self,
-        py: Python<'py>,
-        plane: PyReadonlyArray1<i64>,
-        m: PyReadonlyArray2<f64>,
-        sigma: PyReadonlyArray2<f64>,
-        offsets: PyReadonlyArray1<i64>,
-        p: PyReadonlyArray1<f64>,
-        q: PyReadonlyArray1<f64>,
-        beamspot: Option<(f64, f64, f64, f64)>,
-        mother_mass: Option<f64>,
-        daughter_masses: Option<Vec<f64>>,
-        fit: Option<PyRef<'_, PyFitConfig>>,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        let hits = self.hits(&plane, &m, &sigma)?;
-        let off: Vec<usize> = offsets.as_array().iter().map(|&o| o as usize).collect();
-        let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
-        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
-        let vcfg = vertex_config(beamspot, mother_mass, daughter_masses);
+    /// Fit the tracks of one vertex (the whole batch), fit their common vertex, and return
+    /// the constrained residuals and H C H^T over all their rows (tracks in order, rows
+    /// in site order) without refitting the tracks.
+    #[pyo3(signature = (batch, vertex=None, fit=None))]
+    fn vertex_fit<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, vertex: Option<PyRef<'_, PyVertexOptions>>, fit: Option<PyRef<'_, PyFitConfig>>) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = cfg_of(fit);
+        let tr = self.checked(&batch, &cfg)?;
+        let vcfg = vertex.map(|v| v.0.fit.clone()).unwrap_or_default();
+        let det = &self.det;
+        let o = run(py, 1, || by_state_dim!(det, vertex_solution_of(det, tr, &cfg, &vcfg)))?.map_err(PyValueError::new_err)?;
+        let (nr, d, nv, m) = (o.residual.len(), o.d, tr.len(), o.theta.len());
         let dict = PyDict::new(py);
-        if self.det.field.is_some() {
-            single_vertex::<5>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &dict)?;
-        } else {
-            single_vertex::<4>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &dict)?;
-        }
+        dict.set_item("residual", a1(py, o.residual))?;
+        dict.set_item("HCH", a2(py, o.hch, nr, nr)?)?;
+        dict.set_item("V", a1(py, o.var))?;
+        dict.set_item("row_track", a1(py, o.row_track))?;
+        dict.set_item("row_hit", a1(py, o.row_hit))?;
+        dict.set_item("row_coord", a1(py, o.row_coord))?;
+        dict.set_item("chi2_tracks", a1(py, o.chi2_tracks))?;
+        dict.set_item("chi2_vertex", o.chi2_vertex)?;
+        dict.set_item("ndf_vertex", o.ndf_vertex)?;
+        dict.set_item("vertex", a1(py, o.theta[..3].to_vec()))?;
+        dict.set_item("theta", a1(py, o.theta))?;
+        dict.set_item("theta_cov", a2(py, o.theta_cov, m, m)?)?;
+        dict.set_item("z0", o.z0)?;
+        dict.set_item("outer_iterations", o.outer_iterations)?;
+        // the vertex fit's inputs: each track's reference state at z0 and its covariance
+        dict.set_item("ref_p", a2(py, o.ref_p, nv, d)?)?;
+        dict.set_item("ref_cov", a3(py, o.ref_cov, (nv, d, d))?)?;
+        dict.set_item("p_new", a2(py, o.p_new, nv, d)?)?;
         Ok(dict)
     }
 
-    /// Fit one track and export its linearised model at the solution, for other
-    /// tools (Millepede-II records): the transports F_s and offsets b_s
-    /// (x_{s+1} = F_s x_s + b_s + w_s), process noise Q_s = cov(w_s), the
-    /// measurement rows (h, variance, linearised measurement, residual at the fitted
-    /// states, site, hit, coordinate) and, with an alignment spec, the alignment
-    /// derivatives of every row (dr/dalpha for the six dofs) and their parameter indices.
-    #[pyo3(signature = (plane, m, sigma, p, q, plane_alignable, frame_origin, frame_axes, par_index, fit=None))]
-    #[allow(clippy::too_many_arguments)]
-    fn track_model<'py>(
-        &self,
-        py: Python<'py>,
-        plane: PyReadonlyArray1<i64>,
-        m: PyReadonlyArray2<f64>,
-        sigma: PyReadonlyArray2<f64>,
-        p: f64,
-        q: f64,
-        plane_alignable: PyReadonlyArray1<i32>,
-        frame_origin: PyReadonlyArray2<f64>,
-        frame_axes: PyReadonlyArray3<f64>,
-        par_index: PyReadonlyArray2<i64>,
-        fit: Option<PyRef<'_, PyFitConfig>>,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        let hits = self.hits(&plane, &m, &sigma)?;
-        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
-        let n_par = par_index.as_array().iter().map(|&i| i + 1).max().unwrap_or(0).max(0) as usize;
-        let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
+    /// Fit track `track` of the batch and export its linearised model at the solution,
+    /// for other tools (Millepede-II records): the transports F_s and offsets b_s
+    /// (x_{s+1} = F_s x_s + b_s + w_s), process noise Q_s = cov(w_s), the measurement
+    /// rows (h, variance, linearised measurement, residual at the fitted states, site,
+    /// hit, coordinate) and the alignment derivatives of every row (dr/dalpha for the
+    /// NDOF dofs) and their parameter indices. ValueError: no alignment derivative.
+    #[pyo3(signature = (batch, spec, track=0, fit=None))]
+    fn track_model<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, spec: PyRef<'_, PyAlignSpec>, track: usize, fit: Option<PyRef<'_, PyFitConfig>>) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = cfg_of(fit);
+        let (tr, spec) = (self.one_track(&batch, track, &cfg)?, self.checked_spec(&spec)?);
+        let det = &self.det;
+        let mdl = run(py, 1, || by_state_dim!(det, track_model_of(det, tr, track, &cfg, spec)))?.map_err(PyValueError::new_err)?;
         let dict = PyDict::new(py);
-        if self.det.field.is_some() {
-            export_model::<5>(py, &self.det, &hits, p, q, &cfg, &spec, &dict)?;
-        } else {
-            export_model::<4>(py, &self.det, &hits, p, q, &cfg, &spec, &dict)?;
-        }
+        model_into(py, mdl, &dict)?;
         Ok(dict)
     }
 
-    /// The linear model of one vertex for Millepede-II records: fit the tracks of the
-    /// group (hits of track t: offsets[t]..offsets[t+1]) as `accumulate` does (status 6:
-    /// chi2/ndf above `max_chi2_ndf`), export each good track's `track_model` (status 7:
-    /// no alignment derivative), fit their common vertex and, per vertex track, the
-    /// reference site, F = dp/dx_ref, the material kinks between the reference site and
-    /// z0 (G_m, Q_m: p moves by G_m w_m, cov(w_m) = Q_m), the reference state p, the
-    /// fitted p' = h(v, q) and its Jacobians dp/dv, dp/dq at the fitted vertex, and with a
-    /// mass constraint the gradient of m^2 over theta. vertex_status as in `accumulate`.
-    #[pyo3(signature = (plane, m, sigma, offsets, p, q, plane_alignable, frame_origin, frame_axes, par_index, max_chi2_ndf=f64::INFINITY, vertex_max_chi2_ndf=f64::INFINITY, beamspot=None, mother_mass=None, daughter_masses=None, fit=None))]
-    #[allow(clippy::too_many_arguments)]
-    fn vertex_model<'py>(
-        &self,
-        py: Python<'py>,
-        plane: PyReadonlyArray1<i64>,
-        m: PyReadonlyArray2<f64>,
-        sigma: PyReadonlyArray2<f64>,
-        offsets: PyReadonlyArray1<i64>,
-        p: PyReadonlyArray1<f64>,
-        q: PyReadonlyArray1<f64>,
-        plane_alignable: PyReadonlyArray1<i32>,
-        frame_origin: PyReadonlyArray2<f64>,
-        frame_axes: PyReadonlyArray3<f64>,
-        par_index: PyReadonlyArray2<i64>,
-        max_chi2_ndf: f64,
-        vertex_max_chi2_ndf: f64,
-        beamspot: Option<(f64, f64, f64, f64)>,
-        mother_mass: Option<f64>,
-        daughter_masses: Option<Vec<f64>>,
-        fit: Option<PyRef<'_, PyFitConfig>>,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        let hits = self.hits(&plane, &m, &sigma)?;
-        let (off, p, q) = track_arrays(&offsets, &p, &q, hits.len())?;
-        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
-        let vcfg = vertex_config(beamspot, mother_mass, daughter_masses);
-        let n_par = par_index.as_array().iter().map(|&i| i + 1).max().unwrap_or(0).max(0) as usize;
-        let spec = self.align_spec(&plane_alignable, &frame_origin, &frame_axes, &par_index, n_par)?;
-        let dict = PyDict::new(py);
-        if self.det.field.is_some() {
-            export_vertex::<5>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &spec, max_chi2_ndf, vertex_max_chi2_ndf, &dict)?;
-        } else {
-            export_vertex::<4>(py, &self.det, &hits, &off, &p, &q, &cfg, &vcfg, &spec, max_chi2_ndf, vertex_max_chi2_ndf, &dict)?;
-        }
-        Ok(dict)
+    /// The linear model of one vertex (the whole batch) for Millepede-II records: fit
+    /// the tracks as `accumulate` does (status 6: chi2/ndf above `max_chi2_ndf`), export
+    /// each good track's `track_model` (status 7: no alignment derivative), fit their
+    /// common vertex and, per vertex track, the reference site, F = dp/dx_ref, the
+    /// material kinks between the reference site and z0 (G_m, Q_m: p moves by G_m w_m,
+    /// cov(w_m) = Q_m), the reference state p, the fitted p' = h(v, q) and its Jacobians
+    /// dp/dv, dp/dq at the fitted vertex, and with a mass constraint the gradient of m^2
+    /// over theta. vertex_status as in `accumulate`.
+    #[pyo3(signature = (batch, spec, vertex, max_chi2_ndf=f64::INFINITY, fit=None))]
+    fn vertex_model<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, spec: PyRef<'_, PyAlignSpec>, vertex: PyRef<'_, PyVertexOptions>, max_chi2_ndf: f64, fit: Option<PyRef<'_, PyFitConfig>>) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = cfg_of(fit);
+        let (tr, spec) = (self.checked(&batch, &cfg)?, self.checked_spec(&spec)?);
+        let (det, vo) = (&self.det, &vertex.0);
+        let vm = run(py, 1, || by_state_dim!(det, vertex_model_of(det, tr, 0, tr.len(), &cfg, vo, spec, max_chi2_ndf)))?.map_err(PyRuntimeError::new_err)?;
+        vertex_model_into(py, vm)
     }
 
-    /// Fit one track and return its full residual covariance R = V - H C H^T over the
-    /// measured coordinates, with the hit index and coordinate (0 = u, 1 = v) of each row,
-    /// the residuals, and the smoothed states and z of all sites.
-    #[pyo3(signature = (plane, m, sigma, p, q, fit=None))]
-    #[allow(clippy::too_many_arguments)]
-    fn track_covariance<'py>(
-        &self,
-        py: Python<'py>,
-        plane: PyReadonlyArray1<i64>,
-        m: PyReadonlyArray2<f64>,
-        sigma: PyReadonlyArray2<f64>,
-        p: f64,
-        q: f64,
-        fit: Option<PyRef<'_, PyFitConfig>>,
-    ) -> PyResult<Bound<'py, PyDict>> {
-        let hits = self.hits(&plane, &m, &sigma)?;
-        let cfg = fit.map(|f| f.0.clone()).unwrap_or_default();
+    /// Fit track `track` of the batch and return its full residual covariance
+    /// R = V - H C H^T over the measured coordinates, with the hit index and coordinate
+    /// (0 = u, 1 = v) of each row, the residuals, and the smoothed states and z of all sites.
+    #[pyo3(signature = (batch, track=0, fit=None))]
+    fn track_covariance<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, track: usize, fit: Option<PyRef<'_, PyFitConfig>>) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = cfg_of(fit);
+        let tr = self.one_track(&batch, track, &cfg)?;
+        let det = &self.det;
+        let o = run(py, 1, || by_state_dim!(det, track_covariance_of(det, tr, track, &cfg)))?;
         let dict = PyDict::new(py);
-        if self.det.field.is_some() {
-            single::<5>(py, &self.det, &hits, p, q, &cfg, &dict)?;
-        } else {
-            single::<4>(py, &self.det, &hits, p, q, &cfg, &dict)?;
+        dict.set_item("status", o.status)?;
+        dict.set_item("chi2", o.chi2)?;
+        dict.set_item("ndf", o.ndf)?;
+        if !o.r.is_empty() || o.status == TrackOutcome::Ok as i32 || o.status == TrackOutcome::NotConverged as i32 {
+            let (nr, n, d) = (o.residual.len(), o.site_z.len(), o.d);
+            dict.set_item("R", a2(py, o.r, nr, nr)?)?;
+            dict.set_item("row_hit", a1(py, o.row_hit))?;
+            dict.set_item("row_coord", a1(py, o.row_coord))?;
+            dict.set_item("residual", a1(py, o.residual))?;
+            dict.set_item("site_states", a2(py, o.site_states, n, d)?)?;
+            dict.set_item("site_z", a1(py, o.site_z))?;
+            dict.set_item("site_plane", a1(py, o.site_plane))?;
         }
         Ok(dict)
     }
+}
+
+// The core's generic entries under names `by_state_dim!` can call with a turbofish.
+fn fit_all_of<const D: usize>(det: &Detector, tr: &Tracks, cfg: &FitConfig, global: bool) -> FitOutput {
+    batch::fit_all::<D>(det, tr, cfg, global)
+}
+fn vertex_solution_of<const D: usize>(det: &Detector, tr: &Tracks, cfg: &FitConfig, vcfg: &VertexConfig) -> Result<batch::VertexSolution, String> {
+    batch::vertex_solution::<D>(det, tr, cfg, vcfg)
+}
+fn track_model_of<const D: usize>(det: &Detector, tr: &Tracks, t: usize, cfg: &FitConfig, spec: &AlignSpec) -> Result<TrackModel, String> {
+    batch::track_model::<D>(det, tr, t, cfg, spec)
+}
+#[allow(clippy::too_many_arguments)]
+fn vertex_model_of<const D: usize>(det: &Detector, tr: &Tracks, t0: usize, t1: usize, cfg: &FitConfig, vo: &VertexOptions, spec: &AlignSpec, cut: f64) -> Result<batch::VertexModel, String> {
+    batch::vertex_model::<D>(det, tr, t0, t1, cfg, vo, spec, cut)
+}
+fn track_covariance_of<const D: usize>(det: &Detector, tr: &Tracks, t: usize, cfg: &FitConfig) -> batch::TrackCovariance {
+    batch::track_covariance::<D>(det, tr, t, cfg)
+}
+
+/// A track model's arrays into `dict` (status, chi2, ndf always; the rest for a fitted track).
+fn model_into(py: Python<'_>, m: TrackModel, dict: &Bound<'_, PyDict>) -> PyResult<()> {
+    dict.set_item("status", m.status)?;
+    dict.set_item("chi2", m.chi2)?;
+    dict.set_item("ndf", m.ndf)?;
+    if m.site_z.is_empty() {
+        return Ok(());
+    }
+    let (n, nr, d) = (m.site_z.len(), m.var.len(), m.d);
+    dict.set_item("site_z", a1(py, m.site_z))?;
+    dict.set_item("site_plane", a1(py, m.site_plane))?;
+    dict.set_item("states", a2(py, m.states, n, d)?)?;
+    dict.set_item("F", a3(py, m.f, (n - 1, d, d))?)?;
+    dict.set_item("Q", a3(py, m.q, (n - 1, d, d))?)?;
+    // the affine part of the transports: x_{s+1} = F_s x_s + b_s + w_s
+    dict.set_item("b", a2(py, m.b, n - 1, d)?)?;
+    dict.set_item("row_site", a1(py, m.row_site))?;
+    dict.set_item("h", a2(py, m.h, nr, d)?)?;
+    dict.set_item("V", a1(py, m.var))?;
+    dict.set_item("m_lin", a1(py, m.m_lin))?;
+    dict.set_item("residual", a1(py, m.residual))?;
+    dict.set_item("row_hit", a1(py, m.row_hit))?;
+    dict.set_item("row_coord", a1(py, m.row_coord))?;
+    dict.set_item("dalpha", a2(py, m.dalpha, nr, NDOF)?)?;
+    dict.set_item("dalpha_index", a2(py, m.dalpha_index, nr, NDOF)?)?;
+    Ok(())
+}
+
+fn vertex_model_into(py: Python<'_>, vm: batch::VertexModel) -> PyResult<Bound<'_, PyDict>> {
+    let dict = PyDict::new(py);
+    let tracks = PyList::empty(py);
+    for (info, mdl) in vm.tracks {
+        let d = PyDict::new(py);
+        if let Some(m) = mdl {
+            model_into(py, m, &d)?;
+        }
+        d.set_item("status", info.0 as i32)?;
+        d.set_item("chi2", info.1)?;
+        d.set_item("ndf", info.2)?;
+        tracks.append(d)?;
+    }
+    dict.set_item("tracks", tracks)?;
+    dict.set_item("vertex_tracks", a1(py, vm.vertex_tracks))?;
+    let (st, chi2, ndf, _, v) = vm.outcome;
+    dict.set_item("vertex_status", st as i32)?;
+    dict.set_item("vertex_chi2", chi2)?;
+    dict.set_item("vertex_ndf", ndf)?;
+    dict.set_item("vertex_position", a1(py, v.to_vec()))?;
+    if st != VertexOutcome::Used || vm.theta.is_empty() {
+        return Ok(dict);
+    }
+    let (d, nv, nk, m) = (vm.d, vm.ref_site.len(), vm.kink_track.len(), vm.theta.len());
+    dict.set_item("z0", vm.z0)?;
+    dict.set_item("theta", a1(py, vm.theta))?;
+    dict.set_item("theta_cov", a2(py, vm.theta_cov, m, m)?)?;
+    dict.set_item("ref_site", a1(py, vm.ref_site))?;
+    dict.set_item("ref_p", a2(py, vm.ref_p, nv, d)?)?;
+    dict.set_item("ref_cov", a3(py, vm.ref_cov, (nv, d, d))?)?;
+    dict.set_item("F_tot", a3(py, vm.f_tot, (nv, d, d))?)?;
+    dict.set_item("p_new", a2(py, vm.p_new, nv, d)?)?;
+    dict.set_item("dp_dv", a3(py, vm.dp_dv, (nv, d, 3))?)?;
+    dict.set_item("dp_dq", a3(py, vm.dp_dq, (nv, d, d - 2))?)?;
+    dict.set_item("kink_track", a1(py, vm.kink_track))?;
+    dict.set_item("kink_G", a3(py, vm.kink_g, (nk, d, d))?)?;
+    dict.set_item("kink_Q", a3(py, vm.kink_q, (nk, d, d))?)?;
+    if let Some((m2, g)) = vm.mass {
+        dict.set_item("mass2", m2)?;
+        dict.set_item("mass_gradient", a1(py, g))?;
+    }
+    Ok(dict)
 }
 
 /// The track fit's options, one object for every method that fits
@@ -415,509 +531,27 @@ impl PyDetector {
 #[derive(Clone)]
 pub struct PyFitConfig(FitConfig);
 
+type FitConfigArgs = (f64, f64, usize, f64, (f64, f64, f64), bool, usize);
+
 #[pymethods]
 impl PyFitConfig {
     /// mass [GeV] for beta in Highland; default_p [GeV] for tracks without p;
-    /// seed_sigma: prior widths of the seed (NaN: automatic, see `fit::seed_sigma`).
+    /// seed_sigma: prior widths of the seed (NaN: automatic, see `fit::seed_sigma`);
+    /// max_hits_per_track: a longer track is refused (memory grows as its square).
     #[new]
-    #[pyo3(signature = (mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true))]
-    fn new(mass: f64, default_p: f64, max_iter: usize, tol_chi2: f64, seed_sigma: (f64, f64, f64), material: bool) -> Self {
-        PyFitConfig(FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material })
+    #[pyo3(signature = (mass=0.13957, default_p=10.0, max_iter=10, tol_chi2=1e-3, seed_sigma=(f64::NAN, f64::NAN, f64::NAN), material=true, max_hits_per_track=1000))]
+    fn new(mass: f64, default_p: f64, max_iter: usize, tol_chi2: f64, seed_sigma: (f64, f64, f64), material: bool, max_hits_per_track: usize) -> Self {
+        PyFitConfig(FitConfig { mass, default_p, max_iter, tol_chi2, seed_sigma: [seed_sigma.0, seed_sigma.1, seed_sigma.2], material, max_hits_per_track })
     }
-    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, (f64, f64, usize, f64, (f64, f64, f64), bool))> {
+    fn __reduce__<'py>(slf: &Bound<'py, Self>) -> PyResult<(Bound<'py, PyAny>, FitConfigArgs)> {
         let c = &slf.get().0;
         let s = c.seed_sigma;
-        Ok((slf.get_type().into_any(), (c.mass, c.default_p, c.max_iter, c.tol_chi2, (s[0], s[1], s[2]), c.material)))
+        Ok((slf.get_type().into_any(), (c.mass, c.default_p, c.max_iter, c.tol_chi2, (s[0], s[1], s[2]), c.material, c.max_hits_per_track)))
     }
     fn __repr__(&self) -> String {
         let c = &self.0;
-        format!("FitConfig(mass={}, default_p={}, max_iter={}, tol_chi2={}, seed_sigma={:?}, material={})", c.mass, c.default_p, c.max_iter, c.tol_chi2, c.seed_sigma, c.material)
+        format!("FitConfig(mass={}, default_p={}, max_iter={}, tol_chi2={}, seed_sigma={:?}, material={}, max_hits_per_track={})", c.mass, c.default_p, c.max_iter, c.tol_chi2, c.seed_sigma, c.material, c.max_hits_per_track)
     }
-}
-
-fn vertex_config(beamspot: Option<(f64, f64, f64, f64)>, mother_mass: Option<f64>, daughter_masses: Option<Vec<f64>>) -> VertexConfig {
-    VertexConfig {
-        beamspot: beamspot.map(|b| BeamSpot { xy: [b.0, b.1], sigma: [b.2, b.3] }),
-        mass: mother_mass.map(|mm| MassHypothesis { mother: mm, daughters: daughter_masses.unwrap_or_default() }),
-        ..VertexConfig::default()
-    }
-}
-
-/// Track offsets into the hits (rising from 0 to n_hits) and per-track p, q.
-fn track_arrays(offsets: &PyReadonlyArray1<i64>, p: &PyReadonlyArray1<f64>, q: &PyReadonlyArray1<f64>, n_hits: usize) -> PyResult<(Vec<usize>, Vec<f64>, Vec<f64>)> {
-    let off: Vec<usize> = offsets.as_array().iter().map(|&o| o.max(0) as usize).collect();
-    let (p, q) = (p.as_array().to_vec(), q.as_array().to_vec());
-    if off.is_empty() || off[0] != 0 || off[off.len() - 1] != n_hits || off.windows(2).any(|w| w[0] > w[1]) {
-        return Err(PyValueError::new_err("offsets must rise from 0 to the number of hits"));
-    }
-    if p.len() != off.len() - 1 || q.len() != off.len() - 1 {
-        return Err(PyValueError::new_err("p and q need one entry per track"));
-    }
-    Ok((off, p, q))
-}
-
-impl PyDetector {
-    /// The alignment spec from its arrays, checked against the detector.
-    fn align_spec(
-        &self,
-        plane_alignable: &PyReadonlyArray1<i32>,
-        frame_origin: &PyReadonlyArray2<f64>,
-        frame_axes: &PyReadonlyArray3<f64>,
-        par_index: &PyReadonlyArray2<i64>,
-        n_par: usize,
-    ) -> PyResult<AlignSpec> {
-        let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
-        let nal = fo.shape()[0];
-        if pa.len() != self.det.planes.len() || fo.shape() != [nal, 3] || fa.shape() != [nal, 3, 3] || pi.shape() != [nal, NDOF] {
-            return Err(PyValueError::new_err("alignment spec: shapes (P,), (A,3), (A,3,3), (A,6) expected"));
-        }
-        if pa.iter().any(|&a| a >= nal as i32) || pi.iter().any(|&i| i >= n_par as i64) {
-            return Err(PyValueError::new_err("alignment spec: index out of range"));
-        }
-        Ok(AlignSpec {
-            plane_alignable: pa.to_vec(),
-            frame_origin: (0..nal).map(|a| Vector3::new(fo[[a, 0]], fo[[a, 1]], fo[[a, 2]])).collect(),
-            frame_axes: (0..nal).map(|a| Matrix3::from_fn(|r, c| fa[[a, r, c]])).collect(),
-            par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
-            n_par,
-            gradient: Default::default(),
-        })
-    }
-
-    fn hits(&self, plane: &PyReadonlyArray1<i64>, m: &PyReadonlyArray2<f64>, sigma: &PyReadonlyArray2<f64>) -> PyResult<Vec<Hit>> {
-        let (pl, m, s) = (plane.as_array(), m.as_array(), sigma.as_array());
-        let n = pl.len();
-        if m.shape() != [n, 2] || s.shape() != [n, 2] {
-            return Err(PyValueError::new_err("m and sigma must have shape (N, 2)"));
-        }
-        let np = self.det.planes.len() as i64;
-        let mut out = Vec::with_capacity(n);
-        for i in 0..n {
-            if pl[i] < 0 || pl[i] >= np || self.det.planes[pl[i] as usize].kind.is_none() {
-                return Err(PyValueError::new_err(format!("hit {i}: plane index {} is not a measuring plane", pl[i])));
-            }
-            out.push(Hit { plane: pl[i] as usize, m: [m[[i, 0]], m[[i, 1]]], sigma: [s[[i, 0]], s[[i, 1]]] });
-        }
-        Ok(out)
-    }
-}
-
-/// The output arrays of `Detector.fit`, allocated (NaN where a track fails) before
-/// the workers write into them.
-struct FitArrays {
-    status: Array1<i32>,
-    chi2: Array1<f64>,
-    ndf: Array1<i32>,
-    niter: Array1<i32>,
-    z: Array1<f64>,
-    state: Array2<f64>,
-    cov: Array3<f64>,
-    hchk: Array1<f64>,
-    res: Array2<f64>,
-    pull: Array2<f64>,
-    rdiag: Array2<f64>,
-}
-
-/// Raw views of `FitArrays` (C-contiguous, freshly allocated) for the worker
-/// threads: track t writes only row t of the per-track arrays and rows
-/// offsets[t]..offsets[t+1] of the per-hit ones, so the writes never overlap.
-struct FitSink {
-    status: *mut i32,
-    chi2: *mut f64,
-    ndf: *mut i32,
-    niter: *mut i32,
-    z: *mut f64,
-    state: *mut f64,
-    cov: *mut f64,
-    hchk: *mut f64,
-    res: *mut f64,
-    pull: *mut f64,
-    rdiag: *mut f64,
-}
-
-// SAFETY: see FitSink: disjoint writes per track, and the arrays outlive the workers
-// (run_fit returns before they are moved).
-unsafe impl Sync for FitSink {}
-unsafe impl Send for FitSink {}
-
-impl FitSink {
-    fn new(o: &mut FitArrays) -> FitSink {
-        fn ptr<T, D: numpy::ndarray::Dimension>(a: &mut numpy::ndarray::Array<T, D>) -> *mut T {
-            assert!(a.is_standard_layout());
-            a.as_mut_ptr()
-        }
-        FitSink {
-            status: ptr(&mut o.status),
-            chi2: ptr(&mut o.chi2),
-            ndf: ptr(&mut o.ndf),
-            niter: ptr(&mut o.niter),
-            z: ptr(&mut o.z),
-            state: ptr(&mut o.state),
-            cov: ptr(&mut o.cov),
-            hchk: ptr(&mut o.hchk),
-            res: ptr(&mut o.res),
-            pull: ptr(&mut o.pull),
-            rdiag: ptr(&mut o.rdiag),
-        }
-    }
-}
-
-/// Residuals, pulls and R_kk of every hit of the fitted track in `ws` into the
-/// per-hit arrays from row `h0` (the track's first hit) on.
-///
-/// SAFETY: rows h0.. of the track's hits are written by this track only.
-unsafe fn hit_outputs<const D: usize>(ws: &Workspace<D>, sink: &FitSink, h0: usize) {
-    for (s, site) in ws.sites.iter().enumerate() {
-        if site.hit < 0 {
-            continue;
-        }
-        let (a, b) = ws.chain.site_rows[s];
-        for (c, row) in (a..b).enumerate() {
-            let (r, rkk) = ws.residual(row as usize, s);
-            let v = ws.chain.rows[row as usize].v;
-            let k = (h0 + site.hit as usize) * 2 + c;
-            *sink.res.add(k) = r;
-            // a coordinate that the track alone determines has R_kk ~ 0 and no pull
-            *sink.pull.add(k) = if rkk > 1e-12 * v { r / rkk.sqrt() } else { 0.0 };
-            *sink.rdiag.add(k) = rkk.max(0.0);
-        }
-    }
-}
-
-/// Fit every track, the results written by the worker threads straight into the
-/// output arrays (no per-track allocation, no copies).
-#[allow(clippy::too_many_arguments)]
-fn run_fit<const D: usize>(det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, global: bool, sink: &FitSink) {
-    let nt = off.len() - 1;
-    (0..nt).into_par_iter().with_min_len(64).for_each_init(Workspace::<D>::default, |ws, t| {
-        let th = &hits[off[t]..off[t + 1]];
-        let res = fit_track::<D>(det, th, p[t], q[t], cfg, ws);
-        // SAFETY: index t (and t's rows of state, cov and of the hits) belongs to this
-        // track alone; the arrays have nt (hits: off[nt]) rows of the sizes used here.
-        unsafe {
-            *sink.status.add(t) = res.status as i32;
-            *sink.chi2.add(t) = res.chi2;
-            *sink.ndf.add(t) = res.ndf;
-            *sink.niter.add(t) = res.niter as i32;
-            if matches!(res.status, Status::Ok | Status::NotConverged) {
-                *sink.z.add(t) = ws.sites[0].z;
-                let c0 = ws.state_covariance(0);
-                for i in 0..D {
-                    *sink.state.add(t * D + i) = ws.sm.x[0][i];
-                    for j in 0..D {
-                        *sink.cov.add((t * D + i) * D + j) = c0[(i, j)];
-                    }
-                }
-                hit_outputs(ws, sink, off[t]);
-                if global {
-                    ws.compute_hch();
-                    let nr = ws.chain.rows.len();
-                    *sink.hchk.add(t) = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
-                }
-            }
-        }
-    });
-}
-
-#[allow(clippy::too_many_arguments)]
-fn export_model<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, q: f64, cfg: &FitConfig, spec: &AlignSpec, dict: &Bound<'_, PyDict>) -> PyResult<()> {
-    let mut ws = Workspace::<D>::default();
-    let res = fit_track::<D>(det, hits, p, q, cfg, &mut ws);
-    dict.set_item("status", res.status as i32)?;
-    dict.set_item("chi2", res.chi2)?;
-    dict.set_item("ndf", res.ndf)?;
-    if res.status != Status::Ok {
-        return Ok(());
-    }
-    if !export_fitted(py, det, &ws, spec, dict)? {
-        return Err(PyValueError::new_err("track parallel to a plane"));
-    }
-    Ok(())
-}
-
-/// The linearised model of the fitted track in `ws` into `dict` (see `track_model`);
-/// false (dict partly filled) when an alignment derivative cannot be formed.
-fn export_fitted<const D: usize>(py: Python<'_>, det: &Detector, ws: &Workspace<D>, spec: &AlignSpec, dict: &Bound<'_, PyDict>) -> PyResult<bool> {
-    let n = ws.sites.len();
-    let nr = ws.chain.rows.len();
-    dict.set_item("site_z", Array1::from_iter(ws.sites.iter().map(|s| s.z)).into_pyarray(py))?;
-    dict.set_item("site_plane", Array1::from_iter(ws.sites.iter().map(|s| s.plane as i64)).into_pyarray(py))?;
-    dict.set_item("states", Array2::from_shape_fn((n, D), |(s, i)| ws.sm.x[s][i]).into_pyarray(py))?;
-    let tr: Vec<_> = (0..n.saturating_sub(1)).map(|s| ws.chain.transport(s)).collect();
-    dict.set_item("F", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| tr[s].0[(i, j)]).into_pyarray(py))?;
-    dict.set_item("Q", Array3::from_shape_fn((n.saturating_sub(1), D, D), |(s, i, j)| tr[s].1[(i, j)]).into_pyarray(py))?;
-    // the affine part of the transports: x_{s+1} = F_s x_s + b_s + w_s
-    dict.set_item("b", Array2::from_shape_fn((n.saturating_sub(1), D), |(s, i)| ws.chain.b[s][i]).into_pyarray(py))?;
-    let sites = ws.row_sites();
-    let mut h = Array2::<f64>::zeros((nr, D));
-    let mut var = Array1::<f64>::zeros(nr);
-    let mut mlin = Array1::<f64>::zeros(nr);
-    let mut resid = Array1::<f64>::zeros(nr);
-    let mut row_hit = Array1::<i64>::zeros(nr);
-    let mut row_coord = Array1::<i64>::zeros(nr);
-    let mut dal = Array2::<f64>::zeros((nr, NDOF));
-    let mut dal_idx = Array2::<i64>::from_elem((nr, NDOF), -1);
-    for (s, site) in ws.sites.iter().enumerate() {
-        let (a, b) = ws.chain.site_rows[s];
-        let mut dd = [[0.0; NDOF]; 2];
-        let al = spec.plane_alignable[site.plane];
-        let pl = &det.planes[site.plane];
-        if al >= 0 && a < b {
-            let x = ws.sm.x[s];
-            if crate::alignment::derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd)
-                .is_none()
-            {
-                return Ok(false);
-            }
-        }
-        for (c, row) in (a..b).enumerate() {
-            let r = row as usize;
-            for i in 0..D {
-                h[[r, i]] = ws.chain.rows[r].h[i];
-            }
-            var[r] = ws.chain.rows[r].v;
-            mlin[r] = ws.chain.rows[r].m;
-            resid[r] = ws.residual(r, sites[r]).0;
-            row_hit[r] = site.hit as i64;
-            row_coord[r] = c as i64;
-            if al >= 0 {
-                for k in 0..NDOF {
-                    dal[[r, k]] = dd[c][k];
-                    dal_idx[[r, k]] = spec.par_index[al as usize][k] as i64;
-                }
-            }
-        }
-    }
-    dict.set_item("row_site", Array1::from_iter(sites.iter().map(|&s| s as i64)).into_pyarray(py))?;
-    dict.set_item("h", h.into_pyarray(py))?;
-    dict.set_item("V", var.into_pyarray(py))?;
-    dict.set_item("m_lin", mlin.into_pyarray(py))?;
-    dict.set_item("residual", resid.into_pyarray(py))?;
-    dict.set_item("row_hit", row_hit.into_pyarray(py))?;
-    dict.set_item("row_coord", row_coord.into_pyarray(py))?;
-    dict.set_item("dalpha", dal.into_pyarray(py))?;
-    dict.set_item("dalpha_index", dal_idx.into_pyarray(py))?;
-    Ok(true)
-}
-
-
-/// See `PyDetector::vertex_model`: the same track and vertex selection as
-/// `alignment::accumulate_many` for one group.
-#[allow(clippy::too_many_arguments)]
-fn export_vertex<const D: usize>(
-    py: Python<'_>,
-    det: &Detector,
-    hits: &[Hit],
-    off: &[usize],
-    p: &[f64],
-    q: &[f64],
-    cfg: &FitConfig,
-    vcfg: &VertexConfig,
-    spec: &AlignSpec,
-    max_chi2_ndf: f64,
-    vertex_max_chi2_ndf: f64,
-    dict: &Bound<'_, PyDict>,
-) -> PyResult<()> {
-    let nt = off.len() - 1;
-    let tracks = PyList::empty(py);
-    let mut wss: Vec<Workspace<D>> = Vec::new();
-    let mut good: Vec<usize> = Vec::new();
-    for t in 0..nt {
-        let mut ws = Workspace::<D>::default();
-        let res = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut ws);
-        let d = PyDict::new(py);
-        let mut status = res.status as i32;
-        if res.status == Status::Ok {
-            if res.ndf > 0 && res.chi2 / res.ndf as f64 > max_chi2_ndf {
-                status = 6;
-            } else {
-                if !export_fitted(py, det, &ws, spec, &d)? {
-                    status = 7; // still in the vertex fit, as in the accumulation
-                }
-                good.push(t);
-                wss.push(ws);
-            }
-        }
-        d.set_item("status", status)?;
-        d.set_item("chi2", res.chi2)?;
-        d.set_item("ndf", res.ndf)?;
-        tracks.append(d)?;
-    }
-    dict.set_item("tracks", tracks)?;
-    dict.set_item("vertex_tracks", Array1::from_iter(good.iter().map(|&t| t as i64)).into_pyarray(py))?;
-    let set_status = |st: i32, chi2: f64, ndf: i32, v: [f64; 3]| -> PyResult<()> {
-        dict.set_item("vertex_status", st)?;
-        dict.set_item("vertex_chi2", chi2)?;
-        dict.set_item("vertex_ndf", ndf)?;
-        dict.set_item("vertex_position", Array1::from_vec(v.to_vec()).into_pyarray(py))
-    };
-    if good.len() < 2 {
-        return set_status(3, f64::NAN, 0, [f64::NAN; 3]);
-    }
-    let pg: Vec<f64> = good.iter().map(|&t| p[t]).collect();
-    let Some((vf, refs)) = fit_group(det, &wss, &pg, cfg, vcfg) else {
-        return set_status(1, f64::NAN, 0, [f64::NAN; 3]);
-    };
-    let v = [vf.theta[0], vf.theta[1], vf.theta[2]];
-    if vf.ndf > 0 && vf.chi2 / vf.ndf as f64 > vertex_max_chi2_ndf {
-        return set_status(2, vf.chi2, vf.ndf, v);
-    }
-    if refs.iter().any(|r| residual_derivs(r).is_none()) {
-        return set_status(1, vf.chi2, vf.ndf, v);
-    }
-    set_status(0, vf.chi2, vf.ndf, v)?;
-    // the references again at the final z0 (the same extrapolation), with their kinks
-    let krefs: Vec<TrackRef<D>> = wss
-        .iter()
-        .zip(&pg)
-        .map(|(ws, &pt)| track_reference_kinks(det, ws, vf.z0, pt, cfg))
-        .collect::<Option<_>>()
-        .ok_or_else(|| PyRuntimeError::new_err("vertex reference extrapolation failed"))?;
-    let nv = krefs.len();
-    let k = D - 2;
-    let m = vf.theta.len();
-    let mut jv = Array3::<f64>::zeros((nv, D, 3));
-    let mut jq = Array3::<f64>::zeros((nv, D, k));
-    let mut pnew = Array2::<f64>::zeros((nv, D));
-    for i in 0..nv {
-        let (pi, a, b) = linearised_model::<D>(&vf.theta, i, vf.z0);
-        for r in 0..D {
-            pnew[[i, r]] = pi[r];
-            for c in 0..3 {
-                jv[[i, r, c]] = a[(r, c)];
-            }
-            for c in 0..k {
-                jq[[i, r, c]] = b[(r, c)];
-            }
-        }
-    }
-    let kink_track: Vec<i64> = krefs.iter().enumerate().flat_map(|(i, r)| std::iter::repeat_n(i as i64, r.kinks.len())).collect();
-    let kinks: Vec<&(Matd<D>, Matd<D>)> = krefs.iter().flat_map(|r| r.kinks.iter()).collect();
-    let nk = kinks.len();
-    dict.set_item("z0", vf.z0)?;
-    dict.set_item("theta", Array1::from_iter(vf.theta.iter().copied()).into_pyarray(py))?;
-    dict.set_item("theta_cov", Array2::from_shape_fn((m, m), |(a, b)| vf.cov[(a, b)]).into_pyarray(py))?;
-    dict.set_item("ref_site", Array1::from_iter(krefs.iter().map(|r| r.site as i64)).into_pyarray(py))?;
-    dict.set_item("ref_p", Array2::from_shape_fn((nv, D), |(i, c)| krefs[i].p[c]).into_pyarray(py))?;
-    dict.set_item("ref_cov", Array3::from_shape_fn((nv, D, D), |(i, a, c)| krefs[i].cin[(a, c)]).into_pyarray(py))?;
-    dict.set_item("F_tot", Array3::from_shape_fn((nv, D, D), |(i, a, c)| krefs[i].f_tot[(a, c)]).into_pyarray(py))?;
-    dict.set_item("p_new", pnew.into_pyarray(py))?;
-    dict.set_item("dp_dv", jv.into_pyarray(py))?;
-    dict.set_item("dp_dq", jq.into_pyarray(py))?;
-    dict.set_item("kink_track", Array1::from_vec(kink_track).into_pyarray(py))?;
-    dict.set_item("kink_G", Array3::from_shape_fn((nk, D, D), |(i, a, c)| kinks[i].0[(a, c)]).into_pyarray(py))?;
-    dict.set_item("kink_Q", Array3::from_shape_fn((nk, D, D), |(i, a, c)| kinks[i].1[(a, c)]).into_pyarray(py))?;
-    if let Some(mh) = &vcfg.mass {
-        let (m2, g) = mass_constraint(&vf.theta, &mh.daughters);
-        dict.set_item("mass2", m2)?;
-        dict.set_item("mass_gradient", Array1::from_iter(g.iter().copied()).into_pyarray(py))?;
-    }
-    Ok(())
-}
-
-#[allow(clippy::too_many_arguments)]
-fn single_vertex<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], off: &[usize], p: &[f64], q: &[f64], cfg: &FitConfig, vcfg: &VertexConfig, dict: &Bound<'_, PyDict>) -> PyResult<()> {
-    let nt = off.len().saturating_sub(1);
-    let mut wss: Vec<Workspace<D>> = Vec::with_capacity(nt);
-    let mut chi2 = Vec::with_capacity(nt);
-    for t in 0..nt {
-        let mut ws = Workspace::<D>::default();
-        let r = fit_track::<D>(det, &hits[off[t]..off[t + 1]], p[t], q[t], cfg, &mut ws);
-        if r.status != Status::Ok {
-            return Err(PyValueError::new_err(format!("track {t} failed: {:?}", r.status)));
-        }
-        chi2.push(r.chi2);
-        wss.push(ws);
-    }
-    let (vf, refs) = fit_group(det, &wss, p, cfg, vcfg).ok_or_else(|| PyValueError::new_err("vertex fit failed"))?;
-    let (r, h, _offs) = constrained(&mut wss, &refs, &vf).ok_or_else(|| PyValueError::new_err("vertex update failed"))?;
-    let nr = r.len();
-    let mut row_track = Vec::with_capacity(nr);
-    let mut row_hit = Vec::with_capacity(nr);
-    let mut row_coord = Vec::with_capacity(nr);
-    let mut var = Vec::with_capacity(nr);
-    for (t, ws) in wss.iter().enumerate() {
-        for (s, site) in ws.sites.iter().enumerate() {
-            let (a, b) = ws.chain.site_rows[s];
-            for (c, row) in (a..b).enumerate() {
-                row_track.push(t as i64);
-                row_hit.push((off[t] + site.hit as usize) as i64);
-                row_coord.push(c as i64);
-                var.push(ws.chain.rows[row as usize].v);
-            }
-        }
-    }
-    dict.set_item("residual", Array1::from_vec(r).into_pyarray(py))?;
-    dict.set_item("HCH", Array2::from_shape_fn((nr, nr), |(a, b)| h[(a, b)]).into_pyarray(py))?;
-    dict.set_item("V", Array1::from_vec(var).into_pyarray(py))?;
-    dict.set_item("row_track", Array1::from_vec(row_track).into_pyarray(py))?;
-    dict.set_item("row_hit", Array1::from_vec(row_hit).into_pyarray(py))?;
-    dict.set_item("row_coord", Array1::from_vec(row_coord).into_pyarray(py))?;
-    dict.set_item("chi2_tracks", Array1::from_vec(chi2).into_pyarray(py))?;
-    dict.set_item("chi2_vertex", vf.chi2)?;
-    dict.set_item("ndf_vertex", vf.ndf)?;
-    dict.set_item("vertex", Array1::from_vec(vec![vf.theta[0], vf.theta[1], vf.theta[2]]).into_pyarray(py))?;
-    dict.set_item("theta", Array1::from_vec(vf.theta.iter().copied().collect()).into_pyarray(py))?;
-    let m = vf.theta.len();
-    dict.set_item("theta_cov", Array2::from_shape_fn((m, m), |(a, b)| vf.cov[(a, b)]).into_pyarray(py))?;
-    dict.set_item("z0", vf.z0)?;
-    dict.set_item("outer_iterations", vf.outer_iterations)?;
-    // the vertex fit's inputs: each track's reference state at z0 and its covariance
-    dict.set_item("ref_p", Array2::from_shape_fn((refs.len(), D), |(i, c)| refs[i].p[c]).into_pyarray(py))?;
-    dict.set_item("ref_cov", Array3::from_shape_fn((refs.len(), D, D), |(i, a, c)| refs[i].cin[(a, c)]).into_pyarray(py))?;
-    dict.set_item("p_new", Array2::from_shape_fn((refs.len(), D), |(i, c)| vf.p_new[i][c]).into_pyarray(py))?;
-    Ok(())
-}
-
-fn single<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, q: f64, cfg: &FitConfig, dict: &Bound<'_, PyDict>) -> PyResult<()> {
-    let mut ws = Workspace::<D>::default();
-    let res = fit_track::<D>(det, hits, p, q, cfg, &mut ws);
-    dict.set_item("status", res.status as i32)?;
-    dict.set_item("chi2", res.chi2)?;
-    dict.set_item("ndf", res.ndf)?;
-    if !matches!(res.status, Status::Ok | Status::NotConverged) {
-        return Ok(());
-    }
-    ws.compute_hch();
-    let nr = ws.chain.rows.len();
-    let mut r = Array2::<f64>::zeros((nr, nr));
-    let mut row_hit = Array1::<i64>::from_elem(nr, -1);
-    let mut row_coord = Array1::<i64>::zeros(nr);
-    let mut resid = Array1::<f64>::zeros(nr);
-    let sites = ws.row_sites();
-    for (s, site) in ws.sites.iter().enumerate() {
-        let (a, b) = ws.chain.site_rows[s];
-        for (c, row) in (a..b).enumerate() {
-            row_hit[row as usize] = site.hit as i64;
-            row_coord[row as usize] = c as i64;
-        }
-    }
-    for a in 0..nr {
-        resid[a] = ws.residual(a, sites[a]).0;
-        for b in 0..nr {
-            let v = if a == b { ws.chain.rows[a].v } else { 0.0 };
-            r[[a, b]] = v - ws.hch[a * nr + b];
-        }
-    }
-    let n = ws.sites.len();
-    let mut states = Array2::<f64>::zeros((n, D));
-    let mut z = Array1::<f64>::zeros(n);
-    let mut plane = Array1::<i64>::zeros(n);
-    for s in 0..n {
-        z[s] = ws.sites[s].z;
-        plane[s] = ws.sites[s].plane as i64;
-        for i in 0..D {
-            states[[s, i]] = ws.sm.x[s][i];
-        }
-    }
-    dict.set_item("R", r.into_pyarray(py))?;
-    dict.set_item("row_hit", row_hit.into_pyarray(py))?;
-    dict.set_item("row_coord", row_coord.into_pyarray(py))?;
-    dict.set_item("residual", resid.into_pyarray(py))?;
-    dict.set_item("site_states", states.into_pyarray(py))?;
-    dict.set_item("site_z", z.into_pyarray(py))?;
-    dict.set_item("site_plane", plane.into_pyarray(py))?;
-    Ok(())
 }
 
 /// Sparse LDL^T of a symmetric (indefinite) matrix, held for many solves (see sparse_solve.rs).
@@ -1014,8 +648,18 @@ impl PySparseLdlt {
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyDetector>()?;
+    m.add_class::<PyTrackBatch>()?;
+    m.add_class::<PyAlignSpec>()?;
+    m.add_class::<PyVertexOptions>()?;
     m.add_class::<PyFitConfig>()?;
     m.add_class::<PySparseLdlt>()?;
-    m.add("STATUS_NAMES", vec!["ok", "too few measurements", "not converged", "numerical failure", "seed failed", "track parallel to a plane", "outlier", "no derivative"])?;
+    // the one source of the names and of the number of dofs
+    m.add("STATUS_NAMES", TrackOutcome::NAMES.to_vec())?;
+    m.add("TRACK_OUTCOMES", TrackOutcome::NAMES.to_vec())?;
+    m.add("VERTEX_OUTCOMES", VertexOutcome::NAMES.to_vec())?;
+    m.add("NDOF", NDOF)?;
+    m.add("DOF_NAMES", crate::alignment::derivative::DOF_NAMES.to_vec())?;
+    m.add("GRADIENTS", Gradient::NAMES.to_vec())?;
+    m.add("MEASUREMENT_KINDS", MeasKind::NAMES.to_vec())?;
     Ok(())
 }

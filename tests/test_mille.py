@@ -14,7 +14,7 @@ from kfalign import mille, moves, scenarios
 from kfalign import simulate as S
 from kfalign.align import AlignConfig, LocalBackend, _spec_arrays, align
 from kfalign.errors import InputError
-from kfalign.fit import FitOptions, build_detector, prepare
+from kfalign.fit import FitOptions, _core, build_detector, prepare, track_batch
 from kfalign.io import write_geometry, write_hits
 
 
@@ -255,10 +255,10 @@ def test_record_chi2_and_zero_local_correction_per_track():
     prep = prepare(geo, hits, FitOptions())
     det = build_detector(geo)
     n_done = 0
+    batch = track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+    spec_core = _core().AlignSpec(*spec, len(params), gradient="fixed")
     for t in range(len(prep.event)):
-        a, b = prep.offsets[t], prep.offsets[t + 1]
-        mdl = det.track_model(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], float(prep.p[t]), float(prep.q[t]),
-                              *spec, **FitOptions().core_kwargs())
+        mdl = det.track_model(batch, spec_core, track=t, **FitOptions().core_kwargs())
         if mdl["status"] != 0:
             continue
         rec = mille.track_record(mdl)
@@ -493,11 +493,12 @@ def test_vertex_record_is_the_constrained_fit_of_its_tracks(case):
     core = cfg.fit.core_kwargs()
     n_done, sites, n_mat_total = 0, set(), 0
     for args, spec in _groups(geo, hits, cfg, params):
-        vm = det.vertex_model(*args, *spec, beamspot=bs, **core)
+        vm = det.vertex_model(track_batch(*args), _core().AlignSpec(*spec, len(params), gradient="fixed"),
+                              _core().VertexOptions(beamspot=bs), **core)
         if vm["vertex_status"] != 0 or len(vm["vertex_tracks"]) != len(args[4]):
             continue
         rec = mille.vertex_record(vm, beamspot=bs)
-        out = det.vertex_fit(*args, beamspot=bs, **core)
+        out = det.vertex_fit(track_batch(*args), _core().VertexOptions(beamspot=bs), **core)
         r = rec.residual[rec.is_hit]
         np.testing.assert_allclose(r, out["residual"], rtol=0, atol=1e-9 * np.abs(r).max())
         w = 1.0 / rec.sigma ** 2
@@ -557,7 +558,8 @@ def test_vertex_records_round_trip(tmp_path, double):
     cast = (lambda x: np.asarray(x, float)) if double else (lambda x: np.asarray(x, np.float32).astype(float))
     recs = []
     for args, spec in _groups(geo, hits, cfg, params):
-        vm = det.vertex_model(*args, *spec, beamspot=bs, **cfg.fit.core_kwargs())
+        vm = det.vertex_model(track_batch(*args), _core().AlignSpec(*spec, len(params), gradient="fixed"),
+                              _core().VertexOptions(beamspot=bs), **cfg.fit.core_kwargs())
         if vm["vertex_status"] == 0:
             recs.append(mille.vertex_record(vm, beamspot=bs))
         if len(recs) == 5:

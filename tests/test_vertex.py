@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from kfalign import simulate as S
-from kfalign.fit import FitOptions, build_detector, prepare
+from kfalign.fit import FitOptions, _core, build_detector, prepare, track_batch
 
 
 def _vertex_event(n_tracks=4, seed=1, x_over_x0=0.0032, backward=False):
@@ -110,7 +110,7 @@ def test_no_refit_vertex_equals_joint_fit(x_over_x0, backward):
     prep = prepare(geo, hits, FitOptions())
     assert len(prep.event) == 4
     det = build_detector(geo)
-    out = det.vertex_fit(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+    out = det.vertex_fit(track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q))
     r_j, hch_j, chi2_j, par = _joint_fit(geo, hits, prep, vz0=180.0 if backward else -60.0)
     np.testing.assert_allclose(out["vertex"], par[:3], rtol=0, atol=1e-8)
     np.testing.assert_allclose(out["residual"], r_j, rtol=0, atol=1e-8 * np.abs(r_j).max())
@@ -375,7 +375,7 @@ def test_vertex_fit_with_beam_spot_and_mass_equals_constrained_least_squares():
     mu = [0.10566, 0.10566]
     bs = (0.1, 0.2, 0.05, 0.05)
     for kw in ({"beamspot": bs}, {"mother_mass": 3.0969, "daughter_masses": mu}):
-        out = det.vertex_fit(*args, **kw)
+        out = det.vertex_fit(track_batch(*args), _core().VertexOptions(**kw))
         th, cov, chi2 = _constrained_vertex_fit(out["ref_p"], out["ref_cov"], out["z0"],
                                                 masses=mu if "mother_mass" in kw else None,
                                                 mother=kw.get("mother_mass"), beamspot=kw.get("beamspot"))

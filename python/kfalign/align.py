@@ -18,7 +18,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .errors import InputError
-from .fit import FitOptions, build_detector, prepare
+from .fit import FitOptions, _core, build_detector, prepare, track_batch
 from .geometry import DOFS, Alignable, Geometry
 from .io import Hits, read_constants, write_constants, write_geometry
 from . import moves
@@ -75,7 +75,8 @@ class VertexOptions:
                 raise InputError(f"{src}: masses must be positive")
 
     def core_kwargs(self, geometry) -> dict:
-        kw = {"vertex_max_chi2_ndf": float(self.max_chi2_ndf)}
+        """The keyword arguments of `_core.VertexOptions` (a dict, picklable for Dask)."""
+        kw = {"max_chi2_ndf": float(self.max_chi2_ndf)}
         if self.beam_spot is not None:
             bs = self.beam_spot
             kw["beamspot"] = (float(bs["x"]), float(bs["y"]), float(bs["sigma_x"]), float(bs["sigma_y"]))
@@ -441,22 +442,24 @@ class LocalBackend:
         rows = _ranges(prep.offsets[gidx], lens)
         off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
         self.hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
+        # the batch is built once and fitted in every iteration
+        self.batch = track_batch(*self.hit_args)
         self.n_bad_input = int((~good).sum())
         self.threads = int(threads or 0)
         self.core_kw = options.core_kwargs()
-        self.vertex_kw = {} if vertex is None else {"groups": self.groups, **vertex.core_kwargs(geometry)}
+        self.vertex_kw = {} if vertex is None else {"groups": self.groups,
+                                                    "vertex": _core().VertexOptions(**vertex.core_kwargs(geometry))}
 
     def median_chi2_ndf(self, geometry: Geometry) -> float:
-        f = build_detector(geometry).fit(*self.hit_args, threads=self.threads, **self.core_kw)
+        f = build_detector(geometry).fit(self.batch, threads=self.threads, **self.core_kw)
         ok = (f["status"] == 0) & (f["ndf"] > 0)
         return float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
 
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
                    sparse: bool = False, gradient: str = "marginal") -> dict:
         det = build_detector(geometry)
-        return det.accumulate(*self.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local,
-                              threads=self.threads, sparse=sparse, gradient=gradient, **self.core_kw,
-                              **self.vertex_kw)
+        return det.accumulate(self.batch, _core().AlignSpec(*spec, n_par, gradient=gradient), max_chi2_ndf=max_chi2_ndf,
+                              local=local, threads=self.threads, sparse=sparse, **self.core_kw, **self.vertex_kw)
 
 
 def _accelerated_step(sol, params, prev, enabled: bool, linear_sigma: float = 3.0, max_factor: float = 20.0):

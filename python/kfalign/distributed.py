@@ -55,7 +55,7 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 from .errors import InputError
-from .fit import FitOptions, _ranges, build_detector, prepare
+from .fit import FitOptions, _core, _ranges, build_detector, prepare, track_batch
 from .geometry import Geometry
 from .io import Hits, read_hits
 
@@ -166,7 +166,7 @@ def _fit_part(p: _Prepared, geometry: Geometry, core_kw: dict, threads: int) -> 
     """chi2/ndf of the partition's converged tracks with ndf > 0 (as LocalBackend.median_chi2_ndf)."""
     if not len(p.hit_args[4]):
         return np.zeros(0)
-    f = build_detector(geometry).fit(*p.hit_args, threads=threads, **core_kw)
+    f = build_detector(geometry).fit(track_batch(*p.hit_args), threads=threads, **core_kw)
     ok = (f["status"] == 0) & (f["ndf"] > 0)
     return f["chi2"][ok] / f["ndf"][ok]
 
@@ -175,9 +175,9 @@ def _accumulate_part(p: _Prepared, geometry: Geometry, spec: tuple, n_par: int, 
                      core_kw: dict, threads: int, vertex_kw: Optional[dict], sparse: bool = False,
                      gradient: str = "marginal") -> dict:
     det = build_detector(geometry)
-    kw = {} if vertex_kw is None else {"groups": p.groups, **vertex_kw}
-    return det.accumulate(*p.hit_args, *spec, n_par, max_chi2_ndf=max_chi2_ndf, local=local, threads=threads,
-                          sparse=sparse, gradient=gradient, **core_kw, **kw)
+    kw = {} if vertex_kw is None else {"groups": p.groups, "vertex": _core().VertexOptions(**vertex_kw)}
+    return det.accumulate(track_batch(*p.hit_args), _core().AlignSpec(*spec, n_par, gradient=gradient),
+                          max_chi2_ndf=max_chi2_ndf, local=local, threads=threads, sparse=sparse, **core_kw, **kw)
 
 
 # --------------------------------------------------------------------------

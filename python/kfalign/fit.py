@@ -28,6 +28,14 @@ def _core():
     return core
 
 
+def track_batch(plane, m, sigma, offsets, p, q):
+    """The core's `TrackBatch` (hits of many tracks, track t = rows offsets[t]..offsets[t+1])
+    from arrays of any integer / float dtype."""
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    i = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
+    return _core().TrackBatch(i(plane), f(m), f(sigma), i(offsets), f(p), f(q))
+
+
 def _bounds_row(b: Optional[dict]):
     if not b:
         return 0, [0.0, 0.0, 0.0, 0.0]
@@ -273,8 +281,8 @@ class FitResult:
             raise InputError(prep.bad[t])
         a, b = prep.offsets[t], prep.offsets[t + 1]
         det = build_detector(self.geometry)
-        out = det.track_covariance(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], float(prep.p[t]), float(prep.q[t]),
-                                   **self.options.core_kwargs())
+        out = det.track_covariance(track_batch(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], np.array([0, b - a]),
+                                               prep.p[t:t + 1], prep.q[t:t + 1]), **self.options.core_kwargs())
         if "R" not in out:
             raise RuntimeError(f"track (event {event}, track {track}) failed: {_core().STATUS_NAMES[out['status']]}")
         rh = out["row_hit"]
@@ -371,7 +379,7 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
         rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in ch]) if len(ch) < 64 else \
             _ranges(prep.offsets[ch], lens)
         off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-        out = det.fit(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[ch], prep.q[ch],
+        out = det.fit(track_batch(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[ch], prep.q[ch]),
                       threads=int(threads or 0), **core_kw)
         codes[ch] = out["status"]
         chi2[ch] = out["chi2"]

@@ -698,7 +698,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     from . import align as A
     from . import moves
     from . import solve as solver
-    from .fit import build_detector
+    from .fit import _core as core, build_detector, track_batch
 
     log = log or (lambda s: None)
     path = os.fspath(path)
@@ -736,6 +736,10 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     def one_pass(params):
         spec = A._spec_arrays(cur, alignables, frames, params)
         plane_al = spec[0]
+        # the records carry the measurement derivatives (gradient fixed, see the note above)
+        spec_core = core().AlignSpec(*spec, max(int(np.max(spec[3], initial=-1)) + 1, 0), gradient="fixed")
+        batch = track_batch(plane, mm, sg, off, pp, qq)
+        vertex_core = core().VertexOptions(**vkw) if vo is not None else None
         hits_al = np.zeros(len(alignables), np.int64)
         status = np.zeros(len(A.TRACK_STATUS), np.int64)
         vstatus = np.zeros(len(A.VERTEX_STATUS), np.int64)
@@ -784,8 +788,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
                 a, b = off[t0], off[t1]
                 if vo is None or t1 - t0 < 2:
                     try:
-                        mdl = det.track_model(plane[a:b], mm[a:b], sg[a:b], float(pp[t0]), float(qq[t0]), *spec,
-                                              **core_kw)
+                        mdl = det.track_model(batch, spec_core, track=t0, **core_kw)
                     except ValueError:
                         status[7] += 1  # no derivative: track parallel to a plane
                         continue
@@ -799,8 +802,8 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
                         single(mdl)
                     continue
                 # a vertex: the same track cuts and vertex selection as kfalign's accumulation
-                vm = det.vertex_model(plane[a:b], mm[a:b], sg[a:b], off[t0:t1 + 1] - a, pp[t0:t1], qq[t0:t1], *spec,
-                                      max_chi2_ndf=cut, **vkw, **core_kw)
+                group = track_batch(plane[a:b], mm[a:b], sg[a:b], off[t0:t1 + 1] - a, pp[t0:t1], qq[t0:t1])
+                vm = det.vertex_model(group, spec_core, vertex_core, max_chi2_ndf=cut, **core_kw)
                 tracks = vm["tracks"]
                 vs = int(vm["vertex_status"])
                 vt = [int(t) for t in vm["vertex_tracks"]]

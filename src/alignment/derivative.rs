@@ -5,117 +5,15 @@
 //! its derivative along a direction in the track state (the marginal gradient
 //! needs dD/dx, section 8), so that both are the same formulas.
 
-use std::ops::{Add, Div, Mul, Neg, Sub};
-
 use nalgebra::{Matrix3, Vector3};
 
+pub use crate::dual::{Dual, Sc};
 use crate::geometry::{MeasKind, Plane};
 
-pub const NDOF: usize = 6;
-
-/// The arithmetic the derivative needs.
-pub trait Sc: Copy + Add<Output = Self> + Sub<Output = Self> + Mul<Output = Self> + Div<Output = Self> + Neg<Output = Self> + Mul<f64, Output = Self> + Add<f64, Output = Self> {
-    fn c(v: f64) -> Self;
-    fn val(self) -> f64;
-    fn sqrt(self) -> Self;
-}
-
-impl Sc for f64 {
-    #[inline(always)]
-    fn c(v: f64) -> f64 {
-        v
-    }
-    #[inline(always)]
-    fn val(self) -> f64 {
-        self
-    }
-    #[inline(always)]
-    fn sqrt(self) -> f64 {
-        f64::sqrt(self)
-    }
-}
-
-/// A value and its derivatives along N directions (forward-mode differentiation; the
-/// marginal gradient takes one direction per measured coordinate of a site).
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Dual<const N: usize> {
-    pub v: f64,
-    pub d: [f64; N],
-}
-
-impl<const N: usize> Default for Dual<N> {
-    fn default() -> Self {
-        Dual { v: 0.0, d: [0.0; N] }
-    }
-}
-
-impl<const N: usize> Add for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn add(self, o: Dual<N>) -> Dual<N> {
-        Dual { v: self.v + o.v, d: std::array::from_fn(|i| self.d[i] + o.d[i]) }
-    }
-}
-impl<const N: usize> Add<f64> for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn add(self, o: f64) -> Dual<N> {
-        Dual { v: self.v + o, d: self.d }
-    }
-}
-impl<const N: usize> Sub for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn sub(self, o: Dual<N>) -> Dual<N> {
-        Dual { v: self.v - o.v, d: std::array::from_fn(|i| self.d[i] - o.d[i]) }
-    }
-}
-impl<const N: usize> Mul for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn mul(self, o: Dual<N>) -> Dual<N> {
-        Dual { v: self.v * o.v, d: std::array::from_fn(|i| self.d[i] * o.v + self.v * o.d[i]) }
-    }
-}
-impl<const N: usize> Mul<f64> for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn mul(self, o: f64) -> Dual<N> {
-        Dual { v: self.v * o, d: std::array::from_fn(|i| self.d[i] * o) }
-    }
-}
-impl<const N: usize> Div for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn div(self, o: Dual<N>) -> Dual<N> {
-        let q = self.v / o.v;
-        let r = 1.0 / o.v;
-        Dual { v: q, d: std::array::from_fn(|i| (self.d[i] - q * o.d[i]) * r) }
-    }
-}
-impl<const N: usize> Neg for Dual<N> {
-    type Output = Dual<N>;
-    #[inline(always)]
-    fn neg(self) -> Dual<N> {
-        Dual { v: -self.v, d: std::array::from_fn(|i| -self.d[i]) }
-    }
-}
-impl<const N: usize> Sc for Dual<N> {
-    #[inline(always)]
-    fn c(v: f64) -> Dual<N> {
-        Dual { v, d: [0.0; N] }
-    }
-    #[inline(always)]
-    fn val(self) -> f64 {
-        self.v
-    }
-    #[inline(always)]
-    fn sqrt(self) -> Dual<N> {
-        let r = self.v.sqrt();
-        let h = 0.5 / r;
-        Dual { v: r, d: std::array::from_fn(|i| self.d[i] * h) }
-    }
-}
+/// The rigid-body dofs of an alignable, in the contract's order: translations along
+/// and rotations about the axes of its frame. The one definition (exported to Python).
+pub const DOF_NAMES: [&str; 6] = ["Tx", "Ty", "Tz", "Rx", "Ry", "Rz"];
+pub const NDOF: usize = DOF_NAMES.len();
 
 /// d r / d(Tx, Ty, Tz, Rx, Ry, Rz) of the measured coordinate(s) of a plane
 /// crossed by the (fixed) track state (x, y, tx, ty) at z, for a small rigid
@@ -186,32 +84,13 @@ pub fn derivative_g<T: Sc>(plane: &Plane, kind: Option<MeasKind>, s: [T; 4], z: 
     }
     let u = q[0] * r[(0, 0)] + q[1] * r[(1, 0)] + q[2] * r[(2, 0)];
     let v = q[0] * r[(0, 1)] + q[1] * r[(1, 1)] + q[2] * r[(2, 1)];
-    let nrow = match kind {
-        MeasKind::Pixel => {
-            *out = duv;
-            2
+    // the chain rule through the measurement model: dh/dalpha = dh/d(u, v) d(u, v)/dalpha
+    let (nrow, _, g) = kind.measure(u, v);
+    for (row, o) in out.iter_mut().enumerate().take(nrow) {
+        for k in 0..NDOF {
+            o[k] = g[row][0] * duv[0][k] + g[row][1] * duv[1][k];
         }
-        MeasKind::Strip => {
-            out[0] = duv[0];
-            1
-        }
-        MeasKind::Radial => {
-            let rr2 = u * u + v * v;
-            let rr = if rr2.val() > 1e-24 { rr2.sqrt() } else { T::c(1e-12) };
-            for k in 0..NDOF {
-                out[0][k] = (u * duv[0][k] + v * duv[1][k]) / rr;
-            }
-            1
-        }
-        MeasKind::Azimuthal => {
-            let r2 = u * u + v * v;
-            let r2 = if r2.val() > 1e-24 { r2 } else { T::c(1e-24) };
-            for k in 0..NDOF {
-                out[0][k] = (u * duv[1][k] - v * duv[0][k]) / r2;
-            }
-            1
-        }
-    };
+    }
     Some(nrow)
 }
 

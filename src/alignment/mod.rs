@@ -10,15 +10,18 @@
 //!
 //! Files: `derivative.rs` (the rigid-body derivative of a measurement and of its
 //! crossing), `normal.rs` (dense and block-sparse b, M), `track.rs` (one track),
-//! `vertex.rs` (the tracks of a vertex), `many.rs` (the parallel driver).
+//! `vertex.rs` (the tracks of a vertex), `group.rs` (which tracks enter, and as a
+//! vertex or alone), `many.rs` (the parallel driver).
 
 pub mod derivative;
+pub mod group;
 mod many;
 mod normal;
 mod track;
 mod vertex;
 
 pub use derivative::{derivative, NDOF};
+pub use group::{TrackInfo, TrackOutcome, VertexInfo, VertexOutcome};
 pub use many::accumulate_many;
 pub use normal::{Accum, BlockLayout, FastHash, FastHasher, SparseM};
 pub use track::{accumulate_track, accumulate_track_with, RowDerivs};
@@ -38,12 +41,8 @@ pub struct AlignSpec {
     pub gradient: crate::scatterers::Gradient,
 }
 
-/// Per-vertex outcome: status (0 used, 1 vertex fit failed, 2 above the vertex chi2/ndf
-/// cut, 3 fewer than two good tracks), chi2, ndf, tracks in the fit, position.
-pub type VertexInfo = (i32, f64, i32, i32, [f64; 3]);
-
-/// The accumulation's sums, per-track (status, chi2, ndf) and per-vertex outcomes.
-pub type AccumOut = (Accum, Vec<(i32, f64, i32)>, Vec<VertexInfo>);
+/// The accumulation's sums, per-track and per-vertex outcomes.
+pub type AccumOut = (Accum, Vec<TrackInfo>, Vec<VertexInfo>);
 
 /// Vertex options of the accumulation.
 #[derive(Clone, Debug)]

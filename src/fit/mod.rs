@@ -10,14 +10,17 @@
 
 //!
 //! Files: `seed.rs` (seed line and prior), `sites.rs` (sites, the track's shape,
-//! the reference's move), `linearise.rs` (rows and transports of one pass).
+//! the reference's move), `linearise.rs` (rows and transports of one pass),
+//! `tracks.rs` (a checked batch of tracks).
 
 mod linearise;
 mod seed;
 mod sites;
+mod tracks;
 
 pub(crate) use linearise::momentum_of;
 pub use seed::seed_sigma;
+pub use tracks::Tracks;
 
 use crate::geometry::Detector;
 use crate::kalman::{smooth, Chain, Matd, Smoothed, Vecd};
@@ -36,11 +39,14 @@ pub struct FitConfig {
     /// (`seed_sigma`)
     pub seed_sigma: [f64; 3],
     pub material: bool,
+    /// the most hits a track may have: the fit's memory grows as the square of a
+    /// track's measurements (`Tracks::check`)
+    pub max_hits_per_track: usize,
 }
 
 impl Default for FitConfig {
     fn default() -> Self {
-        FitConfig { mass: 0.13957, default_p: 10.0, max_iter: 10, tol_chi2: 1e-3, seed_sigma: [f64::NAN; 3], material: true }
+        FitConfig { mass: 0.13957, default_p: 10.0, max_iter: 10, tol_chi2: 1e-3, seed_sigma: [f64::NAN; 3], material: true, max_hits_per_track: 1000 }
     }
 }
 

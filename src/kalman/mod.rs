@@ -14,7 +14,7 @@
 //! 4. `Smoothed::row_hch`, `hch`, `state_covariance`, `cross_covariance` give the
 //!    covariances without the prior, whatever path ran.
 //!
-//! The paths (theory.md section 3.3), each exact to rounding against the others:
+//! The paths (theory.md section 9), each exact to rounding against the others:
 //! - `general.rs`: any F, Q, rows;
 //! - `straight.rs`: straight-line transports with kinks (sparse F, rank-2 gains);
 //! - `split.rs`: straight chains that fall apart into two 2-state projections.

@@ -1,6 +1,6 @@
 //! The split path: a straight chain (D = 4) that falls apart into two independent
 //! two-state chains, one per projection on the axes e0 = (c, s), e1 = (-s, c),
-//! fitted side by side with 2 x 2 covariances (theory.md section 3.3). Its results
+//! fitted side by side with 2 x 2 covariances (theory.md section 9.3). Its results
 //! are assembled into the D = 4 states, covariances and gains; the prior removal
 //! and H C H^T stay in the projections.
 

@@ -1,0 +1,438 @@
+//! The entry points the bindings call, in plain Rust: the batch fit of many tracks
+//! in parallel, and the exports of one track or one vertex (their linearised
+//! models for Millepede-II, their residual covariance). Each returns a plain
+//! struct of flat arrays (row-major) with its state dimension `d`; the bindings
+//! only convert them. `by_state_dim!` is the one place where the state dimension
+//! (4 without a field, 5 with q/p) is chosen.
+
+use crate::alignment::group::{choose_vertex, fit_and_cut, vertex_position, TrackInfo, TrackOutcome, VertexChoice, VertexInfo, VertexOutcome};
+use crate::alignment::{derivative, AlignSpec, VertexOptions, NDOF};
+use crate::fit::{fit_track, FitConfig, Status, Tracks, Workspace};
+use crate::geometry::Detector;
+use crate::vertex::{constrained, fit_group, linearised_model, mass_constraint, residual_derivs, track_reference_kinks, TrackRef, VertexConfig};
+use rayon::prelude::*;
+
+/// `f::<4>(args)` without a field, `f::<5>(args)` with one.
+#[macro_export]
+macro_rules! by_state_dim {
+    ($det:expr, $f:ident ( $($a:expr),* $(,)? )) => {
+        if $det.field.is_some() {
+            $f::<5>($($a),*)
+        } else {
+            $f::<4>($($a),*)
+        }
+    };
+}
+
+/// The state dimension of tracks on `det`.
+pub fn state_dim(det: &Detector) -> usize {
+    if det.field.is_some() {
+        5
+    } else {
+        4
+    }
+}
+
+/// The results of `fit_all`: per track (nt), per hit (nh, two coordinates each).
+#[derive(Clone, Debug, Default)]
+pub struct FitOutput {
+    pub d: usize,
+    pub status: Vec<i32>,
+    pub chi2: Vec<f64>,
+    pub ndf: Vec<i32>,
+    pub niter: Vec<i32>,
+    /// z, state (d) and its covariance (d x d) at the first site; NaN for a failed track
+    pub z: Vec<f64>,
+    pub state: Vec<f64>,
+    pub cov: Vec<f64>,
+    /// trace of H C H^T (with `global`)
+    pub hch_trace: Vec<f64>,
+    /// per hit and coordinate: residual, pull, R_kk (NaN where not fitted)
+    pub residual: Vec<f64>,
+    pub pull: Vec<f64>,
+    pub r_diag: Vec<f64>,
+}
+
+/// One track's share of `FitOutput`, written by the worker that fits it.
+struct TrackSlot<'a> {
+    state: &'a mut [f64],
+    cov: &'a mut [f64],
+    residual: &'a mut [f64],
+    pull: &'a mut [f64],
+    r_diag: &'a mut [f64],
+}
+
+/// Fit every track of the batch in parallel (rayon's current pool).
+pub fn fit_all<const D: usize>(det: &Detector, tr: &Tracks, cfg: &FitConfig, global: bool) -> FitOutput {
+    let (nt, nh) = (tr.len(), tr.hits.len());
+    let nan = f64::NAN;
+    let mut o = FitOutput {
+        d: D,
+        status: vec![0; nt],
+        chi2: vec![0.0; nt],
+        ndf: vec![0; nt],
+        niter: vec![0; nt],
+        z: vec![nan; nt],
+        state: vec![nan; nt * D],
+        cov: vec![nan; nt * D * D],
+        hch_trace: vec![nan; if global { nt } else { 0 }],
+        residual: vec![nan; 2 * nh],
+        pull: vec![nan; 2 * nh],
+        r_diag: vec![nan; 2 * nh],
+    };
+    // disjoint pieces per track, so that the workers write without sharing
+    let lens: Vec<usize> = (0..nt).map(|t| 2 * (tr.off[t + 1] - tr.off[t])).collect();
+    let res = split_lengths(&mut o.residual, lens.iter().copied());
+    let pull = split_lengths(&mut o.pull, lens.iter().copied());
+    let rd = split_lengths(&mut o.r_diag, lens.iter().copied());
+    let slots: Vec<TrackSlot> = o.state.chunks_mut(D).zip(o.cov.chunks_mut(D * D)).zip(res).zip(pull).zip(rd).map(|((((state, cov), residual), pull), r_diag)| TrackSlot { state, cov, residual, pull, r_diag }).collect();
+    let mut hch = vec![nan; nt];
+    let per: Vec<_> = o.status.iter_mut().zip(o.chi2.iter_mut()).zip(o.ndf.iter_mut()).zip(o.niter.iter_mut()).zip(o.z.iter_mut()).zip(hch.iter_mut()).zip(slots).collect();
+    per.into_par_iter().enumerate().with_min_len(64).for_each_init(Workspace::<D>::default, |ws, (t, ((((((status, chi2), ndf), niter), z), hk), slot))| {
+        let r = fit_track::<D>(det, tr.hits_of(t), tr.p[t], tr.q[t], cfg, ws);
+        (*status, *chi2, *ndf, *niter) = (r.status as i32, r.chi2, r.ndf, r.niter as i32);
+        if matches!(r.status, Status::Ok | Status::NotConverged) {
+            *z = ws.sites[0].z;
+            write_track(ws, slot);
+            if global {
+                ws.compute_hch();
+                let nr = ws.chain.rows.len();
+                *hk = (0..nr).map(|k| ws.hch[k * nr + k]).sum();
+            }
+        }
+    });
+    if global {
+        o.hch_trace = hch;
+    }
+    o
+}
+
+/// The first site's state and covariance, and every hit's residual, pull and R_kk.
+fn write_track<const D: usize>(ws: &Workspace<D>, slot: TrackSlot) {
+    let c0 = ws.state_covariance(0);
+    for i in 0..D {
+        slot.state[i] = ws.sm.x[0][i];
+        for j in 0..D {
+            slot.cov[i * D + j] = c0[(i, j)];
+        }
+    }
+    for (s, site) in ws.sites.iter().enumerate() {
+        if site.hit < 0 {
+            continue;
+        }
+        let (a, b) = ws.chain.site_rows[s];
+        for (c, row) in (a..b).enumerate() {
+            let (r, rkk) = ws.residual(row as usize, s);
+            let v = ws.chain.rows[row as usize].v;
+            let k = site.hit as usize * 2 + c;
+            slot.residual[k] = r;
+            // a coordinate that the track alone determines has R_kk ~ 0 and no pull
+            slot.pull[k] = if rkk > 1e-12 * v { r / rkk.sqrt() } else { 0.0 };
+            slot.r_diag[k] = rkk.max(0.0);
+        }
+    }
+}
+
+/// `s` cut into consecutive pieces of the given lengths (summing to at most its length).
+pub(crate) fn split_lengths<T>(mut s: &mut [T], lens: impl Iterator<Item = usize>) -> Vec<&mut [T]> {
+    let mut out = Vec::new();
+    for n in lens {
+        let (h, t) = std::mem::take(&mut s).split_at_mut(n);
+        out.push(h);
+        s = t;
+    }
+    out
+}
+
+/// The linearised model of one fitted track (`track_model`): n sites, nr rows.
+#[derive(Clone, Debug, Default)]
+pub struct TrackModel {
+    pub d: usize,
+    pub status: i32,
+    pub chi2: f64,
+    pub ndf: i32,
+    /// per site: z, plane, smoothed state (d)
+    pub site_z: Vec<f64>,
+    pub site_plane: Vec<i64>,
+    pub states: Vec<f64>,
+    /// per transport (n - 1): F (d x d), Q (d x d), b (d): x_{s+1} = F x_s + b + w
+    pub f: Vec<f64>,
+    pub q: Vec<f64>,
+    pub b: Vec<f64>,
+    /// per row: site, h (d), variance, linearised measurement, residual at the fitted
+    /// states, hit, coordinate, the alignment derivatives (NDOF) and their parameter
+    /// indices (-1: not free)
+    pub row_site: Vec<i64>,
+    pub h: Vec<f64>,
+    pub var: Vec<f64>,
+    pub m_lin: Vec<f64>,
+    pub residual: Vec<f64>,
+    pub row_hit: Vec<i64>,
+    pub row_coord: Vec<i64>,
+    pub dalpha: Vec<f64>,
+    pub dalpha_index: Vec<i64>,
+}
+
+/// Fit one track and export its model; Err if an alignment derivative cannot be
+/// formed. A failed fit gives the status alone (empty arrays).
+pub fn track_model<const D: usize>(det: &Detector, tr: &Tracks, t: usize, cfg: &FitConfig, spec: &AlignSpec) -> Result<TrackModel, String> {
+    let mut ws = Workspace::<D>::default();
+    let r = fit_track::<D>(det, tr.hits_of(t), tr.p[t], tr.q[t], cfg, &mut ws);
+    let mut m = TrackModel { d: D, status: r.status as i32, chi2: r.chi2, ndf: r.ndf, ..Default::default() };
+    if r.status == Status::Ok && !export_fitted(det, &ws, spec, &mut m) {
+        return Err("track parallel to a plane".into());
+    }
+    Ok(m)
+}
+
+/// The model of the fitted track in `ws` into `m`; false (m partly filled) when an
+/// alignment derivative cannot be formed.
+fn export_fitted<const D: usize>(det: &Detector, ws: &Workspace<D>, spec: &AlignSpec, m: &mut TrackModel) -> bool {
+    let n = ws.sites.len();
+    m.site_z = ws.sites.iter().map(|s| s.z).collect();
+    m.site_plane = ws.sites.iter().map(|s| s.plane as i64).collect();
+    m.states = ws.sm.x.iter().flat_map(|x| x.iter().copied()).collect();
+    for s in 0..n.saturating_sub(1) {
+        let (f, q) = ws.chain.transport(s);
+        // row-major: nalgebra stores by column
+        m.f.extend((0..D * D).map(|k| f[(k / D, k % D)]));
+        m.q.extend((0..D * D).map(|k| q[(k / D, k % D)]));
+        m.b.extend(ws.chain.b[s].iter().copied());
+    }
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (a, b) = ws.chain.site_rows[s];
+        let mut dd = [[0.0; NDOF]; 2];
+        let al = spec.plane_alignable[site.plane];
+        if al >= 0 && a < b {
+            let (pl, x) = (&det.planes[site.plane], ws.sm.x[s]);
+            let Some(kind) = pl.kind else { return false };
+            if derivative(pl, kind, [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd).is_none() {
+                return false;
+            }
+        }
+        for (c, row) in (a..b).enumerate() {
+            let r = &ws.chain.rows[row as usize];
+            m.row_site.push(s as i64);
+            m.h.extend(r.h.iter().copied());
+            m.var.push(r.v);
+            m.m_lin.push(r.m);
+            m.residual.push(ws.residual(row as usize, s).0);
+            m.row_hit.push(site.hit as i64);
+            m.row_coord.push(c as i64);
+            for k in 0..NDOF {
+                m.dalpha.push(if al >= 0 { dd[c][k] } else { 0.0 });
+                m.dalpha_index.push(if al >= 0 { spec.par_index[al as usize][k] as i64 } else { -1 });
+            }
+        }
+    }
+    true
+}
+
+/// The linear model of one vertex (`vertex_model`): nv tracks in the vertex, nk
+/// material kinks between their reference sites and z0, m vertex parameters.
+#[derive(Clone, Debug, Default)]
+pub struct VertexModel {
+    pub d: usize,
+    /// every track of the group: its outcome and, when good, its model
+    pub tracks: Vec<(TrackInfo, Option<TrackModel>)>,
+    /// the good tracks' positions in the group
+    pub vertex_tracks: Vec<i64>,
+    pub outcome: VertexInfo,
+    /// with an accepted vertex:
+    pub z0: f64,
+    pub theta: Vec<f64>,
+    pub theta_cov: Vec<f64>,
+    pub ref_site: Vec<i64>,
+    pub ref_p: Vec<f64>,
+    pub ref_cov: Vec<f64>,
+    pub f_tot: Vec<f64>,
+    pub p_new: Vec<f64>,
+    /// dp/dv (nv x d x 3), dp/dq (nv x d x (d - 2))
+    pub dp_dv: Vec<f64>,
+    pub dp_dq: Vec<f64>,
+    pub kink_track: Vec<i64>,
+    pub kink_g: Vec<f64>,
+    pub kink_q: Vec<f64>,
+    /// with a mass constraint: m^2 and its gradient over theta
+    pub mass: Option<(f64, Vec<f64>)>,
+}
+
+fn flat<const R: usize, const C: usize>(m: &nalgebra::SMatrix<f64, R, C>) -> impl Iterator<Item = f64> + '_ {
+    (0..R * C).map(move |k| m[(k / C, k % C)])
+}
+
+/// Fit the tracks t0..t1 as one vertex, with the track and vertex selection of the
+/// accumulation (`alignment::group`), and export the vertex's linear model.
+#[allow(clippy::too_many_arguments)]
+pub fn vertex_model<const D: usize>(det: &Detector, tr: &Tracks, t0: usize, t1: usize, cfg: &FitConfig, vo: &VertexOptions, spec: &AlignSpec, max_chi2_ndf: f64) -> Result<VertexModel, String> {
+    let mut wss: Vec<Workspace<D>> = Vec::new();
+    let mut info = Vec::new();
+    let good = fit_and_cut(det, tr, t0, t1, cfg, max_chi2_ndf, &mut wss, &mut info);
+    let mut out = VertexModel { d: D, ..Default::default() };
+    for (j, inf) in info.into_iter().enumerate() {
+        let mut tm = None;
+        let mut inf = inf;
+        if good.contains(&j) {
+            let mut m = TrackModel { d: D, status: 0, chi2: inf.1, ndf: inf.2, ..Default::default() };
+            if !export_fitted(det, &wss[j], spec, &mut m) {
+                inf.0 = TrackOutcome::NoDerivative; // still in the vertex fit, as in the accumulation
+            }
+            tm = Some(m);
+        }
+        out.tracks.push((inf, tm));
+    }
+    out.vertex_tracks = good.iter().map(|&j| j as i64).collect();
+    let (vf, refs) = match choose_vertex(det, &mut wss, &good, &tr.p[t0..t1], cfg, vo) {
+        VertexChoice::Accepted(vf, refs) => (vf, refs),
+        VertexChoice::Rejected(v) => {
+            out.outcome = v;
+            return Ok(out);
+        }
+    };
+    let nv = good.len();
+    out.outcome = (VertexOutcome::Used, vf.chi2, vf.ndf, nv as i32, vertex_position(&vf));
+    if refs.iter().any(|r| residual_derivs(r).is_none()) {
+        out.outcome.0 = VertexOutcome::FitFailed;
+        return Ok(out);
+    }
+    // the references again at the final z0 (the same extrapolation), with their kinks
+    let pg: Vec<f64> = good.iter().map(|&j| tr.p[t0 + j]).collect();
+    let krefs: Vec<TrackRef<D>> = wss[..nv].iter().zip(&pg).map(|(ws, &pt)| track_reference_kinks(det, ws, vf.z0, pt, cfg)).collect::<Option<_>>().ok_or("vertex reference extrapolation failed")?;
+    export_vertex_fit(&vf, &krefs, &vo.fit, &mut out);
+    Ok(out)
+}
+
+fn export_vertex_fit<const D: usize>(vf: &crate::vertex::VertexFit<D>, krefs: &[TrackRef<D>], vcfg: &VertexConfig, out: &mut VertexModel) {
+    let m = vf.theta.len();
+    out.z0 = vf.z0;
+    out.theta = vf.theta.iter().copied().collect();
+    out.theta_cov = (0..m * m).map(|k| vf.cov[(k / m, k % m)]).collect();
+    for (i, r) in krefs.iter().enumerate() {
+        let (pi, a, b) = linearised_model::<D>(&vf.theta, i, vf.z0);
+        out.ref_site.push(r.site as i64);
+        out.ref_p.extend(r.p.iter().copied());
+        out.ref_cov.extend(flat(&r.cin));
+        out.f_tot.extend(flat(&r.f_tot));
+        out.p_new.extend(pi.iter().copied());
+        out.dp_dv.extend((0..D * 3).map(|k| a[(k / 3, k % 3)]));
+        out.dp_dq.extend((0..D * (D - 2)).map(|k| b[(k / (D - 2), k % (D - 2))]));
+        for (g, q) in &r.kinks {
+            out.kink_track.push(i as i64);
+            out.kink_g.extend(flat(g));
+            out.kink_q.extend(flat(q));
+        }
+    }
+    if let Some(mh) = &vcfg.mass {
+        let (m2, g) = mass_constraint(&vf.theta, &mh.daughters);
+        out.mass = Some((m2, g.iter().copied().collect()));
+    }
+}
+
+/// A vertex fitted to a batch of tracks and the constrained residuals (`vertex_fit`):
+/// nr rows over all tracks, m vertex parameters.
+#[derive(Clone, Debug, Default)]
+pub struct VertexSolution {
+    pub d: usize,
+    pub residual: Vec<f64>,
+    /// H C H^T (nr x nr) with the vertex constraint
+    pub hch: Vec<f64>,
+    pub var: Vec<f64>,
+    pub row_track: Vec<i64>,
+    pub row_hit: Vec<i64>,
+    pub row_coord: Vec<i64>,
+    pub chi2_tracks: Vec<f64>,
+    pub chi2_vertex: f64,
+    pub ndf_vertex: i32,
+    pub theta: Vec<f64>,
+    pub theta_cov: Vec<f64>,
+    pub z0: f64,
+    pub outer_iterations: usize,
+    pub ref_p: Vec<f64>,
+    pub ref_cov: Vec<f64>,
+    pub p_new: Vec<f64>,
+}
+
+/// Fit every track of the batch, their common vertex, and the constrained residuals
+/// and H C H^T over all their rows (tracks in order, rows in site order) without
+/// refitting the tracks.
+pub fn vertex_solution<const D: usize>(det: &Detector, tr: &Tracks, cfg: &FitConfig, vcfg: &VertexConfig) -> Result<VertexSolution, String> {
+    let mut wss: Vec<Workspace<D>> = Vec::with_capacity(tr.len());
+    let mut out = VertexSolution { d: D, ..Default::default() };
+    for t in 0..tr.len() {
+        let mut ws = Workspace::<D>::default();
+        let r = fit_track::<D>(det, tr.hits_of(t), tr.p[t], tr.q[t], cfg, &mut ws);
+        if r.status != Status::Ok {
+            return Err(format!("track {t} failed: {}", TrackOutcome::NAMES[r.status as usize]));
+        }
+        out.chi2_tracks.push(r.chi2);
+        wss.push(ws);
+    }
+    let (vf, refs) = fit_group(det, &wss, &tr.p, cfg, vcfg).ok_or("vertex fit failed")?;
+    let (r, h, _offs) = constrained(&mut wss, &refs, &vf).ok_or("vertex update failed")?;
+    let nr = r.len();
+    for (t, ws) in wss.iter().enumerate() {
+        for (s, site) in ws.sites.iter().enumerate() {
+            let (a, b) = ws.chain.site_rows[s];
+            for (c, row) in (a..b).enumerate() {
+                out.row_track.push(t as i64);
+                out.row_hit.push((tr.off[t] + site.hit as usize) as i64);
+                out.row_coord.push(c as i64);
+                out.var.push(ws.chain.rows[row as usize].v);
+            }
+        }
+    }
+    let m = vf.theta.len();
+    out.residual = r;
+    out.hch = (0..nr * nr).map(|k| h[(k / nr, k % nr)]).collect();
+    (out.chi2_vertex, out.ndf_vertex, out.z0, out.outer_iterations) = (vf.chi2, vf.ndf, vf.z0, vf.outer_iterations);
+    out.theta = vf.theta.iter().copied().collect();
+    out.theta_cov = (0..m * m).map(|k| vf.cov[(k / m, k % m)]).collect();
+    for (i, r) in refs.iter().enumerate() {
+        out.ref_p.extend(r.p.iter().copied());
+        out.ref_cov.extend(flat(&r.cin));
+        out.p_new.extend(vf.p_new[i].iter().copied());
+    }
+    Ok(out)
+}
+
+/// One track's full residual covariance (`track_covariance`): nr rows, n sites.
+#[derive(Clone, Debug, Default)]
+pub struct TrackCovariance {
+    pub d: usize,
+    pub status: i32,
+    pub chi2: f64,
+    pub ndf: i32,
+    /// R = V - H C H^T (nr x nr), empty for a failed fit
+    pub r: Vec<f64>,
+    pub row_hit: Vec<i64>,
+    pub row_coord: Vec<i64>,
+    pub residual: Vec<f64>,
+    pub site_states: Vec<f64>,
+    pub site_z: Vec<f64>,
+    pub site_plane: Vec<i64>,
+}
+
+/// Fit track t and form R = V - H C H^T over all its rows.
+pub fn track_covariance<const D: usize>(det: &Detector, tr: &Tracks, t: usize, cfg: &FitConfig) -> TrackCovariance {
+    let mut ws = Workspace::<D>::default();
+    let res = fit_track::<D>(det, tr.hits_of(t), tr.p[t], tr.q[t], cfg, &mut ws);
+    let mut out = TrackCovariance { d: D, status: res.status as i32, chi2: res.chi2, ndf: res.ndf, ..Default::default() };
+    if !matches!(res.status, Status::Ok | Status::NotConverged) {
+        return out;
+    }
+    ws.compute_hch();
+    let nr = ws.chain.rows.len();
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (a, b) = ws.chain.site_rows[s];
+        for (c, row) in (a..b).enumerate() {
+            out.row_hit.push(site.hit as i64);
+            out.row_coord.push(c as i64);
+            out.residual.push(ws.residual(row as usize, s).0);
+        }
+    }
+    out.r = (0..nr * nr).map(|k| if k / nr == k % nr { ws.chain.rows[k / nr].v } else { 0.0 } - ws.hch[k]).collect();
+    out.site_states = ws.sm.x.iter().flat_map(|x| x.iter().copied()).collect();
+    out.site_z = ws.sites.iter().map(|s| s.z).collect();
+    out.site_plane = ws.sites.iter().map(|s| s.plane as i64).collect();
+    out
+}

@@ -1,0 +1,329 @@
+//! The profile gradient against finite differences of the refitted chi2, the marginal
+//! correction against a numerical d log det.
+
+use super::*;
+use crate::alignment::{accumulate_track, Accum, RowDerivs};
+use crate::alignment::derivative::tests::{moved, rot};
+use crate::fit::{fit_track, FitConfig, Hit, Status};
+use crate::geometry::{cross, measure, Bounds, Detector, MeasKind};
+use nalgebra::{DMatrix, DVector};
+use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
+
+/// Tilted planes of every measurement kind, each with material.
+fn detector(tilt: f64) -> Detector {
+    let kinds = [MeasKind::Pixel, MeasKind::Strip, MeasKind::Radial, MeasKind::Azimuthal, MeasKind::Strip, MeasKind::Pixel];
+    let planes = kinds
+        .iter()
+        .enumerate()
+        .map(|(i, &k)| {
+            let rz = if k == MeasKind::Strip { 0.3 + 1.2 * i as f64 } else { 0.2 * i as f64 };
+            let r = rot(tilt * (i as f64 - 2.5), -0.8 * tilt * (i % 3) as f64, rz);
+            let sigma = match k {
+                MeasKind::Azimuthal => [0.0005, 0.0005],
+                _ => [0.01, 0.012],
+            };
+            Plane::new(Vector3::new(0.3 * i as f64, -0.2, 30.0 * i as f64), r, Some(k), sigma, 0.01 + 0.004 * i as f64, Bounds::None)
+        })
+        .collect();
+    Detector::new(planes, None)
+}
+
+/// The measured coordinates of a broken line (x, y, tx, ty at z0, then one kink per
+/// plane but the last, applied where the line crosses its plane) on `planes`.
+fn predict(planes: &[Plane], z0: f64, p: &[f64]) -> Option<Vec<f64>> {
+    let (mut x, mut y, mut z, mut tx, mut ty) = (p[0], p[1], z0, p[2], p[3]);
+    let mut out = Vec::new();
+    for (k, pl) in planes.iter().enumerate() {
+        let c = cross(pl, x, y, z, tx, ty)?;
+        let mut h = [0.0; 2];
+        let mut dh = [[0.0; 4]; 2];
+        let nr = measure(pl.kind?, &c, &mut h, &mut dh);
+        out.extend_from_slice(&h[..nr]);
+        (x, y, z) = (c.point.x, c.point.y, c.point.z);
+        if k + 1 < planes.len() {
+            tx += p[4 + 2 * k];
+            ty += p[5 + 2 * k];
+        }
+    }
+    Some(out)
+}
+
+/// The dense model of one track: measurements, their variances, the kink
+/// covariances (held fixed) and the prior weights of the parameters.
+struct Dense {
+    z0: f64,
+    m: Vec<f64>,
+    v: Vec<f64>,
+    qinv: Vec<nalgebra::Matrix2<f64>>,
+}
+
+impl Dense {
+    fn jac(&self, planes: &[Plane], p: &[f64]) -> DMatrix<f64> {
+        let np = p.len();
+        let nr = self.m.len();
+        let mut j = DMatrix::zeros(nr, np);
+        for c in 0..np {
+            let h = if c < 2 { 1e-4 } else { 1e-6 };
+            let (mut pp, mut pm) = (p.to_vec(), p.to_vec());
+            pp[c] += h;
+            pm[c] -= h;
+            let (a, b) = (predict(planes, self.z0, &pp).unwrap(), predict(planes, self.z0, &pm).unwrap());
+            for r in 0..nr {
+                j[(r, c)] = (a[r] - b[r]) / (2.0 * h);
+            }
+        }
+        j
+    }
+    fn prior(&self, np: usize) -> DMatrix<f64> {
+        let mut pr = DMatrix::zeros(np, np);
+        for (k, qi) in self.qinv.iter().enumerate() {
+            for a in 0..2 {
+                for b in 0..2 {
+                    pr[(4 + 2 * k + a, 4 + 2 * k + b)] = qi[(a, b)];
+                }
+            }
+        }
+        pr
+    }
+    fn chi2(&self, planes: &[Plane], p: &[f64]) -> f64 {
+        let h = predict(planes, self.z0, p).unwrap();
+        let mut c = 0.0;
+        for r in 0..h.len() {
+            let mut d = self.m[r] - h[r];
+            if d.abs() > 3.0 {
+                d -= std::f64::consts::TAU * (d / std::f64::consts::TAU).round();
+            }
+            c += d * d / self.v[r];
+        }
+        for (k, qi) in self.qinv.iter().enumerate() {
+            let t = nalgebra::Vector2::new(p[4 + 2 * k], p[5 + 2 * k]);
+            c += t.dot(&(qi * t));
+        }
+        c
+    }
+    /// The minimum chi2 over the track's parameters (Gauss-Newton from p).
+    fn min_chi2(&self, planes: &[Plane], p: &[f64]) -> f64 {
+        self.minimum(planes, p).0
+    }
+    fn minimum(&self, planes: &[Plane], p: &[f64]) -> (f64, Vec<f64>) {
+        let mut p = DVector::from_column_slice(p);
+        let np = p.len();
+        let pr = self.prior(np);
+        for _ in 0..6 {
+            let j = self.jac(planes, p.as_slice());
+            let h = predict(planes, self.z0, p.as_slice()).unwrap();
+            let w = DMatrix::from_diagonal(&DVector::from_iterator(self.v.len(), self.v.iter().map(|v| 1.0 / v)));
+            let r = DVector::from_iterator(h.len(), (0..h.len()).map(|i| self.m[i] - h[i]));
+            let a = j.transpose() * &w * &j + &pr;
+            let g = j.transpose() * &w * r - &pr * &p;
+            let step = a.cholesky().unwrap().solve(&g);
+            p += &step;
+            if step.amax() < 1e-13 {
+                break;
+            }
+        }
+        (self.chi2(planes, p.as_slice()), p.as_slice().to_vec())
+    }
+}
+
+/// (f(plane al moved by +eps in dof k) - f(moved by -eps)) / (2 eps), the other planes
+/// where they are.
+fn central_difference(det: &Detector, spec: &AlignSpec, al: usize, k: usize, eps: f64, f: impl Fn(&[Plane]) -> f64) -> f64 {
+    let mut v = [0.0; 2];
+    for (si, sgn) in [1.0, -1.0].into_iter().enumerate() {
+        let mut d = [0.0; 6];
+        d[k] = sgn * eps;
+        let mut planes = det.planes.clone();
+        planes[al] = moved(&det.planes[al], &spec.frame_origin[al], &spec.frame_axes[al], &d);
+        v[si] = f(&planes);
+    }
+    (v[0] - v[1]) / (2.0 * eps)
+}
+
+fn spec_for(det: &Detector, gradient: Gradient) -> AlignSpec {
+    let n = det.planes.len();
+    AlignSpec {
+        plane_alignable: (0..n as i32).collect(),
+        frame_origin: det.planes.iter().map(|p| p.origin).collect(),
+        frame_axes: det.planes.iter().map(|p| p.rot).collect(),
+        par_index: (0..n).map(|a| std::array::from_fn(|k| (NDOF * a + k) as i32)).collect(),
+        n_par: NDOF * n,
+        gradient,
+    }
+}
+
+/// A simulated track (true kinks from the fit's own scattering model) and its fit.
+struct Track {
+    dense: Dense,
+    p_hat: Vec<f64>,
+}
+
+/// `noise` scales the true kinks and the hit noise (0: a straight line measured exactly).
+fn simulate(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig, noise: f64) -> Option<(Track, crate::fit::Workspace<4>)> {
+    let n = det.planes.len();
+    let mut p = vec![8.0 + rng.random::<f64>() * 6.0, 10.0 + rng.random::<f64>() * 6.0, 0.05 + 0.1 * rng.random::<f64>(), 0.08 + 0.1 * rng.random::<f64>()];
+    for _ in 0..n - 1 {
+        p.push(noise * 0.002 * rng.sample::<f64, _>(StandardNormal));
+        p.push(noise * 0.002 * rng.sample::<f64, _>(StandardNormal));
+    }
+    let truth = predict(&det.planes, -10.0, &p)?;
+    let mut hits = Vec::new();
+    let mut r = 0;
+    for (i, pl) in det.planes.iter().enumerate() {
+        let mut m = [0.0; 2];
+        for k in 0..pl.kind.unwrap().dim() {
+            m[k] = truth[r] + noise * pl.sigma[k] * rng.sample::<f64, _>(StandardNormal);
+            r += 1;
+        }
+        hits.push(Hit { plane: i, m, sigma: pl.sigma });
+    }
+    let mut ws = crate::fit::Workspace::<4>::default();
+    let res = fit_track(det, &hits, 2.0, 1.0, cfg, &mut ws);
+    if res.status != Status::Ok && !(cfg.tol_chi2 < 1e-20 && res.status == Status::NotConverged) {
+        return None;
+    }
+    let z0 = ws.sites[0].z;
+    let x = ws.sm.x.clone();
+    let mut p_hat = vec![x[0][0], x[0][1], x[0][2], x[0][3]];
+    let mut qinv = Vec::new();
+    for s in 0..n - 1 {
+        p_hat.push(x[s + 1][2] - x[s][2]);
+        p_hat.push(x[s + 1][3] - x[s][3]);
+        let q = ws.chain.qt[s];
+        qinv.push(nalgebra::Matrix2::new(q[0], q[1], q[1], q[2]).try_inverse().unwrap());
+    }
+    let (mut m, mut v) = (Vec::new(), Vec::new());
+    for h in &hits {
+        for k in 0..det.planes[h.plane].kind.unwrap().dim() {
+            m.push(h.m[k]);
+            v.push(h.sigma[k] * h.sigma[k]);
+        }
+    }
+    Some((Track { dense: Dense { z0, m, v, qinv }, p_hat }, ws))
+}
+
+fn tight() -> FitConfig {
+    FitConfig { tol_chi2: 1e-30, max_iter: 30, ..FitConfig::default() }
+}
+
+/// The profile gradient is the gradient of the refitted total chi2 when each sensor
+/// moves together with its material (the kinks' variances held): finite differences
+/// of the dense least-squares minimum, summed over tracks, for every dof of every
+/// plane of every measurement kind on tilted planes. The fixed-scattering gradient
+/// of earlier versions misses it.
+#[test]
+fn profile_gradient_is_the_refitted_chi2_gradient() {
+    let det = detector(std::env::var("TILT").map(|v| v.parse().unwrap()).unwrap_or(0.002));
+    let cfg = tight();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let tracks: Vec<_> = (0..1000).filter_map(|_| simulate(&det, &mut rng, &cfg, 1.0)).collect();
+    assert!(tracks.len() > 990);
+    let npar = NDOF * det.planes.len();
+    let mut b = [vec![0.0; npar], vec![0.0; npar]];
+    // The fit holds each kink at its site's z within a linearisation, so on tilted
+    // planes its fixed point misses the exact minimum by O(kink x tilt): the
+    // gradient is taken at the exact minimum (the states of the dense minimiser at
+    // the sites' z), where the envelope theorem holds.
+    let exact: Vec<_> = tracks
+        .iter()
+        .map(|(t, ws)| {
+            let (_, p) = t.dense.minimum(&det.planes, &t.p_hat);
+            let mut ws = ws.clone();
+            let (mut x, mut y, mut z, mut tx, mut ty) = (p[0], p[1], t.dense.z0, p[2], p[3]);
+            for (s, site) in ws.sites.clone().iter().enumerate() {
+                let c = cross(&det.planes[site.plane], x, y, z, tx, ty).unwrap();
+                (x, y, z) = (c.point.x, c.point.y, c.point.z);
+                let st = &mut ws.sm.x[s];
+                (st[0], st[1], st[2], st[3]) = (x + tx * (site.z - z), y + ty * (site.z - z), tx, ty);
+                if s + 1 < ws.sites.len() {
+                    tx += p[4 + 2 * s];
+                    ty += p[5 + 2 * s];
+                }
+            }
+            ws
+        })
+        .collect();
+    for (gi, g) in [Gradient::Profile, Gradient::Fixed].into_iter().enumerate() {
+        let spec = spec_for(&det, g);
+        let mut acc = Accum::new(npar, det.planes.len());
+        let mut scratch = RowDerivs::default();
+        for ws in &exact {
+            let mut ws = ws.clone();
+            assert!(accumulate_track(&det, &spec, &mut ws, false, &mut scratch, &mut acc));
+        }
+        b[gi] = acc.b.clone();
+    }
+    let spec = spec_for(&det, Gradient::Profile);
+    let mut fds = vec![0.0; npar];
+    for al in 0..det.planes.len() {
+        for k in 0..NDOF {
+            let eps = if k < 3 { 1e-5 } else { 3e-6 };
+            let total = |planes: &[Plane]| tracks.iter().map(|(t, _)| t.dense.min_chi2(planes, &t.p_hat)).sum::<f64>();
+            // b = (1/2) dchi2/dalpha
+            fds[NDOF * al + k] = 0.5 * central_difference(&det, &spec, al, k, eps, total);
+        }
+    }
+    // relative to each component, or to 1e-4 of the largest for those that vanish by
+    // symmetry (a strip does not see its own direction)
+    let gmax = fds.iter().fold(0.0f64, |m, f| m.max(f.abs()));
+    let (mut worst_profile, mut worst_fixed) = (0.0f64, 0.0f64);
+    for (p, &fd) in fds.iter().enumerate() {
+        let scale = fd.abs().max(1e-4 * gmax);
+        worst_profile = worst_profile.max((b[0][p] - fd).abs() / scale);
+        worst_fixed = worst_fixed.max((b[1][p] - fd).abs() / scale);
+        assert!(std::env::var("TILT").is_ok() || (b[0][p] - fd).abs() < 1e-6 * scale, "plane {} dof {}: analytic {} vs finite differences {fd} (fixed-scattering gradient {})", p / NDOF, p % NDOF, b[0][p], b[1][p]);
+    }
+    eprintln!("profile gradient: worst relative deviation {worst_profile:.2e}; fixed-scattering gradient {worst_fixed:.2e}");
+    assert!(worst_fixed > 1e-2, "the fixed-scattering gradient agrees too: {worst_fixed} (profile {worst_profile})");
+}
+
+/// The marginal correction is E[b] = -(1/2) d log det(C^-1) / dalpha with only the
+/// kink columns of H moved (theory section 8), C^-1 = H^T V^-1 H + P the information
+/// of the track's parameters (x_0 flat, the kinks with their prior): numerically,
+/// from the dense model on moved (tilted) planes of every kind, for every dof.
+#[test]
+fn marginal_correction_is_the_kink_log_det_derivative() {
+    let det = detector(0.05);
+    let cfg = tight();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let spec = spec_for(&det, Gradient::Marginal);
+    let npar = spec.n_par;
+    for _ in 0..3 {
+        // a straight track measured exactly: the fitted kinks vanish, so H at the fit
+        // is the model's Jacobian without the terms of the fitted kinks (zero-mean
+        // fluctuations that the expectation leaves out)
+        let Some((t, mut ws)) = simulate(&det, &mut rng, &cfg, 0.0) else { continue };
+        let nr = ws.chain.rows.len();
+        let res: Vec<f64> = {
+            let sites = ws.row_sites();
+            (0..nr).map(|a| ws.residual(a, sites[a]).0).collect()
+        };
+        let mut expect = vec![0.0; npar];
+        assert!(gradient_terms(&det.planes, None, &spec, &mut ws, &res, Gradient::Marginal, None, &mut |p, _, e| expect[p] += e));
+        let np = t.p_hat.len();
+        let w = DMatrix::from_diagonal(&DVector::from_iterator(nr, t.dense.v.iter().map(|v| 1.0 / v)));
+        let pr = t.dense.prior(np);
+        let j0 = t.dense.jac(&det.planes, &t.p_hat);
+        let logdet = |planes: &[Plane]| {
+            let mut j = t.dense.jac(planes, &t.p_hat);
+            j.columns_mut(0, 4).copy_from(&j0.columns(0, 4));
+            let info = j.transpose() * &w * &j + &pr;
+            2.0 * info.cholesky().unwrap().l().diagonal().iter().map(|d| d.ln()).sum::<f64>()
+        };
+        let mut worst = 0.0f64;
+        let scale = expect.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+        assert!(scale > 0.0);
+        for al in 0..det.planes.len() {
+            for k in 0..NDOF {
+                let eps = if k < 3 { 1e-4 } else { 1e-5 };
+                let num = -0.5 * central_difference(&det, &spec, al, k, eps, &logdet);
+                let p = NDOF * al + k;
+                worst = worst.max((expect[p] - num).abs() / scale);
+                assert!((expect[p] - num).abs() < 1e-4 * scale.max(num.abs()), "plane {al} dof {k}: analytic {} vs numerical {num}", expect[p]);
+            }
+        }
+        eprintln!("marginal correction: worst deviation {worst:.2e} of the largest ({scale:.3e})");
+    }
+}
+
