@@ -65,48 +65,10 @@ pub fn accumulate_track_with<const D: usize>(
     extra: Option<(&[Vecd<D>], &crate::kalman::Matd<D>)>,
     vtx: Option<(&crate::vertex::TrackRef<D>, &Vecd<D>)>,
 ) -> bool {
-    scratch.span.clear();
-    scratch.idx.clear();
-    scratch.val.clear();
-    scratch.site.clear();
+    let Some(any) = row_derivatives(det, spec, ws, scratch, acc) else {
+        return false;
+    };
     let nr = ws.chain.rows.len();
-    let mut any = false;
-    for (s, site) in ws.sites.iter().enumerate() {
-        let (ra, rb) = ws.chain.site_rows[s];
-        if ra == rb {
-            continue;
-        }
-        let al = spec.plane_alignable[site.plane];
-        let mut dd = [[0.0; NDOF]; 2];
-        let mut have = false;
-        if al >= 0 {
-            let pl = &det.planes[site.plane];
-            let x = ws.sm.x[s];
-            match derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd) {
-                Some(_) => have = true,
-                None => return false,
-            }
-            acc.hits[al as usize] += 1;
-        }
-        for c in 0..(rb - ra) as usize {
-            let start = scratch.idx.len() as u32;
-            if have {
-                // the rows of a site share one parameter list (the M blocks below are per
-                // site pair): with several rows keep zeros too; a single row drops them
-                let single = rb - ra == 1;
-                for k in 0..NDOF {
-                    let p = spec.par_index[al as usize][k];
-                    if p >= 0 && !(single && dd[c][k] == 0.0) {
-                        scratch.idx.push(p as u32);
-                        scratch.val.push(dd[c][k]);
-                        any = true;
-                    }
-                }
-            }
-            scratch.span.push((start, scratch.idx.len() as u32 - start));
-            scratch.site.push(s as u32);
-        }
-    }
     acc.chi2 += ws.sm.chi2;
     acc.ndf += nr as i64 - D as i64;
     acc.tracks += 1;
@@ -140,6 +102,61 @@ pub fn accumulate_track_with<const D: usize>(
             acc.b[scratch.idx[i as usize] as usize] += e * res[a];
         }
     }
+    add_blocks(ws, scratch, local, acc);
+    true
+}
+
+/// The alignment derivative of every row into `scratch` (per row the free parameters it
+/// depends on and the values), hits counted per alignable. Some(any free parameter);
+/// None if a derivative cannot be formed (the track parallel to a plane).
+fn row_derivatives<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpec, ws: &Workspace<D>, scratch: &mut RowDerivs, acc: &mut Accum) -> Option<bool> {
+    scratch.span.clear();
+    scratch.idx.clear();
+    scratch.val.clear();
+    scratch.site.clear();
+    let mut any = false;
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (ra, rb) = ws.chain.site_rows[s];
+        if ra == rb {
+            continue;
+        }
+        let al = spec.plane_alignable[site.plane];
+        let mut dd = [[0.0; NDOF]; 2];
+        let mut have = false;
+        if al >= 0 {
+            let pl = &det.planes[site.plane];
+            let x = ws.sm.x[s];
+            match derivative(pl, pl.kind.unwrap(), [x[0], x[1], x[2], x[3]], site.z, &spec.frame_origin[al as usize], &spec.frame_axes[al as usize], &mut dd) {
+                Some(_) => have = true,
+                None => return None,
+            }
+            acc.hits[al as usize] += 1;
+        }
+        for c in 0..(rb - ra) as usize {
+            let start = scratch.idx.len() as u32;
+            if have {
+                // the rows of a site share one parameter list (the M blocks below are per
+                // site pair): with several rows keep zeros too; a single row drops them
+                let single = rb - ra == 1;
+                for k in 0..NDOF {
+                    let p = spec.par_index[al as usize][k];
+                    if p >= 0 && !(single && dd[c][k] == 0.0) {
+                        scratch.idx.push(p as u32);
+                        scratch.val.push(dd[c][k]);
+                        any = true;
+                    }
+                }
+            }
+            scratch.span.push((start, scratch.idx.len() as u32 - start));
+            scratch.site.push(s as u32);
+        }
+    }
+    Some(any)
+}
+
+/// M += D^T V^-1 R V^-1 D = E^T R E from the rows' E (`scratch.eval`) and ws.hch.
+fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: bool, acc: &mut Accum) {
+    let nr = ws.chain.rows.len();
     // M += D^T V^-1 R V^-1 D = E^T R E, R = V - H C H^T, one 6x6 (at most) block per
     // pair of sites: B_12 = sum_{a in site 1, b in site 2} R_ab e_a e_b^T, scattered once.
     let mut groups: Vec<(usize, usize)> = Vec::new();
@@ -183,6 +200,4 @@ pub fn accumulate_track_with<const D: usize>(
             acc.add_block(&scratch.idx[s1..s1 + l1], &scratch.idx[s2..s2 + l2], &blk, a0 == b0);
         }
     }
-    true
 }
-

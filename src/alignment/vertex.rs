@@ -31,57 +31,94 @@ pub(super) fn accumulate_vertex<const D: usize>(
     slot: &mut [i32],
     acc: &mut Accum,
 ) -> bool {
-    let nt = wss.len();
-    let m = vf.theta.len();
     // dr/dp of every row, before anything is added (a failure leaves acc untouched)
     let Some(all_ds) = refs.iter().map(crate::vertex::residual_derivs).collect::<Option<Vec<_>>>() else {
         return false;
     };
-    if let (false, Some((cv, ub))) = (local, &vf.blocks) {
-        // Billoir structure, C'_ij = U_i C_v U_j^T + delta_ij P_i:
-        //   M = sum_i [track i with H C H^T + D_p (P_i - C_in,i) D_p^T] - Y C_v Y^T,
-        //   b += E (p' - p),  with E = D_alpha^T V^-1 D_p and Y = sum_i E_i U_i (params x 3).
-        let mut loc: Vec<usize> = Vec::new();
-        let mut y: Vec<[f64; 3]> = Vec::new();
-        for i in 0..nt {
-            let ds = &all_ds[i];
-            let (u, p) = &ub[i];
-            let delta = p - refs[i].cin;
-            let dp = vf.p_new[i] - refs[i].p;
-            accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp)));
-            vertex_kinks(det, spec, &refs[i], &dp, acc);
-            for (a, &(sa, la)) in scratch.span.iter().enumerate() {
-                if la == 0 {
-                    continue;
+    match (local, &vf.blocks) {
+        (false, Some((cv, ub))) => billoir(det, spec, wss, refs, vf, &all_ds, cv, ub, scratch, slot, acc),
+        _ => dense(det, spec, wss, refs, vf, &all_ds, local, scratch, slot, acc),
+    }
+}
+
+/// Billoir structure, C'_ij = U_i C_v U_j^T + delta_ij P_i (no mass constraint).
+#[allow(clippy::too_many_arguments)]
+fn billoir<const D: usize>(
+    det: &crate::geometry::Detector,
+    spec: &AlignSpec,
+    wss: &mut [Workspace<D>],
+    refs: &[crate::vertex::TrackRef<D>],
+    vf: &crate::vertex::VertexFit<D>,
+    all_ds: &[Vec<Vecd<D>>],
+    cv: &nalgebra::Matrix3<f64>,
+    ub: &[(nalgebra::SMatrix<f64, D, 3>, crate::kalman::Matd<D>)],
+    scratch: &mut RowDerivs,
+    slot: &mut [i32],
+    acc: &mut Accum,
+) -> bool {
+    let nt = wss.len();
+    let local = false;
+    // Billoir structure, C'_ij = U_i C_v U_j^T + delta_ij P_i:
+    //   M = sum_i [track i with H C H^T + D_p (P_i - C_in,i) D_p^T] - Y C_v Y^T,
+    //   b += E (p' - p),  with E = D_alpha^T V^-1 D_p and Y = sum_i E_i U_i (params x 3).
+    let mut loc: Vec<usize> = Vec::new();
+    let mut y: Vec<[f64; 3]> = Vec::new();
+    for i in 0..nt {
+        let ds = &all_ds[i];
+        let (u, p) = &ub[i];
+        let delta = p - refs[i].cin;
+        let dp = vf.p_new[i] - refs[i].p;
+        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp)));
+        vertex_kinks(det, spec, &refs[i], &dp, acc);
+        for (a, &(sa, la)) in scratch.span.iter().enumerate() {
+            if la == 0 {
+                continue;
+            }
+            let va = wss[i].chain.rows[a].v;
+            let sb = ds[a].dot(&dp) / va;
+            let du = u.transpose() * ds[a] / va; // (D_a U_i)^T / v_a
+            for k in sa..sa + la {
+                let pidx = scratch.idx[k as usize] as usize;
+                let val = scratch.val[k as usize];
+                acc.b[pidx] += val * sb;
+                if slot[pidx] < 0 {
+                    slot[pidx] = loc.len() as i32;
+                    loc.push(pidx);
+                    y.push([0.0; 3]);
                 }
-                let va = wss[i].chain.rows[a].v;
-                let sb = ds[a].dot(&dp) / va;
-                let du = u.transpose() * ds[a] / va; // (D_a U_i)^T / v_a
-                for k in sa..sa + la {
-                    let pidx = scratch.idx[k as usize] as usize;
-                    let val = scratch.val[k as usize];
-                    acc.b[pidx] += val * sb;
-                    if slot[pidx] < 0 {
-                        slot[pidx] = loc.len() as i32;
-                        loc.push(pidx);
-                        y.push([0.0; 3]);
-                    }
-                    let l = slot[pidx] as usize;
-                    for c in 0..3 {
-                        y[l][c] += val * du[c];
-                    }
+                let l = slot[pidx] as usize;
+                for c in 0..3 {
+                    y[l][c] += val * du[c];
                 }
             }
         }
-        let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
-        acc.add_sym(&loc, |l1, l2| -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
-        for &pidx in &loc {
-            slot[pidx] = -1;
-        }
-        acc.chi2 += vf.chi2;
-        acc.ndf += vf.ndf as i64;
-        return true;
     }
+    let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
+    acc.add_sym(&loc, |l1, l2| -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
+    for &pidx in &loc {
+        slot[pidx] = -1;
+    }
+    acc.chi2 += vf.chi2;
+    acc.ndf += vf.ndf as i64;
+    true
+}
+
+/// The dense C' (a mass constraint couples the tracks' momenta), or the local method.
+#[allow(clippy::too_many_arguments)]
+fn dense<const D: usize>(
+    det: &crate::geometry::Detector,
+    spec: &AlignSpec,
+    wss: &mut [Workspace<D>],
+    refs: &[crate::vertex::TrackRef<D>],
+    vf: &crate::vertex::VertexFit<D>,
+    all_ds: &[Vec<Vecd<D>>],
+    local: bool,
+    scratch: &mut RowDerivs,
+    slot: &mut [i32],
+    acc: &mut Accum,
+) -> bool {
+    let nt = wss.len();
+    let m = vf.theta.len();
     let mut loc: Vec<usize> = Vec::new();
     // E rows per local parameter: D * nt columns
     let mut e: Vec<Vec<f64>> = Vec::new();
@@ -147,4 +184,3 @@ pub(super) fn accumulate_vertex<const D: usize>(
     }
     ok
 }
-

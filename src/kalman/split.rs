@@ -203,98 +203,8 @@ impl<const D: usize> Smoother<D> for Split {
         }
         out.start(n, ch.rows.len());
         let (c, s) = axes;
-        let (x0, c0) = (&ch.x0, &ch.c0);
-        let mut chi2 = [0.0; 2];
-        let mut st: [[f64; 2]; 5] = [[c * x0[0] + s * x0[1], c * x0[1] - s * x0[0]], [c * x0[2] + s * x0[3], c * x0[3] - s * x0[2]], [c0[(0, 0)]; 2], [c0[(0, 2)]; 2], [c0[(2, 2)]; 2]];
-        for si in 0..n {
-            if si > 0 {
-                let dz = ch.straight_dz[si - 1];
-                let tr = &out.lanes.proj[si - 1];
-                let [p, t, cpp, cpt, ctt] = st;
-                // the sums ordered for a short dependency chain (the filter's recursion is
-                // latency-bound): ctt enters through one multiply and two adds
-                let ctl = lanes!(|i| ctt[i] + tr.lam[i]);
-                let (dz2, dz_2) = (dz * dz, 2.0 * dz);
-                st = [lanes!(|i| p[i] + dz * t[i] + tr.bp[i]), lanes!(|i| t[i] + tr.bt[i]), lanes!(|i| (cpp[i] + dz_2 * cpt[i]) + dz2 * ctl[i]), lanes!(|i| cpt[i] + dz * ctl[i]), ctl];
-            }
-            let ps = &mut out.lanes.proj[si];
-            ps.pred = st;
-            if ch.site_rows[si].0 != ch.site_rows[si].1 {
-                let [p, t, cpp, cpt, ctt] = st;
-                let (g, v) = (ps.g, ps.v);
-                let sres = lanes!(|i| g[i] * g[i] * cpp[i] + v[i]);
-                if !(sres[0] > 0.0 && sres[1] > 0.0) {
-                    return Err(KalmanError::NotPositiveDefinite(si));
-                }
-                let inv = lanes!(|i| 1.0 / sres[i]);
-                let r = lanes!(|i| ps.m[i] - g[i] * p[i]);
-                let k1 = lanes!(|i| (g[i] * cpt[i]) * inv[i]);
-                // numerators formed while the division runs: one multiply after it
-                st = [
-                    lanes!(|i| p[i] + (g[i] * cpp[i]) * inv[i] * r[i]),
-                    lanes!(|i| t[i] + k1[i] * r[i]),
-                    lanes!(|i| (cpp[i] * v[i]) * inv[i]),
-                    lanes!(|i| (cpt[i] * v[i]) * inv[i]),
-                    lanes!(|i| ctt[i] - (g[i] * g[i] * cpt[i] * cpt[i]) * inv[i]),
-                ];
-                chi2 = lanes!(|i| chi2[i] + r[i] * r[i] * inv[i]);
-            }
-            if !(st[2][0] > 0.0 && st[2][1] > 0.0 && st[4][0] > 0.0 && st[4][1] > 0.0) {
-                return Err(KalmanError::NotPositiveDefinite(si));
-            }
-            ps.filt = st;
-        }
-        out.chi2 = chi2[0] + chi2[1];
-        let (cc, ss, cs) = (c * c, s * s, c * s);
-        let put = |x: &mut Vecd<D>, cm: &mut Matd<D>, sm: &[[f64; 2]; 5]| {
-            x[0] = c * sm[0][0] - s * sm[0][1];
-            x[1] = s * sm[0][0] + c * sm[0][1];
-            x[2] = c * sm[1][0] - s * sm[1][1];
-            x[3] = s * sm[1][0] + c * sm[1][1];
-            put2(cm, 0, 0, rot2(cc, ss, cs, sm[2]), true);
-            put2(cm, 0, 2, rot2(cc, ss, cs, sm[3]), true);
-            put2(cm, 2, 2, rot2(cc, ss, cs, sm[4]), true);
-        };
-        let mut sm = out.lanes.proj[n - 1].filt;
-        out.lanes.proj[n - 1].smo = sm;
-        put(&mut out.x[n - 1], &mut out.c[n - 1], &sm);
-        for si in (0..n - 1).rev() {
-            let dz = ch.straight_dz[si];
-            let ps = &out.lanes.proj[si];
-            let [pp, tp, ppp, ppt, ptt] = out.lanes.proj[si + 1].pred;
-            // A = F^-1 - G lam X^T with P X = F G = (dz, 1): rows (1, -dz), (a10, a11)
-            let det = lanes!(|i| ppp[i] * ptt[i] - ppt[i] * ppt[i]);
-            for i in 0..2 {
-                if ps.lam[i] != 0.0 && !(det[i] > 0.0) {
-                    return Err(KalmanError::NotPositiveDefinite(si + 1));
-                }
-            }
-            let w = lanes!(|i| if ps.lam[i] != 0.0 { ps.lam[i] / det[i] } else { 0.0 });
-            let a10 = lanes!(|i| -w[i] * (ptt[i] * dz - ppt[i]));
-            let a11 = lanes!(|i| 1.0 - w[i] * (ppp[i] - ppt[i] * dz));
-            let [pf, tf, cpp, cpt, ctt] = ps.filt;
-            let [psm, tsm, spp, spt, stt] = sm;
-            let (dp, dt) = (lanes!(|i| psm[i] - pp[i]), lanes!(|i| tsm[i] - tp[i]));
-            let (dpp, dpt, dtt) = (lanes!(|i| spp[i] - ppp[i]), lanes!(|i| spt[i] - ppt[i]), lanes!(|i| stt[i] - ptt[i]));
-            // C = C_f + (A Delta) A^T
-            let (t00, t01) = (lanes!(|i| dpp[i] - dz * dpt[i]), lanes!(|i| dpt[i] - dz * dtt[i]));
-            let (t10, t11) = (lanes!(|i| a10[i] * dpp[i] + a11[i] * dpt[i]), lanes!(|i| a10[i] * dpt[i] + a11[i] * dtt[i]));
-            sm = [
-                lanes!(|i| pf[i] + dp[i] - dz * dt[i]),
-                lanes!(|i| tf[i] + a10[i] * dp[i] + a11[i] * dt[i]),
-                lanes!(|i| cpp[i] + t00[i] - dz * t01[i]),
-                lanes!(|i| cpt[i] + t00[i] * a10[i] + t01[i] * a11[i]),
-                lanes!(|i| ctt[i] + t10[i] * a10[i] + t11[i] * a11[i]),
-            ];
-            let a = &mut out.a[si];
-            put2(a, 0, 0, [1.0, 0.0, 1.0], false);
-            put2(a, 0, 2, [-dz, 0.0, -dz], false);
-            put2(a, 2, 0, rot2(cc, ss, cs, a10), false);
-            put2(a, 2, 2, rot2(cc, ss, cs, a11), false);
-            put(&mut out.x[si], &mut out.c[si], &sm);
-            out.lanes.proj[si].smo = sm;
-            out.lanes.proj[si].gain = [a10, a11];
-        }
+        out.chi2 = filter_lanes(ch, out, axes)?;
+        backward_lanes(ch, out, axes)?;
         out.lanes.axes = (c, s);
         out.path = TrackClass::Split((c, s));
         Ok(())
@@ -475,4 +385,110 @@ impl<const D: usize> Smoother<D> for Split {
         put2(&mut m, 2, 2, rot2(cc, ss, cs, sm.lanes.c00[2]), true);
         m
     }
+}
+
+/// The filter of both projections side by side; returns the chi2.
+#[inline(always)]
+fn filter_lanes<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f64, f64)) -> Result<f64, KalmanError> {
+    let n = ch.n_sites();
+    let (x0, c0) = (&ch.x0, &ch.c0);
+    let mut chi2 = [0.0; 2];
+    let mut st: [[f64; 2]; 5] = [[c * x0[0] + s * x0[1], c * x0[1] - s * x0[0]], [c * x0[2] + s * x0[3], c * x0[3] - s * x0[2]], [c0[(0, 0)]; 2], [c0[(0, 2)]; 2], [c0[(2, 2)]; 2]];
+    for si in 0..n {
+        if si > 0 {
+            let dz = ch.straight_dz[si - 1];
+            let tr = &out.lanes.proj[si - 1];
+            let [p, t, cpp, cpt, ctt] = st;
+            // the sums ordered for a short dependency chain (the filter's recursion is
+            // latency-bound): ctt enters through one multiply and two adds
+            let ctl = lanes!(|i| ctt[i] + tr.lam[i]);
+            let (dz2, dz_2) = (dz * dz, 2.0 * dz);
+            st = [lanes!(|i| p[i] + dz * t[i] + tr.bp[i]), lanes!(|i| t[i] + tr.bt[i]), lanes!(|i| (cpp[i] + dz_2 * cpt[i]) + dz2 * ctl[i]), lanes!(|i| cpt[i] + dz * ctl[i]), ctl];
+        }
+        let ps = &mut out.lanes.proj[si];
+        ps.pred = st;
+        if ch.site_rows[si].0 != ch.site_rows[si].1 {
+            let [p, t, cpp, cpt, ctt] = st;
+            let (g, v) = (ps.g, ps.v);
+            let sres = lanes!(|i| g[i] * g[i] * cpp[i] + v[i]);
+            if !(sres[0] > 0.0 && sres[1] > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(si));
+            }
+            let inv = lanes!(|i| 1.0 / sres[i]);
+            let r = lanes!(|i| ps.m[i] - g[i] * p[i]);
+            let k1 = lanes!(|i| (g[i] * cpt[i]) * inv[i]);
+            // numerators formed while the division runs: one multiply after it
+            st = [
+                lanes!(|i| p[i] + (g[i] * cpp[i]) * inv[i] * r[i]),
+                lanes!(|i| t[i] + k1[i] * r[i]),
+                lanes!(|i| (cpp[i] * v[i]) * inv[i]),
+                lanes!(|i| (cpt[i] * v[i]) * inv[i]),
+                lanes!(|i| ctt[i] - (g[i] * g[i] * cpt[i] * cpt[i]) * inv[i]),
+            ];
+            chi2 = lanes!(|i| chi2[i] + r[i] * r[i] * inv[i]);
+        }
+        if !(st[2][0] > 0.0 && st[2][1] > 0.0 && st[4][0] > 0.0 && st[4][1] > 0.0) {
+            return Err(KalmanError::NotPositiveDefinite(si));
+        }
+        ps.filt = st;
+    }
+    Ok(chi2[0] + chi2[1])
+}
+
+/// The smoother of both projections (the gain from the rank-1 form of the straight
+/// path), assembled into the D = 4 states, covariances and gains.
+#[inline(always)]
+fn backward_lanes<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, (c, s): (f64, f64)) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    let (cc, ss, cs) = (c * c, s * s, c * s);
+    let put = |x: &mut Vecd<D>, cm: &mut Matd<D>, sm: &[[f64; 2]; 5]| {
+        x[0] = c * sm[0][0] - s * sm[0][1];
+        x[1] = s * sm[0][0] + c * sm[0][1];
+        x[2] = c * sm[1][0] - s * sm[1][1];
+        x[3] = s * sm[1][0] + c * sm[1][1];
+        put2(cm, 0, 0, rot2(cc, ss, cs, sm[2]), true);
+        put2(cm, 0, 2, rot2(cc, ss, cs, sm[3]), true);
+        put2(cm, 2, 2, rot2(cc, ss, cs, sm[4]), true);
+    };
+    let mut sm = out.lanes.proj[n - 1].filt;
+    out.lanes.proj[n - 1].smo = sm;
+    put(&mut out.x[n - 1], &mut out.c[n - 1], &sm);
+    for si in (0..n - 1).rev() {
+        let dz = ch.straight_dz[si];
+        let ps = &out.lanes.proj[si];
+        let [pp, tp, ppp, ppt, ptt] = out.lanes.proj[si + 1].pred;
+        // A = F^-1 - G lam X^T with P X = F G = (dz, 1): rows (1, -dz), (a10, a11)
+        let det = lanes!(|i| ppp[i] * ptt[i] - ppt[i] * ppt[i]);
+        for i in 0..2 {
+            if ps.lam[i] != 0.0 && !(det[i] > 0.0) {
+                return Err(KalmanError::NotPositiveDefinite(si + 1));
+            }
+        }
+        let w = lanes!(|i| if ps.lam[i] != 0.0 { ps.lam[i] / det[i] } else { 0.0 });
+        let a10 = lanes!(|i| -w[i] * (ptt[i] * dz - ppt[i]));
+        let a11 = lanes!(|i| 1.0 - w[i] * (ppp[i] - ppt[i] * dz));
+        let [pf, tf, cpp, cpt, ctt] = ps.filt;
+        let [psm, tsm, spp, spt, stt] = sm;
+        let (dp, dt) = (lanes!(|i| psm[i] - pp[i]), lanes!(|i| tsm[i] - tp[i]));
+        let (dpp, dpt, dtt) = (lanes!(|i| spp[i] - ppp[i]), lanes!(|i| spt[i] - ppt[i]), lanes!(|i| stt[i] - ptt[i]));
+        // C = C_f + (A Delta) A^T
+        let (t00, t01) = (lanes!(|i| dpp[i] - dz * dpt[i]), lanes!(|i| dpt[i] - dz * dtt[i]));
+        let (t10, t11) = (lanes!(|i| a10[i] * dpp[i] + a11[i] * dpt[i]), lanes!(|i| a10[i] * dpt[i] + a11[i] * dtt[i]));
+        sm = [
+            lanes!(|i| pf[i] + dp[i] - dz * dt[i]),
+            lanes!(|i| tf[i] + a10[i] * dp[i] + a11[i] * dt[i]),
+            lanes!(|i| cpp[i] + t00[i] - dz * t01[i]),
+            lanes!(|i| cpt[i] + t00[i] * a10[i] + t01[i] * a11[i]),
+            lanes!(|i| ctt[i] + t10[i] * a10[i] + t11[i] * a11[i]),
+        ];
+        let a = &mut out.a[si];
+        put2(a, 0, 0, [1.0, 0.0, 1.0], false);
+        put2(a, 0, 2, [-dz, 0.0, -dz], false);
+        put2(a, 2, 0, rot2(cc, ss, cs, a10), false);
+        put2(a, 2, 2, rot2(cc, ss, cs, a11), false);
+        put(&mut out.x[si], &mut out.c[si], &sm);
+        out.lanes.proj[si].smo = sm;
+        out.lanes.proj[si].gain = [a10, a11];
+    }
+    Ok(())
 }

@@ -46,118 +46,140 @@ impl<const D: usize> Smoother<D> for Straight {
             return General.smooth(ch, out);
         }
         out.start(n, ch.rows.len());
-        let n = ch.n_sites();
-        for s in 0..n {
-            let (x, c) = if s == 0 {
-                (ch.x0, ch.c0)
-            } else {
-                let dz = ch.straight_dz[s - 1];
-                let xf = &out.x_filt[s - 1];
-                let mut xp = *xf + ch.b[s - 1];
-                xp[0] += dz * xf[2];
-                xp[1] += dz * xf[3];
-                // F C F^T + Q, upper triangle
-                let cf = &out.c_filt[s - 1];
-                let mut fc = *cf; // F C: rows 0, 1 gain dz x rows 2, 3
-                for j in 0..D {
-                    fc[(0, j)] += dz * cf[(2, j)];
-                    fc[(1, j)] += dz * cf[(3, j)];
-                }
-                let q = straight_q::<D>(dz, ch.qt[s - 1]);
-                let mut cp = Matd::<D>::zeros();
-                for i in 0..D {
-                    for j in i..D {
-                        // (F C F^T)_ij = (F C)_ij + dz (F C)_i,j+2 for j < 2
-                        let mut v = fc[(i, j)];
-                        if j < 2 {
-                            v += dz * fc[(i, j + 2)];
-                        }
-                        cp[(i, j)] = v + q[(i, j)];
-                    }
-                }
-                mirror_upper(&mut cp);
-                (xp, cp)
-            };
-            filter_site(ch, out, s, x, c)?;
-        }
-        // Gains (independent per site, so they overlap in the pipeline):
-        // A_{s-1} = F^-1 - G Q_t X^T with P_s X = F G.
-        for s in 1..n {
+        filter(ch, out)?;
+        gains(ch, out)?;
+        backward(ch, out);
+        out.path = TrackClass::Straight;
+        Ok(())
+    }
+}
+
+/// The filter: prediction F C F^T + Q by row and column additions (upper triangle).
+#[inline(always)]
+fn filter<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    for s in 0..n {
+        let (x, c) = if s == 0 {
+            (ch.x0, ch.c0)
+        } else {
             let dz = ch.straight_dz[s - 1];
-            let mut a = Matd::<D>::identity();
-            a[(0, 2)] = -dz;
-            a[(1, 3)] = -dz;
-            let [qxx, qxy, qyy] = ch.qt[s - 1];
-            if qxx != 0.0 || qyy != 0.0 || qxy != 0.0 {
-                let mut fg = SMatrix::<f64, D, 2>::zeros();
-                fg[(0, 0)] = dz;
-                fg[(1, 1)] = dz;
-                fg[(2, 0)] = 1.0;
-                fg[(3, 1)] = 1.0;
-                let xg = spd_solve(&out.c_pred[s], &fg).ok_or(KalmanError::NotPositiveDefinite(s))?;
-                // rows 2, 3 of A: minus Q_t X^T
-                for r in 0..2 {
-                    for col in 0..D {
-                        let (q0, q1) = if r == 0 { (qxx, qxy) } else { (qxy, qyy) };
-                        a[(2 + r, col)] -= q0 * xg[(col, 0)] + q1 * xg[(col, 1)];
+            let xf = &out.x_filt[s - 1];
+            let mut xp = *xf + ch.b[s - 1];
+            xp[0] += dz * xf[2];
+            xp[1] += dz * xf[3];
+            // F C F^T + Q, upper triangle
+            let cf = &out.c_filt[s - 1];
+            let mut fc = *cf; // F C: rows 0, 1 gain dz x rows 2, 3
+            for j in 0..D {
+                fc[(0, j)] += dz * cf[(2, j)];
+                fc[(1, j)] += dz * cf[(3, j)];
+            }
+            let q = straight_q::<D>(dz, ch.qt[s - 1]);
+            let mut cp = Matd::<D>::zeros();
+            for i in 0..D {
+                for j in i..D {
+                    // (F C F^T)_ij = (F C)_ij + dz (F C)_i,j+2 for j < 2
+                    let mut v = fc[(i, j)];
+                    if j < 2 {
+                        v += dz * fc[(i, j + 2)];
                     }
+                    cp[(i, j)] = v + q[(i, j)];
                 }
             }
-            out.a[s - 1] = a;
+            mirror_upper(&mut cp);
+            (xp, cp)
+        };
+        filter_site(ch, out, s, x, c)?;
+    }
+    Ok(())
+}
+
+/// The smoother gains, A_{s-1} = F^-1 - G Q_t X^T with P_s X = F G.
+#[inline(always)]
+fn gains<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    // Gains (independent per site, so they overlap in the pipeline):
+    // A_{s-1} = F^-1 - G Q_t X^T with P_s X = F G.
+    for s in 1..n {
+        let dz = ch.straight_dz[s - 1];
+        let mut a = Matd::<D>::identity();
+        a[(0, 2)] = -dz;
+        a[(1, 3)] = -dz;
+        let [qxx, qxy, qyy] = ch.qt[s - 1];
+        if qxx != 0.0 || qyy != 0.0 || qxy != 0.0 {
+            let mut fg = SMatrix::<f64, D, 2>::zeros();
+            fg[(0, 0)] = dz;
+            fg[(1, 1)] = dz;
+            fg[(2, 0)] = 1.0;
+            fg[(3, 1)] = 1.0;
+            let xg = spd_solve(&out.c_pred[s], &fg).ok_or(KalmanError::NotPositiveDefinite(s))?;
+            // rows 2, 3 of A: minus Q_t X^T
+            for r in 0..2 {
+                for col in 0..D {
+                    let (q0, q1) = if r == 0 { (qxx, qxy) } else { (qxy, qyy) };
+                    a[(2 + r, col)] -= q0 * xg[(col, 0)] + q1 * xg[(col, 1)];
+                }
+            }
         }
-        out.x[n - 1] = out.x_filt[n - 1];
-        out.c[n - 1] = out.c_filt[n - 1];
-        // Smoother. Rows 0, 1 of A are those of F^-1, (1, 0, -dz, 0) and (0, 1, 0, -dz):
-        // products with them are one FMA per element.
-        for s in (0..n - 1).rev() {
-            let a = &out.a[s];
-            let dz = ch.straight_dz[s];
-            let dx = out.x[s + 1] - out.x_pred[s + 1];
-            let mut x = out.x_filt[s];
-            x[0] += dx[0] - dz * dx[2];
-            x[1] += dx[1] - dz * dx[3];
+        out.a[s - 1] = a;
+    }
+    Ok(())
+}
+
+/// The RTS smoother with the gains of `gains`.
+#[inline(always)]
+fn backward<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) {
+    let n = ch.n_sites();
+    out.x[n - 1] = out.x_filt[n - 1];
+    out.c[n - 1] = out.c_filt[n - 1];
+    // Smoother. Rows 0, 1 of A are those of F^-1, (1, 0, -dz, 0) and (0, 1, 0, -dz):
+    // products with them are one FMA per element.
+    for s in (0..n - 1).rev() {
+        let a = &out.a[s];
+        let dz = ch.straight_dz[s];
+        let dx = out.x[s + 1] - out.x_pred[s + 1];
+        let mut x = out.x_filt[s];
+        x[0] += dx[0] - dz * dx[2];
+        x[1] += dx[1] - dz * dx[3];
+        for i in 2..D {
+            let mut v = 0.0;
+            for k in 0..D {
+                v += a[(i, k)] * dx[k];
+            }
+            x[i] += v;
+        }
+        out.x[s] = x;
+        let delta = out.c[s + 1] - out.c_pred[s + 1];
+        // t = A delta
+        let mut t = delta;
+        for j in 0..D {
+            t[(0, j)] = delta[(0, j)] - dz * delta[(2, j)];
+            t[(1, j)] = delta[(1, j)] - dz * delta[(3, j)];
             for i in 2..D {
                 let mut v = 0.0;
                 for k in 0..D {
-                    v += a[(i, k)] * dx[k];
+                    v += a[(i, k)] * delta[(k, j)];
                 }
-                x[i] += v;
+                t[(i, j)] = v;
             }
-            out.x[s] = x;
-            let delta = out.c[s + 1] - out.c_pred[s + 1];
-            // t = A delta
-            let mut t = delta;
-            for j in 0..D {
-                t[(0, j)] = delta[(0, j)] - dz * delta[(2, j)];
-                t[(1, j)] = delta[(1, j)] - dz * delta[(3, j)];
-                for i in 2..D {
+        }
+        // C = C_f + t A^T, upper triangle
+        let mut c = out.c_filt[s];
+        for i in 0..D {
+            for j in i..D {
+                let v = if j < 2 {
+                    t[(i, j)] - dz * t[(i, j + 2)]
+                } else {
                     let mut v = 0.0;
                     for k in 0..D {
-                        v += a[(i, k)] * delta[(k, j)];
+                        v += t[(i, k)] * a[(j, k)];
                     }
-                    t[(i, j)] = v;
-                }
+                    v
+                };
+                c[(i, j)] += v;
             }
-            // C = C_f + t A^T, upper triangle
-            let mut c = out.c_filt[s];
-            for i in 0..D {
-                for j in i..D {
-                    let v = if j < 2 {
-                        t[(i, j)] - dz * t[(i, j + 2)]
-                    } else {
-                        let mut v = 0.0;
-                        for k in 0..D {
-                            v += t[(i, k)] * a[(j, k)];
-                        }
-                        v
-                    };
-                    c[(i, j)] += v;
-                }
-            }
-            mirror_upper(&mut c);
-            out.c[s] = c;
         }
-        out.path = TrackClass::Straight;
-        Ok(())
+        mirror_upper(&mut c);
+        out.c[s] = c;
     }
 }
