@@ -661,5 +661,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("DOF_NAMES", crate::alignment::derivative::DOF_NAMES.to_vec())?;
     m.add("GRADIENTS", Gradient::NAMES.to_vec())?;
     m.add("MEASUREMENT_KINDS", MeasKind::NAMES.to_vec())?;
+    m.add("MEASUREMENT_DIMS", MeasKind::DIMS.to_vec())?;
     Ok(())
 }

@@ -190,8 +190,13 @@ def test_a_backend_without_the_sparse_mode_is_reported(tiled):
     geo, hits, _ = tiled
 
     class DenseOnly(LocalBackend):
-        def accumulate(self, geometry, spec, n_par, max_chi2_ndf, local):
-            return super().accumulate(geometry, spec, n_par, max_chi2_ndf, local)
+        supports_sparse = False  # the Backend protocol's declaration
+
+        def accumulate(self, geometry, spec, n_par, max_chi2_ndf, local, sparse=False, gradient="marginal"):
+            assert not sparse
+            return super().accumulate(geometry, spec, n_par, max_chi2_ndf, local, gradient=gradient)
 
     with pytest.raises(InputError, match="DenseOnly does not support the sparse normal equations"):
         align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True), backend=DenseOnly(geo, hits, FitOptions()))
+    with pytest.raises(InputError, match="not a kfalign.backend.Backend"):
+        align(geo, hits, dofs=["Tx", "Ty"], backend=object())

@@ -17,6 +17,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
+from .backend import Backend
 from .errors import InputError
 from .fit import FitOptions, _core, build_detector, prepare, track_batch
 from .geometry import DOFS, Alignable, Geometry
@@ -25,8 +26,8 @@ from . import moves
 from . import solve as solver
 
 #: status codes of the accumulation beyond the fit's own
-TRACK_STATUS = ["ok", "too few measurements", "not converged", "numerical failure", "seed failed",
-                "track parallel to a plane", "outlier", "no derivative"]
+# the outcome names by code, defined once in the core (alignment::group)
+TRACK_STATUS = list(_core().TRACK_OUTCOMES)
 
 
 @dataclass
@@ -93,7 +94,7 @@ SPARSE_ABOVE = 4000
 # the sparse solvers of solve_sparse (solver: method:)
 SPARSE_METHODS = ("ldlt", "direct", "minres")
 
-VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
+VERTEX_STATUS = list(_core().VERTEX_OUTCOMES)
 
 
 GRADIENTS = ("marginal", "profile", "fixed")
@@ -420,10 +421,12 @@ def _gauge(alignables, frames, params, fixed, geometry, config, cons, surv) -> d
     return gauge_record(alignables, frames, params, fixed, lag, cons, surv)
 
 
-class LocalBackend:
+class LocalBackend:  # implements kfalign.backend.Backend
     """Fits and accumulates in this process (Rust, all threads). A backend turns a
     geometry and an alignment spec into the summed normal equations; see
     kfalign.distributed for one that spreads the tracks over Dask workers."""
+
+    supports_sparse = True
 
     def __init__(self, geometry: Geometry, hits: Hits, options: FitOptions, threads: Optional[int] = None,
                  vertex: Optional[VertexOptions] = None):
@@ -506,12 +509,10 @@ def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hit
     return params
 
 
-def _accumulate(backend, geometry, spec, n_par, cut, local, sparse, gradient="marginal") -> dict:
+def _accumulate(backend: Backend, geometry, spec, n_par, cut, local, sparse, gradient="marginal") -> dict:
     if not sparse:
         return backend.accumulate(geometry, spec, n_par, cut, local, gradient=gradient)
-    import inspect
-
-    if "sparse" not in inspect.signature(backend.accumulate).parameters:
+    if not getattr(backend, "supports_sparse", False):
         raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
                          f"({n_par} parameters); run it in one process or add to the config: solver: {{sparse: false}}")
     return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True, gradient=gradient)
@@ -651,6 +652,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     if config.vertex is not None:
         config.vertex.validate()
     backend = backend or LocalBackend(geometry, hits, config.fit, threads, vertex=config.vertex)
+    if not isinstance(backend, Backend):
+        raise InputError(f"backend {type(backend).__name__}: not a kfalign.backend.Backend (needs n_bad_input, "
+                         f"vertex_notes, supports_sparse, median_chi2_ndf and accumulate)")
     n_bad_input = backend.n_bad_input
 
     fixed = set(fix)
@@ -712,7 +716,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         if "vertex_status" in acc and len(acc["vertex_status"]):
             vs = acc["vertex_status"]
             vcounts = {VERTEX_STATUS[k]: int(c) for k, c in enumerate(np.bincount(vs, minlength=4)) if c}
-            vcounts.update(getattr(backend, "vertex_notes", {}))
+            vcounts.update(backend.vertex_notes)
         with np.errstate(divide="ignore", invalid="ignore"):
             pull_step = np.abs(sol.delta) / sol.errors
         imax = int(np.nanargmax(pull_step)) if len(pull_step) else 0

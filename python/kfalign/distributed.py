@@ -216,7 +216,7 @@ def _ranges_from_cuts(cuts: list) -> list:
     return [(edges[i], edges[i + 1]) for i in range(len(edges) - 1)]
 
 
-class DaskBackend:
+class DaskBackend:  # implements kfalign.backend.Backend
     """Fits and accumulates on Dask workers; same interface and results as align.LocalBackend.
 
     client: a ``distributed.Client``. hits: one path or a list of paths (Parquet or
@@ -230,6 +230,8 @@ class DaskBackend:
     manager or call close() to free the workers' memory (and the cluster, if this
     backend started it: see backend_from_arg).
     """
+
+    supports_sparse = True
 
     def __init__(self, client, geometry: Geometry, hits: Union[Hits, str, os.PathLike, Sequence],
                  options: Optional[FitOptions] = None, partitions: Optional[int] = None, threads_per_task: int = 1,

@@ -13,10 +13,10 @@ from typing import Optional
 import numpy as np
 
 from .errors import InputError
-from .geometry import Geometry
+from .geometry import MEASUREMENTS, Geometry
 from .io import Hits, bad_hits_mask, hit_problem
 
-KIND_CODE = {"pixel": 0, "strip": 1, "radial": 2, "azimuthal": 3}
+KIND_CODE = {m: i for i, m in enumerate(MEASUREMENTS)}
 STATUS_OK = "ok"
 
 

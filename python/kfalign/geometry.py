@@ -12,10 +12,15 @@ from typing import Optional
 
 import numpy as np
 
-MEASUREMENTS = ("pixel", "strip", "radial", "azimuthal")
+from . import _core
+
+#: the contract's measurement types, in the order of their codes (defined once, in the core)
+MEASUREMENTS = tuple(_core.MEASUREMENT_KINDS)
 #: measured coordinates per measurement type
-MEAS_DIM = {"pixel": 2, "strip": 1, "radial": 1, "azimuthal": 1}
-DOFS = ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")
+MEAS_DIM = dict(zip(MEASUREMENTS, _core.MEASUREMENT_DIMS))
+#: an alignable's rigid-body dofs (defined once, in the core)
+DOFS = tuple(_core.DOF_NAMES)
+NDOF = len(DOFS)
 
 
 def rot_x(a: float) -> np.ndarray:
