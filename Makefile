@@ -17,7 +17,7 @@ $(VPY):
 $(DEPS): $(VPY) pyproject.toml
 	@echo "make: installing the Python dependencies into $(VENV) (pip; a minute or two the first time)"
 	$(VPY) -m pip install -q --upgrade pip
-	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML tqdm matplotlib pytest pykalman scipy \
+	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML "pydantic>=2,<3" tqdm matplotlib pytest "hypothesis>=6.80" pykalman scipy \
 		dask distributed uproot awkward "SQLAlchemy>=2,<3" "psycopg[binary]>=3.1"
 	touch $(DEPS)
 

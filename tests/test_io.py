@@ -584,7 +584,9 @@ def test_check_hits_reasons(tmp_path):
     n = 24
     h = make_hits(n)
     h.event[:] = 3
-    h.track[:] = 1
+    # one measurement per module and track (a repeated (event, track, module) is itself a problem)
+    h.track[:] = 1 + 10 * (np.arange(n) // 4)
+    h.track[17] = 1
     h.module[17], h.v[17] = 5, 0.1
     h.sigma_u[17] = -0.002
     h.module[2] = 42  # unknown module

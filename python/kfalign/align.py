@@ -140,80 +140,66 @@ class AlignConfig:
 
     @classmethod
     def from_dict(cls, d: dict, src: str = "config") -> "AlignConfig":
-        if not isinstance(d, dict):
-            raise InputError(f"{src}: the top level must be a mapping")
-        unknown = set(d) - set(cls.KEYS)
-        if unknown:
-            raise InputError(f"{src}: unknown key(s) {sorted(unknown)}; known: {list(cls.KEYS)}")
+        """The config from a YAML/JSON document, validated as a whole first (kfalign.schema:
+        every key has a type and a range; errors name ``src`` and the key)."""
+        from .schema import check_config
+
+        s = check_config(d, src)
         c = cls()
-        if "dofs" in d:
-            c.dofs = _dof_list(d["dofs"], f"{src}: dofs")
-        if "alignables" in d:
-            c.alignables = []
-            for i, a in enumerate(d["alignables"] or []):
-                if not isinstance(a, dict) or "name" not in a or "modules" not in a:
-                    raise InputError(f"{src}: alignables[{i}] needs 'name' and 'modules'")
-                c.alignables.append(Alignable(name=str(a["name"]), modules=[int(m) for m in a["modules"]],
-                                              dofs=_dof_list(a.get("dofs", list(DOFS)), f"{src}: alignables[{i}].dofs"),
-                                              frame=str(a.get("frame", "local"))))
-        sections = {
-            "constraints": {"fix": "fix", "lagrange": "lagrange", "survey": "survey"},
-            "cuts": {"track_chi2_ndf": "max_chi2_ndf", "min_hits": "min_hits"},
-            "convergence": {"max_iterations": "max_iterations", "delta_chi2_per_dof": "delta_chi2_per_dof",
-                            "max_mode_chi2": "max_mode_chi2", "max_step_sigma": "max_step_sigma",
-                            "accelerate": "accelerate"},
-            "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local",
-                       "sparse": "sparse", "method": "sparse_method", "gradient": "gradient"},
-        }
-        for sec, keys in sections.items():
-            sub = d.get(sec) or {}
-            if not isinstance(sub, dict):
-                raise InputError(f"{src}: {sec} must be a mapping")
-            bad = set(sub) - set(keys)
-            if bad:
-                raise InputError(f"{src}: unknown key(s) {sorted(bad)} in {sec}; known: {sorted(keys)}")
-            for k, attr in keys.items():
-                if k in sub:
-                    setattr(c, attr, sub[k])
-        if d.get("vertex") is not None:
-            c.vertex = VertexOptions.from_dict(d["vertex"], f"{src}: vertex")
-        fit = d.get("fit") or {}
-        for k, v in fit.items():
-            if not hasattr(c.fit, k):
-                raise InputError(f"{src}: unknown key {k!r} in fit")
-            setattr(c.fit, k, v)
-        if int(c.max_iterations) < 1:
-            raise InputError(f"{src}: convergence.max_iterations must be >= 1")
-        if not isinstance(c.accelerate, bool):
-            raise InputError(f"{src}: convergence.accelerate must be true or false, got {c.accelerate!r}")
-        for key, attr in (("max_step_sigma", "max_step_sigma"), ("max_mode_chi2", "max_mode_chi2")):
-            v = getattr(c, attr)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-                raise InputError(f"{src}: convergence.{key} must be a number >= 0, got {v!r}")
-        if c.gradient not in GRADIENTS:
-            raise InputError(f"{src}: solver.gradient must be one of {', '.join(GRADIENTS)}, got {c.gradient!r}")
-        if c.sparse_method not in SPARSE_METHODS:
-            raise InputError(f"{src}: solver.method must be one of {', '.join(SPARSE_METHODS)}, "
-                             f"got {c.sparse_method!r}")
+        if s.dofs is not None:
+            c.dofs = _dof_list(s.dofs, f"{src}: dofs")
+        if s.alignables is not None:
+            c.alignables = [Alignable(name=a.name, modules=list(a.modules), dofs=_dof_list(a.dofs, f"{src}: alignables[{i}].dofs"),
+                                      frame=a.frame) for i, a in enumerate(s.alignables)]
+            seen: dict = {}
+            for i, a in enumerate(c.alignables):
+                if a.name in seen:
+                    raise InputError(f"{src}: alignables[{i}]: duplicate alignable name {a.name!r}, "
+                                     f"also alignables[{seen[a.name]}]")
+                seen[a.name] = i
+        raw_cons = d.get("constraints") or {}
+        if s.constraints is not None:
+            if s.constraints.fix is not None:
+                c.fix = list(s.constraints.fix)
+            # the validated specs as written (their text names the constraints in the outputs)
+            c.lagrange = list(raw_cons.get("lagrange") or [])
+            c.survey = list(raw_cons.get("survey") or [])
+        if s.cuts is not None:
+            c.max_chi2_ndf = s.cuts.track_chi2_ndf
+            c.min_hits = s.cuts.min_hits
+        if s.convergence is not None:
+            for k in ("max_iterations", "delta_chi2_per_dof", "max_mode_chi2", "max_step_sigma", "accelerate"):
+                setattr(c, k, getattr(s.convergence, k))
+        if s.solver is not None:
+            for k, attr in (("eigenvalue_cut", "eigenvalue_cut"), ("precondition", "precondition"),
+                            ("local", "local"), ("sparse", "sparse"), ("method", "sparse_method"),
+                            ("gradient", "gradient")):
+                setattr(c, attr, getattr(s.solver, k))
+        if s.vertex is not None:
+            v = s.vertex
+            c.vertex = VertexOptions(max_chi2_ndf=v.max_chi2_ndf, min_tracks=v.min_tracks, max_tracks=v.max_tracks,
+                                     beam_spot=None if v.beam_spot is None else v.beam_spot.model_dump(),
+                                     mass=None if v.mass is None else v.mass.model_dump())
+        if s.fit is not None:
+            for k in s.fit.model_fields_set:
+                x = getattr(s.fit, k)
+                setattr(c.fit, k, tuple(x) if k == "seed_sigma" and x is not None else x)
         return c
 
     @classmethod
     def from_yaml(cls, path) -> "AlignConfig":
-        import yaml
+        """Read and validate a config file: YAML (kfalign's loader: YAML 1.2 numbers, so 1e-3
+        is a number; duplicate keys refused) or JSON for .json."""
+        from .io import _load_document
 
-        try:
-            with open(path) as f:
-                d = yaml.safe_load(f)
-        except OSError as e:
-            raise InputError(f"{path}: cannot read: {e.strerror}") from None
-        except yaml.YAMLError as e:
-            raise InputError(f"{path}: malformed YAML: {e}") from None
-        return cls.from_dict(d or {}, str(path))
+        return cls.from_dict(_load_document(path) or {}, str(path))
 
 
 def _dof_list(x, where: str) -> list:
     if isinstance(x, str):
         x = [s.strip() for s in x.split(",") if s.strip()]
+    if not isinstance(x, (list, tuple)):
+        raise InputError(f"{where}: must be a list of dofs ({', '.join(DOFS)}), got {x!r}")
     bad = [s for s in x if s not in DOFS]
     if bad:
         raise InputError(f"{where}: unknown dof(s) {bad}; known: {list(DOFS)}")
@@ -588,6 +574,51 @@ def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
     return g, groups, notes
 
 
+def _first_duplicate(names):
+    seen = set()
+    for n in names:
+        if n in seen:
+            return n
+        seen.add(n)
+    return None
+
+
+def _as_names(x) -> list:
+    """A list of alignable names; one name (a string) is that name, not its letters."""
+    if x is None:
+        return []
+    if isinstance(x, str):
+        return [x]
+    out = list(x)
+    bad = [n for n in out if not isinstance(n, str)]
+    if bad:
+        raise InputError(f"constraints.fix: expected alignable names (strings), got {bad[0]!r}")
+    return out
+
+
+def _names(cons: dict) -> dict:
+    return {k: (_as_names(v) if k == "fix" else v) for k, v in cons.items()}
+
+
+def _check_constraint_specs(geometry: Geometry, geo_al: Geometry, config: "AlignConfig") -> None:
+    """Before any work: the constraints of the geometry and of the config are well typed
+    (kfalign.schema) and every alignable selection in them matches an alignable."""
+    from .schema import check_constraints
+
+    src = f"{geometry.source or 'geometry'}: constraints"
+    check_constraints(geometry.constraints or {}, src)
+    check_constraints({"lagrange": list(config.lagrange or []), "survey": list(config.survey or [])},
+                      "config: constraints")
+    geo_c = geometry.constraints or {}
+    for key in ("lagrange", "survey"):
+        for i, spec in enumerate(list(geo_c.get(key, []) or []) + list(getattr(config, key) or [])):
+            sel = spec.get("alignables", spec.get("alignable", "all")) if key == "survey" else spec.get("alignables", "all")
+            try:
+                moves.select_alignables(geo_al, sel)
+            except InputError as e:
+                raise InputError(f"constraints.{key}[{i}]: {e}") from None
+
+
 def setup_run(geometry: Geometry, config: AlignConfig, start: Optional[dict] = None):
     """What an alignment run moves: (alignables, the geometry with them, their names,
     the fixed ones, their nominal frames, the start deltas)."""
@@ -595,11 +626,16 @@ def setup_run(geometry: Geometry, config: AlignConfig, start: Optional[dict] = N
     geo_al = copy.copy(geometry)
     geo_al.alignables = alignables
     names = [a.name for a in alignables]
-    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
-    unknown = [f for f in fix if f not in names]
+    dup = _first_duplicate(names)
+    if dup is not None:
+        raise InputError(f"alignables: duplicate alignable name {dup!r}")
+    _check_constraint_specs(geometry, geo_al, config)
+    fix = list(_names(geometry.constraints or {}).get("fix", []) or []) + _as_names(config.fix)
+    name_set = set(names)
+    unknown = [f for f in fix if f not in name_set]
     if unknown:
         raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
-    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
+    frames = moves.frames_of(geometry, alignables)
     deltas = {n: np.zeros(6) for n in names}
     for n, v in (start or {}).items():
         if n not in deltas:

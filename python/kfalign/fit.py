@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry import Geometry
-from .io import Hits, bad_hits_mask, hit_problem
+from .io import Hits, bad_hits_mask, hit_problem, hit_problems
 
 KIND_CODE = {"pixel": 0, "strip": 1, "radial": 2, "azimuthal": 3}
 STATUS_OK = "ok"
@@ -165,8 +165,8 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
         track_of_sorted = np.repeat(np.arange(nt), np.diff(offsets))
         t_bad = track_of_sorted[inv[bad_rows]]
         _, first = np.unique(t_bad, return_index=True)
-        for row, t in zip(bad_rows[first], t_bad[first]):
-            bad[t] = f"bad input: {src}: {hit_problem(hits, geometry, int(row))}"
+        for msg, t in zip(hit_problems(hits, geometry, bad_rows[first]), t_bad[first]):
+            bad[t] = f"bad input: {src}: {msg}"
     # per-track momentum and charge: the contract repeats them on every hit of a track
     pr, qr = hits.p[order], hits.q[order].astype(np.float64)
     p = pr[starts] if nt else np.zeros(0)

@@ -47,7 +47,7 @@ __all__ = [
     "check_hits",
     "bad_hits_mask",
     "hit_problem",
-    "bad_hits_mask",
+    "hit_problems",
     "read_constants",
     "write_constants",
     "CONSTANTS_FORMAT",
@@ -239,7 +239,12 @@ _NEW_RESOLVERS = [
 ]
 
 
-class _Loader(yaml.SafeLoader):
+# libyaml's parser (yaml.CSafeLoader) where PyYAML has it: several times faster on large
+# geometries; the resolvers and constructors below are the same Python ones either way.
+_BaseLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _Loader(_BaseLoader):
     pass
 
 
@@ -555,11 +560,17 @@ class _GeometryReader:
             self.fail("modules", f"must be a list of modules, got {_typename(mods)}")
         if not mods:
             self.fail("modules", "the list is empty; a geometry needs at least one module")
-        modules, index = [], {}
+        modules, index, by_name = [], {}, {}
         for i, m in enumerate(mods):
             mod = self.module(i, m)
             if mod.id in index:
                 self.fail(f"modules[{i}] (id {mod.id})", f"duplicate module id, also modules[{index[mod.id]}]")
+            if mod.name is not None:
+                if mod.name in by_name:
+                    j = by_name[mod.name]
+                    self.fail(f"modules[{i}] (id {mod.id})",
+                              f"duplicate module name {mod.name!r}, also modules[{j}] (id {modules[j].id})")
+                by_name[mod.name] = i
             index[mod.id] = i
             modules.append(mod)
 
@@ -973,7 +984,29 @@ def _hit_checks(hits: Hits, geometry: Optional[Geometry]):
     checks.append(((q != -1) & (q != 0) & (q != 1), lambda i: f"q must be -1, 0 or 1, got {int(q[i])}"))
     vx = hits.vertex
     checks.append((vx < -1, lambda i: f"vertex must be >= 0 or -1 (none), got {int(vx[i])}"))
+    dup, first = _duplicate_rows(hits)
+    checks.append((dup, lambda i: f"duplicate hit: same event, track and module as row {int(first[i])} "
+                              "(a track has one measurement per module)"))
     return checks
+
+
+def _duplicate_rows(hits: Hits):
+    """(mask of the rows whose (event, track, module) an earlier row has, that earlier row
+    for each row): one sort, linear after it."""
+    n = len(hits)
+    if n < 2:
+        return np.zeros(n, bool), np.arange(n)
+    order = np.lexsort((np.arange(n), hits.module, hits.track, hits.event))
+    e, t, m = hits.event[order], hits.track[order], hits.module[order]
+    same = np.zeros(n, bool)
+    same[1:] = (e[1:] == e[:-1]) & (t[1:] == t[:-1]) & (m[1:] == m[:-1])
+    dup = np.zeros(n, bool)
+    dup[order] = same
+    # the first row of each run of equal keys
+    run_start = np.maximum.accumulate(np.where(~same, np.arange(n), 0))
+    first = np.empty(n, np.int64)
+    first[order] = order[run_start]
+    return dup, first
 
 
 def _row_label(hits: Hits, i: int) -> str:
@@ -1012,11 +1045,20 @@ def bad_hits_mask(hits: Hits, geometry: Optional[Geometry] = None) -> np.ndarray
 
 
 def hit_problem(hits: Hits, geometry: Optional[Geometry], row: int) -> Optional[str]:
-    """The first problem of one row (as check_hits words it), or None."""
-    for mask, reason in _hit_checks(hits, geometry):
-        if mask[row]:
-            return f"{_row_label(hits, row)}: {reason(row)}"
-    return None
+    """The first problem of one row (as check_hits words it), or None. For many rows use
+    hit_problems: this runs every check over the whole table."""
+    return hit_problems(hits, geometry, [row])[0]
+
+
+def hit_problems(hits: Hits, geometry: Optional[Geometry], rows) -> list:
+    """The first problem of each of ``rows`` (as check_hits words it; None for a good row):
+    the checks run once over the table, whatever the number of rows asked about."""
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    checks = _hit_checks(hits, geometry)
+    which = np.full(len(rows), -1, np.int64)
+    for k in range(len(checks) - 1, -1, -1):
+        which[checks[k][0][rows]] = k
+    return [None if k < 0 else f"{_row_label(hits, int(r))}: {checks[k][1](int(r))}" for r, k in zip(rows, which)]
 
 
 def _raise_first_problem(hits: Hits, geometry: Optional[Geometry], src: str) -> None:

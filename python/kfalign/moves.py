@@ -40,6 +40,7 @@ __all__ = [
     "ModeWarning",
     "alignable_frame",
     "alignable_frames",
+    "frames_of",
     "delta_rotation",
     "angles_from_rotation",
     "apply_deltas",
@@ -112,6 +113,13 @@ def alignable_frame(geometry: Geometry, alignable) -> tuple:
     """
     a = _get_alignable(geometry, alignable)
     return _frame(a, {m.id: m for m in geometry.modules})
+
+
+def frames_of(geometry: Geometry, alignables) -> dict:
+    """name -> (o, Q) of the given Alignable objects in this geometry (one module index
+    for all of them: linear in the number of modules, unlike alignable_frame per alignable)."""
+    by_id = {m.id: m for m in geometry.modules}
+    return {a.name: _frame(a, by_id) for a in alignables}
 
 
 def alignable_frames(geometry: Geometry, names=None) -> dict:
@@ -240,6 +248,7 @@ def select_alignables(geometry: Geometry, spec) -> list:
     it (a constraint on nothing).
     """
     names = [a.name for a in geometry.alignables]
+    name_set = set(names)
     if spec is None:
         raise InputError("alignable selection is empty (a constraint on nothing)")
     if isinstance(spec, str):
@@ -254,7 +263,7 @@ def select_alignables(geometry: Geometry, spec) -> list:
             raise InputError(f"alignable selection: expected a name or pattern, got {pat!r}")
         if pat in ("all", "*"):
             hits = names
-        elif pat in names:
+        elif pat in name_set:
             hits = [pat]
         else:
             hits = [n for n in names if fnmatch.fnmatchcase(n, pat)]

@@ -78,7 +78,7 @@ def chi2_sf(x, ndf) -> np.ndarray:
 
 
 def _alignable_z(geometry: Geometry) -> dict:
-    return {a.name: float(moves.alignable_frame(geometry, a)[0][2]) for a in geometry.alignables}
+    return {n: float(f[0][2]) for n, f in moves.frames_of(geometry, geometry.alignables).items()}
 
 
 def _free(constants: dict) -> list:
