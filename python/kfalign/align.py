@@ -21,6 +21,7 @@ from .errors import InputError
 from .fit import FitOptions, build_detector, prepare
 from .geometry import DOFS, Alignable, Geometry
 from .io import Hits, read_constants, write_constants, write_geometry
+from .outputs import check_threads
 from . import moves
 from . import solve as solver
 
@@ -121,6 +122,8 @@ class AlignConfig:
     # chi2/ndf of the previous iteration's tracks) so that a grossly misaligned start keeps its tracks
     max_chi2_ndf: Optional[float] = None
     min_hits: int = 10  # alignables with fewer hits are fixed (and reported)
+    # the adaptive cut never accepts a track above this chi2/ndf (a garbage table whose median is huge)
+    chi2_ndf_ceiling: float = 1.0e4
     eigenvalue_cut: Optional[float] = None
     precondition: bool = True
     local: bool = False  # block-diagonal second derivatives (the 'local' method), for comparison only
@@ -167,6 +170,7 @@ class AlignConfig:
         if s.cuts is not None:
             c.max_chi2_ndf = s.cuts.track_chi2_ndf
             c.min_hits = s.cuts.min_hits
+            c.chi2_ndf_ceiling = s.cuts.track_chi2_ndf_ceiling
         if s.convergence is not None:
             for k in ("max_iterations", "delta_chi2_per_dof", "max_mode_chi2", "max_step_sigma", "accelerate"):
                 setattr(c, k, getattr(s.convergence, k))
@@ -472,6 +476,54 @@ def _accelerated_step(sol, params, prev, enabled: bool, linear_sigma: float = 3.
     return cand, True
 
 
+def track_outcomes(status, n_bad_input: int = 0, cut: Optional[float] = None) -> str:
+    """'tracks: N; ok: a, outlier (chi2/ndf above C): b, ...': the real reason a fit gave nothing."""
+    st = np.asarray(status, np.int64)
+    counts = {TRACK_STATUS[k]: int(c) for k, c in enumerate(np.bincount(st, minlength=len(TRACK_STATUS))) if c}
+    if "outlier" in counts and cut is not None:
+        counts[f"outlier (chi2/ndf above {cut:.4g})"] = counts.pop("outlier")
+    if n_bad_input:
+        counts["bad input"] = int(n_bad_input)
+    total = len(st) + int(n_bad_input)
+    return f"tracks: {total}" + ("; " + ", ".join(f"{k}: {v}" for k, v in counts.items()) if counts else "")
+
+
+def _read_sidecar(path: str) -> dict:
+    """The history sidecar of --resume; InputError (naming it) if it is not one."""
+    try:
+        with open(path) as f:
+            side = json.load(f)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read the history sidecar: {e.strerror or e}") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: corrupt history sidecar (not JSON: {e}); remove it to resume without "
+                         "the history, or start again without --resume") from None
+    if not isinstance(side, dict) or not isinstance(side.get("history", []), list) or \
+            not all(isinstance(h, dict) for h in side.get("history", [])):
+        raise InputError(f"{path}: corrupt history sidecar (expected a mapping with a list 'history' of "
+                         "iterations); remove it, or start again without --resume")
+    side.setdefault("history", [])
+    return side
+
+
+def _check_resume(out: str, prev: dict, geo_al: Geometry, names: list) -> None:
+    """--resume continues only the same problem: refuse constants of another geometry or alignables."""
+    from .digests import geometry_ref
+
+    ref = geometry_ref(geo_al)
+    g = prev.get("geometry")
+    if g is not None and g.get("digest") != ref["digest"]:
+        raise InputError(f"{out}: --resume: these constants belong to another geometry or set of alignables "
+                         f"({g.get('name')!r}, {g['digest'][:19]}...) than this run's ({ref['name']!r}, "
+                         f"{ref['digest'][:19]}...); give another --out, or drop --resume to start again")
+    have, want = set(prev["alignables"]), set(names)
+    if have != want:
+        extra, missing = sorted(have - want), sorted(want - have)
+        raise InputError(f"{out}: --resume: its alignables are not this run's (not in the run: "
+                         f"{extra[:5]}{'...' if len(extra) > 5 else ''}; missing: {missing[:5]}"
+                         f"{'...' if len(missing) > 5 else ''}); give another --out, or drop --resume")
+
+
 def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hits, log):
     """Fix (in `fixed`, recorded in `fixed_low_hits`) the free alignables with fewer than
     `min_hits` hits; the new free parameters, or None when nothing changed."""
@@ -666,15 +718,20 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     alignables, geo_al, names, fix, frames, deltas = setup_run(geometry, config, start)
     history: list = []
     resumed_step = None
+    threads = check_threads(threads, "threads")
+    if out:
+        from .outputs import check_dir_writable
+
+        check_dir_writable(out, "out")  # before iteration 1, not after it
     if resume and out and os.path.exists(out):
         prev = read_constants(out)
+        _check_resume(out, prev, geo_al, names)
         for n, a in prev["alignables"].items():
             if n in deltas:
                 deltas[n] = np.array([a["delta"].get(d, 0.0) for d in DOFS])
         if os.path.exists(_sidecar_path(out)):
-            with open(_sidecar_path(out)) as f:
-                side = json.load(f)
-            history = side.get("history", [])
+            side = _read_sidecar(_sidecar_path(out))
+            history = side["history"]
             if side.get("last_step") is not None:
                 resumed_step = _step_from_record(side["last_step"])
         log(f"resuming from {out} after {len(history)} iteration(s)")
@@ -683,6 +740,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         config.vertex = VertexOptions()
     if config.vertex is not None:
         config.vertex.validate()
+        if hits is not None and len(hits) and not np.any(hits.vertex >= 0):
+            raise InputError(f"{hits.source or 'hits'}: a vertex constraint needs the hits' vertex column, and no "
+                             "hit has a vertex id (the column is absent or all -1)")
     backend = backend or LocalBackend(geometry, hits, config.fit, threads, vertex=config.vertex)
     n_bad_input = backend.n_bad_input
 
@@ -704,12 +764,16 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         else:
             if median_chi2_ndf is None:  # first iteration: one fit pass for the chi2 distribution
                 median_chi2_ndf = backend.median_chi2_ndf(cur)
-            cut = max(10.0, 5.0 * median_chi2_ndf)
+            cut = min(max(10.0, 5.0 * median_chi2_ndf), float(config.chi2_ndf_ceiling))
         spec = _spec_arrays(cur, alignables, frames, params)
         sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
         acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
-        low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits, config.min_hits, log)
+        try:
+            low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits,
+                                      config.min_hits, log)
+        except InputError as e:  # say why: what became of the tracks
+            raise InputError(f"{e}; {track_outcomes(acc['track_status'], n_bad_input, cut)}") from None
         if low_params is not None:
             params = low_params
             spec = _spec_arrays(cur, alignables, frames, params)

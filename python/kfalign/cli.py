@@ -25,6 +25,9 @@ def cmd_fit(a) -> int:
     from .fit import fit
     from .io import read_geometry, read_hits
 
+    from .outputs import check_output
+
+    check_output(a.out, "--out", "fit", [("--geometry", a.geometry), ("--hits", a.hits)], a.force)
     geo = read_geometry(a.geometry)
     hits = read_hits(a.hits, geometry=geo, strict=a.strict)
     t0 = time.perf_counter()
@@ -59,6 +62,15 @@ def cmd_align(a) -> int:
 
     from .align import VertexOptions
 
+    from .outputs import check_output, refuse_inputs
+
+    # the outputs before any work: never an input, never a foreign file, a folder that takes them
+    inputs = [("--geometry", a.geometry), ("--hits", a.hits), ("--config", a.config), ("--start", a.start)]
+    check_output(a.out, "--out", "constants", inputs, a.force)
+    for side in (a.out + ".history.json", a.out + ".vertices.parquet"):
+        refuse_inputs(side, "--out", inputs)
+    if a.aligned_geometry:
+        check_output(a.aligned_geometry, "--aligned-geometry", "geometry", inputs + [("--out", a.out)], a.force)
     geo = read_geometry(a.geometry)
     cfg = AlignConfig.from_yaml(a.config) if a.config else AlignConfig()
     if a.local:
@@ -142,6 +154,7 @@ def _simulate(a) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .outputs import threads_arg
 
     p = argparse.ArgumentParser(prog="kfalign", description="Kalman-filter track fit and detector alignment "
                                 "(Hulsbergen, NIM A 600 (2009) 471). 'kfalign COMMAND --help' for a command's options.")
@@ -154,7 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--geometry", required=True, help="geometry file (YAML or JSON)")
     f.add_argument("--hits", required=True, help="hits table (Parquet)")
     f.add_argument("--out", required=True, help="output folder: tracks.parquet, residuals.parquet")
-    f.add_argument("--threads", type=int, default=None, help="worker threads (default: all cores)")
+    f.add_argument("--threads", type=threads_arg, default=None,
+                   help="worker threads, 1 to 4 per core (default: all cores)")
+    f.add_argument("--force", action="store_true",
+                   help="replace an existing --out folder even if it holds files other than fit outputs")
     f.add_argument("--momentum", type=float, default=10.0, help="GeV, for tracks without a p column (default 10)")
     f.add_argument("--strict", action="store_true", help="stop at the first bad input row instead of failing its track")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -173,7 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--start", default=None, help="constants file to start from")
     al.add_argument("--resume", action="store_true", help="continue from the constants in --out")
     al.add_argument("--aligned-geometry", default=None, help="also write the aligned geometry here")
-    al.add_argument("--threads", type=int, default=None, help="worker threads (default: all cores)")
+    al.add_argument("--threads", type=threads_arg, default=None,
+                    help="worker threads, 1 to 4 per core (default: all cores)")
+    al.add_argument("--force", action="store_true",
+                    help="replace an existing --out / --aligned-geometry that is not a kfalign file of that kind")
     al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
     al.add_argument("--vertex-constraint", action="store_true",
                     help="fit tracks of one (event, vertex) with a common vertex (options: config 'vertex:')")

@@ -79,6 +79,8 @@ class FitOptions:
     # grows like the widths squared; in a field the straight seed misses the bending)
     seed_sigma: Optional[tuple] = None
     material: bool = True
+    # a track with more hits is bad input (refused before the core allocates for it)
+    max_hits_per_track: int = 1000
 
     def core_kwargs(self) -> dict:
         """The keyword arguments of the core's fitting methods: {"fit": _core.FitConfig}."""
@@ -121,6 +123,14 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
     """Validate and group the hits (one entry per track, ordered by event and track)."""
     if on_bad not in ("fail", "raise"):
         raise ValueError("on_bad must be 'fail' or 'raise'")
+    if not isinstance(geometry, Geometry):
+        raise InputError(f"geometry must be a kfalign Geometry (kfalign.io.read_geometry), got {type(geometry).__name__}")
+    if not isinstance(hits, Hits):
+        raise InputError(f"hits must be a kfalign Hits table (kfalign.io.read_hits or kfalign.io.Hits(...)), "
+                         f"got {type(hits).__name__}")
+    mh = options.max_hits_per_track
+    if isinstance(mh, bool) or not isinstance(mh, (int, np.integer)) or mh < 1:
+        raise InputError(f"fit options: max_hits_per_track must be an integer >= 1, got {mh!r}")
     src = hits.source or "hits"
     bad_rows = np.flatnonzero(bad_hits_mask(hits, geometry))
     if len(bad_rows) and on_bad == "raise":
@@ -186,6 +196,15 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
                     if on_bad == "raise":
                         raise InputError(msg[len("bad input: "):])
                     bad[t] = msg
+    mh = int(options.max_hits_per_track)
+    nh_track = np.diff(offsets)
+    for t in np.flatnonzero(nh_track > mh):
+        if bad[t] is None:
+            msg = (f"too many hits: {src}: event {int(ev[starts[t]])}, track {int(tr[starts[t]])} has "
+                   f"{int(nh_track[t])} hits, more than max_hits_per_track = {mh} (fit options)")
+            if on_bad == "raise":
+                raise InputError(msg[len("too many hits: "):])
+            bad[t] = msg
     d = geometry.state_dim
     for t in np.flatnonzero(n_meas < d + 1):
         if bad[t] is None:
@@ -290,7 +309,13 @@ class FitResult:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        os.makedirs(outdir, exist_ok=True)
+        if os.path.exists(outdir) and not os.path.isdir(outdir):
+            raise InputError(f"{outdir}: exists and is not a folder (fit writes tracks.parquet and "
+                             "residuals.parquet into a folder)")
+        try:
+            os.makedirs(outdir, exist_ok=True)
+        except OSError as e:
+            raise InputError(f"{outdir}: cannot create the output folder: {e.strerror or e}") from None
         t = self.tracks
         d = t["state"].shape[1]
         names = ["x", "y", "tx", "ty", "qop"][:d]
@@ -321,11 +346,10 @@ class FitResult:
 
 
 def _write_atomic(table, path, pq) -> None:
-    import os
+    """A temporary file in the same folder, then os.replace: a failure leaves the old file whole."""
+    from .io import _atomic_write
 
-    tmp = f"{path}.tmp{os.getpid()}"
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    _atomic_write(path, lambda f: pq.write_table(table, f))
 
 
 def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: Optional[FitOptions] = None,
@@ -337,11 +361,14 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
     on_bad: "fail" (a track with bad input gets a failed status naming the row) or
     "raise" (InputError at the first bad row).
     """
+    from .outputs import check_threads
+
     options = options or FitOptions()
     for k, v in kwargs.items():
         if not hasattr(options, k):
             raise TypeError(f"fit() got an unexpected keyword argument {k!r}")
         setattr(options, k, v)
+    threads = check_threads(threads, "threads")
     core_kw = options.core_kwargs()
     prep = prepare(geometry, hits, options, on_bad)
     det = build_detector(geometry)

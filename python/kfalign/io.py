@@ -82,21 +82,20 @@ class Hits:
     source: Optional[str] = None
 
     def __post_init__(self):
+        src = self.source or "hits"
+        self.event = _api_column(src, "event", self.event, np.int64)
         n = len(self.event)
-        self.event = np.asarray(self.event, dtype=np.int64)
-        self.track = np.asarray(self.track, dtype=np.int64)
-        self.module = np.asarray(self.module, dtype=np.int32)
-        self.u = np.asarray(self.u, dtype=np.float64)
-        self.v = np.asarray(self.v, dtype=np.float64)
+        self.track = _api_column(src, "track", self.track, np.int64, n)
+        self.module = _api_column(src, "module", self.module, np.int32, n)
+        self.u = _api_column(src, "u", self.u, np.float64, n)
+        self.v = _api_column(src, "v", self.v, np.float64, n)
         nan = lambda: np.full(n, np.nan)
-        self.sigma_u = nan() if self.sigma_u is None else np.asarray(self.sigma_u, dtype=np.float64)
-        self.sigma_v = nan() if self.sigma_v is None else np.asarray(self.sigma_v, dtype=np.float64)
-        self.p = nan() if self.p is None else np.asarray(self.p, dtype=np.float64)
-        self.q = np.zeros(n, np.int8) if self.q is None else np.asarray(self.q, dtype=np.int8)
-        self.vertex = np.full(n, -1, np.int64) if self.vertex is None else np.asarray(self.vertex, dtype=np.int64)
-        for name in ("track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex"):
-            if len(getattr(self, name)) != n:
-                raise ValueError(f"Hits column {name!r} has length {len(getattr(self, name))}, expected {n}")
+        self.sigma_u = nan() if self.sigma_u is None else _api_column(src, "sigma_u", self.sigma_u, np.float64, n)
+        self.sigma_v = nan() if self.sigma_v is None else _api_column(src, "sigma_v", self.sigma_v, np.float64, n)
+        self.p = nan() if self.p is None else _api_column(src, "p", self.p, np.float64, n)
+        self.q = np.zeros(n, np.int8) if self.q is None else _api_column(src, "q", self.q, np.int8, n)
+        self.vertex = (np.full(n, -1, np.int64) if self.vertex is None
+                       else _api_column(src, "vertex", self.vertex, np.int64, n))
 
     def __len__(self) -> int:
         return len(self.event)
@@ -106,6 +105,60 @@ class Hits:
     def columns(self) -> dict:
         """The ten contract columns by name."""
         return {c: getattr(self, c) for c in self.COLUMNS}
+
+
+def _api_column(src: str, name: str, x, dtype, n: Optional[int] = None) -> np.ndarray:
+    """One column of a Hits table as the contract's dtype, never cast silently: InputError
+    naming the column (and the first offending row) for a wrong shape or length, a
+    non-numeric or complex value, a NaN or fractional value in an integer column, or a
+    value outside the integer type's range."""
+    target = np.dtype(dtype)
+    if x is None:
+        raise InputError(f"{src}: column '{name}' is required")
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{src}: column '{name}': not an array of numbers ({e})") from None
+    if a.ndim != 1:
+        raise InputError(f"{src}: column '{name}' must be one-dimensional (one value per hit), got shape {a.shape}")
+    if n is not None and len(a) != n:
+        raise InputError(f"{src}: column '{name}' has length {len(a)}, expected {n} (that of 'event')")
+    if a.dtype == object:
+        try:
+            a = a.astype(np.float64) if target.kind == "f" else np.array(a.tolist())
+        except (ValueError, TypeError):
+            raise InputError(f"{src}: column '{name}' must hold numbers, got {_short(list(x[:3]))}...") from None
+        if a.dtype == object or a.ndim != 1:
+            raise InputError(f"{src}: column '{name}' must hold numbers")
+    kind = a.dtype.kind
+    if kind == "c":
+        raise InputError(f"{src}: column '{name}' must be real, got complex values (dtype {a.dtype})")
+    if kind not in "biuf":
+        raise InputError(f"{src}: column '{name}' must hold numbers, got dtype {a.dtype}")
+    if kind == "b":
+        raise InputError(f"{src}: column '{name}' must hold numbers, got booleans")
+    if target.kind == "f":
+        return np.asarray(a, dtype=np.float64)
+    info = np.iinfo(target)
+    if kind == "f":
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if bad.any():
+            r = int(np.argmax(bad))
+            raise InputError(f"{src}: column '{name}' must hold integers, row {r} is {_fmt(a[r])} "
+                             f"({int(bad.sum())} such row(s))")
+        out_of = (a < info.min) | (a > info.max)
+    else:
+        src_info = np.iinfo(a.dtype)
+        out_of = np.zeros(len(a), bool)
+        if src_info.min < info.min:
+            out_of |= a < info.min
+        if src_info.max > info.max:
+            out_of |= a > info.max
+    if out_of.any():
+        r = int(np.argmax(out_of))
+        raise InputError(f"{src}: column '{name}': value {int(a[r])} at row {r} does not fit {target.name} "
+                         f"({int(out_of.sum())} such row(s))")
+    return a.astype(target, copy=False)
 
 
 # --------------------------------------------------------------------------

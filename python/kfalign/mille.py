@@ -981,7 +981,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--double", action="store_true", help="double-precision records (default float)")
     parser.add_argument("--start", default=None, help="constants file: write the records at these deltas")
     parser.add_argument("--no-steering", action="store_true", help="write only the binary")
-    parser.add_argument("--threads", type=int, default=None, help="threads of the pre-fit for the chi2 cut")
+    from .outputs import threads_arg
+
+    parser.add_argument("--threads", type=threads_arg, default=None,
+                        help="threads of the pre-fit for the chi2 cut, 1 to 4 per core")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out that is not a Millepede binary written by kfalign mille")
     parser.add_argument("--vertex-constraint", action="store_true",
                         help="one record per (event, vertex): its tracks with a common vertex (options: config "
                              "'vertex:', e.g. beam_spot, mass, max_chi2_ndf)")
@@ -991,6 +996,13 @@ def run(args) -> int:
     from .align import AlignConfig, VertexOptions
     from .io import read_constants, read_geometry, read_hits
 
+    from .outputs import check_output
+
+    inputs = [("--geometry", args.geometry), ("--hits", args.hits), ("--config", args.config), ("--start", args.start)]
+    check_output(args.out, "--out", "mille", inputs, getattr(args, "force", False))
+    if not args.no_steering:
+        for side in _sidecars(os.path.splitext(os.fspath(args.out))[0]).values():
+            check_output(side, "--out", "mille", inputs, force=True)  # the steering files: never an input
     geo = read_geometry(args.geometry)
     cfg = AlignConfig.from_yaml(args.config) if args.config else AlignConfig()
     if getattr(args, "vertex_constraint", False) and cfg.vertex is None:

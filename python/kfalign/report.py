@@ -1000,7 +1000,10 @@ def add_arguments(parser) -> None:
                         help="the align --config, if it defined the alignables (or for constants without a gauge record)")
     parser.add_argument("--max-tracks", type=int, default=None,
                         help="fit only the first N tracks for the plots (default all; the page says it is a sample)")
-    parser.add_argument("--threads", type=int, default=None, help="worker threads of the fits (default all cores)")
+    from .outputs import threads_arg
+
+    parser.add_argument("--threads", type=threads_arg, default=None,
+                        help="worker threads of the fits, 1 to 4 per core (default all cores)")
     parser.add_argument("--db", default=None, metavar="URL",
                         help="conditions store: add the trend plots and the deployed updates of --tag "
                              "(alone, without --geometry/--hits/--constants: a conditions report)")

@@ -113,6 +113,7 @@ class ConstraintsSchema(_Model):
 
 class CutsSchema(_Model):
     track_chi2_ndf: Optional[PosNum] = None
+    track_chi2_ndf_ceiling: PosNum = 1.0e4
     min_hits: Annotated[StrictInt, Field(ge=0)] = 10
 
 
@@ -140,6 +141,7 @@ class FitSchema(_Model):
     tol_chi2: PosNum = 1e-3
     seed_sigma: Optional[Annotated[list[PosNum], Field(min_length=3, max_length=3)]] = None
     material: StrictBool = True
+    max_hits_per_track: Annotated[StrictInt, Field(ge=1, le=100_000)] = 1000
 
 
 class BeamSpotSchema(_Model):
