@@ -337,6 +337,9 @@ def _decode(reals: np.ndarray, ints: np.ndarray, where: str) -> list:
             continue
         end = int(zpos[k + 2]) if k + 2 < nz else n
         sigma = float(reals[jb])
+        if not (sigma > 0 and np.isfinite(sigma)):
+            raise InputError(f"{where}: measurement {len(out) + 1} (word {ja}): sigma must be > 0 and finite, "
+                             f"got {sigma!r}")
         out.append(MilleMeasurement(residual=float(reals[ja]), sigma=sigma,
                                     local_labels=ints[ja + 1:jb].copy(), local_derivatives=reals[ja + 1:jb].copy(),
                                     global_labels=ints[jb + 1:end].copy(),
@@ -345,38 +348,89 @@ def _decode(reals: np.ndarray, ints: np.ndarray, where: str) -> list:
     return out
 
 
+def _is_fortran(f) -> bool:
+    """Whether a file is a Fortran unformatted sequential file of Millepede records (as pede's
+    mille.f writes them: each record framed by 4-byte length markers, WRITE(lun) 2n, n REAL,
+    n INTEGER). A C-format file's second word is its first real, always 0 (the error-counter
+    slot); a Fortran file's is the record's word count, never 0, and its first word is the
+    record's length in bytes, repeated after the record."""
+    pos = f.tell()
+    try:
+        head = f.read(8)
+        if len(head) < 8:
+            return False
+        m, k = (int(x) for x in np.frombuffer(head, np.int32))
+        n = abs(k) // 2
+        if m <= 0 or k == 0 or k % 2 or m not in (4 + 8 * n, 4 + 12 * n):
+            return False
+        f.seek(pos + 4 + m)
+        tail = f.read(4)
+        return len(tail) == 4 and int(np.frombuffer(tail, np.int32)[0]) == m
+    finally:
+        f.seek(pos)
+
+
 def read_mille(path, with_format: bool = False) -> Iterator[list]:
-    """Iterate the records of a Millepede-II C binary file (float or double variant;
-    both may be mixed). Each record is a list of MilleMeasurement (reals as float64:
-    float32 values are converted exactly). Special data are skipped.
-    with_format: yield (record, double) pairs."""
+    """Iterate the records of a Millepede-II binary file: the C format (Mille.cc; float or
+    double variant, both may be mixed) or the Fortran format (mille.f: an unformatted
+    sequential file, 4-byte record markers), told apart from the file's first words. Each
+    record is a list of MilleMeasurement (reals as float64: float32 values are converted
+    exactly). Special data are skipped. A measurement with sigma <= 0 (or not finite) is an
+    InputError naming the record. with_format: yield (record, double) pairs."""
     path = os.fspath(path)
     try:
         f = open(path, "rb")
     except OSError as e:
         raise InputError(f"{path}: cannot read: {e.strerror}") from None
     with f:
+        fortran = _is_fortran(f)
         irec = 0
         while True:
-            head = f.read(4)
-            if not head:
-                return
-            if len(head) < 4:
-                raise InputError(f"{path}: truncated record header after record {irec}")
-            nw = int(np.frombuffer(head, np.int32)[0])
-            if nw == 0 or nw % 2:
-                raise InputError(f"{path}: record {irec + 1}: bad word count {nw}")
-            n = abs(nw) // 2
-            dt = _real_dtype(nw < 0)
-            rb = f.read(n * dt.itemsize)
-            ib = f.read(n * 4)
-            if len(rb) < n * dt.itemsize or len(ib) < n * 4:
-                raise InputError(f"{path}: record {irec + 1} is truncated")
+            if fortran:
+                head = f.read(4)
+                if not head:
+                    return
+                if len(head) < 4:
+                    raise InputError(f"{path}: Fortran-format Millepede file: truncated record marker after record {irec}")
+                m = int(np.frombuffer(head, np.int32)[0])
+                if m < 4:
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1}: bad record length {m}")
+                payload = f.read(m)
+                tail = f.read(4)
+                if len(payload) < m or len(tail) < 4:
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1} is truncated")
+                if int(np.frombuffer(tail, np.int32)[0]) != m:
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1}: the record markers "
+                                     f"disagree ({m} and {int(np.frombuffer(tail, np.int32)[0])} bytes)")
+                nw = int(np.frombuffer(payload[:4], np.int32)[0])
+                n = abs(nw) // 2
+                if nw == 0 or nw % 2 or m not in (4 + 8 * n, 4 + 12 * n):
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1}: word count {nw} "
+                                     f"does not match the record length {m}")
+                double = m == 4 + 12 * n
+                dt = _real_dtype(double)
+                rb, ib = payload[4:4 + n * dt.itemsize], payload[4 + n * dt.itemsize:]
+            else:
+                head = f.read(4)
+                if not head:
+                    return
+                if len(head) < 4:
+                    raise InputError(f"{path}: truncated record header after record {irec}")
+                nw = int(np.frombuffer(head, np.int32)[0])
+                if nw == 0 or nw % 2:
+                    raise InputError(f"{path}: record {irec + 1}: bad word count {nw}")
+                n = abs(nw) // 2
+                double = nw < 0
+                dt = _real_dtype(double)
+                rb = f.read(n * dt.itemsize)
+                ib = f.read(n * 4)
+                if len(rb) < n * dt.itemsize or len(ib) < n * 4:
+                    raise InputError(f"{path}: record {irec + 1} is truncated")
             irec += 1
             reals = np.frombuffer(rb, dt).astype(np.float64)
             ints = np.frombuffer(ib, np.int32).copy()
             rec = _decode(reals, ints, f"{path}: record {irec}")
-            yield (rec, nw < 0) if with_format else rec
+            yield (rec, double) if with_format else rec
 
 
 # --------------------------------------------------------------------------------------
