@@ -9,7 +9,7 @@ DEPS := $(VENV)/.deps-stamp
 EXT := $(VENV)/.ext-stamp
 RUST_SRC := $(wildcard src/*.rs) Cargo.toml pyproject.toml
 
-.PHONY: test demo demo-ops bench bench-large build rust-test py-test clean
+.PHONY: test demo demo-ops bench bench-large build rust-test py-test fuzz clean
 
 $(VPY):
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,13 @@ py-test: build
 	$(VPY) -m pytest -q
 
 test: build rust-test py-test
+
+# Fuzzing, the long run: the property-based tests of tests/test_fuzz.py (readers, config, API,
+# CLI) with 2000 examples per target (make test runs them with 25, in seconds).
+# FUZZ_EXAMPLES=N sets the count.
+fuzz: build
+	KFALIGN_FUZZ=long $(if $(FUZZ_EXAMPLES),KFALIGN_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES)) \
+		$(VPY) -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
 
 # The VELO alignment demo: simulate, misalign, align without and with vertices, report.
 # DEMO_ARGS passes options on, e.g. make demo DEMO_ARGS="--tracks 20000" (python -m kfalign.demo --help).

@@ -148,6 +148,7 @@ class AlignConfig:
         from .schema import check_config
 
         s = check_config(d, src)
+        d = d or {}
         c = cls()
         if s.dofs is not None:
             c.dofs = _dof_list(s.dofs, f"{src}: dofs")
