@@ -323,7 +323,9 @@ def _write_sidecar(path, history, converged, eigen=None, fixed_low_hits=(), last
 
 
 def _alignables(geometry: Geometry, config: AlignConfig) -> list:
-    als = copy.deepcopy(config.alignables if config.alignables is not None else geometry.alignables)
+    # copies (the run restricts their dofs); explicit: deepcopy costs ~100 us per alignable
+    als = [Alignable(name=a.name, modules=list(a.modules), dofs=list(a.dofs), frame=a.frame)
+           for a in (config.alignables if config.alignables is not None else geometry.alignables)]
     ids = {m.id for m in geometry.modules}
     owner = {}
     for a in als:

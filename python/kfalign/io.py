@@ -423,6 +423,8 @@ class _GeometryReader:
         return d[key]
 
     def number(self, where, key, x):
+        if (type(x) is float or type(x) is int) and math.isfinite(x):  # the common case, fast
+            return float(x)
         if not _is_number(x):
             self.fail(where, f"{key} must be a number, got {_typename(x)} {_short(x)}")
         x = float(x)
@@ -431,6 +433,9 @@ class _GeometryReader:
         return x
 
     def vector(self, where, key, x, n):
+        if type(x) is list and len(x) == n and all((type(v) is float or type(v) is int) and math.isfinite(v)
+                                                   for v in x):  # the common case, fast
+            return np.array(x, dtype=np.float64)
         if not isinstance(x, (list, tuple)) or len(x) != n:
             got = f"{len(x)} values" if isinstance(x, (list, tuple)) else f"{_typename(x)} {_short(x)}"
             self.fail(where, f"{key} must be a list of {n} numbers, got {got}")
@@ -461,10 +466,14 @@ class _GeometryReader:
             got = f"{len(rows)} rows" if isinstance(rows, (list, tuple)) else f"{_typename(rows)} {_short(rows)}"
             self.fail(where, f"rotation must be a 3x3 matrix (a list of 3 rows of 3 numbers), got {got}")
         R = np.array([self.vector(where, f"rotation[{k}]", r, 3) for k, r in enumerate(rows)])
-        ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
-        if ortho > ROTATION_TOL:
+        # R^T R - 1 and det R in plain floats: a few microseconds (numpy's small-matrix calls cost more)
+        cols = list(zip(*R.tolist()))
+        ortho = max(abs(sum(p * q for p, q in zip(cols[i], cols[j])) - (1.0 if i == j else 0.0))
+                    for i in range(3) for j in range(i, 3))
+        if not ortho <= ROTATION_TOL:
             self.fail(where, f"rotation is not orthonormal (max |R^T R - 1| = {ortho:.3g} > {ROTATION_TOL:g})")
-        det = float(np.linalg.det(R))
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cols
+        det = a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
         if abs(det - 1.0) > ROTATION_TOL:
             self.fail(where, f"rotation must have determinant +1 (a proper rotation), got {det:.9g}")
         return R
