@@ -397,3 +397,17 @@ def test_read_mille_rejects_sigma_not_positive(tmp_path):
         w.end()
     with pytest.raises(InputError, match="record 2: measurement 1 .*sigma must be > 0"):
         list(mille.read_mille(p))
+
+
+def test_config_built_in_python_is_checked_like_a_file(small):
+    _, geo, hits = small
+    for cfg, msg in [(AlignConfig(max_iterations="three"), "AlignConfig: convergence.max_iterations must be an integer"),
+                     (AlignConfig(min_hits=-1), "AlignConfig: cuts.min_hits must be a number >= 0"),
+                     (AlignConfig(gradient="exact"), "AlignConfig: solver.gradient must be one of"),
+                     (AlignConfig(fit=FitOptions(momentum=float("nan"))), "AlignConfig: fit.momentum must be a number > 0, got number nan")]:
+        with pytest.raises(InputError, match=msg):
+            align(geo, hits, dofs=["Tx"], config=cfg)
+    with pytest.raises(InputError, match="iterations must be an integer"):
+        align(geo, hits, dofs=["Tx"], iterations="2")
+    # numpy integers are integers
+    AlignConfig(min_hits=np.int64(5), max_iterations=np.int32(2)).check()

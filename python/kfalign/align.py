@@ -191,6 +191,43 @@ class AlignConfig:
                 setattr(c.fit, k, tuple(x) if k == "seed_sigma" and x is not None else x)
         return c
 
+    def to_dict(self) -> dict:
+        """The config as the YAML document that from_dict reads (for checking one built in Python)."""
+        import dataclasses
+
+        d: dict = {}
+        if self.dofs is not None:
+            d["dofs"] = self.dofs
+        if self.alignables is not None:
+            d["alignables"] = [{"name": a.name, "modules": a.modules, "dofs": a.dofs, "frame": a.frame}
+                               if isinstance(a, Alignable) else a for a in self.alignables]
+        d["constraints"] = {"fix": self.fix, "lagrange": self.lagrange, "survey": self.survey}
+        d["cuts"] = {"track_chi2_ndf": self.max_chi2_ndf, "track_chi2_ndf_ceiling": self.chi2_ndf_ceiling,
+                     "min_hits": self.min_hits}
+        d["convergence"] = {k: getattr(self, k) for k in ("max_iterations", "delta_chi2_per_dof", "max_mode_chi2",
+                                                          "max_step_sigma", "accelerate")}
+        d["solver"] = {"eigenvalue_cut": self.eigenvalue_cut, "precondition": self.precondition, "local": self.local,
+                       "sparse": self.sparse, "method": self.sparse_method, "gradient": self.gradient}
+        if isinstance(self.fit, FitOptions):
+            f = dataclasses.asdict(self.fit)
+            if isinstance(f.get("seed_sigma"), tuple):
+                f["seed_sigma"] = list(f["seed_sigma"])
+            d["fit"] = f
+        else:
+            d["fit"] = self.fit
+        if self.vertex is not None:
+            v = self.vertex
+            d["vertex"] = (dataclasses.asdict(v) if isinstance(v, VertexOptions) else v)
+            if isinstance(d["vertex"], dict):
+                d["vertex"] = {k: x for k, x in d["vertex"].items() if x is not None}
+        return d
+
+    def check(self, src: str = "AlignConfig") -> None:
+        """Check a config built in Python as a YAML one is checked (kfalign.schema): InputError naming the key."""
+        from .schema import check_config
+
+        check_config(self.to_dict(), src)
+
     @classmethod
     def from_yaml(cls, path) -> "AlignConfig":
         """Read and validate a config file: YAML (kfalign's loader: YAML 1.2 numbers, so 1e-3
@@ -267,9 +304,9 @@ class AlignResult:
                           "chi2": pa.array(v["vertex_chi2"]), "ndf": pa.array(v["vertex_ndf"], pa.int32()),
                           "ntracks": pa.array(v["vertex_ntracks"], pa.int32()),
                           "x": pa.array(pos[:, 0]), "y": pa.array(pos[:, 1]), "z": pa.array(pos[:, 2])})
-            tmp = str(path) + f".vertices.parquet.tmp{os.getpid()}"
-            pq.write_table(t, tmp)
-            os.replace(tmp, str(path) + ".vertices.parquet")
+            from .io import _atomic_write
+
+            _atomic_write(str(path) + ".vertices.parquet", lambda f: pq.write_table(t, f))
 
     def aligned_geometry(self) -> Geometry:
         return moves.apply_deltas(self.nominal, self.deltas, frames=self.frames)
@@ -314,12 +351,12 @@ def _sidecar_path(path) -> str:
 
 
 def _write_sidecar(path, history, converged, eigen=None, fixed_low_hits=(), last_step=None) -> None:
-    tmp = _sidecar_path(path) + f".tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump({"history": history, "converged": converged, "eigen": eigen or {},
-                   **({"last_step": _step_record(last_step)} if last_step is not None else {}),
-                   "fixed_low_hits": list(fixed_low_hits)}, f, indent=1, default=float)
-    os.replace(tmp, _sidecar_path(path))
+    from .io import _atomic_write
+
+    text = json.dumps({"history": history, "converged": converged, "eigen": eigen or {},
+                       **({"last_step": _step_record(last_step)} if last_step is not None else {}),
+                       "fixed_low_hits": list(fixed_low_hits)}, indent=1, default=float)
+    _atomic_write(_sidecar_path(path), lambda f: f.write(text.encode("utf-8")))
 
 
 def _alignables(geometry: Geometry, config: AlignConfig) -> list:
@@ -715,7 +752,10 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     if dofs is not None:
         config.dofs = _dof_list(dofs, "dofs")
     if iterations is not None:
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
+            raise InputError(f"iterations must be an integer >= 1, got {iterations!r}")
         config.max_iterations = int(iterations)
+    config.check()
     log = log or (lambda s: None)
     nominal = geometry
     alignables, geo_al, names, fix, frames, deltas = setup_run(geometry, config, start)

@@ -754,12 +754,16 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     from . import solve as solver
     from .fit import build_detector
 
+    from .outputs import check_dir_writable
+
     log = log or (lambda s: None)
     path = os.fspath(path)
     _binary_name_ok(path)
+    check_dir_writable(path, "out")
     config = copy.deepcopy(config) if config is not None else A.AlignConfig()
     if dofs is not None:
         config.dofs = A._dof_list(dofs, "dofs")
+    config.check()
     notes = []
     vo = config.vertex
     vkw = {}

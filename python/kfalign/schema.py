@@ -54,6 +54,18 @@ def _number_from_text(x):
     return x
 
 
+def _plain_int(x):
+    """numpy integers are integers (the API's callers pass them); nothing else is converted."""
+    try:
+        import numpy as np
+
+        if isinstance(x, np.integer):
+            return int(x)
+    except ImportError:  # pragma: no cover
+        pass
+    return x
+
+
 def _one_or_list(x):
     """One name where a list of names is expected -> a list of that name (not its letters)."""
     return [x] if isinstance(x, str) else x
@@ -69,6 +81,7 @@ def _true_is_empty(x):
     return {} if x is True else x
 
 
+Int = Annotated[StrictInt, BeforeValidator(_plain_int)]
 Num = Annotated[float, BeforeValidator(_number_from_text), Field(allow_inf_nan=False)]
 PosNum = Annotated[float, BeforeValidator(_number_from_text), Field(gt=0, allow_inf_nan=False)]
 NonNegNum = Annotated[float, BeforeValidator(_number_from_text), Field(ge=0, allow_inf_nan=False)]
@@ -85,7 +98,7 @@ class _Model(BaseModel):
 
 class AlignableSchema(_Model):
     name: Annotated[StrictStr, Field(min_length=1)]
-    modules: Annotated[list[Annotated[StrictInt, Field(ge=-(2**31), le=_INT32_MAX)]], Field(min_length=1)]
+    modules: Annotated[list[Annotated[Int, Field(ge=-(2**31), le=_INT32_MAX)]], Field(min_length=1)]
     dofs: DofList = list(DOFS)
     frame: Literal["local", "global"] = "local"
 
@@ -114,11 +127,11 @@ class ConstraintsSchema(_Model):
 class CutsSchema(_Model):
     track_chi2_ndf: Optional[PosNum] = None
     track_chi2_ndf_ceiling: PosNum = 1.0e4
-    min_hits: Annotated[StrictInt, Field(ge=0)] = 10
+    min_hits: Annotated[Int, Field(ge=0)] = 10
 
 
 class ConvergenceSchema(_Model):
-    max_iterations: Annotated[StrictInt, Field(ge=1, le=100_000)] = 10
+    max_iterations: Annotated[Int, Field(ge=1, le=100_000)] = 10
     delta_chi2_per_dof: NonNegNum = 4.0
     max_mode_chi2: NonNegNum = 1.0
     max_step_sigma: NonNegNum = 1.0
@@ -137,11 +150,11 @@ class SolverSchema(_Model):
 class FitSchema(_Model):
     momentum: PosNum = 10.0
     mass: NonNegNum = 0.13957
-    max_iterations: Annotated[StrictInt, Field(ge=1, le=10_000)] = 10
+    max_iterations: Annotated[Int, Field(ge=1, le=10_000)] = 10
     tol_chi2: PosNum = 1e-3
     seed_sigma: Optional[Annotated[list[PosNum], Field(min_length=3, max_length=3)]] = None
     material: StrictBool = True
-    max_hits_per_track: Annotated[StrictInt, Field(ge=1, le=100_000)] = 1000
+    max_hits_per_track: Annotated[Int, Field(ge=1, le=100_000)] = 1000
 
 
 class BeamSpotSchema(_Model):
@@ -158,8 +171,8 @@ class MassSchema(_Model):
 
 class VertexSchema(_Model):
     max_chi2_ndf: PosNum = 10.0
-    min_tracks: Annotated[StrictInt, Field(ge=2)] = 2
-    max_tracks: Annotated[StrictInt, Field(ge=2)] = 15
+    min_tracks: Annotated[Int, Field(ge=2)] = 2
+    max_tracks: Annotated[Int, Field(ge=2)] = 15
     beam_spot: Optional[BeamSpotSchema] = None
     mass: Optional[MassSchema] = None
 
