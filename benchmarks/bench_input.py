@@ -32,14 +32,18 @@ def main():
     quick = "--quick" in sys.argv
     sizes = (1000, 10000) if quick else (5000, 10000, 20000, 100000)
     with tempfile.TemporaryDirectory() as d:
-        print(f"{'modules':>8s} {'read YAML s':>12s} {'setup_run s':>12s}")
+        print(f"{'modules':>8s} {'read YAML s':>12s} {'read JSON s':>12s} {'setup_run s':>12s}")
         for n in sizes:
             geo = S.telescope(n_planes=n)
-            path = os.path.join(d, f"g{n}.yaml")
-            write_geometry(geo, path)
-            t_read, g = timed(lambda: read_geometry(path))
+            times = []
+            for ext in ("yaml", "json"):
+                path = os.path.join(d, f"g{n}.{ext}")
+                write_geometry(geo, path)
+                t_read, g = timed(lambda: read_geometry(path))
+                times.append(t_read)
+                os.remove(path)
             t_setup, _ = timed(lambda: setup_run(g, AlignConfig()))
-            print(f"{n:8d} {t_read:12.2f} {t_setup:12.2f}")
+            print(f"{n:8d} {times[0]:12.2f} {times[1]:12.2f} {t_setup:12.2f}", flush=True)
     geo = S.telescope(n_planes=6)
     print(f"{'tracks':>8s} {'prepare s (every track has an unknown module)':>46s}")
     for nt in ((1000, 3000) if quick else (3000, 10000, 100000)):
@@ -49,7 +53,7 @@ def main():
         h = Hits(event=ev, track=np.zeros_like(ev), module=mod, u=np.zeros(len(ev)), v=np.zeros(len(ev)))
         t, prep = timed(lambda: prepare(geo, h, FitOptions()))
         assert all(b is not None and "not in the geometry" in b for b in prep.bad)
-        print(f"{nt:8d} {t:46.2f}")
+        print(f"{nt:8d} {t:46.2f}", flush=True)
 
 
 if __name__ == "__main__":

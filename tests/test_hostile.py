@@ -325,7 +325,7 @@ def test_threads_are_bounded(small, capsys):
         align(geo, hits, dofs=["Tx"], threads=-1)
 
 
-def test_garbage_tracks_are_not_aligned_and_the_reason_is_said(small):
+def test_garbage_tracks_are_not_aligned_and_the_reason_is_said(small, tmp_path):
     _, geo, hits = small
     c = hits.columns()
     rng = np.random.default_rng(1)
@@ -335,6 +335,8 @@ def test_garbage_tracks_are_not_aligned_and_the_reason_is_said(small):
         align(geo, Hits(**c), dofs=["Tx", "Ty"], iterations=1)
     msg = str(e.value)
     assert "nothing to align" in msg and "tracks: 300" in msg and "outlier (chi2/ndf above 1e+04)" in msg
+    with pytest.raises(InputError, match=r"nothing to align.*outlier \(chi2/ndf above 1e\+04\): 300"):
+        mille.write_mille(geo, Hits(**c), tmp_path / "mp2.bin", dofs=["Tx", "Ty"])
     # all tracks bad input: the message says so
     c = hits.columns()
     c["module"] = np.full(len(c["module"]), 99, np.int32)

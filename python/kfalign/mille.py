@@ -58,7 +58,7 @@ alignables of the geometry or the config). Fixed alignables (constraints.fix,
 or fewer than cuts.min_hits hits on accepted tracks, as in kfalign.align)
 have no labels and are left out of every file. Tracks: those kfalign.align
 accumulates (fit status ok, chi2/ndf at most cuts.track_chi2_ndf, default the
-adaptive max(10, 5 x median)); a track without alignment derivatives (all its
+adaptive max(10, 5 x median), at most cuts.track_chi2_ndf_ceiling); a track without alignment derivatives (all its
 planes fixed) writes no record.
 
 The vertex record (config ``vertex:``, or ``--vertex-constraint``). The tracks of
@@ -781,7 +781,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     if config.max_chi2_ndf is not None:
         cut = float(config.max_chi2_ndf)
     else:
-        cut = max(10.0, 5.0 * backend.median_chi2_ndf(cur))
+        cut = min(max(10.0, 5.0 * backend.median_chi2_ndf(cur)), float(config.chi2_ndf_ceiling))
     fixed = set(fix)
     fixed_low_hits: list = []
     det = build_detector(cur)
@@ -887,7 +887,12 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         raise InputError("nothing to align: every alignable is fixed or has no free dofs")
     try:
         hits_al, status, stats, vstatus = one_pass(params)
-        low_params = A.fix_low_hits(alignables, names, hits_al, params, fixed, fixed_low_hits, config.min_hits, log)
+        try:
+            low_params = A.fix_low_hits(alignables, names, hits_al, params, fixed, fixed_low_hits, config.min_hits,
+                                        log)
+        except InputError as e:  # say why: what became of the tracks
+            st = np.repeat(np.arange(len(status)), status)
+            raise InputError(f"{e}; {A.track_outcomes(st, backend.n_bad_input, cut)}") from None
         if low_params is not None:
             params = low_params
             hits_al, status, stats, vstatus = one_pass(params)

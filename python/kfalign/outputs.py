@@ -16,6 +16,7 @@ Every file is then written atomically (a temporary file in the same folder, then
 from __future__ import annotations
 
 import os
+import re
 import secrets
 from typing import Iterable, Optional
 
@@ -121,13 +122,23 @@ def check_dir_writable(path: str, role: str) -> None:
         pass
 
 
+_FORMAT_RE = re.compile(rb'^\s*\{\s*"format"\s*:\s*"alignment-constants/1"')
+
+
 def _is_constants(path: str) -> bool:
+    """kfalign writes the format key first: its files are recognised from their first bytes
+    (a covariance may make them gigabytes); other files are parsed if they are small."""
     import json
 
     try:
         with open(path, "rb") as f:
-            head = f.read(1 << 20)
-        doc = json.loads(head.decode("utf-8"))
+            head = f.read(4096)
+            if _FORMAT_RE.match(head):
+                return True
+            if os.path.getsize(path) > (64 << 20):
+                return False
+            f.seek(0)
+            doc = json.loads(f.read().decode("utf-8"))
     except (OSError, ValueError, UnicodeDecodeError):
         return False
     return isinstance(doc, dict) and doc.get("format") == "alignment-constants/1"

@@ -16,6 +16,7 @@ Booleans must be ``true`` or ``false``. A key that expects a list of names
 from __future__ import annotations
 
 import math
+import re
 from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import (
@@ -275,7 +276,15 @@ def _message(src: str, e: ValidationError, known: Optional[dict] = None) -> str:
         return f"{src}: {key}: missing required key"
     more = len({_path(x["loc"]) for x in errs}) - 1
     tail = f" (and {more} more problem{'s' if more > 1 else ''})" if more > 0 else ""
-    return f"{src}: {key} {what}, got {_got(first['input'])}{tail}"
+    hint = next((h for pat, h in _HINTS if re.fullmatch(pat, key)), "")
+    return f"{src}: {key} {what}, got {_got(first['input'])}{tail}{hint}"
+
+
+# working examples, for the entries whose syntax is easy to get wrong
+_HINTS = [(r"constraints\.lagrange\[\d+\]",
+           "; e.g. constraints: {lagrange: [{alignables: all, modes: [Tx, Ty]}]}"),
+          (r"constraints\.survey\[\d+\]",
+           "; e.g. constraints: {survey: [{alignables: [mod00], dofs: [Tx, Ty], value: 0.0, sigma: 0.01}]}")]
 
 
 def _known(model) -> dict:
