@@ -340,7 +340,7 @@ def test_garbage_tracks_are_not_aligned_and_the_reason_is_said(small, tmp_path):
     # all tracks bad input: the message says so
     c = hits.columns()
     c["module"] = np.full(len(c["module"]), 99, np.int32)
-    with pytest.raises(InputError, match="bad input: 300"):
+    with pytest.raises(InputError, match="bad input: 300; the first bad input: .*module 99 is not in the geometry"):
         align(geo, Hits(**c), dofs=["Tx", "Ty"], iterations=1)
 
 

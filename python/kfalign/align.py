@@ -472,6 +472,7 @@ class LocalBackend:
         off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
         self.hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
         self.n_bad_input = int((~good).sum())
+        self.first_bad = next((b for b in prep.bad if b is not None), None)
         self.threads = int(threads or 0)
         self.core_kw = options.core_kwargs()
         self.vertex_kw = {} if vertex is None else {"groups": self.groups, **vertex.core_kwargs(geometry)}
@@ -816,7 +817,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits,
                                       config.min_hits, log)
         except InputError as e:  # say why: what became of the tracks
-            raise InputError(f"{e}; {track_outcomes(acc['track_status'], n_bad_input, cut)}") from None
+            first = getattr(backend, "first_bad", None)
+            raise InputError(f"{e}; {track_outcomes(acc['track_status'], n_bad_input, cut)}"
+                             + (f"; the first bad input: {first}" if first else "")) from None
         if low_params is not None:
             params = low_params
             spec = _spec_arrays(cur, alignables, frames, params)
