@@ -100,6 +100,32 @@ def test_fuzz_geometry_yaml_text(tmp_path_factory, text):
     result_or_input_error(read_geometry, p)
 
 
+def _dump(doc, flow):
+    import yaml
+
+    try:
+        return yaml.safe_dump(doc, default_flow_style=flow, allow_unicode=True)
+    except yaml.YAMLError:
+        return "x"
+
+
+@FAST
+@given(text=st.one_of(st.text(max_size=200), st.builds(_dump, _json, st.booleans()),
+                      st.sampled_from(["a: 1e-3\nb: [0x1f, 0o17, -2_000, .inf, yes, ~, '3']\n", "a: &x 1\nb: *x\n",
+                                       "a: 1\na: 2\n", "<<: {a: 1}\n", "a: !!str 1\n", "a: 1\n---\nb: 2\n"])))
+def test_fuzz_fast_yaml_is_the_full_loader(text):
+    """The event-built reading of plain YAML (kfalign.io._fast_yaml) gives what the full loader gives."""
+    import yaml
+
+    from kfalign import io as kio
+
+    try:
+        fast = kio._fast_yaml(text)
+    except (kio._NotPlain, yaml.YAMLError, TypeError, ValueError, RecursionError):
+        return  # read by the full loader instead
+    assert repr(fast) == repr(yaml.load(text, Loader=kio._Loader))
+
+
 @FAST
 @given(text=st.one_of(st.text(max_size=200), st.binary(max_size=200).map(lambda b: b.decode("latin-1"))))
 def test_fuzz_config_yaml_text(tmp_path_factory, text):

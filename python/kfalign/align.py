@@ -22,6 +22,7 @@ from .fit import FitOptions, build_detector, prepare
 from .geometry import DOFS, Alignable, Geometry
 from .io import Hits, read_constants, write_constants, write_geometry
 from .outputs import check_threads
+from .schema import GRADIENTS, SPARSE_METHODS  # noqa: F401  (solver: gradient, method: the values they take)
 from . import moves
 from . import solve as solver
 
@@ -42,17 +43,9 @@ class VertexOptions:
     mass: Optional[dict] = None  # {mother: M, daughters: [m1, m2]}: mass constraint (needs a field)
 
     @classmethod
-    def from_dict(cls, d, src="vertex") -> "VertexOptions":
-        if d is True:
-            return cls()
-        if not isinstance(d, dict):
-            raise InputError(f"{src}: must be a mapping (or true)")
-        bad = set(d) - {"max_chi2_ndf", "min_tracks", "max_tracks", "beam_spot", "mass"}
-        if bad:
-            raise InputError(f"{src}: unknown key(s) {sorted(bad)}")
-        v = cls(**d)
-        v.validate(src)
-        return v
+    def from_dict(cls, d, src="config") -> "VertexOptions":
+        """The ``vertex:`` section of a config (a mapping, or true), checked by the config's schema."""
+        return AlignConfig.from_dict({"vertex": d}, src).vertex
 
     def validate(self, src="vertex") -> None:
         if not (self.max_chi2_ndf > 0):
@@ -90,13 +83,8 @@ class VertexOptions:
 
 
 SPARSE_ABOVE = 4000
-# the sparse solvers of solve_sparse (solver: method:)
-SPARSE_METHODS = ("ldlt", "direct", "minres")
 
 VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
-
-
-GRADIENTS = ("marginal", "profile", "fixed")
 
 
 @dataclass

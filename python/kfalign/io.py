@@ -371,7 +371,98 @@ def _parse_json(src: str, text: str):
         raise InputError(f"{src}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
 
 
+class _NotPlain(Exception):
+    """The document needs the full loader (tags, anchors, merge keys, duplicate keys, ...)."""
+
+
+_FLOAT_TAG, _INT_TAG, _BOOL_TAG, _NULL_TAG, _STR_TAG = (
+    "tag:yaml.org,2002:float", "tag:yaml.org,2002:int", "tag:yaml.org,2002:bool", "tag:yaml.org,2002:null",
+    "tag:yaml.org,2002:str")
+
+
+def _plain_scalar(loader, value: str):
+    tag = loader.resolve(yaml.ScalarNode, value, (True, False))
+    if tag == _STR_TAG:
+        return value
+    if tag == _INT_TAG:
+        s = value.replace("_", "")
+        sign = -1 if s.startswith("-") else 1
+        s = s.lstrip("+-")
+        if s.startswith("0x"):
+            return sign * int(s[2:], 16)
+        if s.startswith("0o"):
+            return sign * int(s[2:], 8)
+        return sign * int(s, 10)
+    if tag == _FLOAT_TAG:
+        s = value.replace("_", "").lower()
+        if s.lstrip("+-") == ".inf":
+            return -math.inf if s.startswith("-") else math.inf
+        if s == ".nan":
+            return math.nan
+        return float(s)
+    if tag == _BOOL_TAG:
+        return value.lower() == "true"
+    if tag == _NULL_TAG:
+        return None
+    raise _NotPlain(tag)  # timestamps, merge keys, ...
+
+
+def _fast_yaml(text: str):
+    """The document from libyaml's events, built here without the node graph and the
+    constructor's per-node machinery (several times faster on a large geometry). Only plain
+    documents: anything else (tags, anchors and aliases, merge keys, duplicate keys, several
+    documents) raises _NotPlain and goes to the full loader, which gives the same value (a
+    fuzz test compares them) or the error with its line and column."""
+    loader = _Loader("")
+    stack = []  # [container, pending key or _NO_KEY]
+    root, done = None, False
+    no_key = _NotPlain  # a sentinel
+    for ev in yaml.parse(text, Loader=_Loader):
+        t = type(ev)
+        if t is yaml.ScalarEvent:
+            if ev.anchor is not None or ev.tag not in (None, "!"):
+                raise _NotPlain("tag or anchor")
+            val = _plain_scalar(loader, ev.value) if ev.implicit[0] and ev.tag is None else ev.value
+        elif t is yaml.MappingStartEvent or t is yaml.SequenceStartEvent:
+            if ev.anchor is not None or ev.tag is not None:
+                raise _NotPlain("tag or anchor")
+            stack.append([{} if t is yaml.MappingStartEvent else [], no_key])
+            continue
+        elif t is yaml.MappingEndEvent or t is yaml.SequenceEndEvent:
+            val = stack.pop()[0]
+        elif t is yaml.AliasEvent:
+            raise _NotPlain("alias")
+        elif t is yaml.DocumentStartEvent:
+            if done:
+                raise _NotPlain("several documents")
+            continue
+        elif t is yaml.DocumentEndEvent:
+            done = True
+            continue
+        else:  # stream start / end
+            continue
+        if not stack:
+            root = val
+            continue
+        top = stack[-1]
+        c = top[0]
+        if type(c) is list:
+            c.append(val)
+        elif top[1] is no_key:
+            if isinstance(val, (dict, list)) or val in c or val == "<<":
+                raise _NotPlain("complex, duplicate or merge key")
+            top[1] = val
+        else:
+            c[top[1]] = val
+            top[1] = no_key
+    return root
+
+
 def _parse_yaml(src: str, text: str):
+    try:
+        return _fast_yaml(text)
+    except (_NotPlain, yaml.YAMLError, TypeError, ValueError, RecursionError):
+        pass  # the full loader: the same value, or the error with its position
     try:
         return yaml.load(text, Loader=_Loader)
     except yaml.MarkedYAMLError as e:

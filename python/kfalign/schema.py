@@ -339,6 +339,3 @@ def check_constraints(cons, src: str) -> ConstraintsSchema:
     except (TypeError, ValueError, RecursionError) as e:
         raise InputError(f"{src}: not a valid constraints mapping ({type(e).__name__}: {e})") from None
 
-
-def finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
