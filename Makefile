@@ -9,7 +9,7 @@ DEPS := $(VENV)/.deps-stamp
 EXT := $(VENV)/.ext-stamp
 RUST_SRC := $(shell find src -name '*.rs') Cargo.toml pyproject.toml
 
-.PHONY: test demo demo-ops bench bench-large build rust-test py-test clean
+.PHONY: test demo demo-ops bench bench-large build rust-test py-test fuzz clean
 
 $(VPY):
 	$(PYTHON) -m venv $(VENV)
@@ -17,7 +17,7 @@ $(VPY):
 $(DEPS): $(VPY) pyproject.toml
 	@echo "make: installing the Python dependencies into $(VENV) (pip; a minute or two the first time)"
 	$(VPY) -m pip install -q --upgrade pip
-	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML tqdm matplotlib pytest pykalman scipy \
+	$(VPY) -m pip install -q "maturin>=1.9.4,<2" numpy pyarrow PyYAML "pydantic>=2,<3" tqdm matplotlib pytest "hypothesis>=6.80" pykalman scipy \
 		dask distributed uproot awkward "SQLAlchemy>=2,<3" "psycopg[binary]>=3.1"
 	touch $(DEPS)
 
@@ -39,6 +39,13 @@ py-test: build
 	$(VPY) -m pytest -q
 
 test: build rust-test py-test
+
+# Fuzzing, the long run: the property-based tests of tests/test_fuzz.py (readers, config, API,
+# CLI) with 2000 examples per target (make test runs them with 25, in seconds).
+# FUZZ_EXAMPLES=N sets the count.
+fuzz: build
+	KFALIGN_FUZZ=long $(if $(FUZZ_EXAMPLES),KFALIGN_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES)) \
+		$(VPY) -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
 
 # The VELO alignment demo: simulate, misalign, align without and with vertices, report.
 # DEMO_ARGS passes options on, e.g. make demo DEMO_ARGS="--tracks 20000" (python -m kfalign.demo --help).

@@ -22,6 +22,8 @@ from .errors import InputError
 from .fit import FitOptions, _core, build_detector, prepare, track_batch
 from .geometry import DOFS, Alignable, Geometry
 from .io import Hits, read_constants, write_constants, write_geometry
+from .outputs import check_threads
+from .schema import GRADIENTS, SPARSE_METHODS  # noqa: F401  (solver: gradient, method: the values they take)
 from . import moves
 from . import solve as solver
 
@@ -42,17 +44,9 @@ class VertexOptions:
     mass: Optional[dict] = None  # {mother: M, daughters: [m1, m2]}: mass constraint (needs a field)
 
     @classmethod
-    def from_dict(cls, d, src="vertex") -> "VertexOptions":
-        if d is True:
-            return cls()
-        if not isinstance(d, dict):
-            raise InputError(f"{src}: must be a mapping (or true)")
-        bad = set(d) - {"max_chi2_ndf", "min_tracks", "max_tracks", "beam_spot", "mass"}
-        if bad:
-            raise InputError(f"{src}: unknown key(s) {sorted(bad)}")
-        v = cls(**d)
-        v.validate(src)
-        return v
+    def from_dict(cls, d, src="config") -> "VertexOptions":
+        """The ``vertex:`` section of a config (a mapping, or true), checked by the config's schema."""
+        return AlignConfig.from_dict({"vertex": d}, src).vertex
 
     def validate(self, src="vertex") -> None:
         if not (self.max_chi2_ndf > 0):
@@ -91,13 +85,8 @@ class VertexOptions:
 
 
 SPARSE_ABOVE = 4000
-# the sparse solvers of solve_sparse (solver: method:)
-SPARSE_METHODS = ("ldlt", "direct", "minres")
 
 VERTEX_STATUS = list(_core().VERTEX_OUTCOMES)
-
-
-GRADIENTS = ("marginal", "profile", "fixed")
 
 
 @dataclass
@@ -123,6 +112,8 @@ class AlignConfig:
     # chi2/ndf of the previous iteration's tracks) so that a grossly misaligned start keeps its tracks
     max_chi2_ndf: Optional[float] = None
     min_hits: int = 10  # alignables with fewer hits are fixed (and reported)
+    # the adaptive cut never accepts a track above this chi2/ndf (a garbage table whose median is huge)
+    chi2_ndf_ceiling: float = 1.0e4
     eigenvalue_cut: Optional[float] = None
     precondition: bool = True
     local: bool = False  # block-diagonal second derivatives (the 'local' method), for comparison only
@@ -142,80 +133,105 @@ class AlignConfig:
 
     @classmethod
     def from_dict(cls, d: dict, src: str = "config") -> "AlignConfig":
-        if not isinstance(d, dict):
-            raise InputError(f"{src}: the top level must be a mapping")
-        unknown = set(d) - set(cls.KEYS)
-        if unknown:
-            raise InputError(f"{src}: unknown key(s) {sorted(unknown)}; known: {list(cls.KEYS)}")
+        """The config from a YAML/JSON document, validated as a whole first (kfalign.schema:
+        every key has a type and a range; errors name ``src`` and the key)."""
+        from .schema import check_config
+
+        s = check_config(d, src)
+        d = d or {}
         c = cls()
-        if "dofs" in d:
-            c.dofs = _dof_list(d["dofs"], f"{src}: dofs")
-        if "alignables" in d:
-            c.alignables = []
-            for i, a in enumerate(d["alignables"] or []):
-                if not isinstance(a, dict) or "name" not in a or "modules" not in a:
-                    raise InputError(f"{src}: alignables[{i}] needs 'name' and 'modules'")
-                c.alignables.append(Alignable(name=str(a["name"]), modules=[int(m) for m in a["modules"]],
-                                              dofs=_dof_list(a.get("dofs", list(DOFS)), f"{src}: alignables[{i}].dofs"),
-                                              frame=str(a.get("frame", "local"))))
-        sections = {
-            "constraints": {"fix": "fix", "lagrange": "lagrange", "survey": "survey"},
-            "cuts": {"track_chi2_ndf": "max_chi2_ndf", "min_hits": "min_hits"},
-            "convergence": {"max_iterations": "max_iterations", "delta_chi2_per_dof": "delta_chi2_per_dof",
-                            "max_mode_chi2": "max_mode_chi2", "max_step_sigma": "max_step_sigma",
-                            "accelerate": "accelerate"},
-            "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local",
-                       "sparse": "sparse", "method": "sparse_method", "gradient": "gradient"},
-        }
-        for sec, keys in sections.items():
-            sub = d.get(sec) or {}
-            if not isinstance(sub, dict):
-                raise InputError(f"{src}: {sec} must be a mapping")
-            bad = set(sub) - set(keys)
-            if bad:
-                raise InputError(f"{src}: unknown key(s) {sorted(bad)} in {sec}; known: {sorted(keys)}")
-            for k, attr in keys.items():
-                if k in sub:
-                    setattr(c, attr, sub[k])
-        if d.get("vertex") is not None:
-            c.vertex = VertexOptions.from_dict(d["vertex"], f"{src}: vertex")
-        fit = d.get("fit") or {}
-        for k, v in fit.items():
-            if not hasattr(c.fit, k):
-                raise InputError(f"{src}: unknown key {k!r} in fit")
-            setattr(c.fit, k, v)
-        if int(c.max_iterations) < 1:
-            raise InputError(f"{src}: convergence.max_iterations must be >= 1")
-        if not isinstance(c.accelerate, bool):
-            raise InputError(f"{src}: convergence.accelerate must be true or false, got {c.accelerate!r}")
-        for key, attr in (("max_step_sigma", "max_step_sigma"), ("max_mode_chi2", "max_mode_chi2")):
-            v = getattr(c, attr)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
-                raise InputError(f"{src}: convergence.{key} must be a number >= 0, got {v!r}")
-        if c.gradient not in GRADIENTS:
-            raise InputError(f"{src}: solver.gradient must be one of {', '.join(GRADIENTS)}, got {c.gradient!r}")
-        if c.sparse_method not in SPARSE_METHODS:
-            raise InputError(f"{src}: solver.method must be one of {', '.join(SPARSE_METHODS)}, "
-                             f"got {c.sparse_method!r}")
+        if s.dofs is not None:
+            c.dofs = _dof_list(s.dofs, f"{src}: dofs")
+        if s.alignables is not None:
+            c.alignables = [Alignable(name=a.name, modules=list(a.modules), dofs=_dof_list(a.dofs, f"{src}: alignables[{i}].dofs"),
+                                      frame=a.frame) for i, a in enumerate(s.alignables)]
+            seen: dict = {}
+            for i, a in enumerate(c.alignables):
+                if a.name in seen:
+                    raise InputError(f"{src}: alignables[{i}]: duplicate alignable name {a.name!r}, "
+                                     f"also alignables[{seen[a.name]}]")
+                seen[a.name] = i
+        raw_cons = d.get("constraints") or {}
+        if s.constraints is not None:
+            if s.constraints.fix is not None:
+                c.fix = list(s.constraints.fix)
+            # the validated specs as written (their text names the constraints in the outputs)
+            c.lagrange = list(raw_cons.get("lagrange") or [])
+            c.survey = list(raw_cons.get("survey") or [])
+        if s.cuts is not None:
+            c.max_chi2_ndf = s.cuts.track_chi2_ndf
+            c.min_hits = s.cuts.min_hits
+            c.chi2_ndf_ceiling = s.cuts.track_chi2_ndf_ceiling
+        if s.convergence is not None:
+            for k in ("max_iterations", "delta_chi2_per_dof", "max_mode_chi2", "max_step_sigma", "accelerate"):
+                setattr(c, k, getattr(s.convergence, k))
+        if s.solver is not None:
+            for k, attr in (("eigenvalue_cut", "eigenvalue_cut"), ("precondition", "precondition"),
+                            ("local", "local"), ("sparse", "sparse"), ("method", "sparse_method"),
+                            ("gradient", "gradient")):
+                setattr(c, attr, getattr(s.solver, k))
+        if s.vertex is not None:
+            v = s.vertex
+            c.vertex = VertexOptions(max_chi2_ndf=v.max_chi2_ndf, min_tracks=v.min_tracks, max_tracks=v.max_tracks,
+                                     beam_spot=None if v.beam_spot is None else v.beam_spot.model_dump(),
+                                     mass=None if v.mass is None else v.mass.model_dump())
+        if s.fit is not None:
+            for k in s.fit.model_fields_set:
+                x = getattr(s.fit, k)
+                setattr(c.fit, k, tuple(x) if k == "seed_sigma" and x is not None else x)
         return c
+
+    def to_dict(self) -> dict:
+        """The config as the YAML document that from_dict reads (for checking one built in Python)."""
+        import dataclasses
+
+        d: dict = {}
+        if self.dofs is not None:
+            d["dofs"] = self.dofs
+        if self.alignables is not None:
+            d["alignables"] = [{"name": a.name, "modules": a.modules, "dofs": a.dofs, "frame": a.frame}
+                               if isinstance(a, Alignable) else a for a in self.alignables]
+        d["constraints"] = {"fix": self.fix, "lagrange": self.lagrange, "survey": self.survey}
+        d["cuts"] = {"track_chi2_ndf": self.max_chi2_ndf, "track_chi2_ndf_ceiling": self.chi2_ndf_ceiling,
+                     "min_hits": self.min_hits}
+        d["convergence"] = {k: getattr(self, k) for k in ("max_iterations", "delta_chi2_per_dof", "max_mode_chi2",
+                                                          "max_step_sigma", "accelerate")}
+        d["solver"] = {"eigenvalue_cut": self.eigenvalue_cut, "precondition": self.precondition, "local": self.local,
+                       "sparse": self.sparse, "method": self.sparse_method, "gradient": self.gradient}
+        if isinstance(self.fit, FitOptions):
+            f = dataclasses.asdict(self.fit)
+            if isinstance(f.get("seed_sigma"), tuple):
+                f["seed_sigma"] = list(f["seed_sigma"])
+            d["fit"] = f
+        else:
+            d["fit"] = self.fit
+        if self.vertex is not None:
+            v = self.vertex
+            d["vertex"] = (dataclasses.asdict(v) if isinstance(v, VertexOptions) else v)
+            if isinstance(d["vertex"], dict):
+                d["vertex"] = {k: x for k, x in d["vertex"].items() if x is not None}
+        return d
+
+    def check(self, src: str = "AlignConfig") -> None:
+        """Check a config built in Python as a YAML one is checked (kfalign.schema): InputError naming the key."""
+        from .schema import check_config
+
+        check_config(self.to_dict(), src)
 
     @classmethod
     def from_yaml(cls, path) -> "AlignConfig":
-        import yaml
+        """Read and validate a config file: YAML (kfalign's loader: YAML 1.2 numbers, so 1e-3
+        is a number; duplicate keys refused) or JSON for .json."""
+        from .io import _load_document
 
-        try:
-            with open(path) as f:
-                d = yaml.safe_load(f)
-        except OSError as e:
-            raise InputError(f"{path}: cannot read: {e.strerror}") from None
-        except yaml.YAMLError as e:
-            raise InputError(f"{path}: malformed YAML: {e}") from None
-        return cls.from_dict(d or {}, str(path))
+        return cls.from_dict(_load_document(path) or {}, str(path))
 
 
 def _dof_list(x, where: str) -> list:
     if isinstance(x, str):
         x = [s.strip() for s in x.split(",") if s.strip()]
+    if not isinstance(x, (list, tuple)):
+        raise InputError(f"{where}: must be a list of dofs ({', '.join(DOFS)}), got {x!r}")
     bad = [s for s in x if s not in DOFS]
     if bad:
         raise InputError(f"{where}: unknown dof(s) {bad}; known: {list(DOFS)}")
@@ -278,9 +294,9 @@ class AlignResult:
                           "chi2": pa.array(v["vertex_chi2"]), "ndf": pa.array(v["vertex_ndf"], pa.int32()),
                           "ntracks": pa.array(v["vertex_ntracks"], pa.int32()),
                           "x": pa.array(pos[:, 0]), "y": pa.array(pos[:, 1]), "z": pa.array(pos[:, 2])})
-            tmp = str(path) + f".vertices.parquet.tmp{os.getpid()}"
-            pq.write_table(t, tmp)
-            os.replace(tmp, str(path) + ".vertices.parquet")
+            from .io import _atomic_write
+
+            _atomic_write(str(path) + ".vertices.parquet", lambda f: pq.write_table(t, f))
 
     def aligned_geometry(self) -> Geometry:
         return moves.apply_deltas(self.nominal, self.deltas, frames=self.frames)
@@ -325,16 +341,18 @@ def _sidecar_path(path) -> str:
 
 
 def _write_sidecar(path, history, converged, eigen=None, fixed_low_hits=(), last_step=None) -> None:
-    tmp = _sidecar_path(path) + f".tmp{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump({"history": history, "converged": converged, "eigen": eigen or {},
-                   **({"last_step": _step_record(last_step)} if last_step is not None else {}),
-                   "fixed_low_hits": list(fixed_low_hits)}, f, indent=1, default=float)
-    os.replace(tmp, _sidecar_path(path))
+    from .io import _atomic_write
+
+    text = json.dumps({"history": history, "converged": converged, "eigen": eigen or {},
+                       **({"last_step": _step_record(last_step)} if last_step is not None else {}),
+                       "fixed_low_hits": list(fixed_low_hits)}, indent=1, default=float)
+    _atomic_write(_sidecar_path(path), lambda f: f.write(text.encode("utf-8")))
 
 
 def _alignables(geometry: Geometry, config: AlignConfig) -> list:
-    als = copy.deepcopy(config.alignables if config.alignables is not None else geometry.alignables)
+    # copies (the run restricts their dofs); explicit: deepcopy costs ~100 us per alignable
+    als = [Alignable(name=a.name, modules=list(a.modules), dofs=list(a.dofs), frame=a.frame)
+           for a in (config.alignables if config.alignables is not None else geometry.alignables)]
     ids = {m.id for m in geometry.modules}
     owner = {}
     for a in als:
@@ -448,6 +466,7 @@ class LocalBackend:  # implements kfalign.backend.Backend
         # the batch is built once and fitted in every iteration
         self.batch = track_batch(*self.hit_args)
         self.n_bad_input = int((~good).sum())
+        self.first_bad = next((b for b in prep.bad if b is not None), None)
         self.threads = int(threads or 0)
         self.core_kw = options.core_kwargs()
         self.vertex_kw = {} if vertex is None else {"groups": self.groups,
@@ -490,6 +509,54 @@ def _accelerated_step(sol, params, prev, enabled: bool, linear_sigma: float = 3.
     if not np.all(np.isfinite(cand)) or norm(cand) > max_factor * max(norm(f), 1e-300):
         return f, False
     return cand, True
+
+
+def track_outcomes(status, n_bad_input: int = 0, cut: Optional[float] = None) -> str:
+    """'tracks: N; ok: a, outlier (chi2/ndf above C): b, ...': the real reason a fit gave nothing."""
+    st = np.asarray(status, np.int64)
+    counts = {TRACK_STATUS[k]: int(c) for k, c in enumerate(np.bincount(st, minlength=len(TRACK_STATUS))) if c}
+    if "outlier" in counts and cut is not None:
+        counts[f"outlier (chi2/ndf above {cut:.4g})"] = counts.pop("outlier")
+    if n_bad_input:
+        counts["bad input"] = int(n_bad_input)
+    total = len(st) + int(n_bad_input)
+    return f"tracks: {total}" + ("; " + ", ".join(f"{k}: {v}" for k, v in counts.items()) if counts else "")
+
+
+def _read_sidecar(path: str) -> dict:
+    """The history sidecar of --resume; InputError (naming it) if it is not one."""
+    try:
+        with open(path) as f:
+            side = json.load(f)
+    except OSError as e:
+        raise InputError(f"{path}: cannot read the history sidecar: {e.strerror or e}") from None
+    except (ValueError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: corrupt history sidecar (not JSON: {e}); remove it to resume without "
+                         "the history, or start again without --resume") from None
+    if not isinstance(side, dict) or not isinstance(side.get("history", []), list) or \
+            not all(isinstance(h, dict) for h in side.get("history", [])):
+        raise InputError(f"{path}: corrupt history sidecar (expected a mapping with a list 'history' of "
+                         "iterations); remove it, or start again without --resume")
+    side.setdefault("history", [])
+    return side
+
+
+def _check_resume(out: str, prev: dict, geo_al: Geometry, names: list) -> None:
+    """--resume continues only the same problem: refuse constants of another geometry or alignables."""
+    from .digests import geometry_ref
+
+    ref = geometry_ref(geo_al)
+    g = prev.get("geometry")
+    if g is not None and g.get("digest") != ref["digest"]:
+        raise InputError(f"{out}: --resume: these constants belong to another geometry or set of alignables "
+                         f"({g.get('name')!r}, {g['digest'][:19]}...) than this run's ({ref['name']!r}, "
+                         f"{ref['digest'][:19]}...); give another --out, or drop --resume to start again")
+    have, want = set(prev["alignables"]), set(names)
+    if have != want:
+        extra, missing = sorted(have - want), sorted(want - have)
+        raise InputError(f"{out}: --resume: its alignables are not this run's (not in the run: "
+                         f"{extra[:5]}{'...' if len(extra) > 5 else ''}; missing: {missing[:5]}"
+                         f"{'...' if len(missing) > 5 else ''}); give another --out, or drop --resume")
 
 
 def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hits, log):
@@ -592,6 +659,51 @@ def vertex_groups(hits: Hits, prep, gidx: np.ndarray, vo: VertexOptions):
     return g, groups, notes
 
 
+def _first_duplicate(names):
+    seen = set()
+    for n in names:
+        if n in seen:
+            return n
+        seen.add(n)
+    return None
+
+
+def _as_names(x) -> list:
+    """A list of alignable names; one name (a string) is that name, not its letters."""
+    if x is None:
+        return []
+    if isinstance(x, str):
+        return [x]
+    out = list(x)
+    bad = [n for n in out if not isinstance(n, str)]
+    if bad:
+        raise InputError(f"constraints.fix: expected alignable names (strings), got {bad[0]!r}")
+    return out
+
+
+def _names(cons: dict) -> dict:
+    return {k: (_as_names(v) if k == "fix" else v) for k, v in cons.items()}
+
+
+def _check_constraint_specs(geometry: Geometry, geo_al: Geometry, config: "AlignConfig") -> None:
+    """Before any work: the constraints of the geometry and of the config are well typed
+    (kfalign.schema) and every alignable selection in them matches an alignable."""
+    from .schema import check_constraints
+
+    src = f"{geometry.source or 'geometry'}: constraints"
+    check_constraints(geometry.constraints or {}, src)
+    check_constraints({"lagrange": list(config.lagrange or []), "survey": list(config.survey or [])},
+                      "config: constraints")
+    geo_c = geometry.constraints or {}
+    for key in ("lagrange", "survey"):
+        for i, spec in enumerate(list(geo_c.get(key, []) or []) + list(getattr(config, key) or [])):
+            sel = spec.get("alignables", spec.get("alignable", "all")) if key == "survey" else spec.get("alignables", "all")
+            try:
+                moves.select_alignables(geo_al, sel)
+            except InputError as e:
+                raise InputError(f"constraints.{key}[{i}]: {e}") from None
+
+
 def setup_run(geometry: Geometry, config: AlignConfig, start: Optional[dict] = None):
     """What an alignment run moves: (alignables, the geometry with them, their names,
     the fixed ones, their nominal frames, the start deltas)."""
@@ -599,11 +711,16 @@ def setup_run(geometry: Geometry, config: AlignConfig, start: Optional[dict] = N
     geo_al = copy.copy(geometry)
     geo_al.alignables = alignables
     names = [a.name for a in alignables]
-    fix = list((geometry.constraints or {}).get("fix", []) or []) + list(config.fix or [])
-    unknown = [f for f in fix if f not in names]
+    dup = _first_duplicate(names)
+    if dup is not None:
+        raise InputError(f"alignables: duplicate alignable name {dup!r}")
+    _check_constraint_specs(geometry, geo_al, config)
+    fix = list(_names(geometry.constraints or {}).get("fix", []) or []) + _as_names(config.fix)
+    name_set = set(names)
+    unknown = [f for f in fix if f not in name_set]
     if unknown:
         raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
-    frames = {a.name: moves.alignable_frame(geometry, a) for a in alignables}
+    frames = moves.frames_of(geometry, alignables)
     deltas = {n: np.zeros(6) for n in names}
     for n, v in (start or {}).items():
         if n not in deltas:
@@ -628,21 +745,29 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     if dofs is not None:
         config.dofs = _dof_list(dofs, "dofs")
     if iterations is not None:
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
+            raise InputError(f"iterations must be an integer >= 1, got {iterations!r}")
         config.max_iterations = int(iterations)
+    config.check()
     log = log or (lambda s: None)
     nominal = geometry
     alignables, geo_al, names, fix, frames, deltas = setup_run(geometry, config, start)
     history: list = []
     resumed_step = None
+    threads = check_threads(threads, "threads")
+    if out:
+        from .outputs import check_dir_writable
+
+        check_dir_writable(out, "out")  # before iteration 1, not after it
     if resume and out and os.path.exists(out):
         prev = read_constants(out)
+        _check_resume(out, prev, geo_al, names)
         for n, a in prev["alignables"].items():
             if n in deltas:
                 deltas[n] = np.array([a["delta"].get(d, 0.0) for d in DOFS])
         if os.path.exists(_sidecar_path(out)):
-            with open(_sidecar_path(out)) as f:
-                side = json.load(f)
-            history = side.get("history", [])
+            side = _read_sidecar(_sidecar_path(out))
+            history = side["history"]
             if side.get("last_step") is not None:
                 resumed_step = _step_from_record(side["last_step"])
         log(f"resuming from {out} after {len(history)} iteration(s)")
@@ -651,6 +776,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         config.vertex = VertexOptions()
     if config.vertex is not None:
         config.vertex.validate()
+        if hits is not None and len(hits) and not np.any(hits.vertex >= 0):
+            raise InputError(f"{hits.source or 'hits'}: a vertex constraint needs the hits' vertex column, and no "
+                             "hit has a vertex id (the column is absent or all -1)")
     backend = backend or LocalBackend(geometry, hits, config.fit, threads, vertex=config.vertex)
     if not isinstance(backend, Backend):
         raise InputError(f"backend {type(backend).__name__}: not a kfalign.backend.Backend (needs n_bad_input, "
@@ -675,12 +803,18 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         else:
             if median_chi2_ndf is None:  # first iteration: one fit pass for the chi2 distribution
                 median_chi2_ndf = backend.median_chi2_ndf(cur)
-            cut = max(10.0, 5.0 * median_chi2_ndf)
+            cut = min(max(10.0, 5.0 * median_chi2_ndf), float(config.chi2_ndf_ceiling))
         spec = _spec_arrays(cur, alignables, frames, params)
         sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
         acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
-        low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits, config.min_hits, log)
+        try:
+            low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits,
+                                      config.min_hits, log)
+        except InputError as e:  # say why: what became of the tracks
+            first = getattr(backend, "first_bad", None)
+            raise InputError(f"{e}; {track_outcomes(acc['track_status'], n_bad_input, cut)}"
+                             + (f"; the first bad input: {first}" if first else "")) from None
         if low_params is not None:
             params = low_params
             spec = _spec_arrays(cur, alignables, frames, params)

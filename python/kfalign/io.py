@@ -47,7 +47,7 @@ __all__ = [
     "check_hits",
     "bad_hits_mask",
     "hit_problem",
-    "bad_hits_mask",
+    "hit_problems",
     "read_constants",
     "write_constants",
     "CONSTANTS_FORMAT",
@@ -82,21 +82,20 @@ class Hits:
     source: Optional[str] = None
 
     def __post_init__(self):
+        src = self.source or "hits"
+        self.event = _api_column(src, "event", self.event, np.int64)
         n = len(self.event)
-        self.event = np.asarray(self.event, dtype=np.int64)
-        self.track = np.asarray(self.track, dtype=np.int64)
-        self.module = np.asarray(self.module, dtype=np.int32)
-        self.u = np.asarray(self.u, dtype=np.float64)
-        self.v = np.asarray(self.v, dtype=np.float64)
+        self.track = _api_column(src, "track", self.track, np.int64, n)
+        self.module = _api_column(src, "module", self.module, np.int32, n)
+        self.u = _api_column(src, "u", self.u, np.float64, n)
+        self.v = _api_column(src, "v", self.v, np.float64, n)
         nan = lambda: np.full(n, np.nan)
-        self.sigma_u = nan() if self.sigma_u is None else np.asarray(self.sigma_u, dtype=np.float64)
-        self.sigma_v = nan() if self.sigma_v is None else np.asarray(self.sigma_v, dtype=np.float64)
-        self.p = nan() if self.p is None else np.asarray(self.p, dtype=np.float64)
-        self.q = np.zeros(n, np.int8) if self.q is None else np.asarray(self.q, dtype=np.int8)
-        self.vertex = np.full(n, -1, np.int64) if self.vertex is None else np.asarray(self.vertex, dtype=np.int64)
-        for name in ("track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex"):
-            if len(getattr(self, name)) != n:
-                raise ValueError(f"Hits column {name!r} has length {len(getattr(self, name))}, expected {n}")
+        self.sigma_u = nan() if self.sigma_u is None else _api_column(src, "sigma_u", self.sigma_u, np.float64, n)
+        self.sigma_v = nan() if self.sigma_v is None else _api_column(src, "sigma_v", self.sigma_v, np.float64, n)
+        self.p = nan() if self.p is None else _api_column(src, "p", self.p, np.float64, n)
+        self.q = np.zeros(n, np.int8) if self.q is None else _api_column(src, "q", self.q, np.int8, n)
+        self.vertex = (np.full(n, -1, np.int64) if self.vertex is None
+                       else _api_column(src, "vertex", self.vertex, np.int64, n))
 
     def __len__(self) -> int:
         return len(self.event)
@@ -106,6 +105,60 @@ class Hits:
     def columns(self) -> dict:
         """The ten contract columns by name."""
         return {c: getattr(self, c) for c in self.COLUMNS}
+
+
+def _api_column(src: str, name: str, x, dtype, n: Optional[int] = None) -> np.ndarray:
+    """One column of a Hits table as the contract's dtype, never cast silently: InputError
+    naming the column (and the first offending row) for a wrong shape or length, a
+    non-numeric or complex value, a NaN or fractional value in an integer column, or a
+    value outside the integer type's range."""
+    target = np.dtype(dtype)
+    if x is None:
+        raise InputError(f"{src}: column '{name}' is required")
+    try:
+        a = np.asarray(x)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"{src}: column '{name}': not an array of numbers ({e})") from None
+    if a.ndim != 1:
+        raise InputError(f"{src}: column '{name}' must be one-dimensional (one value per hit), got shape {a.shape}")
+    if n is not None and len(a) != n:
+        raise InputError(f"{src}: column '{name}' has length {len(a)}, expected {n} (that of 'event')")
+    if a.dtype == object:
+        try:
+            a = a.astype(np.float64) if target.kind == "f" else np.array(a.tolist())
+        except (ValueError, TypeError):
+            raise InputError(f"{src}: column '{name}' must hold numbers, got {_short(list(x[:3]))}...") from None
+        if a.dtype == object or a.ndim != 1:
+            raise InputError(f"{src}: column '{name}' must hold numbers")
+    kind = a.dtype.kind
+    if kind == "c":
+        raise InputError(f"{src}: column '{name}' must be real, got complex values (dtype {a.dtype})")
+    if kind not in "biuf":
+        raise InputError(f"{src}: column '{name}' must hold numbers, got dtype {a.dtype}")
+    if kind == "b":
+        raise InputError(f"{src}: column '{name}' must hold numbers, got booleans")
+    if target.kind == "f":
+        return np.asarray(a, dtype=np.float64)
+    info = np.iinfo(target)
+    if kind == "f":
+        bad = ~np.isfinite(a) | (a != np.round(a))
+        if bad.any():
+            r = int(np.argmax(bad))
+            raise InputError(f"{src}: column '{name}' must hold integers, row {r} is {_fmt(a[r])} "
+                             f"({int(bad.sum())} such row(s))")
+        out_of = (a < info.min) | (a > info.max)
+    else:
+        src_info = np.iinfo(a.dtype)
+        out_of = np.zeros(len(a), bool)
+        if src_info.min < info.min:
+            out_of |= a < info.min
+        if src_info.max > info.max:
+            out_of |= a > info.max
+    if out_of.any():
+        r = int(np.argmax(out_of))
+        raise InputError(f"{src}: column '{name}': value {int(a[r])} at row {r} does not fit {target.name} "
+                         f"({int(out_of.sum())} such row(s))")
+    return a.astype(target, copy=False)
 
 
 # --------------------------------------------------------------------------
@@ -239,7 +292,12 @@ _NEW_RESOLVERS = [
 ]
 
 
-class _Loader(yaml.SafeLoader):
+# libyaml's parser (yaml.CSafeLoader) where PyYAML has it: several times faster on large
+# geometries; the resolvers and constructors below are the same Python ones either way.
+_BaseLoader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
+class _Loader(_BaseLoader):
     pass
 
 
@@ -313,7 +371,98 @@ def _parse_json(src: str, text: str):
         raise InputError(f"{src}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
 
 
+class _NotPlain(Exception):
+    """The document needs the full loader (tags, anchors, merge keys, duplicate keys, ...)."""
+
+
+_FLOAT_TAG, _INT_TAG, _BOOL_TAG, _NULL_TAG, _STR_TAG = (
+    "tag:yaml.org,2002:float", "tag:yaml.org,2002:int", "tag:yaml.org,2002:bool", "tag:yaml.org,2002:null",
+    "tag:yaml.org,2002:str")
+
+
+def _plain_scalar(loader, value: str):
+    tag = loader.resolve(yaml.ScalarNode, value, (True, False))
+    if tag == _STR_TAG:
+        return value
+    if tag == _INT_TAG:
+        s = value.replace("_", "")
+        sign = -1 if s.startswith("-") else 1
+        s = s.lstrip("+-")
+        if s.startswith("0x"):
+            return sign * int(s[2:], 16)
+        if s.startswith("0o"):
+            return sign * int(s[2:], 8)
+        return sign * int(s, 10)
+    if tag == _FLOAT_TAG:
+        s = value.replace("_", "").lower()
+        if s.lstrip("+-") == ".inf":
+            return -math.inf if s.startswith("-") else math.inf
+        if s == ".nan":
+            return math.nan
+        return float(s)
+    if tag == _BOOL_TAG:
+        return value.lower() == "true"
+    if tag == _NULL_TAG:
+        return None
+    raise _NotPlain(tag)  # timestamps, merge keys, ...
+
+
+def _fast_yaml(text: str):
+    """The document from libyaml's events, built here without the node graph and the
+    constructor's per-node machinery (several times faster on a large geometry). Only plain
+    documents: anything else (tags, anchors and aliases, merge keys, duplicate keys, several
+    documents) raises _NotPlain and goes to the full loader, which gives the same value (a
+    fuzz test compares them) or the error with its line and column."""
+    loader = _Loader("")
+    stack = []  # [container, pending key or _NO_KEY]
+    root, done = None, False
+    no_key = _NotPlain  # a sentinel
+    for ev in yaml.parse(text, Loader=_Loader):
+        t = type(ev)
+        if t is yaml.ScalarEvent:
+            if ev.anchor is not None or ev.tag not in (None, "!"):
+                raise _NotPlain("tag or anchor")
+            val = _plain_scalar(loader, ev.value) if ev.implicit[0] and ev.tag is None else ev.value
+        elif t is yaml.MappingStartEvent or t is yaml.SequenceStartEvent:
+            if ev.anchor is not None or ev.tag is not None:
+                raise _NotPlain("tag or anchor")
+            stack.append([{} if t is yaml.MappingStartEvent else [], no_key])
+            continue
+        elif t is yaml.MappingEndEvent or t is yaml.SequenceEndEvent:
+            val = stack.pop()[0]
+        elif t is yaml.AliasEvent:
+            raise _NotPlain("alias")
+        elif t is yaml.DocumentStartEvent:
+            if done:
+                raise _NotPlain("several documents")
+            continue
+        elif t is yaml.DocumentEndEvent:
+            done = True
+            continue
+        else:  # stream start / end
+            continue
+        if not stack:
+            root = val
+            continue
+        top = stack[-1]
+        c = top[0]
+        if type(c) is list:
+            c.append(val)
+        elif top[1] is no_key:
+            if isinstance(val, (dict, list)) or val in c or val == "<<":
+                raise _NotPlain("complex, duplicate or merge key")
+            top[1] = val
+        else:
+            c[top[1]] = val
+            top[1] = no_key
+    return root
+
+
 def _parse_yaml(src: str, text: str):
+    try:
+        return _fast_yaml(text)
+    except (_NotPlain, yaml.YAMLError, TypeError, ValueError, RecursionError):
+        pass  # the full loader: the same value, or the error with its position
     try:
         return yaml.load(text, Loader=_Loader)
     except yaml.MarkedYAMLError as e:
@@ -365,6 +514,8 @@ class _GeometryReader:
         return d[key]
 
     def number(self, where, key, x):
+        if (type(x) is float or type(x) is int) and math.isfinite(x):  # the common case, fast
+            return float(x)
         if not _is_number(x):
             self.fail(where, f"{key} must be a number, got {_typename(x)} {_short(x)}")
         x = float(x)
@@ -373,6 +524,9 @@ class _GeometryReader:
         return x
 
     def vector(self, where, key, x, n):
+        if type(x) is list and len(x) == n and all((type(v) is float or type(v) is int) and math.isfinite(v)
+                                                   for v in x):  # the common case, fast
+            return np.array(x, dtype=np.float64)
         if not isinstance(x, (list, tuple)) or len(x) != n:
             got = f"{len(x)} values" if isinstance(x, (list, tuple)) else f"{_typename(x)} {_short(x)}"
             self.fail(where, f"{key} must be a list of {n} numbers, got {got}")
@@ -403,10 +557,14 @@ class _GeometryReader:
             got = f"{len(rows)} rows" if isinstance(rows, (list, tuple)) else f"{_typename(rows)} {_short(rows)}"
             self.fail(where, f"rotation must be a 3x3 matrix (a list of 3 rows of 3 numbers), got {got}")
         R = np.array([self.vector(where, f"rotation[{k}]", r, 3) for k, r in enumerate(rows)])
-        ortho = float(np.max(np.abs(R.T @ R - np.eye(3))))
-        if ortho > ROTATION_TOL:
+        # R^T R - 1 and det R in plain floats: a few microseconds (numpy's small-matrix calls cost more)
+        cols = list(zip(*R.tolist()))
+        ortho = max(abs(sum(p * q for p, q in zip(cols[i], cols[j])) - (1.0 if i == j else 0.0))
+                    for i in range(3) for j in range(i, 3))
+        if not ortho <= ROTATION_TOL:
             self.fail(where, f"rotation is not orthonormal (max |R^T R - 1| = {ortho:.3g} > {ROTATION_TOL:g})")
-        det = float(np.linalg.det(R))
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cols
+        det = a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
         if abs(det - 1.0) > ROTATION_TOL:
             self.fail(where, f"rotation must have determinant +1 (a proper rotation), got {det:.9g}")
         return R
@@ -555,11 +713,17 @@ class _GeometryReader:
             self.fail("modules", f"must be a list of modules, got {_typename(mods)}")
         if not mods:
             self.fail("modules", "the list is empty; a geometry needs at least one module")
-        modules, index = [], {}
+        modules, index, by_name = [], {}, {}
         for i, m in enumerate(mods):
             mod = self.module(i, m)
             if mod.id in index:
                 self.fail(f"modules[{i}] (id {mod.id})", f"duplicate module id, also modules[{index[mod.id]}]")
+            if mod.name is not None:
+                if mod.name in by_name:
+                    j = by_name[mod.name]
+                    self.fail(f"modules[{i}] (id {mod.id})",
+                              f"duplicate module name {mod.name!r}, also modules[{j}] (id {modules[j].id})")
+                by_name[mod.name] = i
             index[mod.id] = i
             modules.append(mod)
 
@@ -973,7 +1137,29 @@ def _hit_checks(hits: Hits, geometry: Optional[Geometry]):
     checks.append(((q != -1) & (q != 0) & (q != 1), lambda i: f"q must be -1, 0 or 1, got {int(q[i])}"))
     vx = hits.vertex
     checks.append((vx < -1, lambda i: f"vertex must be >= 0 or -1 (none), got {int(vx[i])}"))
+    dup, first = _duplicate_rows(hits)
+    checks.append((dup, lambda i: f"duplicate hit: same event, track and module as row {int(first[i])} "
+                              "(a track has one measurement per module)"))
     return checks
+
+
+def _duplicate_rows(hits: Hits):
+    """(mask of the rows whose (event, track, module) an earlier row has, that earlier row
+    for each row): one sort, linear after it."""
+    n = len(hits)
+    if n < 2:
+        return np.zeros(n, bool), np.arange(n)
+    order = np.lexsort((np.arange(n), hits.module, hits.track, hits.event))
+    e, t, m = hits.event[order], hits.track[order], hits.module[order]
+    same = np.zeros(n, bool)
+    same[1:] = (e[1:] == e[:-1]) & (t[1:] == t[:-1]) & (m[1:] == m[:-1])
+    dup = np.zeros(n, bool)
+    dup[order] = same
+    # the first row of each run of equal keys
+    run_start = np.maximum.accumulate(np.where(~same, np.arange(n), 0))
+    first = np.empty(n, np.int64)
+    first[order] = order[run_start]
+    return dup, first
 
 
 def _row_label(hits: Hits, i: int) -> str:
@@ -1012,11 +1198,20 @@ def bad_hits_mask(hits: Hits, geometry: Optional[Geometry] = None) -> np.ndarray
 
 
 def hit_problem(hits: Hits, geometry: Optional[Geometry], row: int) -> Optional[str]:
-    """The first problem of one row (as check_hits words it), or None."""
-    for mask, reason in _hit_checks(hits, geometry):
-        if mask[row]:
-            return f"{_row_label(hits, row)}: {reason(row)}"
-    return None
+    """The first problem of one row (as check_hits words it), or None. For many rows use
+    hit_problems: this runs every check over the whole table."""
+    return hit_problems(hits, geometry, [row])[0]
+
+
+def hit_problems(hits: Hits, geometry: Optional[Geometry], rows) -> list:
+    """The first problem of each of ``rows`` (as check_hits words it; None for a good row):
+    the checks run once over the table, whatever the number of rows asked about."""
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    checks = _hit_checks(hits, geometry)
+    which = np.full(len(rows), -1, np.int64)
+    for k in range(len(checks) - 1, -1, -1):
+        which[checks[k][0][rows]] = k
+    return [None if k < 0 else f"{_row_label(hits, int(r))}: {checks[k][1](int(r))}" for r, k in zip(rows, which)]
 
 
 def _raise_first_problem(hits: Hits, geometry: Optional[Geometry], src: str) -> None:

@@ -58,7 +58,7 @@ alignables of the geometry or the config). Fixed alignables (constraints.fix,
 or fewer than cuts.min_hits hits on accepted tracks, as in kfalign.align)
 have no labels and are left out of every file. Tracks: those kfalign.align
 accumulates (fit status ok, chi2/ndf at most cuts.track_chi2_ndf, default the
-adaptive max(10, 5 x median)); a track without alignment derivatives (all its
+adaptive max(10, 5 x median), at most cuts.track_chi2_ndf_ceiling); a track without alignment derivatives (all its
 planes fixed) writes no record.
 
 The vertex record (config ``vertex:``, or ``--vertex-constraint``). The tracks of
@@ -337,6 +337,9 @@ def _decode(reals: np.ndarray, ints: np.ndarray, where: str) -> list:
             continue
         end = int(zpos[k + 2]) if k + 2 < nz else n
         sigma = float(reals[jb])
+        if not (sigma > 0 and np.isfinite(sigma)):
+            raise InputError(f"{where}: measurement {len(out) + 1} (word {ja}): sigma must be > 0 and finite, "
+                             f"got {sigma!r}")
         out.append(MilleMeasurement(residual=float(reals[ja]), sigma=sigma,
                                     local_labels=ints[ja + 1:jb].copy(), local_derivatives=reals[ja + 1:jb].copy(),
                                     global_labels=ints[jb + 1:end].copy(),
@@ -345,38 +348,89 @@ def _decode(reals: np.ndarray, ints: np.ndarray, where: str) -> list:
     return out
 
 
+def _is_fortran(f) -> bool:
+    """Whether a file is a Fortran unformatted sequential file of Millepede records (as pede's
+    mille.f writes them: each record framed by 4-byte length markers, WRITE(lun) 2n, n REAL,
+    n INTEGER). A C-format file's second word is its first real, always 0 (the error-counter
+    slot); a Fortran file's is the record's word count, never 0, and its first word is the
+    record's length in bytes, repeated after the record."""
+    pos = f.tell()
+    try:
+        head = f.read(8)
+        if len(head) < 8:
+            return False
+        m, k = (int(x) for x in np.frombuffer(head, np.int32))
+        n = abs(k) // 2
+        if m <= 0 or k == 0 or k % 2 or m not in (4 + 8 * n, 4 + 12 * n):
+            return False
+        f.seek(pos + 4 + m)
+        tail = f.read(4)
+        return len(tail) == 4 and int(np.frombuffer(tail, np.int32)[0]) == m
+    finally:
+        f.seek(pos)
+
+
 def read_mille(path, with_format: bool = False) -> Iterator[list]:
-    """Iterate the records of a Millepede-II C binary file (float or double variant;
-    both may be mixed). Each record is a list of MilleMeasurement (reals as float64:
-    float32 values are converted exactly). Special data are skipped.
-    with_format: yield (record, double) pairs."""
+    """Iterate the records of a Millepede-II binary file: the C format (Mille.cc; float or
+    double variant, both may be mixed) or the Fortran format (mille.f: an unformatted
+    sequential file, 4-byte record markers), told apart from the file's first words. Each
+    record is a list of MilleMeasurement (reals as float64: float32 values are converted
+    exactly). Special data are skipped. A measurement with sigma <= 0 (or not finite) is an
+    InputError naming the record. with_format: yield (record, double) pairs."""
     path = os.fspath(path)
     try:
         f = open(path, "rb")
     except OSError as e:
         raise InputError(f"{path}: cannot read: {e.strerror}") from None
     with f:
+        fortran = _is_fortran(f)
         irec = 0
         while True:
-            head = f.read(4)
-            if not head:
-                return
-            if len(head) < 4:
-                raise InputError(f"{path}: truncated record header after record {irec}")
-            nw = int(np.frombuffer(head, np.int32)[0])
-            if nw == 0 or nw % 2:
-                raise InputError(f"{path}: record {irec + 1}: bad word count {nw}")
-            n = abs(nw) // 2
-            dt = _real_dtype(nw < 0)
-            rb = f.read(n * dt.itemsize)
-            ib = f.read(n * 4)
-            if len(rb) < n * dt.itemsize or len(ib) < n * 4:
-                raise InputError(f"{path}: record {irec + 1} is truncated")
+            if fortran:
+                head = f.read(4)
+                if not head:
+                    return
+                if len(head) < 4:
+                    raise InputError(f"{path}: Fortran-format Millepede file: truncated record marker after record {irec}")
+                m = int(np.frombuffer(head, np.int32)[0])
+                if m < 4:
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1}: bad record length {m}")
+                payload = f.read(m)
+                tail = f.read(4)
+                if len(payload) < m or len(tail) < 4:
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1} is truncated")
+                if int(np.frombuffer(tail, np.int32)[0]) != m:
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1}: the record markers "
+                                     f"disagree ({m} and {int(np.frombuffer(tail, np.int32)[0])} bytes)")
+                nw = int(np.frombuffer(payload[:4], np.int32)[0])
+                n = abs(nw) // 2
+                if nw == 0 or nw % 2 or m not in (4 + 8 * n, 4 + 12 * n):
+                    raise InputError(f"{path}: Fortran-format Millepede file: record {irec + 1}: word count {nw} "
+                                     f"does not match the record length {m}")
+                double = m == 4 + 12 * n
+                dt = _real_dtype(double)
+                rb, ib = payload[4:4 + n * dt.itemsize], payload[4 + n * dt.itemsize:]
+            else:
+                head = f.read(4)
+                if not head:
+                    return
+                if len(head) < 4:
+                    raise InputError(f"{path}: truncated record header after record {irec}")
+                nw = int(np.frombuffer(head, np.int32)[0])
+                if nw == 0 or nw % 2:
+                    raise InputError(f"{path}: record {irec + 1}: bad word count {nw}")
+                n = abs(nw) // 2
+                double = nw < 0
+                dt = _real_dtype(double)
+                rb = f.read(n * dt.itemsize)
+                ib = f.read(n * 4)
+                if len(rb) < n * dt.itemsize or len(ib) < n * 4:
+                    raise InputError(f"{path}: record {irec + 1} is truncated")
             irec += 1
             reals = np.frombuffer(rb, dt).astype(np.float64)
             ints = np.frombuffer(ib, np.int32).copy()
             rec = _decode(reals, ints, f"{path}: record {irec}")
-            yield (rec, nw < 0) if with_format else rec
+            yield (rec, double) if with_format else rec
 
 
 # --------------------------------------------------------------------------------------
@@ -700,12 +754,16 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     from . import solve as solver
     from .fit import _core as core, build_detector, track_batch
 
+    from .outputs import check_dir_writable
+
     log = log or (lambda s: None)
     path = os.fspath(path)
     _binary_name_ok(path)
+    check_dir_writable(path, "out")
     config = copy.deepcopy(config) if config is not None else A.AlignConfig()
     if dofs is not None:
         config.dofs = A._dof_list(dofs, "dofs")
+    config.check()
     notes = []
     vo = config.vertex
     vkw = {}
@@ -723,7 +781,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     if config.max_chi2_ndf is not None:
         cut = float(config.max_chi2_ndf)
     else:
-        cut = max(10.0, 5.0 * backend.median_chi2_ndf(cur))
+        cut = min(max(10.0, 5.0 * backend.median_chi2_ndf(cur)), float(config.chi2_ndf_ceiling))
     fixed = set(fix)
     fixed_low_hits: list = []
     det = build_detector(cur)
@@ -832,7 +890,12 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         raise InputError("nothing to align: every alignable is fixed or has no free dofs")
     try:
         hits_al, status, stats, vstatus = one_pass(params)
-        low_params = A.fix_low_hits(alignables, names, hits_al, params, fixed, fixed_low_hits, config.min_hits, log)
+        try:
+            low_params = A.fix_low_hits(alignables, names, hits_al, params, fixed, fixed_low_hits, config.min_hits,
+                                        log)
+        except InputError as e:  # say why: what became of the tracks
+            st = np.repeat(np.arange(len(status)), status)
+            raise InputError(f"{e}; {A.track_outcomes(st, backend.n_bad_input, cut)}") from None
         if low_params is not None:
             params = low_params
             hits_al, status, stats, vstatus = one_pass(params)
@@ -984,7 +1047,12 @@ def add_arguments(parser) -> None:
     parser.add_argument("--double", action="store_true", help="double-precision records (default float)")
     parser.add_argument("--start", default=None, help="constants file: write the records at these deltas")
     parser.add_argument("--no-steering", action="store_true", help="write only the binary")
-    parser.add_argument("--threads", type=int, default=None, help="threads of the pre-fit for the chi2 cut")
+    from .outputs import threads_arg
+
+    parser.add_argument("--threads", type=threads_arg, default=None,
+                        help="threads of the pre-fit for the chi2 cut, 1 to 4 per core")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing --out that is not a Millepede binary written by kfalign mille")
     parser.add_argument("--vertex-constraint", action="store_true",
                         help="one record per (event, vertex): its tracks with a common vertex (options: config "
                              "'vertex:', e.g. beam_spot, mass, max_chi2_ndf)")
@@ -994,6 +1062,13 @@ def run(args) -> int:
     from .align import AlignConfig, VertexOptions
     from .io import read_constants, read_geometry, read_hits
 
+    from .outputs import check_output
+
+    inputs = [("--geometry", args.geometry), ("--hits", args.hits), ("--config", args.config), ("--start", args.start)]
+    check_output(args.out, "--out", "mille", inputs, getattr(args, "force", False))
+    if not args.no_steering:
+        for side in _sidecars(os.path.splitext(os.fspath(args.out))[0]).values():
+            check_output(side, "--out", "mille", inputs, force=True)  # the steering files: never an input
     geo = read_geometry(args.geometry)
     cfg = AlignConfig.from_yaml(args.config) if args.config else AlignConfig()
     if getattr(args, "vertex_constraint", False) and cfg.vertex is None:
