@@ -44,6 +44,8 @@ test: build rust-test py-test
 # CLI) with 2000 examples per target (make test runs them with 25, in seconds).
 # FUZZ_EXAMPLES=N sets the count.
 fuzz: build
+	@echo "make: the core's entry points on hostile numbers (proptest, src/props.rs): $${PROPTEST_CASES:-200000} cases"
+	PROPTEST_CASES=$${PROPTEST_CASES:-200000} cargo test --profile rtest -q props
 	KFALIGN_FUZZ=long $(if $(FUZZ_EXAMPLES),KFALIGN_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES)) \
 		$(VPY) -m pytest -q tests/test_fuzz.py --hypothesis-show-statistics
 

@@ -28,5 +28,8 @@ pub mod scatterers;
 pub mod sparse_solve;
 pub mod vertex;
 
+#[cfg(test)]
+mod props;
+
 #[cfg(feature = "python")]
 mod python;

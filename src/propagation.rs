@@ -16,12 +16,19 @@ pub const MAX_STEP: f64 = 50.0;
 pub type Vecd<const D: usize> = SVector<f64, D>;
 pub type Matd<const D: usize> = SMatrix<f64, D, D>;
 
+/// The longest transport in a field [mm] (100 m): farther, or NaN, gives a NaN state.
+pub const MAX_TRANSPORT: f64 = 1e5;
+
 /// Propagate state `x` from z0 to z1. Returns the state at z1 and the Jacobian.
 /// D = 4: straight line (field ignored). D = 5: q/p in slot 4, field `b` in tesla.
 pub fn propagate<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vector3<f64>>) -> (Vecd<D>, Matd<D>) {
     let dz = z1 - z0;
     match b {
         Some(b) if D == 5 && dz != 0.0 => {
+            if !(dz.abs() <= MAX_TRANSPORT) {
+                // a distance no detector has (or NaN): no state, rather than unbounded steps
+                return (Vecd::<D>::from_element(f64::NAN), Matd::<D>::from_element(f64::NAN));
+            }
             let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
             let h = dz / nsteps as f64;
             let mut s = [x[0], x[1], x[2], x[3], x[4]];
