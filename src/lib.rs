@@ -12,6 +12,7 @@
 //!   correction (theory section 8)
 //! - `vertex`: vertex and mass constraints applied without refitting the tracks
 //! - `sparse_solve`: sparse LDL^T (faer) of the bordered alignment system
+//! - `selinv`: the diagonal blocks of its inverse by selected inversion (Takahashi)
 
 pub mod alignment;
 pub mod derivative;
@@ -20,6 +21,7 @@ pub mod geometry;
 pub mod kalman;
 pub mod propagation;
 pub mod scatterers;
+pub mod selinv;
 pub mod sparse_solve;
 pub mod vertex;
 

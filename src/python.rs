@@ -921,7 +921,7 @@ fn single<const D: usize>(py: Python<'_>, det: &Detector, hits: &[Hit], p: f64, 
 }
 
 /// Sparse LDL^T of a symmetric (indefinite) matrix, held for many solves (see sparse_solve.rs).
-#[pyclass(frozen, name = "SparseLdlt", module = "kfalign._core")]
+#[pyclass(name = "SparseLdlt", module = "kfalign._core")]
 struct PySparseLdlt {
     inner: SparseLdlt,
 }
@@ -937,8 +937,11 @@ impl PySparseLdlt {
     /// Factorise the n x n symmetric matrix given in full as CSC (indptr, indices, data;
     /// no duplicates). signs: expected pivot sign per row (+1/-1); a pivot of the wrong sign
     /// or below eps in magnitude is replaced by +-delta. threads <= 1: sequential.
+    /// Ordering: AMD (faer) by default; n_last > 0: AMD on the leading n - n_last rows and
+    /// the last n_last (the constraints) eliminated last; perm: a given permutation
+    /// (perm[k] = the original index of the factor's row k).
     #[new]
-    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1))]
+    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1, n_last = 0, perm = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -950,13 +953,21 @@ impl PySparseLdlt {
         eps: f64,
         delta: f64,
         threads: usize,
+        n_last: usize,
+        perm: Option<PyReadonlyArray1<i64>>,
     ) -> PyResult<Self> {
         let cp = usize_vec(indptr.as_slice()?, "indptr")?;
         let ri = usize_vec(indices.as_slice()?, "indices")?;
         let v = data.as_slice()?.to_vec();
         let sg = signs.as_slice()?.to_vec();
+        let ord = match (perm, n_last) {
+            (Some(p), 0) => crate::sparse_solve::Ordering::Custom(usize_vec(p.as_slice()?, "perm")?),
+            (Some(_), _) => return Err(PyValueError::new_err("give perm or n_last, not both")),
+            (None, 0) => crate::sparse_solve::Ordering::Amd,
+            (None, k) => crate::sparse_solve::Ordering::AmdLast(k),
+        };
         let inner = py
-            .detach(move || SparseLdlt::factorize(n, cp, ri, v, &sg, eps, delta, threads))
+            .detach(move || SparseLdlt::factorize_ordered(n, cp, ri, v, &sg, eps, delta, threads, ord))
             .map_err(PyValueError::new_err)?;
         Ok(Self { inner })
     }
@@ -1008,6 +1019,46 @@ impl PySparseLdlt {
     #[getter]
     fn pivots<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray1<f64>> {
         Array1::from_vec(self.inner.pivots().to_vec()).into_pyarray(py)
+    }
+
+    /// Entries (rows[k], cols[k]) of K^-1 (of the matrix as factorised: regularised pivots
+    /// included) by selected inversion of the factor (src/selinv.rs), NaN where an entry is
+    /// off the factor's pattern (every entry of K's pattern is on it). The first call
+    /// replaces the factor by the inverse in place: `solve` is refused afterwards.
+    fn inverse_entries<'py>(
+        &mut self,
+        py: Python<'py>,
+        rows: PyReadonlyArray1<i64>,
+        cols: PyReadonlyArray1<i64>,
+    ) -> PyResult<Bound<'py, numpy::PyArray1<f64>>> {
+        let r = usize_vec(rows.as_slice()?, "rows")?;
+        let c = usize_vec(cols.as_slice()?, "cols")?;
+        let inner = &mut self.inner;
+        let v = py
+            .detach(move || {
+                inner.selected_inversion()?;
+                inner.inverse_entries(&r, &c)
+            })
+            .map_err(PyValueError::new_err)?;
+        Ok(Array1::from_vec(v).into_pyarray(py))
+    }
+
+    /// the fill-reducing permutation: perm[k] is the original index of the factor's row k
+    #[getter]
+    fn perm<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray1<i64>> {
+        Array1::from_vec(self.inner.perm_fwd().into_iter().map(|v| v as i64).collect()).into_pyarray(py)
+    }
+
+    /// seconds spent on (ordering + symbolic analysis, numeric factorisation)
+    #[getter]
+    fn timings(&self) -> (f64, f64) {
+        self.inner.timings()
+    }
+
+    /// whether the factor has been replaced by the selected inverse
+    #[getter]
+    fn inverted(&self) -> bool {
+        self.inner.is_inverted()
     }
 }
 

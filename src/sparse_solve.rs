@@ -19,16 +19,21 @@ use rayon::prelude::*;
 
 /// The factorisation together with the full matrix (for the refinement residuals).
 pub struct SparseLdlt {
-    n: usize,
+    pub(crate) n: usize,
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     vals: Vec<f64>,
-    symbolic: SymbolicCholesky<usize>,
-    l_values: Vec<f64>,
+    pub(crate) symbolic: SymbolicCholesky<usize>,
+    /// L (D on its diagonal), or Z = K^-1 on L's pattern after `selected_inversion`
+    pub(crate) l_values: Vec<f64>,
     /// D in the factor's (permuted) order
-    pivots: Vec<f64>,
+    pub(crate) pivots: Vec<f64>,
     n_regularized: usize,
-    par: Par,
+    pub(crate) par: Par,
+    /// the factor has been replaced by the selected inverse (src/selinv.rs)
+    pub(crate) inverted: bool,
+    /// seconds: ordering + symbolic analysis, numeric factorisation
+    timings: (f64, f64),
 }
 
 fn check_csc(n: usize, col_ptr: &[usize], row_idx: &[usize], vals: &[f64]) -> Result<(), String> {
@@ -47,6 +52,46 @@ fn check_csc(n: usize, col_ptr: &[usize], row_idx: &[usize], vals: &[f64]) -> Re
     Ok(())
 }
 
+/// The fill-reducing ordering of the factorisation.
+#[derive(Clone, Debug)]
+pub enum Ordering {
+    /// faer's AMD on the whole matrix
+    Amd,
+    /// AMD on the leading n - k rows, the last k rows (the constraints) eliminated last, in
+    /// their order: a null mode of M that a constraint removes then gives the last pivot of
+    /// M's block, so that a regularised pivot is an exact rank-one change of the matrix
+    AmdLast(usize),
+    /// a given permutation: perm[k] = the original index of the factor's row k
+    Custom(Vec<usize>),
+}
+
+/// AMD of the leading `m` rows of the lower triangle (lcp, lri), the rest appended in order.
+fn amd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<usize>, Vec<usize>), String> {
+    let mut cp = Vec::with_capacity(m + 1);
+    let mut ri = Vec::new();
+    cp.push(0usize);
+    for j in 0..m {
+        for &r in &lri[lcp[j]..lcp[j + 1]] {
+            if r < m {
+                ri.push(r);
+            }
+        }
+        cp.push(ri.len());
+    }
+    let mut fwd = vec![0usize; m];
+    let mut inv = vec![0usize; m];
+    if m > 0 {
+        let a = SymbolicSparseColMatRef::new_unsorted_checked(m, m, &cp, None, &ri);
+        let req = faer::sparse::linalg::amd::order_maybe_unsorted_scratch::<usize>(m, ri.len());
+        let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory for the ordering".to_string())?;
+        faer::sparse::linalg::amd::order_maybe_unsorted(&mut fwd, &mut inv, a, Default::default(), MemStack::new(&mut mem))
+            .map_err(|e| format!("ordering: {e:?}"))?;
+    }
+    fwd.extend(m..n);
+    inv.extend(m..n);
+    Ok((fwd, inv))
+}
+
 impl SparseLdlt {
     /// Factorise the symmetric matrix given in full (both triangles) as CSC, without
     /// duplicate entries. `signs[i]` (+1/-1) is the expected sign of pivot i.
@@ -60,7 +105,24 @@ impl SparseLdlt {
         delta: f64,
         threads: usize,
     ) -> Result<Self, String> {
+        Self::factorize_ordered(n, col_ptr, row_idx, vals, signs, eps, delta, threads, Ordering::Amd)
+    }
+
+    /// `factorize` with a chosen fill-reducing ordering.
+    #[allow(clippy::too_many_arguments)]
+    pub fn factorize_ordered(
+        n: usize,
+        col_ptr: Vec<usize>,
+        row_idx: Vec<usize>,
+        vals: Vec<f64>,
+        signs: &[i8],
+        eps: f64,
+        delta: f64,
+        threads: usize,
+        ordering: Ordering,
+    ) -> Result<Self, String> {
         check_csc(n, &col_ptr, &row_idx, &vals)?;
+        let t0 = std::time::Instant::now();
         if signs.len() != n || signs.iter().any(|&s| s != 1 && s != -1) {
             return Err(format!("signs: {} entries of +1/-1 expected, got {}", n, signs.len()));
         }
@@ -86,8 +148,36 @@ impl SparseLdlt {
             supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
             ..Default::default()
         };
-        let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, SymmetricOrdering::Amd, params)
+        let perms = match ordering {
+            Ordering::Amd => None,
+            Ordering::AmdLast(k) => {
+                if k > n {
+                    return Err(format!("ordering: {k} last rows of {n}"));
+                }
+                Some(amd_leading(n, n - k, &lcp, &lri)?)
+            }
+            Ordering::Custom(fwd) => {
+                let mut inv = vec![usize::MAX; n];
+                if fwd.len() != n {
+                    return Err(format!("perm: {} entries, expected {n}", fwd.len()));
+                }
+                for (k, &i) in fwd.iter().enumerate() {
+                    if i >= n || inv[i] != usize::MAX {
+                        return Err(format!("perm is not a permutation of 0..{n} (entry {k}: {i})"));
+                    }
+                    inv[i] = k;
+                }
+                Some((fwd, inv))
+            }
+        };
+        let ord = match &perms {
+            None => SymmetricOrdering::Amd,
+            Some((f, i)) => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(f, i, n)),
+        };
+        let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ord, params)
             .map_err(|e| format!("symbolic factorisation: {e:?}"))?;
+        drop(perms);
+        let t_order = t0.elapsed().as_secs_f64();
         let par = if threads > 1 { Par::rayon(threads) } else { Par::Seq };
         let mut l_values = Vec::new();
         l_values
@@ -113,6 +203,7 @@ impl SparseLdlt {
             )
             .map_err(|e| format!("numeric factorisation: {e:?}"))?;
         drop(mem);
+        let t_factor = t0.elapsed().as_secs_f64() - t_order;
         let mut pivots = Vec::with_capacity(n);
         match symbolic.raw() {
             SymbolicCholeskyRaw::Supernodal(s) => {
@@ -128,7 +219,7 @@ impl SparseLdlt {
         }
         // a regularised pivot is exactly +-delta
         let n_regularized = pivots.iter().filter(|d| d.abs() == delta).count();
-        Ok(Self { n, col_ptr, row_idx, vals, symbolic, l_values, pivots, n_regularized, par })
+        Ok(Self { n, col_ptr, row_idx, vals, symbolic, l_values, pivots, n_regularized, par, inverted: false, timings: (t_order, t_factor) })
     }
 
     pub fn n(&self) -> usize {
@@ -145,6 +236,23 @@ impl SparseLdlt {
 
     pub fn pivots(&self) -> &[f64] {
         &self.pivots
+    }
+
+    /// the fill-reducing permutation: perm[k] = the original index of the factor's row k
+    pub fn perm_fwd(&self) -> Vec<usize> {
+        match self.symbolic.perm() {
+            Some(p) => p.arrays().0.to_vec(),
+            None => (0..self.n).collect(),
+        }
+    }
+
+    /// seconds spent on (ordering + symbolic analysis, numeric factorisation)
+    pub fn timings(&self) -> (f64, f64) {
+        self.timings
+    }
+
+    pub fn is_inverted(&self) -> bool {
+        self.inverted
     }
 
     /// x <- F^-1 x for the n x k column-major block x (the regularised factor).
@@ -176,6 +284,9 @@ impl SparseLdlt {
     /// ||b - K x|| / ||b|| is below `tol` or stops falling. Returns X and that residual.
     pub fn solve(&self, b: &[f64], k: usize, max_refine: usize, tol: f64) -> Result<(Vec<f64>, f64), String> {
         let n = self.n;
+        if self.inverted {
+            return Err("the factor was replaced by the selected inverse (inverse_entries): factorise again to solve".into());
+        }
         if b.len() != n * k {
             return Err(format!("right-hand side: {} values, expected {} x {}", b.len(), n, k));
         }

@@ -23,12 +23,12 @@ def tiled():
 def test_sparse_alignment_equals_dense(tiled, method):
     geo, hits, truth = tiled
     dense = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=False))
-    sparse = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True, sparse_method=method))
+    sparse = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True, sparse_method=method, errors="all"))
     assert sparse.parameters == dense.parameters
     assert sparse.covariance is None
     e_d = np.array([dense.deltas[n][DOFS.index(d)] for n, d in dense.parameters])
     e_s = np.array([sparse.deltas[n][DOFS.index(d)] for n, d in sparse.parameters])
-    tol = 1e-6 if method == "minres" else 1e-9
+    tol = 1e-9
     np.testing.assert_allclose(e_s, e_d, rtol=0, atol=tol * np.abs(e_d).max())
     np.testing.assert_allclose(sparse.errors, dense.errors, rtol=tol * 10)
     # and both find the truth

@@ -91,6 +91,9 @@ class VertexOptions:
 SPARSE_ABOVE = 4000
 # the sparse solvers of solve_sparse (solver: method:)
 SPARSE_METHODS = ("ldlt", "direct", "minres")
+# which errors the sparse solver computes (solver: errors:); None: all with ldlt (selected
+# inversion of the factor, about the cost of the factorisation), none with direct / minres
+SPARSE_ERRORS = ("all", "selected", "none")
 
 VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
 
@@ -128,6 +131,8 @@ class AlignConfig:
     # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
     sparse: Optional[bool] = None
     sparse_method: str = "ldlt"  # ldlt (sparse LDL^T, faer) | direct (sparse LU, SuperLU) | minres
+    errors: Optional[str] = None  # sparse solver: all | selected | none (None: see SPARSE_ERRORS)
+    error_alignables: object = None  # errors: selected: the alignables (a selection, as in constraints)
     # the gradient's treatment of the scattering (theory section 8): marginal (unbiased: the
     # kinks move with their sensors, less the expectation of the gradient at the truth) |
     # profile (the exact gradient of the refitted chi2) | fixed (the scattering held: biased)
@@ -163,7 +168,8 @@ class AlignConfig:
                             "max_mode_chi2": "max_mode_chi2", "max_step_sigma": "max_step_sigma",
                             "accelerate": "accelerate"},
             "solver": {"eigenvalue_cut": "eigenvalue_cut", "precondition": "precondition", "local": "local",
-                       "sparse": "sparse", "method": "sparse_method", "gradient": "gradient"},
+                       "sparse": "sparse", "method": "sparse_method", "gradient": "gradient",
+                       "errors": "errors", "error_alignables": "error_alignables"},
         }
         for sec, keys in sections.items():
             sub = d.get(sec) or {}
@@ -195,7 +201,32 @@ class AlignConfig:
         if c.sparse_method not in SPARSE_METHODS:
             raise InputError(f"{src}: solver.method must be one of {', '.join(SPARSE_METHODS)}, "
                              f"got {c.sparse_method!r}")
+        c.check_errors(src)
         return c
+
+    def check_errors(self, src: str = "config") -> None:
+        if self.errors is not None and self.errors not in SPARSE_ERRORS:
+            raise InputError(f"{src}: solver.errors must be one of {', '.join(SPARSE_ERRORS)}, got {self.errors!r}")
+        if self.errors == "selected" and self.error_alignables is None:
+            raise InputError(f"{src}: solver.errors: selected needs solver.error_alignables (e.g. 'L*' or "
+                             f"[mod01, mod02])")
+        if self.error_alignables is not None and self.errors != "selected":
+            raise InputError(f"{src}: solver.error_alignables is given but solver.errors is "
+                             f"{self.errors or 'not set'} (set solver.errors: selected)")
+        ea = self.error_alignables
+        if ea is not None and not (isinstance(ea, str) or (isinstance(ea, list) and ea
+                                                           and all(isinstance(x, str) for x in ea))):
+            raise InputError(f"{src}: solver.error_alignables must be a name, a pattern or a list of them, "
+                             f"got {ea!r}")
+
+    def sparse_errors(self) -> tuple:
+        """(the sparse solver's errors choice, why)."""
+        if self.errors is not None:
+            return self.errors, "solver: errors"
+        if self.sparse_method == "ldlt":
+            return "all", "the default with ldlt: selected inversion of the factor, about the factorisation's cost"
+        return "none", (f"the default with method {self.sparse_method} (no factor to invert; "
+                        f"solver: errors: all factorises once for them)")
 
     @classmethod
     def from_yaml(cls, path) -> "AlignConfig":
@@ -247,12 +278,16 @@ class AlignResult:
         return np.sqrt(np.clip(np.diag(self.covariance), 0, None))
 
     def constants(self) -> dict:
+        """{name: {delta, error}}; an alignable whose errors were not computed (solver: errors:
+        selected or none) has no 'error'."""
         err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
         out = {}
         for al in self.geometry.alignables:
             dv = self.deltas.get(al.name, np.zeros(6))
-            out[al.name] = {"delta": {d: float(dv[i]) for i, d in enumerate(DOFS)},
-                            "error": {d: float(err.get((al.name, d), 0.0)) for d in DOFS}}
+            e = {d: float(err.get((al.name, d), 0.0)) for d in DOFS}
+            out[al.name] = {"delta": {d: float(dv[i]) for i, d in enumerate(DOFS)}}
+            if all(np.isfinite(v) for v in e.values()):
+                out[al.name]["error"] = e
         return out
 
     def write(self, path) -> None:
@@ -261,7 +296,8 @@ class AlignResult:
         from .digests import geometry_ref
 
         write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance,
-                        geometry=geometry_ref(self.geometry), gauge=self.gauge)
+                        geometry=geometry_ref(self.geometry), gauge=self.gauge,
+                        errors=getattr(self.solution, "errors_computed", "all"))
         sol = self.solution
         eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
                  "weak_modes": list(sol.weak_modes), "dropped_modes": list(sol.dropped_modes)}
@@ -683,8 +719,18 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         cons, surv = _constraints(geometry, geo_al, alignables, params, config, fixed)
         if sparse:
             M = sparse_normal_matrix(acc, len(params))
+            err_mode, why = config.sparse_errors()
+            err_sel = None
+            if err_mode == "selected":
+                try:
+                    chosen = set(moves.select_alignables(geo_al, config.error_alignables))
+                except InputError as e:
+                    raise InputError(f"solver.error_alignables: {e}") from None
+                err_sel = np.array([n in chosen for n, _ in params], bool)
+            if it == start_it:
+                log(f"solver: sparse {config.sparse_method}, errors: {err_mode} ({why})")
             sol = solver.solve_sparse(M, acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
-                                      method=config.sparse_method)
+                                      method=config.sparse_method, errors=err_mode, error_params=err_sel)
         else:
             modev = moves.mode_vectors(geo_al, [n for n in names if n not in fixed], params)
             sol = solver.solve(acc["M"], acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
@@ -712,7 +758,10 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             vcounts.update(getattr(backend, "vertex_notes", {}))
         with np.errstate(divide="ignore", invalid="ignore"):
             pull_step = np.abs(sol.delta) / sol.errors
-        imax = int(np.nanargmax(pull_step)) if len(pull_step) else 0
+        if len(pull_step) and np.all(np.isnan(pull_step)):  # no errors computed: the largest |step|
+            imax = int(np.argmax(np.abs(sol.delta)))
+        else:
+            imax = int(np.nanargmax(pull_step)) if len(pull_step) else 0
         mode_chi2 = float(np.max(sol.mode_chi2)) if len(sol.mode_chi2) else 0.0
         rec = {
             "iteration": it + 1,
@@ -726,7 +775,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             "n_free": int(sol.n_free),
             "max_mode_chi2": mode_chi2,
             "largest_step": f"{params[imax][0]}.{params[imax][1]}",
-            "largest_step_over_error": float(pull_step[imax]) if len(pull_step) else 0.0,
+            "largest_step_over_error": (float(pull_step[imax]) if np.isfinite(pull_step[imax]) else None)
+            if len(pull_step) else 0.0,
+            "errors": getattr(sol, "errors_computed", "all"),
             "accelerated": accelerated,
             "vertices": vcounts,
             "seconds": time.perf_counter() - t0,
@@ -734,9 +785,12 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         history.append(rec)
         log(f"iteration {rec['iteration']}: {rec['tracks_used']} tracks, chi2/ndf {rec['chi2_ndf']:.4f}, "
             f"delta chi2 {rec['delta_chi2']:.2f} ({rec['delta_chi2'] / max(rec['n_free'], 1):.3f}/dof), "
-            f"largest step {rec['largest_step']} = {rec['largest_step_over_error']:.2f} sigma, "
-            f"max mode chi2 {mode_chi2:.2f}, {rec['seconds']:.1f} s")
-        step_sigma = rec["largest_step_over_error"]
+            f"largest step {rec['largest_step']} = "
+            + (f"{rec['largest_step_over_error']:.2f} sigma, " if rec["largest_step_over_error"] is not None
+               else f"{1e3 * abs(sol.delta[imax]):.2f} um/mrad (no errors), ")
+            + f"max mode chi2 {mode_chi2:.2f}, {rec['seconds']:.1f} s")
+        # without errors (solver: errors: none) the step criterion cannot be applied
+        step_sigma = rec["largest_step_over_error"] if rec["largest_step_over_error"] is not None else float("nan")
         converged = bool(sol.delta_chi2 / max(sol.n_free, 1) < config.delta_chi2_per_dof
                          and mode_chi2 < config.max_mode_chi2
                          and not (step_sigma >= config.max_step_sigma))

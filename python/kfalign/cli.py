@@ -63,6 +63,13 @@ def cmd_align(a) -> int:
     cfg = AlignConfig.from_yaml(a.config) if a.config else AlignConfig()
     if a.local:
         cfg.local = True
+    if a.errors is not None:
+        cfg.errors = a.errors
+    if a.error_alignables is not None:
+        cfg.error_alignables = [x.strip() for x in a.error_alignables.split(",") if x.strip()]
+        if cfg.errors is None:
+            cfg.errors = "selected"
+    cfg.check_errors("kfalign align")
     if a.vertex_constraint and cfg.vertex is None:
         cfg.vertex = VertexOptions()
     backend = None
@@ -175,6 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--aligned-geometry", default=None, help="also write the aligned geometry here")
     al.add_argument("--threads", type=int, default=None, help="worker threads (default: all cores)")
     al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
+    al.add_argument("--errors", choices=["all", "selected", "none"], default=None,
+                    help="which errors the sparse solver computes (config solver: errors:); default: all with "
+                         "method ldlt (selected inversion, about the factorisation's cost), none with minres/direct")
+    al.add_argument("--error-alignables", default=None, metavar="SPEC",
+                    help="--errors selected: the alignables, comma-separated names or patterns (e.g. 'm1*,m20')")
     al.add_argument("--vertex-constraint", action="store_true",
                     help="fit tracks of one (event, vertex) with a common vertex (options: config 'vertex:')")
     al.add_argument("--dask", default=None, metavar="ADDRESS",

@@ -1210,7 +1210,8 @@ def _dof_values(where, x, path):
     return dict(zip(DOFS, (float(v) for v in arr)))
 
 
-def write_constants(path, alignables: dict, parameters=None, covariance=None, geometry=None, gauge=None) -> None:
+def write_constants(path, alignables: dict, parameters=None, covariance=None, geometry=None, gauge=None,
+                    errors=None) -> None:
     """Write alignment constants (JSON), atomically (temporary file + os.replace).
 
     ``alignables``: {name: {"delta": {dof: value} or 6 values, "error": likewise
@@ -1219,8 +1220,12 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None, ge
     ``geometry``: optional {name, digest} of the nominal geometry (kfalign.digests).
     ``gauge``: the record of the constraints the alignment was solved in
     (kfalign.compare.gauge_record), written under the key ``gauge`` (an extension).
+    ``errors``: which errors the alignment computed, "all", "selected" (the alignables
+    without them have no 'error') or "none", written under the key ``errors`` (an extension).
     """
     src = str(path)
+    if errors is not None and errors not in ("all", "selected", "none"):
+        raise InputError(f"{src}: errors must be 'all', 'selected' or 'none', got {errors!r}")
     al = {}
     for name, entry in alignables.items():
         if not isinstance(entry, dict):
@@ -1253,5 +1258,7 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None, ge
         out["geometry"] = {k: v for k, v in checked["geometry"].items() if v is not None}
     if gauge is not None:
         out["gauge"] = gauge
+    if errors is not None:
+        out["errors"] = errors
     text = _json_pretty(out) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode("utf-8")))

@@ -140,6 +140,12 @@ class Solution:
     redundant_constraints: names of the constraints dropped as redundant
     notes:        remarks (redundant constraints, dropped modes, scaling)
     params:       the parameter names "alignable.dof"
+    errors_computed: which errors were computed: "all", "selected" (the others NaN) or
+                  "none" (all NaN; the sparse solvers' choice ``errors``)
+    error_blocks: sparse solver: {alignable: (dof names, covariance block)} for the
+                  alignables whose errors were computed (the diagonal blocks of M^-1)
+    steps:        sparse solver: {"assemble" | "order" | "factor" | "solve" | "errors":
+                  (start, end)} in time.perf_counter() seconds (for benchmarks)
     """
 
     delta: np.ndarray
@@ -159,6 +165,9 @@ class Solution:
     notes: list[str] = field(default_factory=list)
     params: list[str] = field(default_factory=list)
     eigenvalues_unscaled: np.ndarray | None = None
+    errors_computed: str = "all"
+    error_blocks: dict = field(default_factory=dict)
+    steps: dict = field(default_factory=dict)  # sparse solver: step -> (start, end), time.perf_counter()
 
     @property
     def max_mode_chi2(self) -> float:
@@ -799,20 +808,98 @@ def _remedies(basis: np.ndarray, names: list, w: np.ndarray, idx, thresh: float,
     return "\n".join(out)
 
 
+SPARSE_ERRORS = ("all", "selected", "none")
+
+
+def _error_groups(params, sel: np.ndarray) -> dict:
+    """{alignable: [parameter indices]} of the selected parameters, in parameter order."""
+    groups: dict = {}
+    for i in np.flatnonzero(sel):
+        groups.setdefault(params[i][0], []).append(int(i))
+    return groups
+
+
+def _block_pairs(groups: dict):
+    """Row and column indices of every entry of the per-alignable blocks."""
+    rows, cols = [], []
+    for idx in groups.values():
+        ii = np.asarray(idx)
+        rows.append(np.repeat(ii, len(ii)))
+        cols.append(np.tile(ii, len(ii)))
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(rows).astype(np.int64), np.concatenate(cols).astype(np.int64)
+
+
+def _blocks_from_entries(groups: dict, params, vals: np.ndarray):
+    out, k = {}, 0
+    for name, idx in groups.items():
+        m = len(idx)
+        blk = vals[k:k + m * m].reshape(m, m)
+        out[name] = ([params[i][1] for i in idx], 0.5 * (blk + blk.T))
+        k += m * m
+    return out
+
+
+def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
+    """SPD preconditioner of the scaled bordered matrix: the inverse of each alignable's
+    diagonal block of M + S (eigenvalues clipped from below), and for the constraint rows
+    the inverse of their Schur complement G P^-1 G^T (dense, k x k)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    Ksr = Ks.tocsr()
+    Mp = Ksr[:n, :n]
+    rows, cols, vals = [], [], []
+    for idx in groups_all.values():
+        ii = np.asarray(idx)
+        B = Mp[ii][:, ii].toarray()
+        w, V = np.linalg.eigh(0.5 * (B + B.T))
+        w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
+        Binv = (V / w) @ V.T
+        rows.append(np.repeat(ii, len(ii)))
+        cols.append(np.tile(ii, len(ii)))
+        vals.append(Binv.ravel())
+    Pinv = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    if k:
+        Gs = Ksr[n:, :n]
+        C = (Gs @ (Pinv @ Gs.T.toarray()))
+        w, V = np.linalg.eigh(0.5 * (C + C.T))
+        w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
+        Cinv = (V / w) @ V.T
+    else:
+        Cinv = np.zeros((0, 0))
+
+    def apply(x):
+        x = np.asarray(x).ravel()
+        return np.concatenate([Pinv @ x[:n], Cinv @ x[n:]])
+
+    return spla.LinearOperator(Ks.shape, matvec=apply, dtype=np.float64)
+
+
 def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
-                 errors: str = "all", tol: float = 1e-12) -> Solution:
+                 errors: str = "all", error_params=None, tol: float = 1e-12) -> Solution:
     """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
     (scipy.sparse), constraints and survey terms included: the bordered system
     [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
     solved by sparse LDL^T with iterative refinement (method "ldlt", the default: faer,
-    in Rust; about 10x faster than LU on 34k parameters), sparse LU ("direct", SuperLU,
-    partial pivoting) or MINRES with a Jacobi preconditioner ("minres"). No eigen-analysis (use `solve` for that);
-    `errors`: "all" (the diagonal of the constrained covariance, from the same
-    factorisation, n extra solves in blocks) or "none" (errors NaN, no covariance).
-    A singular system (unconstrained modes) is an InputError."""
+    in Rust), sparse LU ("direct", SuperLU, partial pivoting) or MINRES with a block-Jacobi
+    preconditioner (one block per alignable, the constraints' Schur complement for their
+    rows; "minres": memory of the order of M's non-zeros), iterated until the relative
+    residual ||K x - f|| / ||f|| is below `tol`. No eigen-analysis (use `solve` for that).
+
+    `errors`: "all" (the diagonal blocks of the constrained covariance M^-1, one per
+    alignable, by selected inversion of the sparse LDL^T factor: about the cost of the
+    factorisation; with "minres" the one factorisation is made for them), "selected" (those
+    of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
+    "none" (errors NaN). A singular system (unconstrained modes) is an InputError."""
+    import time
+
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
+    steps = {}
+    t_start = time.perf_counter()
     M = sp.csr_matrix(M, dtype=np.float64)
     n = M.shape[0]
     b = np.asarray(b, float).ravel()
@@ -820,6 +907,25 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         raise InputError(f"solve_sparse: M {M.shape}, b {b.shape} and {len(params)} params do not match")
     if not (np.all(np.isfinite(M.data)) and np.all(np.isfinite(b))):
         raise InputError("solve_sparse: M or b is not finite")
+    if errors not in SPARSE_ERRORS:
+        raise InputError(f"solve_sparse: errors must be one of {', '.join(SPARSE_ERRORS)}, got {errors!r}")
+    sel = np.zeros(n, bool)
+    if errors == "all":
+        sel[:] = True
+    elif errors == "selected":
+        if error_params is None:
+            raise InputError("solve_sparse: errors 'selected' needs error_params (parameter indices or a mask)")
+        ep = np.asarray(error_params)
+        if ep.dtype == bool:
+            if ep.shape != (n,):
+                raise InputError(f"solve_sparse: error_params mask of shape {ep.shape}, expected ({n},)")
+            sel = ep.copy()
+        else:
+            if ep.size and (not np.issubdtype(ep.dtype, np.integer) or ep.min() < 0 or ep.max() >= n):
+                raise InputError(f"solve_sparse: error_params must be parameter indices in [0, {n}), got {ep!r}")
+            sel[ep.astype(int)] = True
+    if not (isinstance(tol, (int, float)) and 0 < tol < 1):
+        raise InputError(f"solve_sparse: tol must be a number in (0, 1), got {tol!r}")
     alpha0 = np.zeros(n) if alpha0 is None else np.asarray(alpha0, float)
     diag_s = np.zeros(n)
     rhs = -b.copy()
@@ -848,25 +954,16 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     K = sp.bmat([[Ms, G.T], [G, None]], format="csc") if k else Ms.tocsc()
     Ks = (S @ K @ S).tocsc()
     full_rhs = np.concatenate([rhs, g])
+    fnorm = max(np.linalg.norm(full_rhs), 1e-300)
     notes = []
     singular = ("the alignment system is singular: unconstrained modes; add constraints (fix, lagrange, "
                 "survey), or run the dense solver (config: solver: {sparse: false}) for the eigen-analysis "
                 "naming them")
-    if method == "direct":
-        try:
-            lu = spla.splu(Ks)
-        except RuntimeError as e:
-            raise InputError(f"{singular} ({e})") from None
-        piv = np.abs(lu.U.diagonal())
-        if not np.all(np.isfinite(piv)) or piv.min() <= 1e-10 * piv.max():
-            raise InputError(f"{singular} (smallest/largest pivot {piv.min() / piv.max():.1e})")
+    groups = _error_groups(params, sel)
+    er, ec = _block_pairs(groups)
+    ent = None  # the covariance entries (er, ec)
 
-        def solve_many(B):
-            w = sc if B.ndim == 1 else sc[:, None]
-            return lu.solve(B * w) * w
-
-        sol = solve_many(full_rhs)
-    elif method == "ldlt":
+    def factorise():
         # sparse LDL^T (faer, AMD, supernodal) of the scaled bordered matrix, no pivoting: a pivot
         # of the wrong sign or below 1e-10 (the parameter diagonal is 1 after scaling) becomes
         # +-1e-8 (+ for parameters, - for constraints); refinement against the unregularised
@@ -879,13 +976,25 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
 
         Kc = Ks.tocsc()
         Kc.sum_duplicates()
+        if len(er):
+            # the per-alignable blocks as explicit zeros: then they are on the factor's pattern
+            # (selected inversion gives K^-1 on that pattern) even where M does not couple the dofs
+            Kq = Kc.tocoo()
+            Kc = sp.coo_matrix((np.concatenate([Kq.data, np.zeros(len(er))]),
+                                (np.concatenate([Kq.row, er]), np.concatenate([Kq.col, ec]))),
+                               shape=Kc.shape).tocsc()
+            Kc.sum_duplicates()
         signs = np.concatenate([np.ones(n), -np.ones(k)]).astype(np.int8)
+        t0 = time.perf_counter()
         try:
             fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr.astype(np.int64), Kc.indices.astype(np.int64),
                                    np.ascontiguousarray(Kc.data, dtype=np.float64), signs, 1e-10, 1e-8,
-                                   threads=min(os.cpu_count() or 1, 8))
+                                   threads=min(os.cpu_count() or 1, 8), n_last=k)
         except ValueError as e:
             raise InputError(f"{singular} ({e})") from None
+        t_order, t_factor = fac.timings
+        steps["order"] = (t0, t0 + t_order)
+        steps["factor"] = (t0 + t_order, time.perf_counter())
         refine = 20 if fac.n_regularized else 3
         if fac.n_regularized:
             probe = np.random.default_rng(0).standard_normal(Kc.shape[0])
@@ -895,46 +1004,117 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                                  f"{'s' if fac.n_regularized != 1 else ''}; a generic right-hand side "
                                  f"leaves a relative residual {pres:.1e})")
         notes.append(f"sparse LDL^T: {fac.factor_nnz} factor values, {fac.n_regularized} regularised pivots")
+        return fac, refine
 
-        def solve_many(B):
-            w = sc if B.ndim == 1 else sc[:, None]
-            # the errors need refinement only where pivots were regularised
-            x, _ = fac.solve(B * w, refine=refine if (B.ndim == 1 or fac.n_regularized) else 0, tol=1e-14)
-            return x * w
+    def selected_inverse(fac, refine):
+        """The entries (er, ec) of K^-1 by selected inversion (destroys the factor). With
+        regularised pivots the factor is of F = K + E (E diagonal at those pivots, rank q):
+        K^-1 = F^-1 + (A - B) W^-1 B^T with A = K^-1 U (refined solves), B = F^-1 U, W = U^T B."""
+        t0 = time.perf_counter()
+        corr = None
+        if fac.n_regularized:
+            q = np.flatnonzero(np.abs(fac.pivots) == 1e-8)
+            perm = np.asarray(fac.perm, dtype=np.int64)
+            qi = perm[q]
+            U = np.zeros((Ks.shape[0], len(qi)))
+            U[qi, np.arange(len(qi))] = 1.0
+            A, _ = fac.solve(U, refine=refine, tol=1e-14)
+            B, _ = fac.solve(U, refine=0, tol=1e-14)
+            W = B[qi, :]
+            corr = (np.linalg.solve(W.T, (A - B).T).T, B)   # (A - B) W^-1 and B
+        z = np.asarray(fac.inverse_entries(er, ec))
+        if corr is not None:
+            X, B = corr
+            z = z + np.einsum("ij,ij->i", X[er], B[ec])
+        if not np.all(np.isfinite(z)):
+            raise InputError("selected inversion: a covariance entry is off the factor's pattern (an alignable "
+                             "whose dofs M does not couple)")
+        steps["errors"] = (t0, time.perf_counter())
+        return z * sc[er] * sc[ec]
 
-        sol = solve_many(full_rhs)
+    steps["assemble"] = (t_start, time.perf_counter())
+    if method == "direct":
+        try:
+            lu = spla.splu(Ks)
+        except RuntimeError as e:
+            raise InputError(f"{singular} ({e})") from None
+        piv = np.abs(lu.U.diagonal())
+        if not np.all(np.isfinite(piv)) or piv.min() <= 1e-10 * piv.max():
+            raise InputError(f"{singular} (smallest/largest pivot {piv.min() / piv.max():.1e})")
+        sol = lu.solve(full_rhs * sc) * sc
+        if len(er):
+            # solves for the selected columns, in blocks of 256
+            cols = np.flatnonzero(sel)
+            X = np.zeros((n, 0))
+            pos = np.full(n, -1)
+            pos[cols] = np.arange(len(cols))
+            parts = []
+            for j0 in range(0, len(cols), 256):
+                c = cols[j0:j0 + 256]
+                E = np.zeros((Ks.shape[0], len(c)))
+                E[c, np.arange(len(c))] = sc[c]
+                parts.append((lu.solve(E) * sc[:, None])[:n])
+            X = np.hstack(parts) if parts else X
+            ent = X[er, pos[ec]]
+    elif method == "ldlt":
+        fac, refine = factorise()
+        t0 = time.perf_counter()
+        x, _ = fac.solve(full_rhs * sc, refine=refine, tol=1e-14)
+        sol = x * sc
+        steps["solve"] = (t0, time.perf_counter())
+        if len(er):
+            ent = selected_inverse(fac, refine)
+        del fac
     elif method == "minres":
-        # on the scaled system (a Jacobi preconditioner)
-        def one(rhs_):
-            y, info = spla.minres(Ks, rhs_ * sc, rtol=tol, maxiter=20 * Ks.shape[0])
-            if info != 0:
-                raise InputError(f"MINRES did not converge (info {info}): {singular}")
-            return y * sc
+        t0 = time.perf_counter()
+        all_groups = _error_groups(params, np.ones(n, bool))
+        P = _block_jacobi(Ks, n, k, all_groups)
+        Ksr = Ks.tocsr()
+        fs = full_rhs * sc
+        fsn = max(np.linalg.norm(fs), 1e-300)
+        y = np.zeros(Ks.shape[0])
+        its = [0]
 
-        sol = one(full_rhs)
+        def count(_):
+            its[0] += 1
 
-        def solve_many(B):
-            return np.column_stack([one(B[:, j]) for j in range(B.shape[1])])
+        res = 1.0
+        for _restart in range(6):
+            r = fs - Ksr @ y
+            res = np.linalg.norm((r / sc)) / fnorm   # the unscaled system's relative residual
+            if res <= tol:
+                break
+            dy, info = spla.minres(Ksr, r, M=P, rtol=max(tol * fsn / max(np.linalg.norm(r), 1e-300), 1e-15) / 10,
+                                   maxiter=10 * Ks.shape[0], callback=count)
+            if not np.all(np.isfinite(dy)):
+                break
+            y = y + dy
+        if not res <= tol:
+            raise InputError(f"MINRES did not reach the relative residual {tol:.0e} (got {res:.1e} after "
+                             f"{its[0]} iterations): {singular}")
+        sol = y * sc
+        steps["solve"] = (t0, time.perf_counter())
+        notes.append(f"MINRES (block-Jacobi preconditioner, {len(all_groups)} blocks): {its[0]} iterations, "
+                     f"relative residual {res:.1e}")
+        if len(er):
+            fac, refine = factorise()
+            ent = selected_inverse(fac, refine)
+            del fac
     else:
         raise InputError(f"solve_sparse: unknown method {method!r} (direct, ldlt, minres)")
     delta = sol[:n]
     # the residual tells a (near-)singular system from a good solve
     res = K @ sol - full_rhs
-    if not np.all(np.isfinite(sol)) or np.linalg.norm(res) > 1e-6 * max(np.linalg.norm(full_rhs), 1e-300):
+    if not np.all(np.isfinite(sol)) or np.linalg.norm(res) > 1e-6 * fnorm:
         raise InputError("the alignment system is (nearly) singular: unconstrained modes; add constraints "
                          "(fix, lagrange, survey), or run the dense solver (config: solver: {sparse: false}) "
                          "for the eigen-analysis naming them")
     err = np.full(n, np.nan)
-    if errors == "all":
-        block = 256
-        for j0 in range(0, n, block):
-            j1 = min(n, j0 + block)
-            E = np.zeros((K.shape[0], j1 - j0))
-            E[np.arange(j0, j1), np.arange(j1 - j0)] = 1.0
-            X = solve_many(E)
-            err[j0:j1] = np.sqrt(np.clip(X[np.arange(j0, j1), np.arange(j1 - j0)], 0, None))
-    elif errors != "none":
-        raise InputError(f"solve_sparse: errors must be 'all' or 'none', got {errors!r}")
+    blocks = {}
+    if ent is not None:
+        blocks = _blocks_from_entries(groups, params, ent)
+        diag = er == ec
+        err[er[diag]] = np.sqrt(np.clip(ent[diag], 0, None))
     # the expected chi2 decrease of the quadratic model, survey terms included
     sval = np.zeros(n)
     for s in survey:
@@ -945,4 +1125,4 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                     eigenvectors=np.zeros((n, 0)), mode_chi2=np.zeros(0), weak_modes=[], dropped_modes=[],
                     dropped_mode_indices=[], n_free=n - k, n_constraints=k,
                     lagrange_multipliers=sol[n:], redundant_constraints=[], notes=notes,
-                    params=[f"{a}.{d}" for a, d in params])
+                    params=[f"{a}.{d}" for a, d in params], errors_computed=errors, error_blocks=blocks, steps=steps)

@@ -1,0 +1,325 @@
+//! Selected inversion of the sparse LDL^T factor (the Takahashi recursion over the
+//! factor's supernodal structure): the entries of Z = K^-1 on the sparsity pattern of
+//! L, which contains every entry of K, hence every per-alignable diagonal block of the
+//! covariance, at the cost of one more pass of the factorisation's size (no solve
+//! per column).
+//!
+//! With K = L D L^T and Z = L^-T D^-1 L^-1, Z L = L^-T D^-1 is upper triangular. For a
+//! supernode with columns J and below-diagonal rows R (L_J = [L_JJ; L_RJ], L_JJ unit
+//! lower) and Y = L_RJ L_JJ^-1:
+//!     Z_RJ = -Z_RR Y,        Z_JJ = L_JJ^-T D_J^-1 L_JJ^-1 - Y^T Z_RJ.
+//! Z_RR lies on the pattern of the ancestors (R is a clique of the filled graph), which
+//! are done first (supernodes from the last to the first); Z then overwrites L in
+//! place, so the memory is that of the factor plus one supernode's dense blocks.
+
+use crate::sparse_solve::SparseLdlt;
+use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_solve::solve_unit_upper_triangular_in_place;
+use faer::sparse::linalg::cholesky::SymbolicCholeskyRaw;
+use faer::{Accum, Mat, MatMut, MatRef};
+
+impl SparseLdlt {
+    /// Replace the factor by Z = K_reg^-1 on its pattern (K_reg: the matrix as
+    /// factorised, regularised pivots included). Afterwards `solve` refuses to run.
+    pub fn selected_inversion(&mut self) -> Result<(), String> {
+        if self.inverted {
+            return Ok(());
+        }
+        let s = match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Supernodal(s) => s,
+            SymbolicCholeskyRaw::Simplicial(_) => return Err("expected a supernodal factorisation".into()),
+        };
+        let ns = s.n_supernodes();
+        let begin: Vec<usize> = s.supernode_begin().to_vec();
+        let end: Vec<usize> = s.supernode_end().to_vec();
+        let cpv: Vec<usize> = s.col_ptr_for_val().to_vec();
+        let mut owner = vec![0usize; self.n];
+        for t in 0..ns {
+            for c in begin[t]..end[t] {
+                owner[c] = t;
+            }
+        }
+        let patterns: Vec<&[usize]> = (0..ns).map(|t| s.supernode(t).pattern()).collect();
+        let par = self.par;
+        let vals = &mut self.l_values;
+        for sn in (0..ns).rev() {
+            let (j0, p) = (begin[sn], end[sn] - begin[sn]);
+            let rows = patterns[sn];
+            let r = rows.len();
+            let ld = p + r;
+            // gather Z_RR (symmetric, full) from the ancestors, already inverted
+            let mut zrr = Mat::<f64>::zeros(r, r);
+            let mut a = 0;
+            while a < r {
+                let t = owner[rows[a]];
+                let (t0, pt) = (begin[t], end[t] - begin[t]);
+                let pat_t = patterns[t];
+                let ldt = pt + pat_t.len();
+                let base = cpv[t];
+                // rows[a..b] are the columns of supernode t
+                let mut b = a;
+                while b < r && rows[b] < end[t] {
+                    b += 1;
+                }
+                for ca in a..b {
+                    let lc = rows[ca] - t0;
+                    let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
+                    // rows[ca..] within t's rows: its own columns, then its pattern (both sorted)
+                    let mut q = 0usize;
+                    for ra in ca..r {
+                        let gi = rows[ra];
+                        let li = if gi < end[t] {
+                            gi - t0
+                        } else {
+                            while q < pat_t.len() && pat_t[q] < gi {
+                                q += 1;
+                            }
+                            if q == pat_t.len() || pat_t[q] != gi {
+                                return Err(format!("selected inversion: row {gi} missing from supernode {t}"));
+                            }
+                            pt + q
+                        };
+                        let z = col[li];
+                        zrr[(ra, ca)] = z;
+                        zrr[(ca, ra)] = z;
+                    }
+                }
+                a = b;
+            }
+            let blk = &mut vals[cpv[sn]..cpv[sn] + ld * p];
+            let ls = MatRef::from_column_major_slice(&*blk, ld, p);
+            let (ljj, lrj) = ls.split_at_row(p);
+            // Y^T = L_JJ^-T L_RJ^T  (p x r)
+            let mut yt = lrj.transpose().to_owned();
+            solve_unit_upper_triangular_in_place(ljj.transpose(), yt.as_mut(), par);
+            // Z_RJ = -Z_RR Y  (r x p)
+            let mut zrj = Mat::<f64>::zeros(r, p);
+            if r > 0 {
+                matmul(zrj.as_mut(), Accum::Replace, zrr.as_ref(), yt.transpose(), -1.0, par);
+            }
+            // Z_JJ = L_JJ^-T D^-1 L_JJ^-1 - Y^T Z_RJ
+            let mut w = Mat::<f64>::zeros(p, p); // L_JJ^-T D^-1 (upper), then times L_JJ^-1
+            for j in 0..p {
+                w[(j, j)] = 1.0 / self.pivots[j0 + j];
+            }
+            // W = L_JJ^-T D^-1: solve L_JJ^T W = D^-1
+            solve_unit_upper_triangular_in_place(ljj.transpose(), w.as_mut(), par);
+            // Zjj = W L_JJ^-1: Zjj^T = L_JJ^-T W^T
+            let mut zjj = w.transpose().to_owned();
+            solve_unit_upper_triangular_in_place(ljj.transpose(), zjj.as_mut(), par);
+            let mut zjj = zjj.transpose().to_owned();
+            if r > 0 {
+                matmul(zjj.as_mut(), Accum::Add, yt.as_ref(), zrj.as_ref(), -1.0, par);
+            }
+            // overwrite the supernode with Z (lower part of Z_JJ, Z_RJ below)
+            let mut out = MatMut::from_column_major_slice_mut(blk, ld, p);
+            for j in 0..p {
+                for i in 0..p {
+                    out[(i, j)] = 0.5 * (zjj[(i, j)] + zjj[(j, i)]);
+                }
+                for i in 0..r {
+                    out[(p + i, j)] = zrj[(i, j)];
+                }
+            }
+        }
+        self.inverted = true;
+        Ok(())
+    }
+
+    /// Entries (rows[k], cols[k]) of K^-1 (original order) after `selected_inversion`;
+    /// NaN where the entry is not on the factor's pattern.
+    pub fn inverse_entries(&self, rows: &[usize], cols: &[usize]) -> Result<Vec<f64>, String> {
+        if !self.inverted {
+            return Err("inverse_entries: run selected_inversion first".into());
+        }
+        if rows.len() != cols.len() {
+            return Err("inverse_entries: rows and cols differ in length".into());
+        }
+        let s = match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Supernodal(s) => s,
+            SymbolicCholeskyRaw::Simplicial(_) => return Err("expected a supernodal factorisation".into()),
+        };
+        let ns = s.n_supernodes();
+        let begin = s.supernode_begin();
+        let end = s.supernode_end();
+        let cpv = s.col_ptr_for_val();
+        let mut owner = vec![0usize; self.n];
+        for t in 0..ns {
+            for c in begin[t]..end[t] {
+                owner[c] = t;
+            }
+        }
+        let inv: Vec<usize> = match self.symbolic.perm() {
+            Some(p) => p.arrays().1.to_vec(),
+            None => (0..self.n).collect(),
+        };
+        let mut out = Vec::with_capacity(rows.len());
+        for (&i, &j) in rows.iter().zip(cols) {
+            if i >= self.n || j >= self.n {
+                return Err(format!("inverse_entries: index ({i}, {j}) out of range (n = {})", self.n));
+            }
+            let (pi, pj) = (inv[i], inv[j]);
+            let (r, c) = if pi >= pj { (pi, pj) } else { (pj, pi) };
+            let t = owner[c];
+            let pt = end[t] - begin[t];
+            let pat = s.supernode(t).pattern();
+            let ld = pt + pat.len();
+            let li = if r < end[t] {
+                Some(r - begin[t])
+            } else {
+                pat.binary_search(&r).ok().map(|q| pt + q)
+            };
+            out.push(match li {
+                Some(li) => self.l_values[cpv[t] + (c - begin[t]) * ld + li],
+                None => f64::NAN,
+            });
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::sparse_solve::SparseLdlt;
+
+    fn to_csc(a: &[Vec<f64>]) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+        let n = a.len();
+        let (mut cp, mut ri, mut v) = (vec![0], vec![], vec![]);
+        for j in 0..n {
+            for i in 0..n {
+                if a[i][j] != 0.0 {
+                    ri.push(i);
+                    v.push(a[i][j]);
+                }
+            }
+            cp.push(ri.len());
+        }
+        (cp, ri, v)
+    }
+
+    /// dense inverse by Gauss-Jordan with partial pivoting (the independent truth)
+    fn dense_inverse(a: &[Vec<f64>]) -> Vec<Vec<f64>> {
+        let n = a.len();
+        let mut m: Vec<Vec<f64>> = a.to_vec();
+        let mut inv: Vec<Vec<f64>> = (0..n).map(|i| (0..n).map(|j| (i == j) as i32 as f64).collect()).collect();
+        for k in 0..n {
+            let p = (k..n).max_by(|&x, &y| m[x][k].abs().partial_cmp(&m[y][k].abs()).unwrap()).unwrap();
+            m.swap(k, p);
+            inv.swap(k, p);
+            let d = m[k][k];
+            for j in 0..n {
+                m[k][j] /= d;
+                inv[k][j] /= d;
+            }
+            for i in 0..n {
+                if i != k {
+                    let f = m[i][k];
+                    if f != 0.0 {
+                        for j in 0..n {
+                            m[i][j] -= f * m[k][j];
+                            inv[i][j] -= f * inv[k][j];
+                        }
+                    }
+                }
+            }
+        }
+        inv
+    }
+
+    /// a random sparse SPD matrix: a 2-d grid of blocks of `b` parameters coupled to neighbours
+    fn grid_matrix(nx: usize, ny: usize, b: usize, seed: u64) -> Vec<Vec<f64>> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let n = nx * ny * b;
+        let mut a = vec![vec![0.0; n]; n];
+        let id = |x: usize, y: usize, k: usize| (x * ny + y) * b + k;
+        for x in 0..nx {
+            for y in 0..ny {
+                for (dx, dy) in [(0usize, 0usize), (1, 0), (0, 1), (1, 1)] {
+                    if x + dx >= nx || y + dy >= ny {
+                        continue;
+                    }
+                    // a rank-b contribution coupling the two blocks (a 'track')
+                    let v: Vec<f64> = (0..2 * b).map(|_| rng.random_range(-1.0..1.0)).collect();
+                    let idx: Vec<usize> = (0..b).map(|k| id(x, y, k)).chain((0..b).map(|k| id(x + dx, y + dy, k))).collect();
+                    for (p, &i) in idx.iter().enumerate() {
+                        for (q, &j) in idx.iter().enumerate() {
+                            a[i][j] += v[p] * v[q];
+                        }
+                    }
+                }
+            }
+        }
+        for i in 0..n {
+            a[i][i] += 0.1;
+        }
+        a
+    }
+
+    #[test]
+    fn selected_inverse_matches_dense_inverse() {
+        let a = grid_matrix(6, 5, 2, 7);
+        let n = a.len();
+        let (cp, ri, v) = to_csc(&a);
+        let mut f = SparseLdlt::factorize(n, cp, ri, v, &vec![1i8; n], 1e-12, 1e-8, 1).unwrap();
+        assert_eq!(f.n_regularized(), 0);
+        f.selected_inversion().unwrap();
+        assert!(f.solve(&vec![1.0; n], 1, 0, 0.0).is_err(), "the factor is gone after the inversion");
+        let z = dense_inverse(&a);
+        let scale = z.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        // every entry of K's pattern (and the diagonal) is on the factor's pattern
+        let (mut rows, mut cols) = (vec![], vec![]);
+        for i in 0..n {
+            for j in 0..n {
+                if a[i][j] != 0.0 {
+                    rows.push(i);
+                    cols.push(j);
+                }
+            }
+        }
+        let got = f.inverse_entries(&rows, &cols).unwrap();
+        for ((&i, &j), g) in rows.iter().zip(&cols).zip(&got) {
+            assert!((g - z[i][j]).abs() < 1e-11 * scale, "({i}, {j}): {g} vs {}", z[i][j]);
+        }
+    }
+
+    #[test]
+    fn selected_inverse_of_bordered_system() {
+        // an SPD grid matrix bordered by two dense constraint rows: the indefinite case
+        let m = grid_matrix(4, 4, 2, 3);
+        let n = m.len();
+        let k = 2;
+        let mut a = vec![vec![0.0; n + k]; n + k];
+        for i in 0..n {
+            a[i][..n].copy_from_slice(&m[i]);
+            a[i][n] = 1.0;
+            a[n][i] = 1.0;
+            let w = (i % 3) as f64 - 1.0;
+            a[i][n + 1] = w;
+            a[n + 1][i] = w;
+        }
+        let (cp, ri, v) = to_csc(&a);
+        let mut signs = vec![1i8; n];
+        signs.extend([-1, -1]);
+        let mut f = SparseLdlt::factorize(n + k, cp, ri, v, &signs, 1e-12, 1e-8, 1).unwrap();
+        f.selected_inversion().unwrap();
+        let z = dense_inverse(&a);
+        let (rows, cols): (Vec<usize>, Vec<usize>) = (0..n + k).flat_map(|i| [(i, i), (i, i ^ 1)]).filter(|&(_, j)| j < n + k).unzip();
+        let got = f.inverse_entries(&rows, &cols).unwrap();
+        for ((&i, &j), g) in rows.iter().zip(&cols).zip(&got) {
+            assert!((g - z[i][j]).abs() < 1e-10 * (1.0 + z[i][j].abs()), "({i}, {j}): {g} vs {}", z[i][j]);
+        }
+    }
+
+    #[test]
+    fn entries_before_inversion_or_out_of_range_are_errors() {
+        let a = grid_matrix(2, 2, 1, 1);
+        let n = a.len();
+        let (cp, ri, v) = to_csc(&a);
+        let mut f = SparseLdlt::factorize(n, cp, ri, v, &vec![1i8; n], 1e-12, 1e-8, 1).unwrap();
+        assert!(f.inverse_entries(&[0], &[0]).is_err());
+        f.selected_inversion().unwrap();
+        assert!(f.inverse_entries(&[n], &[0]).is_err());
+        assert!(f.inverse_entries(&[0, 1], &[0]).is_err());
+    }
+}

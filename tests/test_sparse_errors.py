@@ -1,0 +1,213 @@
+"""Errors of the sparse solver (issue 17): selected inversion against the dense inverse,
+the iterative path against the direct one, and `errors: all | selected | none` end to end."""
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from kfalign import simulate as S
+from kfalign.align import AlignConfig, align
+from kfalign.cli import main
+from kfalign.errors import InputError
+from kfalign.geometry import DOFS
+from kfalign.io import read_constants, write_geometry, write_hits
+from kfalign.solve import Constraint, Survey, solve_sparse
+
+
+def _chain(nm=30, ndof=2, tracks=400, seed=0, null_tx=False):
+    """M of a chain of modules, each 'track' a rank-one term over three neighbours; with
+    null_tx the global Tx translation is projected out (a null mode a constraint removes)."""
+    rng = np.random.default_rng(seed)
+    dofs = list(DOFS[:ndof])
+    params = [(f"m{i:02d}", d) for i in range(nm) for d in dofs]
+    n = len(params)
+    M = np.zeros((n, n))
+    for _ in range(tracks):
+        i = rng.integers(0, nm - 2)
+        idx = np.arange(ndof * i, ndof * (i + 3))
+        v = rng.normal(size=len(idx))
+        M[np.ix_(idx, idx)] += np.outer(v, v)
+    if null_tx:
+        t = np.tile(np.eye(ndof)[0], nm)
+        P = np.eye(n) - np.outer(t, t) / (t @ t)
+        M = P @ M @ P
+    return M, rng.normal(size=n), params
+
+
+def _dense_cov(M, cons, survey=()):
+    n = len(M)
+    Ms = M.copy()
+    for s in survey:
+        Ms[s.param_index, s.param_index] += 1 / s.sigma**2
+    G = np.array([c.row for c in cons]).reshape(len(cons), n)
+    K = np.block([[Ms, G.T], [G, np.zeros((len(cons), len(cons)))]])
+    return np.linalg.inv(K)[:n, :n]
+
+
+def _check_blocks(sol, Z, params, rtol):
+    pidx = {p: i for i, p in enumerate(params)}
+    assert sol.error_blocks
+    for name, (dofs, blk) in sol.error_blocks.items():
+        ii = [pidx[(name, d)] for d in dofs]
+        np.testing.assert_allclose(blk, Z[np.ix_(ii, ii)], rtol=0, atol=rtol * np.abs(Z).max())
+
+
+@pytest.mark.parametrize("ndof", [1, 2, 3])
+def test_selected_inversion_equals_dense_inverse(ndof):
+    M, b, params = _chain(ndof=ndof)
+    M += 0.01 * np.eye(len(M))
+    surv = [Survey(param_index=3, value=0.01, sigma=0.1)]
+    sol = solve_sparse(sp.csr_matrix(M), b, params, survey=surv, method="ldlt", errors="all")
+    Z = _dense_cov(M, [], surv)
+    np.testing.assert_allclose(sol.errors, np.sqrt(np.diag(Z)), rtol=1e-10)
+    _check_blocks(sol, Z, params, 1e-10)
+    assert len(sol.error_blocks) == len(params) // ndof
+    assert sol.errors_computed == "all"
+
+
+def test_selected_inversion_with_constraints_and_a_regularised_pivot():
+    """M singular along Tx, a Lagrange constraint on the Tx sum: a regularised pivot,
+    corrected by the rank-one identity (about 1e-8 relative from the cancellation)."""
+    M, b, params = _chain(null_tx=True)
+    n = len(params)
+    cons = [Constraint(name="Tx sum", row=np.tile([1.0, 0.0], n // 2), value=0.0),
+            Constraint(name="a Ty combination", row=np.tile([0.0, 0.5], n // 2) * (np.arange(n) % 5), value=0.0)]
+    sol = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method="ldlt", errors="all")
+    assert "1 regularised pivots" in sol.notes[0]
+    Z = _dense_cov(M, cons)
+    np.testing.assert_allclose(sol.errors, np.sqrt(np.diag(Z)), rtol=1e-6)
+    _check_blocks(sol, Z, params, 1e-6)
+
+
+def test_selected_errors_only_for_the_selection():
+    M, b, params = _chain()
+    M += 0.01 * np.eye(len(M))
+    sel = np.array([nm in ("m03", "m17") for nm, _ in params])
+    sol = solve_sparse(sp.csr_matrix(M), b, params, method="ldlt", errors="selected", error_params=sel)
+    Z = _dense_cov(M, [])
+    assert np.all(np.isnan(sol.errors[~sel]))
+    np.testing.assert_allclose(sol.errors[sel], np.sqrt(np.diag(Z))[sel], rtol=1e-10)
+    assert set(sol.error_blocks) == {"m03", "m17"}
+    _check_blocks(sol, Z, params, 1e-10)
+    none = solve_sparse(sp.csr_matrix(M), b, params, method="ldlt", errors="none")
+    assert np.all(np.isnan(none.errors)) and not none.error_blocks
+    np.testing.assert_allclose(none.delta, sol.delta, rtol=0, atol=1e-14 * np.abs(sol.delta).max())
+    with pytest.raises(InputError, match="errors 'selected' needs error_params"):
+        solve_sparse(sp.csr_matrix(M), b, params, errors="selected")
+    with pytest.raises(InputError, match="errors must be one of all, selected, none"):
+        solve_sparse(sp.csr_matrix(M), b, params, errors="some")
+
+
+@pytest.mark.parametrize("constrained", [False, True])
+def test_iterative_equals_direct(constrained):
+    """MINRES (block-Jacobi) to 1e-12 relative residual equals the sparse LDL^T to 1e-10."""
+    M, b, params = _chain(nm=60, ndof=3, null_tx=constrained)
+    n = len(params)
+    cons = [Constraint(name="Tx sum", row=np.tile([1.0, 0.0, 0.0], n // 3), value=0.002)] if constrained else []
+    if not constrained:
+        M += 0.01 * np.eye(n)
+    d = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method="ldlt", errors="none")
+    i = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method="minres", errors="none")
+    assert "MINRES" in i.notes[0] and "relative residual" in i.notes[0]
+    np.testing.assert_allclose(i.delta, d.delta, rtol=0, atol=1e-10 * np.abs(d.delta).max())
+    dense = np.linalg.solve(np.block([[M, np.array([c.row for c in cons]).reshape(len(cons), n).T],
+                                      [np.array([c.row for c in cons]).reshape(len(cons), n),
+                                       np.zeros((len(cons), len(cons)))]]),
+                            np.r_[-b, [c.value for c in cons]])[:n]
+    np.testing.assert_allclose(i.delta, dense, rtol=0, atol=1e-10 * np.abs(dense).max())
+    # errors with the iterative path: one factorisation for them
+    e = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method="minres", errors="all")
+    np.testing.assert_allclose(e.errors, np.sqrt(np.diag(_dense_cov(M, cons))), rtol=1e-6)
+
+
+# --------------------------------------------------------------------------
+# end to end
+
+
+@pytest.fixture(scope="module")
+def tiled_files(tmp_path_factory):
+    nl, nx, ny, tile, dz = 6, 4, 4, (10.0, 10.0), 40.0
+    geo = S.tiled_tracker(nl, nx, ny, tile, dz, x_over_x0=0.003)
+    rng = np.random.default_rng(1)
+    fixed = [m.name for m in geo.modules if m.position[2] in (0.0, (nl - 1) * dz)]
+    truth = {m.name: np.r_[rng.normal(0, 0.02, 2), np.zeros(4)] for m in geo.modules if m.name not in fixed}
+    hits, _ = S.simulate_tiled(geo, nl, nx, ny, tile, dz, 8000, seed=2, divergence=0.05, deltas=truth)
+    d = tmp_path_factory.mktemp("tiled")
+    write_geometry(geo, d / "g.yaml")
+    write_hits(hits, d / "h.parquet")
+    geo.constraints = {"fix": fixed}
+    return d, geo, hits, fixed
+
+
+def _run(d, fixed, solver, tag, extra=()):
+    cfg = d / f"{tag}.yaml"
+    # no secant acceleration: it needs the errors (compared below with and without them)
+    cfg.write_text(json.dumps({"dofs": ["Tx", "Ty"], "constraints": {"fix": fixed}, "solver": solver,
+                               "convergence": {"accelerate": False}}))
+    out = d / f"{tag}.json"
+    rc = main(["align", "--geometry", str(d / "g.yaml"), "--hits", str(d / "h.parquet"), "--out", str(out),
+               "--config", str(cfg), "--iterations", "2", "--no-progress", *extra])
+    return rc, out
+
+
+@pytest.mark.parametrize("method", ["ldlt", "minres"])
+def test_errors_none_end_to_end(tiled_files, capsys, method):
+    d, geo, hits, fixed = tiled_files
+    rc, out = _run(d, fixed, {"sparse": True, "method": method, "errors": "none"}, f"none_{method}")
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "errors: none (solver: errors)" in text and "(no errors)" in text
+    doc = json.loads(out.read_text())
+    assert doc["errors"] == "none"
+    free = {p.rsplit(".", 1)[0] for p in doc["parameters"]}
+    assert free and all("error" not in doc["alignables"][n] for n in free)
+    c = read_constants(out)
+    assert all(c["alignables"][n]["error"] is None for n in free)
+    hist = json.loads((d / f"none_{method}.json.history.json").read_text())["history"]
+    assert all(h["largest_step_over_error"] is None and h["errors"] == "none" for h in hist)
+    # the same constants as with every error
+    ref = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True, errors="all", accelerate=False),
+                iterations=2)
+    for n in free:
+        for k, dof in enumerate(DOFS):
+            assert abs(c["alignables"][n]["delta"][dof] - ref.deltas[n][k]) < 1e-9
+
+
+def test_errors_selected_and_default_end_to_end(tiled_files, capsys):
+    d, geo, hits, fixed = tiled_files
+    rc, out = _run(d, fixed, {"sparse": True}, "sel", ["--errors", "selected", "--error-alignables", "m1?,m20"])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["errors"] == "selected"
+    free = {p.rsplit(".", 1)[0] for p in doc["parameters"]}
+    with_err = {n for n in free if "error" in doc["alignables"][n]}
+    assert with_err and with_err == {n for n in free if n == "m20" or (n.startswith("m1") and len(n) == 3)}
+    ref = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=False, accelerate=False), iterations=2)
+    for n in with_err:
+        for dof in ("Tx", "Ty"):
+            i = ref.parameters.index((n, dof))
+            assert abs(doc["alignables"][n]["error"][dof] - ref.errors[i]) < 1e-6 * ref.errors[i]
+    capsys.readouterr()
+    rc, out = _run(d, fixed, {"sparse": True}, "default")
+    assert rc == 0
+    assert "errors: all (the default with ldlt" in capsys.readouterr().out
+    assert json.loads(out.read_text())["errors"] == "all"
+
+
+@pytest.mark.parametrize("solver, msg", [
+    ({"errors": "some"}, "solver.errors must be one of all, selected, none"),
+    ({"errors": "selected"}, "solver.errors: selected needs solver.error_alignables"),
+    ({"error_alignables": "m1*"}, "solver.error_alignables is given but solver.errors is not set"),
+    ({"errors": "selected", "error_alignables": 3}, "solver.error_alignables must be a name"),
+])
+def test_errors_config_is_checked(solver, msg):
+    with pytest.raises(InputError, match=msg):
+        AlignConfig.from_dict({"solver": solver}, "a.yaml")
+
+
+def test_unknown_error_alignable_names_the_key(tiled_files, capsys):
+    d, geo, hits, fixed = tiled_files
+    rc, _ = _run(d, fixed, {"sparse": True, "errors": "selected", "error_alignables": ["nosuch*"]}, "bad")
+    assert rc != 0
+    assert "solver.error_alignables" in capsys.readouterr().err
