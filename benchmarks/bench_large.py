@@ -1,18 +1,27 @@
-"""Large systems: a synthetic tracker of 20 000 pixel modules (20 layers of 40 x 25
-tiles), Tx and Ty free (about 34 000 parameters, the first and last layers and the
-modules with fewer than 10 hits fixed): time and peak memory of the sparse (block)
-accumulation and of the sparse solve.
+"""Large systems: a synthetic tracker of pixel modules (default 20 layers of 40 x 25 tiles,
+Tx and Ty free: about 34 000 parameters, the first and last layers and the modules with
+fewer than 10 hits fixed), 100 000 tracks. Prints each step of one alignment iteration with
+its wall time, CPU time and the peak resident memory sampled during it: simulate,
+accumulate (sparse, per alignable pair blocks), assemble (the scaled bordered matrix),
+order (fill-reducing ordering + symbolic analysis), factor (sparse LDL^T), solve, errors
+(selected inversion of the factor: every error).
 
-    python benchmarks/bench_large.py [--tracks 100000] [--layers 20 --nx 40 --ny 25]
-        [--no-solve] [--errors 200] [--method both|direct|ldlt]
+    python benchmarks/bench_large.py [--size 34k|100k] [--tracks N] [--layers L --nx X --ny Y]
+        [--method ldlt|minres|direct|all] [--errors all|none] [--e2e] [--no-solve]
 
---method both (default) solves the same M by sparse LDL^T (faer) and then by sparse
-LU (SuperLU), reporting each one's time, the peak RSS sampled during it, and their
-difference.
+--size 100k: 24 layers of 50 x 50 tiles (60 000 modules, about 10^5 parameters) and
+300 000 tracks. --method all runs ldlt (with the chosen errors) then minres (no errors)
+on the same M and compares the steps. --e2e also runs `kfalign align --iterations 1` as
+a user does (geometry, hits and config written to a temporary folder), once with every
+error (ldlt) and once by the iterative path without errors (minres), and reports its wall
+time and peak memory (GNU time's maximum resident set size).
 """
 import argparse
 import os
 import resource
+import subprocess
+import sys
+import tempfile
 import threading
 import time
 
@@ -25,124 +34,194 @@ from kfalign.fit import FitOptions
 from kfalign.solve import solve_sparse
 
 
-def rss_mb():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-class PeakRss:
-    """Peak resident memory (MB) while the block runs, sampled every 20 ms from /proc."""
+class RssTimeline:
+    """Resident memory (MB) of this process sampled every 10 ms from /proc, with the times."""
 
     def __enter__(self):
-        self.peak, self._stop = 0.0, threading.Event()
-        self._t = threading.Thread(target=self._run, daemon=True)
-        self._t.start()
+        self.t, self.rss, self._stop = [], [], threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
         return self
 
     def _run(self):
         page = os.sysconf("SC_PAGE_SIZE") / 2**20
         while True:
             with open("/proc/self/statm") as f:
-                self.peak = max(self.peak, int(f.read().split()[1]) * page)
-            if self._stop.wait(0.02):
+                r = int(f.read().split()[1]) * page
+            self.t.append(time.perf_counter())
+            self.rss.append(r)
+            if self._stop.wait(0.01):
                 return
 
     def __exit__(self, *exc):
         self._stop.set()
-        self._t.join()
+        self._th.join()
+
+    def peak(self, t0, t1):
+        t, r = np.asarray(self.t), np.asarray(self.rss)
+        m = (t >= t0) & (t <= t1)
+        # the sample before the window too: a short step may fall between samples
+        i0 = max(int(np.searchsorted(t, t0)) - 1, 0)
+        return float(max(r[m].max() if m.any() else 0.0, r[i0] if len(r) else 0.0))
 
 
 def cpu_s():
-    """CPU seconds of this process (on a shared machine less disturbed than the wall time)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
     return r.ru_utime + r.ru_stime
 
 
-def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--tracks", type=int, default=100_000)
-    ap.add_argument("--layers", type=int, default=20)
-    ap.add_argument("--nx", type=int, default=40)
-    ap.add_argument("--ny", type=int, default=25)
-    ap.add_argument("--errors", type=int, default=200, help="parameters whose error is computed (0: none)")
-    ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
-    ap.add_argument("--method", choices=["both", "direct", "ldlt"], default="both",
-                    help="sparse solver(s): ldlt (faer LDL^T), direct (SuperLU), both on the same M")
-    a = ap.parse_args()
-    tile, dz = (10.0, 10.0), 50.0
-    t0 = time.perf_counter()
-    geo = S.tiled_tracker(a.layers, a.nx, a.ny, tile, dz)
-    rng = np.random.default_rng(1)
-    zl = (a.layers - 1) * dz
-    fixed = {m.name for m in geo.modules if m.position[2] in (0.0, zl)}
-    truth = {m.name: np.r_[rng.normal(0, 0.02, 2), np.zeros(4)] for m in geo.modules if m.name not in fixed}
-    hits, _ = S.simulate_tiled(geo, a.layers, a.nx, a.ny, tile, dz, a.tracks, seed=2, divergence=0.05, deltas=truth)
-    t_sim = time.perf_counter() - t0
-    # modules with too few hits are fixed, as the alignment driver does
-    counts = np.bincount(hits.module, minlength=len(geo.modules))
-    fixed |= {m.name for m in geo.modules if counts[m.id] < 10}
-    params = [(al.name, d) for al in geo.alignables if al.name not in fixed for d in ("Tx", "Ty")]
-    frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
-    threads = os.cpu_count()
-    be = LocalBackend(geo, hits, FitOptions(), threads=threads)
-    rss0 = rss_mb()
-    cpu0 = cpu_s()
+def line(step, dt, cpu, peak, extra=""):
+    cpu_txt = f"{cpu:7.1f}" if cpu is not None else "      -"
+    print(f"  {step:22s} {dt:8.2f} s  CPU {cpu_txt} s  peak {peak / 1024:6.2f} GB  {extra}", flush=True)
+
+
+def nd_perm(M, params):
+    """Nested dissection (METIS, through pymetis) of the alignables' graph (one vertex per
+    alignable, an edge where M couples two), expanded to the parameters."""
+    import pymetis
+    import scipy.sparse as sp
+
+    names = list(dict.fromkeys(a for a, _ in params))
+    index = {a: i for i, a in enumerate(names)}
+    bid = np.array([index[a] for a, _ in params])
+    n, nb = len(params), len(names)
+    P = sp.csr_matrix((np.ones(n), (np.arange(n), bid)), shape=(n, nb))
+    Mb = sp.csr_matrix((np.ones(M.nnz, np.float32), M.indices, M.indptr), shape=M.shape)
+    B = (P.T @ Mb @ P).tocsr()
+    B.setdiag(0)
+    B.eliminate_zeros()
+    perm, _ = pymetis.nested_dissection(xadj=B.indptr, adjncy=B.indices)
+    members = [[] for _ in range(nb)]
+    for i, b_ in enumerate(bid):
+        members[b_].append(i)
+    return np.concatenate([members[b_] for b_ in perm]).astype(np.int64)
+
+
+def run_solve(tl, M, b, params, method, errors, ordering="amd"):
+    perm = None
+    if ordering == "metis":
+        t0 = time.perf_counter()
+        perm = nd_perm(M, params)
+        print(f"nested dissection (METIS via pymetis) of the alignables' graph: {time.perf_counter() - t0:.2f} s",
+              flush=True)
+    c0, t0 = cpu_s(), time.perf_counter()
+    sol = solve_sparse(M, b, params, errors=errors, method=method, perm=perm)
     t1 = time.perf_counter()
-    acc = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)
-    t_acc = time.perf_counter() - t1
-    cpu_acc = cpu_s() - cpu0
-    rss1 = rss_mb()
-    n = len(params)
-    M = sparse_normal_matrix(acc, n)
-    print(f"synthetic tracker: {len(geo.modules)} modules, {n} free parameters, {acc['tracks']} tracks "
-          f"({len(hits)} hits; simulated in {t_sim:.1f} s)")
-    print(f"sparse accumulation ({threads} threads): {t_acc:.2f} s ({1e6 * t_acc / acc['tracks']:.1f} us/track; "
-          f"CPU {1e6 * cpu_acc / acc['tracks']:.1f} us/track), "
-          f"M non-zeros {M.nnz} ({M.nnz / n:.0f} per row, {100 * M.nnz / n**2:.3f}% dense), "
-          f"peak RSS {rss0:.0f} -> {rss1:.0f} MB", flush=True)
-    if a.no_solve:
-        return
-    methods = ["ldlt", "direct"] if a.method == "both" else [a.method]
-    sols = {}
-    for meth in methods:
-        cpu0 = cpu_s()
-        t2 = time.perf_counter()
-        with PeakRss() as pk:
-            sols[meth] = solve_sparse(M, acc["b"], params, errors="none", method=meth)
-        t_solve = time.perf_counter() - t2
-        label = {"ldlt": "sparse LDL^T (faer)", "direct": "sparse LU (SuperLU)"}[meth]
-        print(f"{label} solve: {t_solve:.2f} s (CPU {cpu_s() - cpu0:.1f} s), peak RSS during it {pk.peak:.0f} MB"
-              f" (process peak so far {rss_mb():.0f} MB)" + "".join(f"; {x}" for x in sols[meth].notes), flush=True)
-    if len(sols) == 2:
-        dl, dd = sols["ldlt"].delta, sols["direct"].delta
-        print(f"max |delta_LDLT - delta_LU| / max |delta_LU| = {np.abs(dl - dd).max() / np.abs(dd).max():.2e}")
-    sol = sols[methods[0]]
-    d = sol.delta
-    t = np.array([truth[nm][0 if dof == "Tx" else 1] for nm, dof in params])
-    print(f"rms(estimate - truth) {1e3 * np.sqrt(np.mean((d - t) ** 2)):.3f} um (misalignment rms 20 um)")
-    if a.errors <= 0:
-        return
-    sel = np.linspace(0, n - 1, a.errors).astype(int)
-    t3 = time.perf_counter()
-    E = np.zeros((n, len(sel)))
-    E[sel, np.arange(len(sel))] = 1.0
-    if methods[0] == "ldlt":   # M alone (no constraints here): one factorisation, the columns in one block
-        from kfalign import _core
+    label = {"ldlt": "sparse LDL^T (faer)", "minres": "MINRES, block-Jacobi", "direct": "sparse LU (SuperLU)"}[method]
+    if method == "ldlt":
+        label += f", ordering {'AMD' if ordering == 'amd' else 'nested dissection (METIS)'}"
+    print(f"{label}, errors: {errors}: {t1 - t0:.2f} s (CPU {cpu_s() - c0:.1f} s), peak {tl.peak(t0, t1) / 1024:.2f} GB"
+          + "".join(f"; {x}" for x in sol.notes), flush=True)
+    for st in ("assemble", "order", "factor", "solve", "errors"):
+        if st in sol.steps:
+            a, z = sol.steps[st]
+            line(st, z - a, None, tl.peak(a, z))
+    return sol, t1 - t0
 
-        Mc = M.tocsc()
-        Mc.sum_duplicates()
-        fac = _core.SparseLdlt(n, Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64), Mc.data,
-                               np.ones(n, np.int8), 1e-10 * Mc.diagonal().max(), 1e-8 * Mc.diagonal().max(),
-                               threads=os.cpu_count())
-        X, _ = fac.solve(E, refine=3 if fac.n_regularized else 0, tol=1e-14)   # as solve_sparse
-    else:
-        import scipy.sparse.linalg as spla
 
-        X = spla.splu(M.tocsc()).solve(E)
-    err = np.sqrt(X[sel, np.arange(len(sel))])
-    t_err = time.perf_counter() - t3
-    print(f"errors of {len(sel)} selected parameters: {t_err:.2f} s (median {1e3 * np.median(err):.2f} um); "
-          f"pull rms of those {np.sqrt(np.mean(((d - t)[sel] / err) ** 2)):.2f}")
+def e2e(geo, hits, fixed, method, errors, threads):
+    """`kfalign align --iterations 1` in a fresh process: (wall s, peak RSS GB, its output)."""
+    from kfalign.io import write_geometry, write_hits
+
+    import yaml
+
+    with tempfile.TemporaryDirectory() as d:
+        gp, hp, cp, op = (os.path.join(d, x) for x in ("geometry.json", "hits.parquet", "config.yaml", "c.json"))
+        write_geometry(geo, gp)
+        write_hits(hits, hp)
+        with open(cp, "w") as f:
+            yaml.safe_dump({"dofs": ["Tx", "Ty"], "constraints": {"fix": sorted(fixed)},
+                            "solver": {"sparse": True, "method": method, "errors": errors}}, f)
+        cmd = ["/usr/bin/time", "-f", "MAXRSS_KB %M", sys.executable, "-m", "kfalign", "align", "--geometry", gp,
+               "--hits", hp, "--out", op, "--config", cp, "--iterations", "1", "--no-progress",
+               "--threads", str(threads)]
+        t0 = time.perf_counter()
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode != 0:
+            raise SystemExit(f"kfalign align failed ({p.returncode}):\n{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
+        rss = [int(x.split()[1]) for x in p.stderr.splitlines() if x.startswith("MAXRSS_KB")]
+        info = [x for x in p.stdout.splitlines() if x.startswith(("iteration", "solver:"))]
+        return wall, rss[-1] / 2**20, info
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--size", choices=["34k", "100k"], default="34k",
+                    help="34k: 20 x 40 x 25 modules, 100k tracks; 100k: 24 x 50 x 50 modules, 300k tracks")
+    ap.add_argument("--tracks", type=int, default=None, help="override the number of tracks")
+    ap.add_argument("--layers", type=int, default=None)
+    ap.add_argument("--nx", type=int, default=None)
+    ap.add_argument("--ny", type=int, default=None)
+    ap.add_argument("--errors", choices=["all", "none"], default="all", help="errors of the ldlt/direct solve")
+    ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
+    ap.add_argument("--method", choices=["ldlt", "minres", "direct", "all"], default="all",
+                    help="ldlt (faer LDL^T), minres (iterative, no errors), direct (SuperLU), all: ldlt then minres")
+    ap.add_argument("--ordering", choices=["amd", "metis", "both"], default="amd",
+                    help="the LDL^T's ordering: AMD (faer), nested dissection (METIS, needs pymetis), both")
+    ap.add_argument("--e2e", action="store_true", help="also `kfalign align --iterations 1` end to end, twice")
+    a = ap.parse_args()
+    size = {"34k": (20, 40, 25, 100_000), "100k": (24, 50, 50, 300_000)}[a.size]
+    layers, nx, ny = a.layers or size[0], a.nx or size[1], a.ny or size[2]
+    tracks = a.tracks or size[3]
+    threads = os.cpu_count()
+    tile, dz = (10.0, 10.0), 50.0
+    with RssTimeline() as tl:
+        c0, t0 = cpu_s(), time.perf_counter()
+        geo = S.tiled_tracker(layers, nx, ny, tile, dz)
+        rng = np.random.default_rng(1)
+        zl = (layers - 1) * dz
+        fixed = {m.name for m in geo.modules if m.position[2] in (0.0, zl)}
+        truth = {m.name: np.r_[rng.normal(0, 0.02, 2), np.zeros(4)] for m in geo.modules if m.name not in fixed}
+        hits, _ = S.simulate_tiled(geo, layers, nx, ny, tile, dz, tracks, seed=2, divergence=0.05, deltas=truth)
+        t1 = time.perf_counter()
+        print(f"synthetic tracker: {len(geo.modules)} modules ({layers} layers of {nx} x {ny}), {tracks} tracks, "
+              f"{len(hits)} hits; {threads} threads")
+        print(f"  {'step':22s} {'wall':>10s}  {'CPU':>11s}    {'peak RSS':>9s}")
+        line("simulate", t1 - t0, cpu_s() - c0, tl.peak(t0, t1))
+        counts = np.bincount(hits.module, minlength=len(geo.modules))
+        fixed_all = fixed | {m.name for m in geo.modules if counts[m.id] < 10}
+        params = [(al.name, d) for al in geo.alignables if al.name not in fixed_all for d in ("Tx", "Ty")]
+        frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
+        spec = _spec_arrays(geo, geo.alignables, frames, params)
+        be = LocalBackend(geo, hits, FitOptions(), threads=threads)
+        c0, t0 = cpu_s(), time.perf_counter()
+        acc = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)
+        M = sparse_normal_matrix(acc, len(params))
+        t1 = time.perf_counter()
+        n = len(params)
+        line("accumulate", t1 - t0, cpu_s() - c0, tl.peak(t0, t1),
+             f"{n} parameters, M: {M.nnz} non-zeros ({M.nnz / n:.0f} per row)")
+        if a.no_solve:
+            return
+        ords = ["amd", "metis"] if a.ordering == "both" else [a.ordering]
+        ld = [("ldlt", a.errors, o) for o in ords]
+        methods = {"all": ld + [("minres", "none", "amd")], "ldlt": ld,
+                   "minres": [("minres", "none", "amd")], "direct": [("direct", a.errors, "amd")]}[a.method]
+        t = np.array([truth[nm][0 if dof == "Tx" else 1] for nm, dof in params])
+        sols = {}
+        for meth, err, ordering in methods:
+            sol, _ = run_solve(tl, M, acc["b"], params, meth, err, ordering)
+            sols[meth] = sol
+            d = sol.delta
+            extra = ""
+            if np.isfinite(sol.errors).all():
+                extra = (f"; errors: median {1e3 * np.median(sol.errors):.2f} um, pull rms "
+                         f"{np.sqrt(np.mean(((d - t) / sol.errors) ** 2)):.3f}")
+            print(f"  rms(estimate - truth) {1e3 * np.sqrt(np.mean((d - t) ** 2)):.3f} um "
+                  f"(misalignment rms 20 um){extra}", flush=True)
+        if len(sols) == 2:
+            (m1, s1), (m2, s2) = sols.items()
+            print(f"max |delta_{m2} - delta_{m1}| / max |delta_{m1}| = "
+                  f"{np.abs(s2.delta - s1.delta).max() / np.abs(s1.delta).max():.2e}")
+    del acc, M, be, sols
+    if a.e2e:
+        print("kfalign align --iterations 1, end to end (a fresh process: reading the files included):")
+        for meth, err in (("ldlt", "all"), ("minres", "none")):
+            wall, rss, info = e2e(geo, hits, fixed, meth, err, threads)
+            print(f"  method {meth}, errors {err}: {wall:.1f} s, peak {rss:.2f} GB")
+            for x in info:
+                print(f"    {x}")
 
 
 if __name__ == "__main__":

@@ -956,9 +956,9 @@ impl PySparseLdlt {
         n_last: usize,
         perm: Option<PyReadonlyArray1<i64>>,
     ) -> PyResult<Self> {
-        let cp = usize_vec(indptr.as_slice()?, "indptr")?;
-        let ri = usize_vec(indices.as_slice()?, "indices")?;
-        let v = data.as_slice()?.to_vec();
+        // the lower triangle straight from the arrays: no copy of the full matrix
+        let (cp, ri, v) = SparseLdlt::lower_from_full_i64(n, indptr.as_slice()?, indices.as_slice()?, data.as_slice()?)
+            .map_err(PyValueError::new_err)?;
         let sg = signs.as_slice()?.to_vec();
         let ord = match (perm, n_last) {
             (Some(p), 0) => crate::sparse_solve::Ordering::Custom(usize_vec(p.as_slice()?, "perm")?),
@@ -967,7 +967,7 @@ impl PySparseLdlt {
             (None, k) => crate::sparse_solve::Ordering::AmdLast(k),
         };
         let inner = py
-            .detach(move || SparseLdlt::factorize_ordered(n, cp, ri, v, &sg, eps, delta, threads, ord))
+            .detach(move || SparseLdlt::factorize_lower(n, cp, ri, v, &sg, eps, delta, threads, ord))
             .map_err(PyValueError::new_err)?;
         Ok(Self { inner })
     }

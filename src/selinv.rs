@@ -16,7 +16,8 @@ use crate::sparse_solve::SparseLdlt;
 use faer::linalg::matmul::matmul;
 use faer::linalg::triangular_solve::solve_unit_upper_triangular_in_place;
 use faer::sparse::linalg::cholesky::SymbolicCholeskyRaw;
-use faer::{Accum, Mat, MatMut, MatRef};
+use faer::linalg::matmul::triangular::{self as tri, BlockStructure as BS};
+use faer::{Accum, Mat, MatMut, MatRef, Par};
 
 impl SparseLdlt {
     /// Replace the factor by Z = K_reg^-1 on its pattern (K_reg: the matrix as
@@ -42,12 +43,13 @@ impl SparseLdlt {
         let patterns: Vec<&[usize]> = (0..ns).map(|t| s.supernode(t).pattern()).collect();
         let par = self.par;
         let vals = &mut self.l_values;
+        let mut rel: Vec<usize> = Vec::new();
         for sn in (0..ns).rev() {
             let (j0, p) = (begin[sn], end[sn] - begin[sn]);
             let rows = patterns[sn];
             let r = rows.len();
             let ld = p + r;
-            // gather Z_RR (symmetric, full) from the ancestors, already inverted
+            // gather the lower triangle of Z_RR from the ancestors, already inverted
             let mut zrr = Mat::<f64>::zeros(r, r);
             let mut a = 0;
             while a < r {
@@ -56,32 +58,30 @@ impl SparseLdlt {
                 let pat_t = patterns[t];
                 let ldt = pt + pat_t.len();
                 let base = cpv[t];
-                // rows[a..b] are the columns of supernode t
+                // rows[a..b] are columns of supernode t; rows[a..] lie in t's rows (its own
+                // columns, then its pattern, both sorted): their positions there, by one merge
                 let mut b = a;
                 while b < r && rows[b] < end[t] {
                     b += 1;
                 }
+                rel.clear();
+                rel.extend(rows[a..b].iter().map(|&gi| gi - t0));
+                let mut q = 0usize;
+                for &gi in &rows[b..] {
+                    while q < pat_t.len() && pat_t[q] < gi {
+                        q += 1;
+                    }
+                    if q == pat_t.len() || pat_t[q] != gi {
+                        return Err(format!("selected inversion: row {gi} missing from supernode {t}"));
+                    }
+                    rel.push(pt + q);
+                }
                 for ca in a..b {
                     let lc = rows[ca] - t0;
                     let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
-                    // rows[ca..] within t's rows: its own columns, then its pattern (both sorted)
-                    let mut q = 0usize;
-                    for ra in ca..r {
-                        let gi = rows[ra];
-                        let li = if gi < end[t] {
-                            gi - t0
-                        } else {
-                            while q < pat_t.len() && pat_t[q] < gi {
-                                q += 1;
-                            }
-                            if q == pat_t.len() || pat_t[q] != gi {
-                                return Err(format!("selected inversion: row {gi} missing from supernode {t}"));
-                            }
-                            pt + q
-                        };
-                        let z = col[li];
-                        zrr[(ra, ca)] = z;
-                        zrr[(ca, ra)] = z;
+                    let zc = zrr.col_mut(ca).try_as_col_major_mut().expect("contiguous").as_slice_mut();
+                    for (z, &li) in zc[ca..].iter_mut().zip(&rel[ca - a..]) {
+                        *z = col[li];
                     }
                 }
                 a = b;
@@ -91,11 +91,16 @@ impl SparseLdlt {
             let (ljj, lrj) = ls.split_at_row(p);
             // Y^T = L_JJ^-T L_RJ^T  (p x r)
             let mut yt = lrj.transpose().to_owned();
-            solve_unit_upper_triangular_in_place(ljj.transpose(), yt.as_mut(), par);
-            // Z_RJ = -Z_RR Y  (r x p)
+            let pp = if p * p * (r + p) > 1 << 18 { par } else { Par::Seq };
+            solve_unit_upper_triangular_in_place(ljj.transpose(), yt.as_mut(), pp);
+            // Z_RJ = -Z_RR Y  (r x p), Z_RR = its lower triangle + the transpose of its strict lower one
             let mut zrj = Mat::<f64>::zeros(r, p);
             if r > 0 {
-                matmul(zrj.as_mut(), Accum::Replace, zrr.as_ref(), yt.transpose(), -1.0, par);
+                let pr = if r * r * p > 1 << 18 { par } else { Par::Seq };
+                tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Replace, zrr.as_ref(), BS::TriangularLower,
+                            yt.transpose(), BS::Rectangular, -1.0, pr);
+                tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
+                            yt.transpose(), BS::Rectangular, -1.0, pr);
             }
             // Z_JJ = L_JJ^-T D^-1 L_JJ^-1 - Y^T Z_RJ
             let mut w = Mat::<f64>::zeros(p, p); // L_JJ^-T D^-1 (upper), then times L_JJ^-1
@@ -103,13 +108,13 @@ impl SparseLdlt {
                 w[(j, j)] = 1.0 / self.pivots[j0 + j];
             }
             // W = L_JJ^-T D^-1: solve L_JJ^T W = D^-1
-            solve_unit_upper_triangular_in_place(ljj.transpose(), w.as_mut(), par);
+            solve_unit_upper_triangular_in_place(ljj.transpose(), w.as_mut(), pp);
             // Zjj = W L_JJ^-1: Zjj^T = L_JJ^-T W^T
             let mut zjj = w.transpose().to_owned();
-            solve_unit_upper_triangular_in_place(ljj.transpose(), zjj.as_mut(), par);
+            solve_unit_upper_triangular_in_place(ljj.transpose(), zjj.as_mut(), pp);
             let mut zjj = zjj.transpose().to_owned();
             if r > 0 {
-                matmul(zjj.as_mut(), Accum::Add, yt.as_ref(), zrj.as_ref(), -1.0, par);
+                matmul(zjj.as_mut(), Accum::Add, yt.as_ref(), zrj.as_ref(), -1.0, pp);
             }
             // overwrite the supernode with Z (lower part of Z_JJ, Z_RJ below)
             let mut out = MatMut::from_column_major_slice_mut(blk, ld, p);

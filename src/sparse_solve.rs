@@ -20,6 +20,7 @@ use rayon::prelude::*;
 /// The factorisation together with the full matrix (for the refinement residuals).
 pub struct SparseLdlt {
     pub(crate) n: usize,
+    /// the lower triangle of the matrix (CSC), for the refinement residuals
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     vals: Vec<f64>,
@@ -122,13 +123,6 @@ impl SparseLdlt {
         ordering: Ordering,
     ) -> Result<Self, String> {
         check_csc(n, &col_ptr, &row_idx, &vals)?;
-        let t0 = std::time::Instant::now();
-        if signs.len() != n || signs.iter().any(|&s| s != 1 && s != -1) {
-            return Err(format!("signs: {} entries of +1/-1 expected, got {}", n, signs.len()));
-        }
-        if !(eps >= 0.0 && delta > 0.0) {
-            return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
-        }
         // the lower triangle, which is what faer reads
         let mut lcp = Vec::with_capacity(n + 1);
         let mut lri = Vec::new();
@@ -142,6 +136,73 @@ impl SparseLdlt {
                 }
             }
             lcp.push(lri.len());
+        }
+        drop((col_ptr, row_idx, vals));
+        Self::factorize_lower(n, lcp, lri, lv, signs, eps, delta, threads, ordering)
+    }
+
+    /// The lower triangle (rows >= column) of a full symmetric CSC matrix given as the i64
+    /// index arrays of numpy / scipy, checked as `factorize` checks it, without a copy of
+    /// the full matrix.
+    pub fn lower_from_full_i64(
+        n: usize,
+        indptr: &[i64],
+        indices: &[i64],
+        data: &[f64],
+    ) -> Result<(Vec<usize>, Vec<usize>, Vec<f64>), String> {
+        if indptr.len() != n + 1 || indptr[0] != 0 {
+            return Err(format!("indptr: length {} (expected {}) or first entry not 0", indptr.len(), n + 1));
+        }
+        if indptr.windows(2).any(|w| w[1] < w[0]) || indptr[n] as usize != indices.len() || data.len() != indices.len() {
+            return Err("indptr must not decrease and end at the number of entries (= len(indices) = len(data))".into());
+        }
+        let mut lcp = Vec::with_capacity(n + 1);
+        let mut lri = Vec::with_capacity(indices.len() / 2 + n);
+        let mut lv = Vec::with_capacity(indices.len() / 2 + n);
+        lcp.push(0usize);
+        for j in 0..n {
+            for p in indptr[j] as usize..indptr[j + 1] as usize {
+                let r = indices[p];
+                if r < 0 || r as usize >= n {
+                    return Err(format!("row index {r} out of range (n = {n})"));
+                }
+                if !data[p].is_finite() {
+                    return Err("the matrix has non-finite entries".into());
+                }
+                if r as usize >= j {
+                    lri.push(r as usize);
+                    lv.push(data[p]);
+                }
+            }
+            lcp.push(lri.len());
+        }
+        Ok((lcp, lri, lv))
+    }
+
+    /// `factorize_ordered` of the matrix given by its lower triangle (CSC, rows >= column,
+    /// no duplicates).
+    #[allow(clippy::too_many_arguments)]
+    pub fn factorize_lower(
+        n: usize,
+        lcp: Vec<usize>,
+        lri: Vec<usize>,
+        lv: Vec<f64>,
+        signs: &[i8],
+        eps: f64,
+        delta: f64,
+        threads: usize,
+        ordering: Ordering,
+    ) -> Result<Self, String> {
+        check_csc(n, &lcp, &lri, &lv)?;
+        if lcp.windows(2).enumerate().any(|(j, w)| lri[w[0]..w[1]].iter().any(|&r| r < j)) {
+            return Err("factorize_lower: an entry above the diagonal".into());
+        }
+        let t0 = std::time::Instant::now();
+        if signs.len() != n || signs.iter().any(|&s| s != 1 && s != -1) {
+            return Err(format!("signs: {} entries of +1/-1 expected, got {}", n, signs.len()));
+        }
+        if !(eps >= 0.0 && delta > 0.0) {
+            return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
         }
         let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, &lcp, None, &lri);
         let params = CholeskySymbolicParams {
@@ -219,7 +280,7 @@ impl SparseLdlt {
         }
         // a regularised pivot is exactly +-delta
         let n_regularized = pivots.iter().filter(|d| d.abs() == delta).count();
-        Ok(Self { n, col_ptr, row_idx, vals, symbolic, l_values, pivots, n_regularized, par, inverted: false, timings: (t_order, t_factor) })
+        Ok(Self { n, col_ptr: lcp, row_idx: lri, vals: lv, symbolic, l_values, pivots, n_regularized, par, inverted: false, timings: (t_order, t_factor) })
     }
 
     pub fn n(&self) -> usize {
@@ -263,18 +324,24 @@ impl SparseLdlt {
         f.solve_in_place_with_conj(Conj::No, x, self.par, MemStack::new(&mut mem));
     }
 
-    /// r <- b - K x, column by column (parallel over columns: no faer inside).
+    /// r <- b - K x, column by column (parallel over columns: no faer inside), from the
+    /// lower triangle: each off-diagonal entry acts twice.
     fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) {
         let n = self.n;
         r.par_chunks_mut(n).zip(b.par_chunks(n)).zip(x.par_chunks(n)).for_each(|((r, b), x)| {
             r.copy_from_slice(b);
             for j in 0..n {
                 let xj = x[j];
-                if xj != 0.0 {
-                    for p in self.col_ptr[j]..self.col_ptr[j + 1] {
-                        r[self.row_idx[p]] -= self.vals[p] * xj;
+                let mut acc = 0.0;
+                for p in self.col_ptr[j]..self.col_ptr[j + 1] {
+                    let i = self.row_idx[p];
+                    let v = self.vals[p];
+                    r[i] -= v * xj;
+                    if i != j {
+                        acc += v * x[i];
                     }
                 }
+                r[j] -= acc;
             }
         });
     }

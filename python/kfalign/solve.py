@@ -842,28 +842,52 @@ def _blocks_from_entries(groups: dict, params, vals: np.ndarray):
 
 
 def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
-    """SPD preconditioner of the scaled bordered matrix: the inverse of each alignable's
-    diagonal block of M + S (eigenvalues clipped from below), and for the constraint rows
-    the inverse of their Schur complement G P^-1 G^T (dense, k x k)."""
+    """SPD preconditioner of the scaled bordered matrix (CSR): the inverse of each alignable's
+    diagonal block of M + S (eigenvalues clipped from below; the blocks of one size inverted
+    together), and for the constraint rows the inverse of their Schur complement G P^-1 G^T
+    (dense, k x k)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    Ksr = Ks.tocsr()
-    Mp = Ksr[:n, :n]
-    rows, cols, vals = [], [], []
-    for idx in groups_all.values():
-        ii = np.asarray(idx)
-        B = Mp[ii][:, ii].toarray()
-        w, V = np.linalg.eigh(0.5 * (B + B.T))
-        w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
-        Binv = (V / w) @ V.T
-        rows.append(np.repeat(ii, len(ii)))
-        cols.append(np.tile(ii, len(ii)))
-        vals.append(Binv.ravel())
-    Pinv = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    idx_list = [np.asarray(v) for v in groups_all.values()]
+    sizes = np.array([len(v) for v in idx_list])
+    bid = np.full(n, -1)
+    pos = np.zeros(n, dtype=np.int64)
+    for b_, ii in enumerate(idx_list):
+        bid[ii] = b_
+        pos[ii] = np.arange(len(ii))
+    # the entries of the diagonal blocks, by chunks of rows
+    eb, er_, ec_, ev = [], [], [], []
+    ip, ind, dat = Ks.indptr, Ks.indices, Ks.data
+    for r0 in range(0, n, 4096):
+        r1 = min(n, r0 + 4096)
+        rr = np.repeat(np.arange(r0, r1), np.diff(ip[r0:r1 + 1]))
+        cc = ind[ip[r0]:ip[r1]]
+        m = (cc < n) & (bid[np.minimum(cc, n - 1)] == bid[rr])
+        eb.append(bid[rr[m]])
+        er_.append(pos[rr[m]])
+        ec_.append(pos[cc[m]])
+        ev.append(dat[ip[r0]:ip[r1]][m])
+    eb, er_, ec_, ev = (np.concatenate(x) for x in (eb, er_, ec_, ev))
+    prow, pcol, pval = [], [], []
+    for sz in np.unique(sizes):
+        blocks = np.flatnonzero(sizes == sz)
+        local = np.full(len(idx_list), -1)
+        local[blocks] = np.arange(len(blocks))
+        A = np.zeros((len(blocks), sz, sz))
+        m = sizes[eb] == sz
+        A[local[eb[m]], er_[m], ec_[m]] = ev[m]
+        w, V = np.linalg.eigh(0.5 * (A + np.swapaxes(A, 1, 2)))
+        w = np.maximum(w, 1e-12 * np.maximum(w.max(axis=1, keepdims=True), 1e-300))
+        Binv = np.einsum("bij,bj,bkj->bik", V, 1.0 / w, V)
+        gidx = np.stack([idx_list[b_] for b_ in blocks])  # (nb, sz)
+        prow.append(np.repeat(gidx, sz, axis=1).ravel())
+        pcol.append(np.tile(gidx, (1, sz)).ravel())
+        pval.append(Binv.reshape(len(blocks), -1).ravel())
+    Pinv = sp.csr_matrix((np.concatenate(pval), (np.concatenate(prow), np.concatenate(pcol))), shape=(n, n))
     if k:
-        Gs = Ksr[n:, :n]
-        C = (Gs @ (Pinv @ Gs.T.toarray()))
+        Gs = Ks[n:, :n]
+        C = Gs @ (Pinv @ Gs.T.toarray())
         w, V = np.linalg.eigh(0.5 * (C + C.T))
         w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
         Cinv = (V / w) @ V.T
@@ -878,7 +902,7 @@ def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
 
 
 def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
-                 errors: str = "all", error_params=None, tol: float = 1e-12) -> Solution:
+                 errors: str = "all", error_params=None, tol: float = 1e-12, perm=None) -> Solution:
     """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
     (scipy.sparse), constraints and survey terms included: the bordered system
     [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
@@ -892,7 +916,9 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     alignable, by selected inversion of the sparse LDL^T factor: about the cost of the
     factorisation; with "minres" the one factorisation is made for them), "selected" (those
     of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
-    "none" (errors NaN). A singular system (unconstrained modes) is an InputError."""
+    "none" (errors NaN). `perm`: the LDL^T's elimination order of the parameters (a
+    permutation of 0..n-1, e.g. a nested dissection; the constraint rows follow); default
+    AMD on M's rows. A singular system (unconstrained modes) is an InputError."""
     import time
 
     import scipy.sparse as sp
@@ -935,7 +961,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         w = 1.0 / s.sigma**2
         diag_s[s.param_index] += w
         rhs[s.param_index] -= w * (alpha0[s.param_index] - s.value)
-    Ms = M + sp.diags(diag_s)
+    Ms = M + sp.diags(diag_s) if np.any(diag_s) else M
     rows = [np.asarray(c.row, float) for c in constraints]
     for c, r in zip(constraints, rows):
         if not np.any(r):
@@ -950,9 +976,13 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         gs = G.multiply(sc[None, :]).tocsr()
         cs = 1.0 / np.maximum(np.sqrt(np.asarray(gs.multiply(gs).sum(axis=1)).ravel()), 1e-300)
         sc = np.concatenate([sc, cs])
-    S = sp.diags(sc)
-    K = sp.bmat([[Ms, G.T], [G, None]], format="csc") if k else Ms.tocsc()
-    Ks = (S @ K @ S).tocsc()
+    # the scaled bordered matrix S K S in one copy (CSR; K is symmetric, so that its CSR arrays
+    # are also its CSC arrays); K itself is not kept: K x = S^-1 Ks S^-1 x
+    Ks = sp.bmat([[Ms, G.T], [G, None]], format="csr") if k else Ms.copy()
+    del Ms
+    Ks.sum_duplicates()
+    Ks.data *= sc[Ks.indices]
+    Ks.data *= np.repeat(sc, np.diff(Ks.indptr))
     full_rhs = np.concatenate([rhs, g])
     fnorm = max(np.linalg.norm(full_rhs), 1e-300)
     notes = []
@@ -974,22 +1004,30 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
 
         from . import _core
 
-        Kc = Ks.tocsc()
-        Kc.sum_duplicates()
+        Kc = Ks
         if len(er):
-            # the per-alignable blocks as explicit zeros: then they are on the factor's pattern
-            # (selected inversion gives K^-1 on that pattern) even where M does not couple the dofs
-            Kq = Kc.tocoo()
-            Kc = sp.coo_matrix((np.concatenate([Kq.data, np.zeros(len(er))]),
-                                (np.concatenate([Kq.row, er]), np.concatenate([Kq.col, ec]))),
-                               shape=Kc.shape).tocsc()
-            Kc.sum_duplicates()
+            # the per-alignable blocks' entries that K lacks, as explicit zeros: then they are on the
+            # factor's pattern (selected inversion gives K^-1 on that pattern)
+            miss = np.asarray(Ks[er, ec]).ravel() == 0
+            if miss.any():
+                Kq = Ks.tocoo()
+                Kc = sp.coo_matrix((np.concatenate([Kq.data, np.zeros(miss.sum())]),
+                                    (np.concatenate([Kq.row, er[miss]]), np.concatenate([Kq.col, ec[miss]]))),
+                                   shape=Ks.shape).tocsr()
+                del Kq
+                Kc.sum_duplicates()
         signs = np.concatenate([np.ones(n), -np.ones(k)]).astype(np.int8)
         t0 = time.perf_counter()
+        order = {"n_last": k}
+        if perm is not None:
+            pv = np.asarray(perm)
+            if pv.shape != (n,) or not np.array_equal(np.sort(pv), np.arange(n)):
+                raise InputError(f"solve_sparse: perm must be a permutation of 0..{n - 1}")
+            order = {"perm": np.concatenate([pv, np.arange(n, n + k)]).astype(np.int64)}
         try:
-            fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr.astype(np.int64), Kc.indices.astype(np.int64),
+            fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr.astype(np.int64), Kc.indices.astype(np.int64),  # CSC = CSR
                                    np.ascontiguousarray(Kc.data, dtype=np.float64), signs, 1e-10, 1e-8,
-                                   threads=min(os.cpu_count() or 1, 8), n_last=k)
+                                   threads=min(os.cpu_count() or 1, 8), **order)
         except ValueError as e:
             raise InputError(f"{singular} ({e})") from None
         t_order, t_factor = fac.timings
@@ -1035,7 +1073,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     steps["assemble"] = (t_start, time.perf_counter())
     if method == "direct":
         try:
-            lu = spla.splu(Ks)
+            lu = spla.splu(Ks.tocsc())
         except RuntimeError as e:
             raise InputError(f"{singular} ({e})") from None
         piv = np.abs(lu.U.diagonal())
@@ -1069,7 +1107,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         t0 = time.perf_counter()
         all_groups = _error_groups(params, np.ones(n, bool))
         P = _block_jacobi(Ks, n, k, all_groups)
-        Ksr = Ks.tocsr()
+        Ksr = Ks
         fs = full_rhs * sc
         fsn = max(np.linalg.norm(fs), 1e-300)
         y = np.zeros(Ks.shape[0])
@@ -1104,7 +1142,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         raise InputError(f"solve_sparse: unknown method {method!r} (direct, ldlt, minres)")
     delta = sol[:n]
     # the residual tells a (near-)singular system from a good solve
-    res = K @ sol - full_rhs
+    res = (Ks @ (sol / sc)) / sc - full_rhs
     if not np.all(np.isfinite(sol)) or np.linalg.norm(res) > 1e-6 * fnorm:
         raise InputError("the alignment system is (nearly) singular: unconstrained modes; add constraints "
                          "(fix, lagrange, survey), or run the dense solver (config: solver: {sparse: false}) "
