@@ -90,11 +90,36 @@ def nd_perm(M, params):
     B = (P.T @ Mb @ P).tocsr()
     B.setdiag(0)
     B.eliminate_zeros()
-    perm, _ = pymetis.nested_dissection(xadj=B.indptr, adjncy=B.indices)
+    perm, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(B.indptr, B.indices))
     members = [[] for _ in range(nb)]
     for i, b_ in enumerate(bid):
         members[b_].append(i)
     return np.concatenate([members[b_] for b_ in perm]).astype(np.int64)
+
+
+def compare_orderings(tl, M, params):
+    """The factor's size and flops (symbolic analysis only) with AMD and, where pymetis is
+    installed, with METIS nested dissection of the alignables' graph."""
+    from kfalign import _core
+
+    ip, ind = M.indptr.astype(np.int64), M.indices.astype(np.int64)
+    n = M.shape[0]
+    out = {}
+    t0 = time.perf_counter()
+    out["AMD (faer)"] = _core.sparse_ldlt_factor_values(n, ip, ind) + (time.perf_counter() - t0,)
+    try:
+        import pymetis  # noqa: F401
+    except ImportError:
+        print("  (pymetis not installed: no nested-dissection comparison)")
+    else:
+        t0 = time.perf_counter()
+        perm = nd_perm(M, params)
+        out["nested dissection (METIS)"] = (_core.sparse_ldlt_factor_values(n, ip, ind, perm=perm)
+                                            + (time.perf_counter() - t0,))
+    for k, (v, fl, dt) in out.items():
+        print(f"  ordering {k:26s}: factor {v / 1e6:7.1f}M values ({v * 8 / 2**30:5.2f} GB), "
+              f"{fl / 1e12:5.2f} Tflop; ordering + symbolic {dt:.1f} s", flush=True)
+    return out
 
 
 def run_solve(tl, M, b, params, method, errors, ordering="amd"):
@@ -157,8 +182,10 @@ def main():
     ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
     ap.add_argument("--method", choices=["ldlt", "minres", "direct", "all"], default="all",
                     help="ldlt (faer LDL^T), minres (iterative, no errors), direct (SuperLU), all: ldlt then minres")
-    ap.add_argument("--ordering", choices=["amd", "metis", "both"], default="amd",
-                    help="the LDL^T's ordering: AMD (faer), nested dissection (METIS, needs pymetis), both")
+    ap.add_argument("--ordering", choices=["amd", "metis"], default="amd",
+                    help="the LDL^T's ordering: AMD (faer) or nested dissection (METIS, needs pymetis)")
+    ap.add_argument("--max-factor-gb", type=float, default=10.0,
+                    help="skip the LDL^T when the symbolic analysis predicts a larger factor (default 10)")
     ap.add_argument("--e2e", action="store_true", help="also `kfalign align --iterations 1` end to end, twice")
     a = ap.parse_args()
     size = {"34k": (20, 40, 25, 100_000), "100k": (24, 50, 50, 300_000)}[a.size]
@@ -194,8 +221,14 @@ def main():
              f"{n} parameters, M: {M.nnz} non-zeros ({M.nnz / n:.0f} per row)")
         if a.no_solve:
             return
-        ords = ["amd", "metis"] if a.ordering == "both" else [a.ordering]
-        ld = [("ldlt", a.errors, o) for o in ords]
+        print("fill-reducing orderings, symbolic analysis only:")
+        orders = compare_orderings(tl, M, params)
+        ld = [("ldlt", a.errors, a.ordering)]
+        fv = orders["AMD (faer)" if a.ordering == "amd" else "nested dissection (METIS)"][0]
+        if fv * 8 / 2**30 > a.max_factor_gb:
+            print(f"  LDL^T skipped: the factor alone would take {fv * 8 / 2**30:.1f} GB (> --max-factor-gb "
+                  f"{a.max_factor_gb:g})")
+            ld = []
         methods = {"all": ld + [("minres", "none", "amd")], "ldlt": ld,
                    "minres": [("minres", "none", "amd")], "direct": [("direct", a.errors, "amd")]}[a.method]
         t = np.array([truth[nm][0 if dof == "Tx" else 1] for nm, dof in params])

@@ -941,7 +941,7 @@ impl PySparseLdlt {
     /// the last n_last (the constraints) eliminated last; perm: a given permutation
     /// (perm[k] = the original index of the factor's row k).
     #[new]
-    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1, n_last = 0, perm = None))]
+    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1, n_last = 0, perm = None, amd_dense = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -955,17 +955,13 @@ impl PySparseLdlt {
         threads: usize,
         n_last: usize,
         perm: Option<PyReadonlyArray1<i64>>,
+        amd_dense: Option<f64>,
     ) -> PyResult<Self> {
         // the lower triangle straight from the arrays: no copy of the full matrix
         let (cp, ri, v) = SparseLdlt::lower_from_full_i64(n, indptr.as_slice()?, indices.as_slice()?, data.as_slice()?)
             .map_err(PyValueError::new_err)?;
         let sg = signs.as_slice()?.to_vec();
-        let ord = match (perm, n_last) {
-            (Some(p), 0) => crate::sparse_solve::Ordering::Custom(usize_vec(p.as_slice()?, "perm")?),
-            (Some(_), _) => return Err(PyValueError::new_err("give perm or n_last, not both")),
-            (None, 0) => crate::sparse_solve::Ordering::Amd,
-            (None, k) => crate::sparse_solve::Ordering::AmdLast(k),
-        };
+        let ord = ordering_arg(perm, n_last, amd_dense)?;
         let inner = py
             .detach(move || SparseLdlt::factorize_lower(n, cp, ri, v, &sg, eps, delta, threads, ord))
             .map_err(PyValueError::new_err)?;
@@ -1062,11 +1058,51 @@ impl PySparseLdlt {
     }
 }
 
+/// The ordering of SparseLdlt: perm given, or AMD (amd_dense: its dense-row threshold, rows
+/// of degree above amd_dense * sqrt(n) ordered last; faer's default 10) with the last n_last
+/// rows after the others.
+fn ordering_arg(perm: Option<PyReadonlyArray1<i64>>, n_last: usize, amd_dense: Option<f64>) -> PyResult<crate::sparse_solve::Ordering> {
+    use crate::sparse_solve::Ordering;
+    Ok(match (perm, n_last, amd_dense) {
+        (Some(_), _, Some(_)) => return Err(PyValueError::new_err("give perm or amd_dense, not both")),
+        (Some(p), 0, None) => Ordering::Custom(usize_vec(p.as_slice()?, "perm")?),
+        (Some(_), _, None) => return Err(PyValueError::new_err("give perm or n_last, not both")),
+        (None, 0, None) => Ordering::Amd,
+        (None, k, None) => Ordering::AmdLast(k),
+        (None, k, Some(d)) => Ordering::AmdLastDense(k, d),
+    })
+}
+
+/// The number of values the sparse LDL^T factor of the symmetric matrix (full CSC pattern:
+/// indptr, indices) would hold with the ordering SparseLdlt would use (n_last, perm as
+/// there): the ordering and symbolic analysis alone, a memory estimate before factorising.
+/// Returns (factor values, flops of the supernodal factorisation).
+#[pyfunction]
+#[pyo3(signature = (n, indptr, indices, n_last = 0, perm = None, amd_dense = None))]
+fn sparse_ldlt_factor_values(
+    py: Python<'_>,
+    n: usize,
+    indptr: PyReadonlyArray1<i64>,
+    indices: PyReadonlyArray1<i64>,
+    n_last: usize,
+    perm: Option<PyReadonlyArray1<i64>>,
+    amd_dense: Option<f64>,
+) -> PyResult<(usize, f64)> {
+    let ip = indptr.as_slice()?;
+    let ind = indices.as_slice()?;
+    let zeros = vec![0.0; ind.len()];
+    let (cp, ri, _) = SparseLdlt::lower_from_full_i64(n, ip, ind, &zeros).map_err(PyValueError::new_err)?;
+    drop(zeros);
+    let ord = ordering_arg(perm, n_last, amd_dense)?;
+    py.detach(move || crate::sparse_solve::factor_values(n, &cp, &ri, ord)).map_err(PyValueError::new_err)
+}
+
 #[pymodule]
 fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyDetector>()?;
     m.add_class::<PyFitConfig>()?;
     m.add_class::<PySparseLdlt>()?;
+    m.add_function(wrap_pyfunction!(sparse_ldlt_factor_values, m)?)?;
     m.add("STATUS_NAMES", vec!["ok", "too few measurements", "not converged", "numerical failure", "seed failed", "track parallel to a plane", "outlier", "no derivative"])?;
     Ok(())
 }

@@ -62,12 +62,15 @@ pub enum Ordering {
     /// their order: a null mode of M that a constraint removes then gives the last pivot of
     /// M's block, so that a regularised pivot is an exact rank-one change of the matrix
     AmdLast(usize),
+    /// AmdLast with AMD's dense-row threshold (rows of degree above dense * sqrt(n) are
+    /// ordered last; faer's default 10)
+    AmdLastDense(usize, f64),
     /// a given permutation: perm[k] = the original index of the factor's row k
     Custom(Vec<usize>),
 }
 
 /// AMD of the leading `m` rows of the lower triangle (lcp, lri), the rest appended in order.
-fn amd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<usize>, Vec<usize>), String> {
+fn amd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize], dense: f64) -> Result<(Vec<usize>, Vec<usize>), String> {
     let mut cp = Vec::with_capacity(m + 1);
     let mut ri = Vec::new();
     cp.push(0usize);
@@ -85,12 +88,75 @@ fn amd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<
         let a = SymbolicSparseColMatRef::new_unsorted_checked(m, m, &cp, None, &ri);
         let req = faer::sparse::linalg::amd::order_maybe_unsorted_scratch::<usize>(m, ri.len());
         let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory for the ordering".to_string())?;
-        faer::sparse::linalg::amd::order_maybe_unsorted(&mut fwd, &mut inv, a, Default::default(), MemStack::new(&mut mem))
+        let control = faer::sparse::linalg::amd::Control { dense, ..Default::default() };
+        faer::sparse::linalg::amd::order_maybe_unsorted(&mut fwd, &mut inv, a, control, MemStack::new(&mut mem))
             .map_err(|e| format!("ordering: {e:?}"))?;
     }
     fwd.extend(m..n);
     inv.extend(m..n);
     Ok((fwd, inv))
+}
+
+/// The ordering and symbolic analysis of the lower triangle's pattern (lcp, lri).
+fn symbolic_of(n: usize, lcp: &[usize], lri: &[usize], ordering: Ordering) -> Result<SymbolicCholesky<usize>, String> {
+    let params = CholeskySymbolicParams {
+        supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
+        ..Default::default()
+    };
+    let perms = match ordering {
+        Ordering::Amd => None,
+        Ordering::AmdLast(k) => {
+            if k > n {
+                return Err(format!("ordering: {k} last rows of {n}"));
+            }
+            Some(amd_leading(n, n - k, lcp, lri, 10.0)?)
+        }
+        Ordering::AmdLastDense(k, dense) => {
+            if k > n {
+                return Err(format!("ordering: {k} last rows of {n}"));
+            }
+            Some(amd_leading(n, n - k, lcp, lri, dense)?)
+        }
+        Ordering::Custom(fwd) => {
+            let mut inv = vec![usize::MAX; n];
+            if fwd.len() != n {
+                return Err(format!("perm: {} entries, expected {n}", fwd.len()));
+            }
+            for (k, &i) in fwd.iter().enumerate() {
+                if i >= n || inv[i] != usize::MAX {
+                    return Err(format!("perm is not a permutation of 0..{n} (entry {k}: {i})"));
+                }
+                inv[i] = k;
+            }
+            Some((fwd, inv))
+        }
+    };
+    let ord = match &perms {
+        None => SymmetricOrdering::Amd,
+        Some((f, i)) => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(f, i, n)),
+    };
+    let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, lcp, None, lri);
+    let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ord, params)
+        .map_err(|e| format!("symbolic factorisation: {e:?}"))?;
+    Ok(symbolic)
+}
+
+/// The number of values the factor of the lower triangle's pattern (lcp, lri) would hold
+/// with this ordering (the ordering and the symbolic analysis alone: a memory estimate).
+/// Also returns the flop count of the supernodal factorisation, sum over the supernodes
+/// (p columns, r rows below) of p^2 r + p^3 / 3 + r^2 p.
+pub fn factor_values(n: usize, lcp: &[usize], lri: &[usize], ordering: Ordering) -> Result<(usize, f64), String> {
+    check_csc(n, lcp, lri, &vec![0.0; lri.len()])?;
+    let sym = symbolic_of(n, lcp, lri, ordering)?;
+    let mut flops = 0.0;
+    if let SymbolicCholeskyRaw::Supernodal(s) = sym.raw() {
+        for k in 0..s.n_supernodes() {
+            let p = (s.supernode_end()[k] - s.supernode_begin()[k]) as f64;
+            let r = s.supernode(k).pattern().len() as f64;
+            flops += p * p * r + p * p * p / 3.0 + r * r * p;
+        }
+    }
+    Ok((sym.len_val(), flops))
 }
 
 impl SparseLdlt {
@@ -205,39 +271,7 @@ impl SparseLdlt {
             return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
         }
         let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, &lcp, None, &lri);
-        let params = CholeskySymbolicParams {
-            supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
-            ..Default::default()
-        };
-        let perms = match ordering {
-            Ordering::Amd => None,
-            Ordering::AmdLast(k) => {
-                if k > n {
-                    return Err(format!("ordering: {k} last rows of {n}"));
-                }
-                Some(amd_leading(n, n - k, &lcp, &lri)?)
-            }
-            Ordering::Custom(fwd) => {
-                let mut inv = vec![usize::MAX; n];
-                if fwd.len() != n {
-                    return Err(format!("perm: {} entries, expected {n}", fwd.len()));
-                }
-                for (k, &i) in fwd.iter().enumerate() {
-                    if i >= n || inv[i] != usize::MAX {
-                        return Err(format!("perm is not a permutation of 0..{n} (entry {k}: {i})"));
-                    }
-                    inv[i] = k;
-                }
-                Some((fwd, inv))
-            }
-        };
-        let ord = match &perms {
-            None => SymmetricOrdering::Amd,
-            Some((f, i)) => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(f, i, n)),
-        };
-        let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ord, params)
-            .map_err(|e| format!("symbolic factorisation: {e:?}"))?;
-        drop(perms);
+        let symbolic = symbolic_of(n, &lcp, &lri, ordering)?;
         let t_order = t0.elapsed().as_secs_f64();
         let par = if threads > 1 { Par::rayon(threads) } else { Par::Seq };
         let mut l_values = Vec::new();

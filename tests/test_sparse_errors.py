@@ -211,3 +211,25 @@ def test_unknown_error_alignable_names_the_key(tiled_files, capsys):
     rc, _ = _run(d, fixed, {"sparse": True, "errors": "selected", "error_alignables": ["nosuch*"]}, "bad")
     assert rc != 0
     assert "solver.error_alignables" in capsys.readouterr().err
+
+
+def test_a_given_ordering_gives_the_same_step_and_errors():
+    from kfalign import _core
+
+    M, b, params = _chain(nm=40)
+    M += 0.01 * np.eye(len(M))
+    n = len(params)
+    ref = solve_sparse(sp.csr_matrix(M), b, params, errors="all")
+    perm = np.random.default_rng(3).permutation(n)
+    got = solve_sparse(sp.csr_matrix(M), b, params, errors="all", perm=perm)
+    np.testing.assert_allclose(got.delta, ref.delta, rtol=0, atol=1e-12 * np.abs(ref.delta).max())
+    np.testing.assert_allclose(got.errors, np.sqrt(np.diag(_dense_cov(M, []))), rtol=1e-10)
+    # a random order fills in more than AMD; the symbolic count is the factor's size
+    Mc = sp.csc_matrix(M)
+    amd, amd_flops = _core.sparse_ldlt_factor_values(n, Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64))
+    rnd, rnd_flops = _core.sparse_ldlt_factor_values(n, Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64),
+                                          perm=perm.astype(np.int64))
+    assert f"{rnd} factor values" in got.notes[0] and f"{amd} factor values" in ref.notes[0]
+    assert amd < rnd and 0 < amd_flops < rnd_flops
+    with pytest.raises(InputError, match="perm must be a permutation"):
+        solve_sparse(sp.csr_matrix(M), b, params, perm=np.zeros(n, int))
