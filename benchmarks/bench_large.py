@@ -193,6 +193,7 @@ def main():
     tracks = a.tracks or size[3]
     threads = os.cpu_count()
     tile, dz = (10.0, 10.0), 50.0
+    ld = []
     with RssTimeline() as tl:
         c0, t0 = cpu_s(), time.perf_counter()
         geo = S.tiled_tracker(layers, nx, ny, tile, dz)
@@ -249,9 +250,11 @@ def main():
                   f"{np.abs(s2.delta - s1.delta).max() / np.abs(s1.delta).max():.2e}")
     del acc, M, be, sols
     if a.e2e:
-        print("kfalign align --iterations 1, end to end (a fresh process: reading the files included):")
-        for meth, err in (("ldlt", "all"), ("minres", "none")):
-            wall, rss, info = e2e(geo, hits, fixed, meth, err, threads)
+        print("kfalign align --iterations 1, end to end (a fresh process: reading the files included; the "
+              "modules with fewer than 10 hits fixed in the config, so that the tracks are accumulated once):")
+        runs = ([("ldlt", "all")] if ld else []) + [("minres", "none")]
+        for meth, err in runs:
+            wall, rss, info = e2e(geo, hits, fixed_all, meth, err, threads)
             print(f"  method {meth}, errors {err}: {wall:.1f} s, peak {rss:.2f} GB")
             for x in info:
                 print(f"    {x}")

@@ -92,7 +92,7 @@ SPARSE_ABOVE = 4000
 # the sparse solvers of solve_sparse (solver: method:)
 SPARSE_METHODS = ("ldlt", "direct", "minres")
 # which errors the sparse solver computes (solver: errors:); None: all with ldlt (selected
-# inversion of the factor, about the cost of the factorisation), none with direct / minres
+# inversion of the factor, about twice the factorisation's flops, no more memory), none with direct / minres
 SPARSE_ERRORS = ("all", "selected", "none")
 
 VERTEX_STATUS = ["used", "vertex fit failed", "vertex chi2/ndf above the cut", "fewer than two good tracks"]
@@ -224,7 +224,7 @@ class AlignConfig:
         if self.errors is not None:
             return self.errors, "solver: errors"
         if self.sparse_method == "ldlt":
-            return "all", "the default with ldlt: selected inversion of the factor, about the factorisation's cost"
+            return "all", "the default with ldlt: selected inversion of the factor: about twice the factorisation's flops, no more memory"
         return "none", (f"the default with method {self.sparse_method} (no factor to invert; "
                         f"solver: errors: all factorises once for them)")
 

@@ -184,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
     al.add_argument("--errors", choices=["all", "selected", "none"], default=None,
                     help="which errors the sparse solver computes (config solver: errors:); default: all with "
-                         "method ldlt (selected inversion, about the factorisation's cost), none with minres/direct")
+                         "method ldlt (selected inversion, about twice the factorisation's flops), none with minres/direct")
     al.add_argument("--error-alignables", default=None, metavar="SPEC",
                     help="--errors selected: the alignables, comma-separated names or patterns (e.g. 'm1*,m20')")
     al.add_argument("--vertex-constraint", action="store_true",

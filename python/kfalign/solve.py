@@ -913,8 +913,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     residual ||K x - f|| / ||f|| is below `tol`. No eigen-analysis (use `solve` for that).
 
     `errors`: "all" (the diagonal blocks of the constrained covariance M^-1, one per
-    alignable, by selected inversion of the sparse LDL^T factor: about the cost of the
-    factorisation; with "minres" the one factorisation is made for them), "selected" (those
+    alignable, by selected inversion of the sparse LDL^T factor: about twice the
+    factorisation's flops, no more memory; with "minres" the one factorisation is made for them), "selected" (those
     of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
     "none" (errors NaN). `perm`: the LDL^T's elimination order of the parameters (a
     permutation of 0..n-1, e.g. a nested dissection; the constraint rows follow); default
