@@ -68,7 +68,7 @@ def test_selected_inversion_equals_dense_inverse(ndof):
 
 def test_selected_inversion_with_constraints_and_a_regularised_pivot():
     """M singular along Tx, a Lagrange constraint on the Tx sum: a regularised pivot,
-    corrected by the rank-one identity (about 1e-8 relative from the cancellation)."""
+    corrected by the rank-one identity (with a refactorisation at a larger regularisation)."""
     M, b, params = _chain(null_tx=True)
     n = len(params)
     cons = [Constraint(name="Tx sum", row=np.tile([1.0, 0.0], n // 2), value=0.0),
@@ -76,8 +76,8 @@ def test_selected_inversion_with_constraints_and_a_regularised_pivot():
     sol = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method="ldlt", errors="all")
     assert "1 regularised pivots" in sol.notes[0]
     Z = _dense_cov(M, cons)
-    np.testing.assert_allclose(sol.errors, np.sqrt(np.diag(Z)), rtol=1e-6)
-    _check_blocks(sol, Z, params, 1e-6)
+    np.testing.assert_allclose(sol.errors, np.sqrt(np.diag(Z)), rtol=1e-9)
+    _check_blocks(sol, Z, params, 1e-9)
 
 
 def test_selected_errors_only_for_the_selection():
@@ -118,7 +118,7 @@ def test_iterative_equals_direct(constrained):
     np.testing.assert_allclose(i.delta, dense, rtol=0, atol=1e-10 * np.abs(dense).max())
     # errors with the iterative path: one factorisation for them
     e = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method="minres", errors="all")
-    np.testing.assert_allclose(e.errors, np.sqrt(np.diag(_dense_cov(M, cons))), rtol=1e-6)
+    np.testing.assert_allclose(e.errors, np.sqrt(np.diag(_dense_cov(M, cons))), rtol=1e-9)
 
 
 # --------------------------------------------------------------------------

@@ -993,7 +993,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     er, ec = _block_pairs(groups)
     ent = None  # the covariance entries (er, ec)
 
-    def factorise():
+    def factorise(delta=1e-8, quiet=False):
         # sparse LDL^T (faer, AMD, supernodal) of the scaled bordered matrix, no pivoting: a pivot
         # of the wrong sign or below 1e-10 (the parameter diagonal is 1 after scaling) becomes
         # +-1e-8 (+ for parameters, - for constraints); refinement against the unregularised
@@ -1026,14 +1026,16 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
             order = {"perm": np.concatenate([pv, np.arange(n, n + k)]).astype(np.int64)}
         try:
             fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr.astype(np.int64), Kc.indices.astype(np.int64),  # CSC = CSR
-                                   np.ascontiguousarray(Kc.data, dtype=np.float64), signs, 1e-10, 1e-8,
+                                   np.ascontiguousarray(Kc.data, dtype=np.float64), signs, 1e-10, delta,
                                    threads=min(os.cpu_count() or 1, 8), **order)
         except ValueError as e:
             raise InputError(f"{singular} ({e})") from None
+        refine = 20 if fac.n_regularized else 3
+        if quiet:
+            return fac, refine
         t_order, t_factor = fac.timings
         steps["order"] = (t0, t0 + t_order)
         steps["factor"] = (t0 + t_order, time.perf_counter())
-        refine = 20 if fac.n_regularized else 3
         if fac.n_regularized:
             probe = np.random.default_rng(0).standard_normal(Kc.shape[0])
             _, pres = fac.solve(probe, refine=refine, tol=1e-12)
@@ -1047,7 +1049,10 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     def selected_inverse(fac, refine):
         """The entries (er, ec) of K^-1 by selected inversion (destroys the factor). With
         regularised pivots the factor is of F = K + E (E diagonal at those pivots, rank q):
-        K^-1 = F^-1 + (A - B) W^-1 B^T with A = K^-1 U (refined solves), B = F^-1 U, W = U^T B."""
+        K^-1 = F^-1 + (A - B) W^-1 B^T with A = K^-1 U (refined solves), B = F^-1 U, W = U^T B,
+        exact for any size of E: F is then refactorised with the pivots regularised to +-1e-2
+        instead of +-1e-8, so that F^-1 and the correction do not cancel to 1e-8 (the same pivots
+        must be regularised; else the first factor is used, to about 1e-7 relative)."""
         t0 = time.perf_counter()
         corr = None
         if fac.n_regularized:
@@ -1057,6 +1062,11 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
             U = np.zeros((Ks.shape[0], len(qi)))
             U[qi, np.arange(len(qi))] = 1.0
             A, _ = fac.solve(U, refine=refine, tol=1e-14)
+            fac2, _ = factorise(delta=1e-2, quiet=True)
+            q2 = np.flatnonzero(np.abs(fac2.pivots) == 1e-2)
+            if np.array_equal(np.asarray(fac2.perm)[q2], qi):
+                fac = fac2
+            del fac2
             B, _ = fac.solve(U, refine=0, tol=1e-14)
             W = B[qi, :]
             corr = (np.linalg.solve(W.T, (A - B).T).T, B)   # (A - B) W^-1 and B
