@@ -13,6 +13,7 @@
 //!   correction (theory section 8)
 //! - `vertex`: vertex and mass constraints applied without refitting the tracks
 //! - `sparse_solve`: sparse LDL^T (faer) of the bordered alignment system
+//! - `selinv`: the diagonal blocks of its inverse by selected inversion (Takahashi)
 //! - `batch`: the entry points the bindings call (batch fit, exports), returning plain
 //!   structs; `python` (feature "python") only converts arguments and results
 
@@ -25,6 +26,7 @@ pub mod kalman;
 pub mod measurement;
 pub mod propagation;
 pub mod scatterers;
+pub mod selinv;
 pub mod sparse_solve;
 pub mod vertex;
 

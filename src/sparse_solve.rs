@@ -19,16 +19,22 @@ use rayon::prelude::*;
 
 /// The factorisation together with the full matrix (for the refinement residuals).
 pub struct SparseLdlt {
-    n: usize,
+    pub(crate) n: usize,
+    /// the lower triangle of the matrix (CSC), for the refinement residuals
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     vals: Vec<f64>,
-    symbolic: SymbolicCholesky<usize>,
-    l_values: Vec<f64>,
+    pub(crate) symbolic: SymbolicCholesky<usize>,
+    /// L (D on its diagonal), or Z = K^-1 on L's pattern after `selected_inversion`
+    pub(crate) l_values: Vec<f64>,
     /// D in the factor's (permuted) order
-    pivots: Vec<f64>,
+    pub(crate) pivots: Vec<f64>,
     n_regularized: usize,
-    par: Par,
+    pub(crate) par: Par,
+    /// the factor has been replaced by the selected inverse (src/selinv.rs)
+    pub(crate) inverted: bool,
+    /// seconds: ordering + symbolic analysis, numeric factorisation
+    timings: (f64, f64),
 }
 
 fn check_csc(n: usize, col_ptr: &[usize], row_idx: &[usize], vals: &[f64]) -> Result<(), String> {
@@ -47,6 +53,112 @@ fn check_csc(n: usize, col_ptr: &[usize], row_idx: &[usize], vals: &[f64]) -> Re
     Ok(())
 }
 
+/// The fill-reducing ordering of the factorisation.
+#[derive(Clone, Debug)]
+pub enum Ordering {
+    /// faer's AMD on the whole matrix
+    Amd,
+    /// AMD on the leading n - k rows, the last k rows (the constraints) eliminated last, in
+    /// their order: a null mode of M that a constraint removes then gives the last pivot of
+    /// M's block, so that a regularised pivot is an exact rank-one change of the matrix
+    AmdLast(usize),
+    /// AmdLast with AMD's dense-row threshold (rows of degree above dense * sqrt(n) are
+    /// ordered last; faer's default 10)
+    AmdLastDense(usize, f64),
+    /// a given permutation: perm[k] = the original index of the factor's row k
+    Custom(Vec<usize>),
+}
+
+/// AMD of the leading `m` rows of the lower triangle (lcp, lri), the rest appended in order.
+fn amd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize], dense: f64) -> Result<(Vec<usize>, Vec<usize>), String> {
+    let mut cp = Vec::with_capacity(m + 1);
+    let mut ri = Vec::new();
+    cp.push(0usize);
+    for j in 0..m {
+        for &r in &lri[lcp[j]..lcp[j + 1]] {
+            if r < m {
+                ri.push(r);
+            }
+        }
+        cp.push(ri.len());
+    }
+    let mut fwd = vec![0usize; m];
+    let mut inv = vec![0usize; m];
+    if m > 0 {
+        let a = SymbolicSparseColMatRef::new_unsorted_checked(m, m, &cp, None, &ri);
+        let req = faer::sparse::linalg::amd::order_maybe_unsorted_scratch::<usize>(m, ri.len());
+        let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory for the ordering".to_string())?;
+        let control = faer::sparse::linalg::amd::Control { dense, ..Default::default() };
+        faer::sparse::linalg::amd::order_maybe_unsorted(&mut fwd, &mut inv, a, control, MemStack::new(&mut mem))
+            .map_err(|e| format!("ordering: {e:?}"))?;
+    }
+    fwd.extend(m..n);
+    inv.extend(m..n);
+    Ok((fwd, inv))
+}
+
+/// The ordering and symbolic analysis of the lower triangle's pattern (lcp, lri).
+fn symbolic_of(n: usize, lcp: &[usize], lri: &[usize], ordering: Ordering) -> Result<SymbolicCholesky<usize>, String> {
+    let params = CholeskySymbolicParams {
+        supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
+        ..Default::default()
+    };
+    let perms = match ordering {
+        Ordering::Amd => None,
+        Ordering::AmdLast(k) => {
+            if k > n {
+                return Err(format!("ordering: {k} last rows of {n}"));
+            }
+            Some(amd_leading(n, n - k, lcp, lri, 10.0)?)
+        }
+        Ordering::AmdLastDense(k, dense) => {
+            if k > n {
+                return Err(format!("ordering: {k} last rows of {n}"));
+            }
+            Some(amd_leading(n, n - k, lcp, lri, dense)?)
+        }
+        Ordering::Custom(fwd) => {
+            let mut inv = vec![usize::MAX; n];
+            if fwd.len() != n {
+                return Err(format!("perm: {} entries, expected {n}", fwd.len()));
+            }
+            for (k, &i) in fwd.iter().enumerate() {
+                if i >= n || inv[i] != usize::MAX {
+                    return Err(format!("perm is not a permutation of 0..{n} (entry {k}: {i})"));
+                }
+                inv[i] = k;
+            }
+            Some((fwd, inv))
+        }
+    };
+    let ord = match &perms {
+        None => SymmetricOrdering::Amd,
+        Some((f, i)) => SymmetricOrdering::Custom(faer::perm::PermRef::new_checked(f, i, n)),
+    };
+    let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, lcp, None, lri);
+    let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, ord, params)
+        .map_err(|e| format!("symbolic factorisation: {e:?}"))?;
+    Ok(symbolic)
+}
+
+/// The number of values the factor of the lower triangle's pattern (lcp, lri) would hold
+/// with this ordering (the ordering and the symbolic analysis alone: a memory estimate).
+/// Also returns the flop count of the supernodal factorisation, sum over the supernodes
+/// (p columns, r rows below) of p^2 r + p^3 / 3 + r^2 p.
+pub fn factor_values(n: usize, lcp: &[usize], lri: &[usize], ordering: Ordering) -> Result<(usize, f64), String> {
+    check_csc(n, lcp, lri, &vec![0.0; lri.len()])?;
+    let sym = symbolic_of(n, lcp, lri, ordering)?;
+    let mut flops = 0.0;
+    if let SymbolicCholeskyRaw::Supernodal(s) = sym.raw() {
+        for k in 0..s.n_supernodes() {
+            let p = (s.supernode_end()[k] - s.supernode_begin()[k]) as f64;
+            let r = s.supernode(k).pattern().len() as f64;
+            flops += p * p * r + p * p * p / 3.0 + r * r * p;
+        }
+    }
+    Ok((sym.len_val(), flops))
+}
+
 impl SparseLdlt {
     /// Factorise the symmetric matrix given in full (both triangles) as CSC, without
     /// duplicate entries. `signs[i]` (+1/-1) is the expected sign of pivot i.
@@ -60,13 +172,23 @@ impl SparseLdlt {
         delta: f64,
         threads: usize,
     ) -> Result<Self, String> {
+        Self::factorize_ordered(n, col_ptr, row_idx, vals, signs, eps, delta, threads, Ordering::Amd)
+    }
+
+    /// `factorize` with a chosen fill-reducing ordering.
+    #[allow(clippy::too_many_arguments)]
+    pub fn factorize_ordered(
+        n: usize,
+        col_ptr: Vec<usize>,
+        row_idx: Vec<usize>,
+        vals: Vec<f64>,
+        signs: &[i8],
+        eps: f64,
+        delta: f64,
+        threads: usize,
+        ordering: Ordering,
+    ) -> Result<Self, String> {
         check_csc(n, &col_ptr, &row_idx, &vals)?;
-        if signs.len() != n || signs.iter().any(|&s| s != 1 && s != -1) {
-            return Err(format!("signs: {} entries of +1/-1 expected, got {}", n, signs.len()));
-        }
-        if !(eps >= 0.0 && delta > 0.0) {
-            return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
-        }
         // the lower triangle, which is what faer reads
         let mut lcp = Vec::with_capacity(n + 1);
         let mut lri = Vec::new();
@@ -81,13 +203,76 @@ impl SparseLdlt {
             }
             lcp.push(lri.len());
         }
+        drop((col_ptr, row_idx, vals));
+        Self::factorize_lower(n, lcp, lri, lv, signs, eps, delta, threads, ordering)
+    }
+
+    /// The lower triangle (rows >= column) of a full symmetric CSC matrix given as the i64
+    /// index arrays of numpy / scipy, checked as `factorize` checks it, without a copy of
+    /// the full matrix.
+    pub fn lower_from_full_i64(
+        n: usize,
+        indptr: &[i64],
+        indices: &[i64],
+        data: &[f64],
+    ) -> Result<(Vec<usize>, Vec<usize>, Vec<f64>), String> {
+        if indptr.len() != n + 1 || indptr[0] != 0 {
+            return Err(format!("indptr: length {} (expected {}) or first entry not 0", indptr.len(), n + 1));
+        }
+        if indptr.windows(2).any(|w| w[1] < w[0]) || indptr[n] as usize != indices.len() || data.len() != indices.len() {
+            return Err("indptr must not decrease and end at the number of entries (= len(indices) = len(data))".into());
+        }
+        let mut lcp = Vec::with_capacity(n + 1);
+        let mut lri = Vec::with_capacity(indices.len() / 2 + n);
+        let mut lv = Vec::with_capacity(indices.len() / 2 + n);
+        lcp.push(0usize);
+        for j in 0..n {
+            for p in indptr[j] as usize..indptr[j + 1] as usize {
+                let r = indices[p];
+                if r < 0 || r as usize >= n {
+                    return Err(format!("row index {r} out of range (n = {n})"));
+                }
+                if !data[p].is_finite() {
+                    return Err("the matrix has non-finite entries".into());
+                }
+                if r as usize >= j {
+                    lri.push(r as usize);
+                    lv.push(data[p]);
+                }
+            }
+            lcp.push(lri.len());
+        }
+        Ok((lcp, lri, lv))
+    }
+
+    /// `factorize_ordered` of the matrix given by its lower triangle (CSC, rows >= column,
+    /// no duplicates).
+    #[allow(clippy::too_many_arguments)]
+    pub fn factorize_lower(
+        n: usize,
+        lcp: Vec<usize>,
+        lri: Vec<usize>,
+        lv: Vec<f64>,
+        signs: &[i8],
+        eps: f64,
+        delta: f64,
+        threads: usize,
+        ordering: Ordering,
+    ) -> Result<Self, String> {
+        check_csc(n, &lcp, &lri, &lv)?;
+        if lcp.windows(2).enumerate().any(|(j, w)| lri[w[0]..w[1]].iter().any(|&r| r < j)) {
+            return Err("factorize_lower: an entry above the diagonal".into());
+        }
+        let t0 = std::time::Instant::now();
+        if signs.len() != n || signs.iter().any(|&s| s != 1 && s != -1) {
+            return Err(format!("signs: {} entries of +1/-1 expected, got {}", n, signs.len()));
+        }
+        if !(eps >= 0.0 && delta > 0.0) {
+            return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
+        }
         let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, &lcp, None, &lri);
-        let params = CholeskySymbolicParams {
-            supernodal_flop_ratio_threshold: SupernodalThreshold::FORCE_SUPERNODAL,
-            ..Default::default()
-        };
-        let symbolic = factorize_symbolic_cholesky(sym, Side::Lower, SymmetricOrdering::Amd, params)
-            .map_err(|e| format!("symbolic factorisation: {e:?}"))?;
+        let symbolic = symbolic_of(n, &lcp, &lri, ordering)?;
+        let t_order = t0.elapsed().as_secs_f64();
         let par = if threads > 1 { Par::rayon(threads) } else { Par::Seq };
         let mut l_values = Vec::new();
         l_values
@@ -113,6 +298,7 @@ impl SparseLdlt {
             )
             .map_err(|e| format!("numeric factorisation: {e:?}"))?;
         drop(mem);
+        let t_factor = t0.elapsed().as_secs_f64() - t_order;
         let mut pivots = Vec::with_capacity(n);
         match symbolic.raw() {
             SymbolicCholeskyRaw::Supernodal(s) => {
@@ -128,7 +314,7 @@ impl SparseLdlt {
         }
         // a regularised pivot is exactly +-delta
         let n_regularized = pivots.iter().filter(|d| d.abs() == delta).count();
-        Ok(Self { n, col_ptr, row_idx, vals, symbolic, l_values, pivots, n_regularized, par })
+        Ok(Self { n, col_ptr: lcp, row_idx: lri, vals: lv, symbolic, l_values, pivots, n_regularized, par, inverted: false, timings: (t_order, t_factor) })
     }
 
     pub fn n(&self) -> usize {
@@ -147,6 +333,23 @@ impl SparseLdlt {
         &self.pivots
     }
 
+    /// the fill-reducing permutation: perm[k] = the original index of the factor's row k
+    pub fn perm_fwd(&self) -> Vec<usize> {
+        match self.symbolic.perm() {
+            Some(p) => p.arrays().0.to_vec(),
+            None => (0..self.n).collect(),
+        }
+    }
+
+    /// seconds spent on (ordering + symbolic analysis, numeric factorisation)
+    pub fn timings(&self) -> (f64, f64) {
+        self.timings
+    }
+
+    pub fn is_inverted(&self) -> bool {
+        self.inverted
+    }
+
     /// x <- F^-1 x for the n x k column-major block x (the regularised factor).
     fn apply_factor(&self, x: &mut [f64], k: usize) {
         let f = LdltRef::new(&self.symbolic, &self.l_values);
@@ -155,18 +358,24 @@ impl SparseLdlt {
         f.solve_in_place_with_conj(Conj::No, x, self.par, MemStack::new(&mut mem));
     }
 
-    /// r <- b - K x, column by column (parallel over columns: no faer inside).
+    /// r <- b - K x, column by column (parallel over columns: no faer inside), from the
+    /// lower triangle: each off-diagonal entry acts twice.
     fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) {
         let n = self.n;
         r.par_chunks_mut(n).zip(b.par_chunks(n)).zip(x.par_chunks(n)).for_each(|((r, b), x)| {
             r.copy_from_slice(b);
             for j in 0..n {
                 let xj = x[j];
-                if xj != 0.0 {
-                    for p in self.col_ptr[j]..self.col_ptr[j + 1] {
-                        r[self.row_idx[p]] -= self.vals[p] * xj;
+                let mut acc = 0.0;
+                for p in self.col_ptr[j]..self.col_ptr[j + 1] {
+                    let i = self.row_idx[p];
+                    let v = self.vals[p];
+                    r[i] -= v * xj;
+                    if i != j {
+                        acc += v * x[i];
                     }
                 }
+                r[j] -= acc;
             }
         });
     }
@@ -176,6 +385,9 @@ impl SparseLdlt {
     /// ||b - K x|| / ||b|| is below `tol` or stops falling. Returns X and that residual.
     pub fn solve(&self, b: &[f64], k: usize, max_refine: usize, tol: f64) -> Result<(Vec<f64>, f64), String> {
         let n = self.n;
+        if self.inverted {
+            return Err("the factor was replaced by the selected inverse (inverse_entries): factorise again to solve".into());
+        }
         if b.len() != n * k {
             return Err(format!("right-hand side: {} values, expected {} x {}", b.len(), n, k));
         }

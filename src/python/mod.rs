@@ -25,7 +25,7 @@ mod detector;
 mod sparse;
 
 use classes::{PyAlignSpec, PyFitConfig, PyTrackBatch, PyVertexOptions};
-use sparse::PySparseLdlt;
+use sparse::{sparse_ldlt_factor_values, PySparseLdlt};
 
 #[pyclass(frozen, name = "Detector", module = "kfalign._core")]
 pub struct PyDetector {
@@ -73,6 +73,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyVertexOptions>()?;
     m.add_class::<PyFitConfig>()?;
     m.add_class::<PySparseLdlt>()?;
+    m.add_function(wrap_pyfunction!(sparse_ldlt_factor_values, m)?)?;
     // the one source of the names and of the number of dofs
     m.add("STATUS_NAMES", TrackOutcome::NAMES.to_vec())?;
     m.add("TRACK_OUTCOMES", TrackOutcome::NAMES.to_vec())?;

@@ -1,4 +1,5 @@
-//! `SparseLdlt`: the sparse LDL^T of `sparse_solve`, held for many solves.
+//! `SparseLdlt`: the sparse LDL^T of `sparse_solve`, held for many solves, and its
+//! selected inverse (`selinv`).
 
 use numpy::ndarray::{Array1, Array2, ShapeBuilder};
 use numpy::{IntoPyArray, PyReadonlyArray1, PyReadonlyArray2};
@@ -9,7 +10,7 @@ use super::shape_err;
 use crate::sparse_solve::SparseLdlt;
 
 /// Sparse LDL^T of a symmetric (indefinite) matrix, held for many solves (see sparse_solve.rs).
-#[pyclass(frozen, name = "SparseLdlt", module = "kfalign._core")]
+#[pyclass(name = "SparseLdlt", module = "kfalign._core")]
 pub(crate) struct PySparseLdlt {
     inner: SparseLdlt,
 }
@@ -25,8 +26,11 @@ impl PySparseLdlt {
     /// Factorise the n x n symmetric matrix given in full as CSC (indptr, indices, data;
     /// no duplicates). signs: expected pivot sign per row (+1/-1); a pivot of the wrong sign
     /// or below eps in magnitude is replaced by +-delta. threads <= 1: sequential.
+    /// Ordering: AMD (faer) by default; n_last > 0: AMD on the leading n - n_last rows and
+    /// the last n_last (the constraints) eliminated last; perm: a given permutation
+    /// (perm[k] = the original index of the factor's row k).
     #[new]
-    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1))]
+    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1, n_last = 0, perm = None, amd_dense = None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -38,13 +42,17 @@ impl PySparseLdlt {
         eps: f64,
         delta: f64,
         threads: usize,
+        n_last: usize,
+        perm: Option<PyReadonlyArray1<i64>>,
+        amd_dense: Option<f64>,
     ) -> PyResult<Self> {
-        let cp = usize_vec(indptr.as_slice()?, "indptr")?;
-        let ri = usize_vec(indices.as_slice()?, "indices")?;
-        let v = data.as_slice()?.to_vec();
+        // the lower triangle straight from the arrays: no copy of the full matrix
+        let (cp, ri, v) = SparseLdlt::lower_from_full_i64(n, indptr.as_slice()?, indices.as_slice()?, data.as_slice()?)
+            .map_err(PyValueError::new_err)?;
         let sg = signs.as_slice()?.to_vec();
+        let ord = ordering_arg(perm, n_last, amd_dense)?;
         let inner = py
-            .detach(move || SparseLdlt::factorize(n, cp, ri, v, &sg, eps, delta, threads))
+            .detach(move || SparseLdlt::factorize_lower(n, cp, ri, v, &sg, eps, delta, threads, ord))
             .map_err(PyValueError::new_err)?;
         Ok(Self { inner })
     }
@@ -97,5 +105,84 @@ impl PySparseLdlt {
     fn pivots<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray1<f64>> {
         Array1::from_vec(self.inner.pivots().to_vec()).into_pyarray(py)
     }
+
+    /// Entries (rows[k], cols[k]) of K^-1 (of the matrix as factorised: regularised pivots
+    /// included) by selected inversion of the factor (src/selinv.rs), NaN where an entry is
+    /// off the factor's pattern (every entry of K's pattern is on it). The first call
+    /// replaces the factor by the inverse in place: `solve` is refused afterwards.
+    fn inverse_entries<'py>(
+        &mut self,
+        py: Python<'py>,
+        rows: PyReadonlyArray1<i64>,
+        cols: PyReadonlyArray1<i64>,
+    ) -> PyResult<Bound<'py, numpy::PyArray1<f64>>> {
+        let r = usize_vec(rows.as_slice()?, "rows")?;
+        let c = usize_vec(cols.as_slice()?, "cols")?;
+        let inner = &mut self.inner;
+        let v = py
+            .detach(move || {
+                inner.selected_inversion()?;
+                inner.inverse_entries(&r, &c)
+            })
+            .map_err(PyValueError::new_err)?;
+        Ok(Array1::from_vec(v).into_pyarray(py))
+    }
+
+    /// the fill-reducing permutation: perm[k] is the original index of the factor's row k
+    #[getter]
+    fn perm<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray1<i64>> {
+        Array1::from_vec(self.inner.perm_fwd().into_iter().map(|v| v as i64).collect()).into_pyarray(py)
+    }
+
+    /// seconds spent on (ordering + symbolic analysis, numeric factorisation)
+    #[getter]
+    fn timings(&self) -> (f64, f64) {
+        self.inner.timings()
+    }
+
+    /// whether the factor has been replaced by the selected inverse
+    #[getter]
+    fn inverted(&self) -> bool {
+        self.inner.is_inverted()
+    }
+}
+
+/// The ordering of SparseLdlt: perm given, or AMD (amd_dense: its dense-row threshold, rows
+/// of degree above amd_dense * sqrt(n) ordered last; faer's default 10) with the last n_last
+/// rows after the others.
+fn ordering_arg(perm: Option<PyReadonlyArray1<i64>>, n_last: usize, amd_dense: Option<f64>) -> PyResult<crate::sparse_solve::Ordering> {
+    use crate::sparse_solve::Ordering;
+    Ok(match (perm, n_last, amd_dense) {
+        (Some(_), _, Some(_)) => return Err(PyValueError::new_err("give perm or amd_dense, not both")),
+        (Some(p), 0, None) => Ordering::Custom(usize_vec(p.as_slice()?, "perm")?),
+        (Some(_), _, None) => return Err(PyValueError::new_err("give perm or n_last, not both")),
+        (None, 0, None) => Ordering::Amd,
+        (None, k, None) => Ordering::AmdLast(k),
+        (None, k, Some(d)) => Ordering::AmdLastDense(k, d),
+    })
+}
+
+/// The number of values the sparse LDL^T factor of the symmetric matrix (full CSC pattern:
+/// indptr, indices) would hold with the ordering SparseLdlt would use (n_last, perm as
+/// there): the ordering and symbolic analysis alone, a memory estimate before factorising.
+/// Returns (factor values, flops of the supernodal factorisation).
+#[pyfunction]
+#[pyo3(signature = (n, indptr, indices, n_last = 0, perm = None, amd_dense = None))]
+pub(crate) fn sparse_ldlt_factor_values(
+    py: Python<'_>,
+    n: usize,
+    indptr: PyReadonlyArray1<i64>,
+    indices: PyReadonlyArray1<i64>,
+    n_last: usize,
+    perm: Option<PyReadonlyArray1<i64>>,
+    amd_dense: Option<f64>,
+) -> PyResult<(usize, f64)> {
+    let ip = indptr.as_slice()?;
+    let ind = indices.as_slice()?;
+    let zeros = vec![0.0; ind.len()];
+    let (cp, ri, _) = SparseLdlt::lower_from_full_i64(n, ip, ind, &zeros).map_err(PyValueError::new_err)?;
+    drop(zeros);
+    let ord = ordering_arg(perm, n_last, amd_dense)?;
+    py.detach(move || crate::sparse_solve::factor_values(n, &cp, &ri, ord)).map_err(PyValueError::new_err)
 }
 
