@@ -49,83 +49,8 @@ impl SparseLdlt {
             let rows = patterns[sn];
             let r = rows.len();
             let ld = p + r;
-            // gather the lower triangle of Z_RR from the ancestors, already inverted
-            let mut zrr = Mat::<f64>::zeros(r, r);
-            let mut a = 0;
-            while a < r {
-                let t = owner[rows[a]];
-                let (t0, pt) = (begin[t], end[t] - begin[t]);
-                let pat_t = patterns[t];
-                let ldt = pt + pat_t.len();
-                let base = cpv[t];
-                // rows[a..b] are columns of supernode t; rows[a..] lie in t's rows (its own
-                // columns, then its pattern, both sorted): their positions there, by one merge
-                let mut b = a;
-                while b < r && rows[b] < end[t] {
-                    b += 1;
-                }
-                rel.clear();
-                rel.extend(rows[a..b].iter().map(|&gi| gi - t0));
-                let mut q = 0usize;
-                for &gi in &rows[b..] {
-                    while q < pat_t.len() && pat_t[q] < gi {
-                        q += 1;
-                    }
-                    if q == pat_t.len() || pat_t[q] != gi {
-                        return Err(format!("selected inversion: row {gi} missing from supernode {t}"));
-                    }
-                    rel.push(pt + q);
-                }
-                for ca in a..b {
-                    let lc = rows[ca] - t0;
-                    let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
-                    let zc = zrr.col_mut(ca).try_as_col_major_mut().expect("contiguous").as_slice_mut();
-                    for (z, &li) in zc[ca..].iter_mut().zip(&rel[ca - a..]) {
-                        *z = col[li];
-                    }
-                }
-                a = b;
-            }
-            let blk = &mut vals[cpv[sn]..cpv[sn] + ld * p];
-            let ls = MatRef::from_column_major_slice(&*blk, ld, p);
-            let (ljj, lrj) = ls.split_at_row(p);
-            // Y^T = L_JJ^-T L_RJ^T  (p x r)
-            let mut yt = lrj.transpose().to_owned();
-            let pp = if p * p * (r + p) > 1 << 18 { par } else { Par::Seq };
-            solve_unit_upper_triangular_in_place(ljj.transpose(), yt.as_mut(), pp);
-            // Z_RJ = -Z_RR Y  (r x p), Z_RR = its lower triangle + the transpose of its strict lower one
-            let mut zrj = Mat::<f64>::zeros(r, p);
-            if r > 0 {
-                let pr = if r * r * p > 1 << 18 { par } else { Par::Seq };
-                tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Replace, zrr.as_ref(), BS::TriangularLower,
-                            yt.transpose(), BS::Rectangular, -1.0, pr);
-                tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
-                            yt.transpose(), BS::Rectangular, -1.0, pr);
-            }
-            // Z_JJ = L_JJ^-T D^-1 L_JJ^-1 - Y^T Z_RJ
-            let mut w = Mat::<f64>::zeros(p, p); // L_JJ^-T D^-1 (upper), then times L_JJ^-1
-            for j in 0..p {
-                w[(j, j)] = 1.0 / self.pivots[j0 + j];
-            }
-            // W = L_JJ^-T D^-1: solve L_JJ^T W = D^-1
-            solve_unit_upper_triangular_in_place(ljj.transpose(), w.as_mut(), pp);
-            // Zjj = W L_JJ^-1: Zjj^T = L_JJ^-T W^T
-            let mut zjj = w.transpose().to_owned();
-            solve_unit_upper_triangular_in_place(ljj.transpose(), zjj.as_mut(), pp);
-            let mut zjj = zjj.transpose().to_owned();
-            if r > 0 {
-                matmul(zjj.as_mut(), Accum::Add, yt.as_ref(), zrj.as_ref(), -1.0, pp);
-            }
-            // overwrite the supernode with Z (lower part of Z_JJ, Z_RJ below)
-            let mut out = MatMut::from_column_major_slice_mut(blk, ld, p);
-            for j in 0..p {
-                for i in 0..p {
-                    out[(i, j)] = 0.5 * (zjj[(i, j)] + zjj[(j, i)]);
-                }
-                for i in 0..r {
-                    out[(p + i, j)] = zrj[(i, j)];
-                }
-            }
+            let zrr = gather_zrr(vals, rows, &owner, &begin, &end, &cpv, &patterns, &mut rel)?;
+            invert_supernode(&mut vals[cpv[sn]..cpv[sn] + ld * p], ld, p, r, zrr, &self.pivots[j0..j0 + p], par);
         }
         self.inverted = true;
         Ok(())
@@ -180,6 +105,95 @@ impl SparseLdlt {
             });
         }
         Ok(out)
+    }
+}
+
+/// The lower triangle of Z_RR (R: the rows of a supernode's pattern) gathered from the
+/// ancestors' columns, already inverted.
+#[allow(clippy::too_many_arguments)]
+fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], end: &[usize], cpv: &[usize], patterns: &[&[usize]], rel: &mut Vec<usize>) -> Result<Mat<f64>, String> {
+    // gather the lower triangle of Z_RR from the ancestors, already inverted
+    let r = rows.len();
+    let mut zrr = Mat::<f64>::zeros(r, r);
+    let mut a = 0;
+    while a < r {
+        let t = owner[rows[a]];
+        let (t0, pt) = (begin[t], end[t] - begin[t]);
+        let pat_t = patterns[t];
+        let ldt = pt + pat_t.len();
+        let base = cpv[t];
+        // rows[a..b] are columns of supernode t; rows[a..] lie in t's rows (its own
+        // columns, then its pattern, both sorted): their positions there, by one merge
+        let mut b = a;
+        while b < r && rows[b] < end[t] {
+            b += 1;
+        }
+        rel.clear();
+        rel.extend(rows[a..b].iter().map(|&gi| gi - t0));
+        let mut q = 0usize;
+        for &gi in &rows[b..] {
+            while q < pat_t.len() && pat_t[q] < gi {
+                q += 1;
+            }
+            if q == pat_t.len() || pat_t[q] != gi {
+                return Err(format!("selected inversion: row {gi} missing from supernode {t}"));
+            }
+            rel.push(pt + q);
+        }
+        for ca in a..b {
+            let lc = rows[ca] - t0;
+            let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
+            let zc = zrr.col_mut(ca).try_as_col_major_mut().expect("contiguous").as_slice_mut();
+            for (z, &li) in zc[ca..].iter_mut().zip(&rel[ca - a..]) {
+                *z = col[li];
+            }
+        }
+        a = b;
+    }
+    Ok(zrr)
+}
+
+/// Overwrite one supernode's block of L (ld x p, columns J, pattern rows below) with
+/// Z: Z_RJ = -Z_RR Y, Z_JJ = L_JJ^-T D_J^-1 L_JJ^-1 - Y^T Z_RJ.
+fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64>, pivots: &[f64], par: Par) {
+    let ls = MatRef::from_column_major_slice(&*blk, ld, p);
+    let (ljj, lrj) = ls.split_at_row(p);
+    // Y^T = L_JJ^-T L_RJ^T  (p x r)
+    let mut yt = lrj.transpose().to_owned();
+    let pp = if p * p * (r + p) > 1 << 18 { par } else { Par::Seq };
+    solve_unit_upper_triangular_in_place(ljj.transpose(), yt.as_mut(), pp);
+    // Z_RJ = -Z_RR Y  (r x p), Z_RR = its lower triangle + the transpose of its strict lower one
+    let mut zrj = Mat::<f64>::zeros(r, p);
+    if r > 0 {
+        let pr = if r * r * p > 1 << 18 { par } else { Par::Seq };
+        tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Replace, zrr.as_ref(), BS::TriangularLower,
+                    yt.transpose(), BS::Rectangular, -1.0, pr);
+        tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
+                    yt.transpose(), BS::Rectangular, -1.0, pr);
+    }
+    // Z_JJ = L_JJ^-T D^-1 L_JJ^-1 - Y^T Z_RJ
+    let mut w = Mat::<f64>::zeros(p, p); // L_JJ^-T D^-1 (upper), then times L_JJ^-1
+    for j in 0..p {
+        w[(j, j)] = 1.0 / pivots[j];
+    }
+    // W = L_JJ^-T D^-1: solve L_JJ^T W = D^-1
+    solve_unit_upper_triangular_in_place(ljj.transpose(), w.as_mut(), pp);
+    // Zjj = W L_JJ^-1: Zjj^T = L_JJ^-T W^T
+    let mut zjj = w.transpose().to_owned();
+    solve_unit_upper_triangular_in_place(ljj.transpose(), zjj.as_mut(), pp);
+    let mut zjj = zjj.transpose().to_owned();
+    if r > 0 {
+        matmul(zjj.as_mut(), Accum::Add, yt.as_ref(), zrj.as_ref(), -1.0, pp);
+    }
+    // overwrite the supernode with Z (lower part of Z_JJ, Z_RJ below)
+    let mut out = MatMut::from_column_major_slice_mut(blk, ld, p);
+    for j in 0..p {
+        for i in 0..p {
+            out[(i, j)] = 0.5 * (zjj[(i, j)] + zjj[(j, i)]);
+        }
+        for i in 0..r {
+            out[(p + i, j)] = zrj[(i, j)];
+        }
     }
 }
 

@@ -184,37 +184,7 @@ impl SparseM {
         let l = &*self.layout;
         let nal = l.dofs.len();
         let first: Vec<u32> = l.dofs.iter().map(|d| d.first().copied().unwrap_or(0)).collect();
-        // per block row its blocks: (first parameter of the column alignable, column
-        // alignable, partition << 1 | transposed, offset), sorted
-        let mut cnt = vec![0usize; nal + 1];
-        for st in &self.store {
-            assert!(st.arena.len() <= u32::MAX as usize, "sparse M: a partition of the block store exceeds 2^32 values");
-            for &k in st.map.keys() {
-                let (a, b) = ((k >> 32) as usize, (k as u32) as usize);
-                cnt[a + 1] += 1;
-                if a != b {
-                    cnt[b + 1] += 1;
-                }
-            }
-        }
-        for a in 0..nal {
-            cnt[a + 1] += cnt[a];
-        }
-        let mut pos = cnt.clone();
-        let mut rows: Vec<[u32; 4]> = vec![[0; 4]; cnt[nal]];
-        for (p, st) in self.store.iter().enumerate() {
-            for (&k, &off) in &st.map {
-                let (a, b) = ((k >> 32) as u32, k as u32);
-                rows[pos[a as usize]] = [first[b as usize], b, (p as u32) << 1, off as u32];
-                pos[a as usize] += 1;
-                if a != b {
-                    rows[pos[b as usize]] = [first[a as usize], a, (p as u32) << 1 | 1, off as u32];
-                    pos[b as usize] += 1;
-                }
-            }
-        }
-        drop(pos);
-        split_lengths(&mut rows, (0..nal).map(|a| cnt[a + 1] - cnt[a])).into_par_iter().for_each(|r| r.sort_unstable());
+        let (cnt, rows) = self.block_rows(&first);
         let mut indptr = vec![0i64; l.n_par + 1];
         for a in 0..nal {
             let w: usize = rows[cnt[a]..cnt[a + 1]].iter().map(|e| l.dim(e[1])).sum();
@@ -278,6 +248,46 @@ impl SparseM {
             }
         }
         (indptr, idx, val)
+    }
+
+    /// Per block row its blocks, sorted: (first parameter of the column alignable,
+    /// column alignable, partition << 1 | transposed, offset), block row a being
+    /// rows[cnt[a]..cnt[a + 1]].
+    fn block_rows(&self, first: &[u32]) -> (Vec<usize>, Vec<[u32; 4]>) {
+        use rayon::prelude::*;
+        let nal = self.layout.dofs.len();
+        // per block row its blocks: (first parameter of the column alignable, column
+        // alignable, partition << 1 | transposed, offset), sorted
+        let mut cnt = vec![0usize; nal + 1];
+        for st in &self.store {
+            assert!(st.arena.len() <= u32::MAX as usize, "sparse M: a partition of the block store exceeds 2^32 values");
+            for &k in st.map.keys() {
+                let (a, b) = ((k >> 32) as usize, (k as u32) as usize);
+                cnt[a + 1] += 1;
+                if a != b {
+                    cnt[b + 1] += 1;
+                }
+            }
+        }
+        for a in 0..nal {
+            cnt[a + 1] += cnt[a];
+        }
+        let mut pos = cnt.clone();
+        let mut rows: Vec<[u32; 4]> = vec![[0; 4]; cnt[nal]];
+        for (p, st) in self.store.iter().enumerate() {
+            for (&k, &off) in &st.map {
+                let (a, b) = ((k >> 32) as u32, k as u32);
+                rows[pos[a as usize]] = [first[b as usize], b, (p as u32) << 1, off as u32];
+                pos[a as usize] += 1;
+                if a != b {
+                    rows[pos[b as usize]] = [first[a as usize], a, (p as u32) << 1 | 1, off as u32];
+                    pos[b as usize] += 1;
+                }
+            }
+        }
+        drop(pos);
+        split_lengths(&mut rows, (0..nal).map(|a| cnt[a + 1] - cnt[a])).into_par_iter().for_each(|r| r.sort_unstable());
+        (cnt, rows)
     }
 }
 
