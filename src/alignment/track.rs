@@ -185,18 +185,17 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
             let (s2, l2) = (s2 as usize, l2 as usize);
             let mut blk = [[0.0f64; NDOF]; NDOF];
             let (r1, r2) = ((a0, a1), (b0, b1));
-            // the common sizes with literal arguments, so the loops unroll (an R sensor
-            // with Tx, Ty, Rz has 2 non-zero derivatives, a phi sensor 3, a pixel plane
-            // with six dofs 6)
+            // the common sizes as constants, so the loops unroll (an R sensor with Tx, Ty,
+            // Rz has 2 non-zero derivatives, a phi sensor 3, a pixel plane with every dof NDOF)
             macro_rules! sizes {
-                ($(($a:literal, $b:literal)),*) => {
+                ($(($a:tt, $b:tt)),*) => {
                     match (l1, l2) {
                         $(($a, $b) => pair_block($a, $b, r1, r2, span, e, r, &mut blk),)*
                         _ => pair_block(l1, l2, r1, r2, span, e, r, &mut blk),
                     }
                 };
             }
-            sizes!((1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2), (3, 3), (6, 6));
+            sizes!((1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2), (3, 3), (NDOF, NDOF));
             acc.add_block(&scratch.idx[s1..s1 + l1], &scratch.idx[s2..s2 + l2], &blk, a0 == b0);
         }
     }
