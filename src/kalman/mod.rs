@@ -154,8 +154,14 @@ impl<const D: usize> Smoothed<D> {
         self.path
     }
 
-    fn smoother(&self, ch: &Chain<D>) -> &'static dyn Smoother<D> {
-        smoother(self.path, ch)
+    /// The smoother that produced these results (no check of the chain: it had the form
+    /// its path needs when it ran).
+    fn smoother(&self, _ch: &Chain<D>) -> &'static dyn Smoother<D> {
+        match self.path {
+            TrackClass::Split(_) => &Split,
+            TrackClass::Straight => &Straight,
+            TrackClass::General => &General,
+        }
     }
 
     /// The seed prior (x0, C0) at site 0 only starts the filter: its information is
