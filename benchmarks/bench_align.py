@@ -19,7 +19,7 @@ import numpy as np
 from kfalign import moves
 from _common import best_of, core_accumulate, core_batch, core_fit
 from kfalign import simulate as S
-from kfalign.align import AlignConfig, _spec_arrays, align
+from kfalign.align import AlignConfig, spec_arrays, align
 from kfalign.fit import FitOptions, build_detector, prepare
 from kfalign.scenarios import with_alignables
 
@@ -53,7 +53,7 @@ def main():
         det = build_detector(geo)
         frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
         params = [(al.name, d) for al in geo.alignables for d in dofs]
-        spec = _spec_arrays(geo, geo.alignables, frames, params)
+        spec = spec_arrays(geo, geo.alignables, frames, params)
         args = core_batch((prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q))
         nt = len(prep.event)
         t_fit = best_of(lambda: core_fit(det, args, threads=1)) / nt
@@ -83,7 +83,7 @@ def main():
     hits, _ = S.simulate_tracks(geo, min(a.tracks, 30000), seed=7, kind="vertex", tracks_per_vertex=(15, 15))
     frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
     params = [(al.name, d) for al in geo.alignables for d in ("Tx", "Ty", "Rz")]
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     single = LocalBackend(geo, hits, FitOptions(), threads=1)
     vtx = LocalBackend(geo, hits, FitOptions(), threads=1, vertex=VertexOptions(max_tracks=15))
     nt = len(single.prep.event)

@@ -45,7 +45,7 @@ def cases(n_tracks):
     from bench_align import velo_modules
     from kfalign import moves
     from kfalign import simulate as S
-    from kfalign.align import _spec_arrays
+    from kfalign.align import spec_arrays
     from kfalign.fit import FitOptions, prepare
 
     six = ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")
@@ -59,7 +59,7 @@ def cases(n_tracks):
         prep = prepare(geo, hits, FitOptions())
         frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
         params = [(al.name, d) for al in geo.alignables for d in dofs]
-        spec = _spec_arrays(geo, geo.alignables, frames, params)
+        spec = spec_arrays(geo, geo.alignables, frames, params)
         args = (prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
         res.append((name, geo, args, spec, len(params), len(prep.p)))
     return res

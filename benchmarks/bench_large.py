@@ -29,7 +29,7 @@ import numpy as np
 
 from kfalign import moves
 from kfalign import simulate as S
-from kfalign.align import LocalBackend, _spec_arrays, sparse_normal_matrix
+from kfalign.align import LocalBackend, spec_arrays, sparse_normal_matrix
 from kfalign.fit import FitOptions
 from kfalign.solve import solve_sparse
 
@@ -211,7 +211,7 @@ def main():
         fixed_all = fixed | {m.name for m in geo.modules if counts[m.id] < 10}
         params = [(al.name, d) for al in geo.alignables if al.name not in fixed_all for d in ("Tx", "Ty")]
         frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
-        spec = _spec_arrays(geo, geo.alignables, frames, params)
+        spec = spec_arrays(geo, geo.alignables, frames, params)
         be = LocalBackend(geo, hits, FitOptions(), threads=threads)
         c0, t0 = cpu_s(), time.perf_counter()
         acc = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)

@@ -13,7 +13,7 @@ import numpy as np
 from _common import best_of as best, core_batch, core_fit
 from kfalign import moves
 from kfalign import simulate as S
-from kfalign.align import LocalBackend, _spec_arrays
+from kfalign.align import LocalBackend, spec_arrays
 from kfalign.fit import FitOptions, build_detector, prepare
 
 
@@ -33,7 +33,7 @@ def main():
     geo = S.telescope(n_planes=12)
     frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
     params = [(al.name, d) for al in geo.alignables for d in ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")]
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     print(f"{'tracks':>9s} {'seconds':>9s} {'us/track':>9s} {'peak RSS MB':>12s}")
     n = 1000
     while n <= a.max_tracks:
@@ -66,7 +66,7 @@ def main():
     hits, _ = S.simulate_tracks(vg, 30000, seed=3, kind="vertex")
     frames = {al.name: moves.alignable_frame(vg, al) for al in vg.alignables}
     params = [(al.name, d) for al in vg.alignables for d in ("Tx", "Ty", "Rz")]
-    spec = _spec_arrays(vg, vg.alignables, frames, params)
+    spec = spec_arrays(vg, vg.alignables, frames, params)
     base = None
     for th in sorted({1, 2, nthreads}):
         be = LocalBackend(vg, hits, FitOptions(), threads=th)

@@ -6,9 +6,10 @@ import pytest
 
 from kfalign import moves
 from kfalign import simulate as S
-from kfalign.align import AlignConfig, align, _spec_arrays
+from kfalign.align import AlignConfig, align, spec_arrays
 from kfalign.errors import InputError
-from kfalign.fit import FitOptions, _core, build_detector, prepare, track_batch
+from kfalign import _core
+from kfalign.fit import FitOptions, build_detector, prepare, track_batch
 from kfalign.geometry import DOFS
 from kfalign.solve import UnconstrainedModesError
 
@@ -19,9 +20,9 @@ def _accumulate(geo, hits, params, deltas=None, local=False, threads=0):
     cur = moves.apply_deltas(geo, deltas or {}, frames=frames)
     prep = prepare(geo, hits, FitOptions())
     det = build_detector(cur)
-    spec = _spec_arrays(cur, geo.alignables, frames, params)
+    spec = spec_arrays(cur, geo.alignables, frames, params)
     out = det.accumulate(track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q),
-                         _core().AlignSpec(*spec, len(params)), local=local, threads=threads)
+                         _core.AlignSpec(*spec, len(params)), local=local, threads=threads)
     return out
 
 
@@ -323,13 +324,13 @@ def test_gradients_agree_without_scattering():
     params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz")]
     prep = prepare(geo, hits, FitOptions())
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     det = build_detector(geo)
     batch = track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
-    out = {g: det.accumulate(batch, _core().AlignSpec(*spec, len(params), gradient=g))
+    out = {g: det.accumulate(batch, _core.AlignSpec(*spec, len(params), gradient=g))
            for g in ("fixed", "profile", "marginal")}
     for g in ("profile", "marginal"):
         np.testing.assert_allclose(out[g]["b"], out["fixed"]["b"], rtol=0, atol=1e-9 * np.abs(out["fixed"]["b"]).max())
         np.testing.assert_array_equal(out[g]["M"], out["fixed"]["M"])
     with pytest.raises(ValueError, match="gradient"):
-        _core().AlignSpec(*spec, len(params), gradient="x")
+        _core.AlignSpec(*spec, len(params), gradient="x")

@@ -11,7 +11,7 @@ distributed = pytest.importorskip("distributed")
 
 from kfalign import moves  # noqa: E402
 from kfalign import simulate as S  # noqa: E402
-from kfalign.align import AlignConfig, LocalBackend, VertexOptions, _spec_arrays, align  # noqa: E402
+from kfalign.align import AlignConfig, LocalBackend, VertexOptions, spec_arrays, align  # noqa: E402
 from kfalign.align import sparse_normal_matrix  # noqa: E402
 from kfalign.distributed import DaskBackend, _accumulate_part, _subset, backend_from_arg  # noqa: E402
 from kfalign.errors import InputError  # noqa: E402
@@ -54,7 +54,7 @@ def data(tmp_path_factory):
         paths.append(p)
     params = [(a.name, dof) for a in geo.alignables[1:-1] for dof in ("Tx", "Ty", "Rz")]
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     local = LocalBackend(geo, hits, FitOptions())
     ref = local.accumulate(geo, spec, len(params), CUT, False)
     return dict(dir=d, geo=geo, hits=hits, paths=paths, params=params, spec=spec, local=local, ref=ref)
@@ -210,7 +210,7 @@ def test_vertex_constrained_accumulation_equals_local(client, vdata, files, max_
     geo, vo = vdata["geo"], VertexOptions(max_tracks=max_tracks)
     params = [(a.name, dof) for a in geo.alignables[1:-1] for dof in ("Tx", "Ty")]
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     local = LocalBackend(geo, vdata["hits"], FitOptions(), vertex=vo)
     ref = local.accumulate(geo, spec, len(params), CUT, False)
     assert (ref["vertex_status"] == 0).sum() > 100
@@ -260,7 +260,7 @@ def tiled(tmp_path_factory):
         paths.append(p)
     params = [(a.name, dof) for a in geo.alignables if a.name not in fixed for dof in ("Tx", "Ty", "Rz")]
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     return dict(dir=d, geo=geo, hits=hits, paths=paths, params=params, spec=spec)
 
 

@@ -12,9 +12,10 @@ import pytest
 
 from kfalign import mille, moves, scenarios
 from kfalign import simulate as S
-from kfalign.align import AlignConfig, LocalBackend, _spec_arrays, align
+from kfalign.align import AlignConfig, LocalBackend, spec_arrays, align
 from kfalign.errors import InputError
-from kfalign.fit import FitOptions, _core, build_detector, prepare, track_batch
+from kfalign import _core
+from kfalign.fit import FitOptions, build_detector, prepare, track_batch
 from kfalign.io import write_geometry, write_hits
 
 
@@ -210,7 +211,7 @@ def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
     # kfalign's normal equations on the same tracks (same cut)
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     cur = moves.apply_deltas(geo, start or {}, frames=frames)
-    acc = LocalBackend(geo, hits, cfg.fit).accumulate(cur, _spec_arrays(cur, geo.alignables, frames, params), n,
+    acc = LocalBackend(geo, hits, cfg.fit).accumulate(cur, spec_arrays(cur, geo.alignables, frames, params), n,
                                                        res.chi2_ndf_cut, False, gradient="fixed")
     assert acc["tracks"] == res.tracks_used
     C, g, chi2, corr = _pede_system(path, n)
@@ -251,12 +252,12 @@ def test_record_chi2_and_zero_local_correction_per_track():
     hits, _ = S.simulate_tracks(geo, 40, seed=3, momentum=0.5)
     params = [(a.name, d) for a in geo.alignables[1:] for d in ("Tx", "Ty", "Rz")]
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     prep = prepare(geo, hits, FitOptions())
     det = build_detector(geo)
     n_done = 0
     batch = track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
-    spec_core = _core().AlignSpec(*spec, len(params), gradient="fixed")
+    spec_core = _core.AlignSpec(*spec, len(params), gradient="fixed")
     for t in range(len(prep.event)):
         mdl = det.track_model(batch, spec_core, track=t, **FitOptions().core_kwargs())
         if mdl["status"] != 0:
@@ -430,7 +431,7 @@ def _vertex_case(name):
 def _kfalign_vertex_acc(geo, hits, cfg, res):
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     be = LocalBackend(geo, hits, cfg.fit, vertex=cfg.vertex)
-    return be.accumulate(geo, _spec_arrays(geo, geo.alignables, frames, res.parameters), len(res.parameters),
+    return be.accumulate(geo, spec_arrays(geo, geo.alignables, frames, res.parameters), len(res.parameters),
                          res.chi2_ndf_cut, False, gradient="fixed")
 
 
@@ -462,7 +463,7 @@ def test_vertex_records_give_kfalign_vertex_normal_equations(tmp_path, case):
     assert res.ndf == acc["ndf"]
     # the vertex adds information: the single-track system differs
     single = LocalBackend(geo, hits, cfg.fit).accumulate(
-        geo, _spec_arrays(geo, geo.alignables, {a.name: moves.alignable_frame(geo, a) for a in geo.alignables},
+        geo, spec_arrays(geo, geo.alignables, {a.name: moves.alignable_frame(geo, a) for a in geo.alignables},
                           res.parameters), n, res.chi2_ndf_cut, False, gradient="fixed")
     assert np.abs(single["b"] - acc["b"]).max() > 1e-6 * np.abs(acc["b"]).max()
 
@@ -470,7 +471,7 @@ def test_vertex_records_give_kfalign_vertex_normal_equations(tmp_path, case):
 def _groups(geo, hits, cfg, params):
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     be = LocalBackend(geo, hits, cfg.fit, vertex=cfg.vertex)
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     plane, m, s, off, p, q = be.hit_args
     G = be.groups
     for g in range(len(G) - 1):
@@ -493,12 +494,12 @@ def test_vertex_record_is_the_constrained_fit_of_its_tracks(case):
     core = cfg.fit.core_kwargs()
     n_done, sites, n_mat_total = 0, set(), 0
     for args, spec in _groups(geo, hits, cfg, params):
-        vm = det.vertex_model(track_batch(*args), _core().AlignSpec(*spec, len(params), gradient="fixed"),
-                              _core().VertexOptions(beamspot=bs), **core)
+        vm = det.vertex_model(track_batch(*args), _core.AlignSpec(*spec, len(params), gradient="fixed"),
+                              _core.VertexOptions(beamspot=bs), **core)
         if vm["vertex_status"] != 0 or len(vm["vertex_tracks"]) != len(args[4]):
             continue
         rec = mille.vertex_record(vm, beamspot=bs)
-        out = det.vertex_fit(track_batch(*args), _core().VertexOptions(beamspot=bs), **core)
+        out = det.vertex_fit(track_batch(*args), _core.VertexOptions(beamspot=bs), **core)
         r = rec.residual[rec.is_hit]
         np.testing.assert_allclose(r, out["residual"], rtol=0, atol=1e-9 * np.abs(r).max())
         w = 1.0 / rec.sigma ** 2
@@ -558,8 +559,8 @@ def test_vertex_records_round_trip(tmp_path, double):
     cast = (lambda x: np.asarray(x, float)) if double else (lambda x: np.asarray(x, np.float32).astype(float))
     recs = []
     for args, spec in _groups(geo, hits, cfg, params):
-        vm = det.vertex_model(track_batch(*args), _core().AlignSpec(*spec, len(params), gradient="fixed"),
-                              _core().VertexOptions(beamspot=bs), **cfg.fit.core_kwargs())
+        vm = det.vertex_model(track_batch(*args), _core.AlignSpec(*spec, len(params), gradient="fixed"),
+                              _core.VertexOptions(beamspot=bs), **cfg.fit.core_kwargs())
         if vm["vertex_status"] == 0:
             recs.append(mille.vertex_record(vm, beamspot=bs))
         if len(recs) == 5:

@@ -39,13 +39,13 @@ def test_sparse_alignment_equals_dense(tiled, method):
 
 def test_sparse_normal_equations_equal_dense(tiled):
     from kfalign import moves
-    from kfalign.align import LocalBackend, _spec_arrays, sparse_normal_matrix
+    from kfalign.align import LocalBackend, spec_arrays, sparse_normal_matrix
     from kfalign.fit import FitOptions
     geo, hits, _ = tiled
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty", "Rz")]
     be = LocalBackend(geo, hits, FitOptions())
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     d = be.accumulate(geo, spec, len(params), np.inf, False)
     s = be.accumulate(geo, spec, len(params), np.inf, False, sparse=True)
     M = sparse_normal_matrix(s, len(params)).toarray()
@@ -102,7 +102,7 @@ def _block_case(name):
 
 def _block_accumulate(name, numbering, local=False, threads=None):
     from kfalign import moves
-    from kfalign.align import LocalBackend, _spec_arrays
+    from kfalign.align import LocalBackend, spec_arrays
     from kfalign.fit import FitOptions
     geo, hits, vo = _block_case(name)
     rng = np.random.default_rng(4)
@@ -112,7 +112,7 @@ def _block_accumulate(name, numbering, local=False, threads=None):
     if numbering == "interleaved":
         params = [params[i] for i in rng.permutation(len(params))]
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
-    spec = _spec_arrays(geo, geo.alignables, frames, params)
+    spec = spec_arrays(geo, geo.alignables, frames, params)
     be = LocalBackend(geo, hits, FitOptions(), threads=threads, vertex=vo)
     return be, geo, spec, params, local
 

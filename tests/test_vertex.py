@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from kfalign import simulate as S
-from kfalign.fit import FitOptions, _core, build_detector, prepare, track_batch
+from kfalign import _core
+from kfalign.fit import FitOptions, build_detector, prepare, track_batch
 
 
 def _vertex_event(n_tracks=4, seed=1, x_over_x0=0.0032, backward=False):
@@ -133,12 +134,12 @@ def _vertex_sample(n_vertices=12, x_over_x0=0.0032, seed=5):
 
 def _acc(geo, hits, params, deltas=None, vertex=True, **kw):
     from kfalign import moves
-    from kfalign.align import LocalBackend, VertexOptions, _spec_arrays
+    from kfalign.align import LocalBackend, VertexOptions, spec_arrays
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     cur = moves.apply_deltas(geo, deltas or {}, frames=frames)
     vo = VertexOptions(max_chi2_ndf=1e9, **kw) if vertex else None
     be = LocalBackend(geo, hits, FitOptions(), vertex=vo)
-    return be.accumulate(cur, _spec_arrays(cur, geo.alignables, frames, params), len(params), np.inf, False)
+    return be.accumulate(cur, spec_arrays(cur, geo.alignables, frames, params), len(params), np.inf, False)
 
 
 @pytest.mark.parametrize("x_over_x0, tol", [(0.0, 1e-8), (0.0032, 3e-5)])
@@ -375,7 +376,7 @@ def test_vertex_fit_with_beam_spot_and_mass_equals_constrained_least_squares():
     mu = [0.10566, 0.10566]
     bs = (0.1, 0.2, 0.05, 0.05)
     for kw in ({"beamspot": bs}, {"mother_mass": 3.0969, "daughter_masses": mu}):
-        out = det.vertex_fit(track_batch(*args), _core().VertexOptions(**kw))
+        out = det.vertex_fit(track_batch(*args), _core.VertexOptions(**kw))
         th, cov, chi2 = _constrained_vertex_fit(out["ref_p"], out["ref_cov"], out["z0"],
                                                 masses=mu if "mother_mass" in kw else None,
                                                 mother=kw.get("mother_mass"), beamspot=kw.get("beamspot"))

@@ -19,8 +19,9 @@ import numpy as np
 
 from .backend import Backend
 from .errors import InputError
-from .fit import FitOptions, _core, build_detector, prepare, track_batch
-from .geometry import DOFS, Alignable, Geometry
+from . import _core
+from .fit import FitOptions, build_detector, prepare, track_batch
+from .geometry import DOFS, NDOF, Alignable, Geometry
 from .io import Hits, read_constants, write_constants, write_geometry
 from .outputs import check_threads
 from .schema import GRADIENTS, SPARSE_ERRORS, SPARSE_METHODS  # noqa: F401  (solver: gradient, method, errors: the values they take)
@@ -29,7 +30,7 @@ from . import solve as solver
 
 #: status codes of the accumulation beyond the fit's own
 # the outcome names by code, defined once in the core (alignment::group)
-TRACK_STATUS = list(_core().TRACK_OUTCOMES)
+TRACK_STATUS = list(_core.TRACK_OUTCOMES)
 
 
 @dataclass
@@ -86,7 +87,7 @@ class VertexOptions:
 
 SPARSE_ABOVE = 4000
 
-VERTEX_STATUS = list(_core().VERTEX_OUTCOMES)
+VERTEX_STATUS = list(_core.VERTEX_OUTCOMES)
 
 
 @dataclass
@@ -143,9 +144,9 @@ class AlignConfig:
         d = d or {}
         c = cls()
         if s.dofs is not None:
-            c.dofs = _dof_list(s.dofs, f"{src}: dofs")
+            c.dofs = dof_list(s.dofs, f"{src}: dofs")
         if s.alignables is not None:
-            c.alignables = [Alignable(name=a.name, modules=list(a.modules), dofs=_dof_list(a.dofs, f"{src}: alignables[{i}].dofs"),
+            c.alignables = [Alignable(name=a.name, modules=list(a.modules), dofs=dof_list(a.dofs, f"{src}: alignables[{i}].dofs"),
                                       frame=a.frame) for i, a in enumerate(s.alignables)]
             seen: dict = {}
             for i, a in enumerate(c.alignables):
@@ -256,7 +257,7 @@ class AlignConfig:
         return cls.from_dict(_load_document(path) or {}, str(path))
 
 
-def _dof_list(x, where: str) -> list:
+def dof_list(x, where: str) -> list:
     if isinstance(x, str):
         x = [s.strip() for s in x.split(",") if s.strip()]
     if not isinstance(x, (list, tuple)):
@@ -299,7 +300,7 @@ class AlignResult:
         err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
         out = {}
         for al in self.geometry.alignables:
-            dv = self.deltas.get(al.name, np.zeros(6))
+            dv = self.deltas.get(al.name, np.zeros(NDOF))
             e = {d: float(err.get((al.name, d), 0.0)) for d in DOFS}
             out[al.name] = {"delta": {d: float(dv[i]) for i, d in enumerate(DOFS)}}
             if all(np.isfinite(v) for v in e.values()):
@@ -343,7 +344,7 @@ class AlignResult:
         lines = [f"{'alignable':12s} " + " ".join(f"{d:>20s}" for d in DOFS)]
         err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
         for al in self.geometry.alignables:
-            dv = self.deltas.get(al.name, np.zeros(6))
+            dv = self.deltas.get(al.name, np.zeros(NDOF))
             cells = []
             for i, d in enumerate(DOFS):
                 if (al.name, d) in err:
@@ -403,14 +404,14 @@ def _alignables(geometry: Geometry, config: AlignConfig) -> list:
     return als
 
 
-def _spec_arrays(geometry: Geometry, alignables: list, frames: dict, params: list):
+def spec_arrays(geometry: Geometry, alignables: list, frames: dict, params: list):
     idx = geometry.module_index()
     nplanes = len(geometry.modules) + len(geometry.scatterers)
     plane_al = np.full(nplanes, -1, np.int32)
     names = [a.name for a in alignables]
     fo = np.zeros((len(names), 3))
     fa = np.zeros((len(names), 3, 3))
-    pi = np.full((len(names), 6), -1, np.int64)
+    pi = np.full((len(names), NDOF), -1, np.int64)
     pindex = {p: i for i, p in enumerate(params)}
     for k, a in enumerate(alignables):
         o, q = frames[a.name]
@@ -424,7 +425,7 @@ def _spec_arrays(geometry: Geometry, alignables: list, frames: dict, params: lis
     return plane_al, fo, fa, pi
 
 
-def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
+def build_constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
     """Lagrange constraints and survey penalties over the free params."""
     cons = []
     geo_c = dict(geometry.constraints or {})
@@ -450,7 +451,7 @@ def _constraints(geometry, nominal, alignables, params, config, fixed) -> tuple:
     sv = list(geo_c.get("survey", []) or []) + list(config.survey or [])
     for i, spec in enumerate(sv):
         names = moves.select_alignables(nominal, spec.get("alignables", spec.get("alignable", "all")))
-        dofs = _dof_list(spec.get("dofs", spec.get("dof", list(DOFS))), f"constraints.survey[{i}].dofs")
+        dofs = dof_list(spec.get("dofs", spec.get("dof", list(DOFS))), f"constraints.survey[{i}].dofs")
         if "sigma" not in spec:
             raise InputError(f"constraints.survey[{i}]: needs sigma")
         for n in names:
@@ -492,9 +493,9 @@ class LocalBackend:  # implements kfalign.backend.Backend
         if vertex is not None:
             gidx, self.groups, self.vertex_notes = vertex_groups(hits, prep, gidx, vertex)
         lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
-        from .fit import _ranges
+        from .fit import hit_ranges
 
-        rows = _ranges(prep.offsets[gidx], lens)
+        rows = hit_ranges(prep.offsets[gidx], lens)
         off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
         self.hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
         # the batch is built once and fitted in every iteration
@@ -504,7 +505,7 @@ class LocalBackend:  # implements kfalign.backend.Backend
         self.threads = int(threads or 0)
         self.core_kw = options.core_kwargs()
         self.vertex_kw = {} if vertex is None else {"groups": self.groups,
-                                                    "vertex": _core().VertexOptions(**vertex.core_kwargs(geometry))}
+                                                    "vertex": _core.VertexOptions(**vertex.core_kwargs(geometry))}
 
     def median_chi2_ndf(self, geometry: Geometry) -> float:
         f = build_detector(geometry).fit(self.batch, threads=self.threads, **self.core_kw)
@@ -514,7 +515,7 @@ class LocalBackend:  # implements kfalign.backend.Backend
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
                    sparse: bool = False, gradient: str = "marginal") -> dict:
         det = build_detector(geometry)
-        return det.accumulate(self.batch, _core().AlignSpec(*spec, n_par, gradient=gradient), max_chi2_ndf=max_chi2_ndf,
+        return det.accumulate(self.batch, _core.AlignSpec(*spec, n_par, gradient=gradient), max_chi2_ndf=max_chi2_ndf,
                               local=local, threads=self.threads, sparse=sparse, **self.core_kw, **self.vertex_kw)
 
 
@@ -755,11 +756,11 @@ def setup_run(geometry: Geometry, config: AlignConfig, start: Optional[dict] = N
     if unknown:
         raise InputError(f"constraints.fix: unknown alignable(s) {unknown}")
     frames = moves.frames_of(geometry, alignables)
-    deltas = {n: np.zeros(6) for n in names}
+    deltas = {n: np.zeros(NDOF) for n in names}
     for n, v in (start or {}).items():
         if n not in deltas:
             raise InputError(f"start constants: unknown alignable {n!r}")
-        deltas[n] = np.asarray(v, float).reshape(6).copy()
+        deltas[n] = np.asarray(v, float).reshape(NDOF).copy()
     return alignables, geo_al, names, fix, frames, deltas
 
 
@@ -777,7 +778,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
     """
     config = copy.deepcopy(config) if config is not None else AlignConfig()
     if dofs is not None:
-        config.dofs = _dof_list(dofs, "dofs")
+        config.dofs = dof_list(dofs, "dofs")
     if iterations is not None:
         if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
             raise InputError(f"iterations must be an integer >= 1, got {iterations!r}")
@@ -838,7 +839,7 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             if median_chi2_ndf is None:  # first iteration: one fit pass for the chi2 distribution
                 median_chi2_ndf = backend.median_chi2_ndf(cur)
             cut = min(max(10.0, 5.0 * median_chi2_ndf), float(config.chi2_ndf_ceiling))
-        spec = _spec_arrays(cur, alignables, frames, params)
+        spec = spec_arrays(cur, alignables, frames, params)
         sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
         acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
@@ -851,11 +852,11 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                              + (f"; the first bad input: {first}" if first else "")) from None
         if low_params is not None:
             params = low_params
-            spec = _spec_arrays(cur, alignables, frames, params)
+            spec = spec_arrays(cur, alignables, frames, params)
             acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the alignables of the run (the config's may replace the geometry's) define the sets and frames
-        cons, surv = _constraints(geometry, geo_al, alignables, params, config, fixed)
+        cons, surv = build_constraints(geometry, geo_al, alignables, params, config, fixed)
         if sparse:
             M = sparse_normal_matrix(acc, len(params))
             err_mode, why = config.sparse_errors()
@@ -877,14 +878,14 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                                mode_vectors=modev)
         applied, accelerated = _accelerated_step(sol, params, prev_step, config.accelerate)
         prev_step = (list(params), np.asarray(sol.delta, float), applied)
-        step = {n: np.zeros(6) for n in names}
+        step = {n: np.zeros(NDOF) for n in names}
         for (n, d), dv in zip(params, applied):
             step[n][DOFS.index(d)] = dv
         for n in names:
             if np.any(step[n]):
                 deltas[n] = moves.compose(deltas[n], step[n])
         st = acc["track_status"]
-        okt = ((st == 0) | (st == 6)) & (acc["track_ndf"] > 0)
+        okt = ((st == 0) | (st == TRACK_STATUS.index("outlier"))) & (acc["track_ndf"] > 0)
         if okt.any():
             median_chi2_ndf = float(np.median(acc["track_chi2"][okt] / acc["track_ndf"][okt]))
         counts = {TRACK_STATUS[k]: int(c) for k, c in enumerate(np.bincount(st, minlength=len(TRACK_STATUS))) if c}

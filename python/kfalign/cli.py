@@ -46,19 +46,9 @@ def cmd_fit(a) -> int:
     return 0
 
 
-def _concat_hits(parts):
-    import numpy as np
-
-    from .io import Hits
-
-    cols = ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex")
-    return Hits(**{c: np.concatenate([getattr(h, c) for h in parts]) for c in cols},
-                source=", ".join(h.source or "hits" for h in parts))
-
-
 def cmd_align(a) -> int:
     from .align import AlignConfig, align
-    from .io import read_constants, read_geometry, read_hits
+    from .io import concat_hits, read_constants, read_geometry, read_hits
 
     from .align import VertexOptions
 
@@ -92,7 +82,7 @@ def cmd_align(a) -> int:
         backend = backend_from_arg(a.dask, geo, a.hits, cfg.fit, a.threads, vertex=cfg.vertex)
     else:
         parts = [read_hits(h, geometry=geo) for h in a.hits]
-        hits = parts[0] if len(parts) == 1 else _concat_hits(parts)
+        hits = parts[0] if len(parts) == 1 else concat_hits(parts)
     start = None
     if a.start:
         from .geometry import DOFS

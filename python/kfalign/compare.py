@@ -43,7 +43,7 @@ import numpy as np
 
 from . import moves
 from .errors import InputError
-from .geometry import DOFS, Alignable, Geometry
+from .geometry import DOFS, NDOF, Alignable, Geometry
 
 __all__ = ["gauge_record", "gauge_from_config", "gauge_fixed_truth", "compare", "format_table",
            "add_arguments", "run"]
@@ -86,7 +86,7 @@ def gauge_record(alignables, frames: dict, params, fixed, lagrange_specs, constr
 def gauge_from_config(geometry, params, config=None) -> dict:
     """The gauge of an alignment of ``geometry`` with ``config`` (an AlignConfig, a path or
     None) over the free ``params``, built by the same functions as the solve's
-    (kfalign.align.setup_run and _constraints): for constants files without a record."""
+    (kfalign.align.setup_run and build_constraints): for constants files without a record."""
     from . import align as A
 
     if config is None:
@@ -103,7 +103,7 @@ def gauge_from_config(geometry, params, config=None) -> dict:
     unknown = [n for n, _ in params if n not in names]
     if unknown:
         raise InputError(f"the constants name alignable(s) {unknown[:5]} that the geometry/config do not define")
-    cons, surv = A._constraints(geometry, geo_al, alignables, params, config, fixed)
+    cons, surv = A.build_constraints(geometry, geo_al, alignables, params, config, fixed)
     lag = list((geometry.constraints or {}).get("lagrange", []) or []) + list(config.lagrange or [])
     return gauge_record(alignables, frames, params, fixed, lag, cons, surv)
 
@@ -149,7 +149,7 @@ def _mode_vectors(geo, names, coords, frames) -> dict:
 def _vec(d: dict, name: str) -> np.ndarray:
     e = d.get(name)
     if e is None:
-        return np.zeros(6)
+        return np.zeros(NDOF)
     return np.array([e["delta"].get(x, 0.0) for x in DOFS], float)
 
 

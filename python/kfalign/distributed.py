@@ -55,7 +55,8 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 from .errors import InputError
-from .fit import FitOptions, _core, _ranges, build_detector, prepare, track_batch
+from . import _core
+from .fit import FitOptions, build_detector, hit_ranges, prepare, track_batch
 from .geometry import Geometry
 from .io import Hits, read_hits
 
@@ -122,7 +123,7 @@ def _prepare_hits(hits: Hits, geometry: Geometry, options: FitOptions, vertex=No
         extra = dict(groups=np.asarray(groups, np.int64), vertex_event=ev_acc[groups[:-1][sizes >= 2]],
                      vertex_notes=notes, vertex_pairs=np.unique(pairs, axis=0) if len(pairs) else pairs)
     lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
-    rows = _ranges(prep.offsets[gidx], lens)
+    rows = hit_ranges(prep.offsets[gidx], lens)
     off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
     hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
     return _Prepared(hit_args=hit_args, event=np.asarray(prep.event, np.int64), track=np.asarray(prep.track, np.int64),
@@ -175,8 +176,8 @@ def _accumulate_part(p: _Prepared, geometry: Geometry, spec: tuple, n_par: int, 
                      core_kw: dict, threads: int, vertex_kw: Optional[dict], sparse: bool = False,
                      gradient: str = "marginal") -> dict:
     det = build_detector(geometry)
-    kw = {} if vertex_kw is None else {"groups": p.groups, "vertex": _core().VertexOptions(**vertex_kw)}
-    return det.accumulate(track_batch(*p.hit_args), _core().AlignSpec(*spec, n_par, gradient=gradient),
+    kw = {} if vertex_kw is None else {"groups": p.groups, "vertex": _core.VertexOptions(**vertex_kw)}
+    return det.accumulate(track_batch(*p.hit_args), _core.AlignSpec(*spec, n_par, gradient=gradient),
                           max_chi2_ndf=max_chi2_ndf, local=local, threads=threads, sparse=sparse, **core_kw, **kw)
 
 

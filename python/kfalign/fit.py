@@ -13,6 +13,7 @@ from typing import Optional
 import numpy as np
 
 from .errors import InputError
+from . import _core
 from .geometry import MEASUREMENTS, Geometry
 from .io import Hits, bad_hits_mask, hit_problem, hit_problems
 
@@ -20,20 +21,12 @@ KIND_CODE = {m: i for i, m in enumerate(MEASUREMENTS)}
 STATUS_OK = "ok"
 
 
-def _core():
-    try:
-        from . import _core as core
-    except ImportError as e:  # pragma: no cover - only without a build
-        raise ImportError("kfalign's Rust extension is not built: run `make test` or `pip install .`") from e
-    return core
-
-
 def track_batch(plane, m, sigma, offsets, p, q):
     """The core's `TrackBatch` (hits of many tracks, track t = rows offsets[t]..offsets[t+1])
     from arrays of any integer / float dtype."""
     f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
     i = lambda a: np.ascontiguousarray(a, dtype=np.int64)  # noqa: E731
-    return _core().TrackBatch(i(plane), f(m), f(sigma), i(offsets), f(p), f(q))
+    return _core.TrackBatch(i(plane), f(m), f(sigma), i(offsets), f(p), f(q))
 
 
 def _bounds_row(b: Optional[dict]):
@@ -71,7 +64,7 @@ def build_detector(geometry: Geometry):
             res = np.asarray(p.resolution, float).ravel()
             sigma[i, : len(res)] = res
     fld = None if geometry.field is None else np.asarray(geometry.field, float)
-    return _core().Detector(origin, rot, kind, sigma, xx0, bkind, bounds, fld)
+    return _core.Detector(origin, rot, kind, sigma, xx0, bkind, bounds, fld)
 
 
 @dataclass
@@ -105,7 +98,7 @@ class FitOptions:
             if len(seed) != 3 or not all(np.isfinite(s) and s > 0 for s in seed):
                 raise InputError(f"fit options: seed_sigma must be three widths > 0 (position mm, slope, "
                                  f"q/p 1/GeV), got {self.seed_sigma}")
-        return dict(fit=_core().FitConfig(mass=float(self.mass), default_p=float(self.momentum),
+        return dict(fit=_core.FitConfig(mass=float(self.mass), default_p=float(self.momentum),
                                           max_iter=int(self.max_iterations), tol_chi2=float(self.tol_chi2),
                                           seed_sigma=seed, material=bool(self.material),
                                           max_hits_per_track=int(self.max_hits_per_track)))
@@ -304,7 +297,7 @@ class FitResult:
         out = det.track_covariance(track_batch(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], np.array([0, b - a]),
                                                prep.p[t:t + 1], prep.q[t:t + 1]), **self.options.core_kwargs())
         if "R" not in out:
-            raise RuntimeError(f"track (event {event}, track {track}) failed: {_core().STATUS_NAMES[out['status']]}")
+            raise RuntimeError(f"track (event {event}, track {track}) failed: {_core.STATUS_NAMES[out['status']]}")
         rh = out["row_hit"]
         sig = prep.sigma[a:b]
         return ResidualCovariance(R=out["R"], rows=prep.order[a:b][rh], coords=out["row_coord"], residuals=out["residual"],
@@ -395,7 +388,7 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
     nh = len(prep.order)
     res = np.full((nh, 2), np.nan)
     pull = np.full((nh, 2), np.nan)
-    names = _core().STATUS_NAMES
+    names = _core.STATUS_NAMES
     chunks = [gidx[i : i + chunk_tracks] for i in range(0, len(gidx), chunk_tracks)] or []
     bar = None
     if progress and len(chunks) > 1:
@@ -405,7 +398,7 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
     for ch in chunks:
         lens = prep.offsets[ch + 1] - prep.offsets[ch]
         rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in ch]) if len(ch) < 64 else \
-            _ranges(prep.offsets[ch], lens)
+            hit_ranges(prep.offsets[ch], lens)
         off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
         out = det.fit(track_batch(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[ch], prep.q[ch]),
                       threads=int(threads or 0), **core_kw)
@@ -444,7 +437,7 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
     return FitResult(tracks=tracks, hits=hit_out, geometry=geometry, options=options, _hits_in=hits, _prep=prep)
 
 
-def _ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
+def hit_ranges(starts: np.ndarray, lens: np.ndarray) -> np.ndarray:
     """Concatenation of arange(s, s + l) for each (s, l), vectorised."""
     total = int(lens.sum())
     if total == 0:

@@ -12,7 +12,10 @@ from typing import Optional
 
 import numpy as np
 
-from . import _core
+try:
+    from . import _core
+except ImportError as e:  # pragma: no cover - only without a build
+    raise ImportError("kfalign's Rust extension is not built: run `make build` (or `pip install .`)") from e
 
 #: the contract's measurement types, in the order of their codes (defined once, in the core)
 MEASUREMENTS = tuple(_core.MEASUREMENT_KINDS)

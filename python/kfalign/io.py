@@ -1457,3 +1457,10 @@ def write_constants(path, alignables: dict, parameters=None, covariance=None, ge
         out["errors"] = errors
     text = _json_pretty(out) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode("utf-8")))
+
+
+def concat_hits(parts):
+    """One Hits table of several (the rows of each in turn), its source naming them all."""
+    cols = ("event", "track", "module", "u", "v", "sigma_u", "sigma_v", "p", "q", "vertex")
+    return Hits(**{c: np.concatenate([getattr(h, c) for h in parts]) for c in cols},
+                source=", ".join(h.source or "hits" for h in parts))

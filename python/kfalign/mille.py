@@ -131,7 +131,7 @@ from typing import Iterator, NamedTuple, Optional, Sequence
 import numpy as np
 
 from .errors import InputError
-from .geometry import DOFS, Geometry
+from .geometry import DOFS, NDOF, Geometry
 
 __all__ = [
     "MilleMeasurement",
@@ -544,8 +544,8 @@ def _track_linear(model: dict):
     if nr:
         loc[:nr] = np.einsum("ad,adl->al", h, J[site])
     loc[nr + np.arange(nk), D + np.arange(nk)] = 1.0
-    glab = np.zeros((m, 6), np.int64)
-    gder = np.zeros((m, 6))
+    glab = np.zeros((m, NDOF), np.int64)
+    gder = np.zeros((m, NDOF))
     glab[:nr] = np.where(dix >= 0, dix + 1, 0)
     gder[:nr] = np.where(dix >= 0, -dal, 0.0)
     # order: per site, its hit rows, then the kink of the transport after it
@@ -621,8 +621,8 @@ def vertex_record(vmodel: dict, beamspot=None) -> VertexRecord:
     loc = np.zeros((m, ncol))
     res = np.zeros(m)
     sig = np.ones(m)
-    glab = np.zeros((m, 6), np.int64)
-    gder = np.zeros((m, 6))
+    glab = np.zeros((m, NDOF), np.int64)
+    gder = np.zeros((m, NDOF))
     is_hit = np.zeros(m, bool)
     row_track = np.full(m, -1, np.int64)
     row = 0
@@ -752,7 +752,8 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     from . import align as A
     from . import moves
     from . import solve as solver
-    from .fit import _core as core, build_detector, track_batch
+    from . import _core as core
+    from .fit import build_detector, track_batch
 
     from .outputs import check_dir_writable
 
@@ -762,7 +763,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     check_dir_writable(path, "out")
     config = copy.deepcopy(config) if config is not None else A.AlignConfig()
     if dofs is not None:
-        config.dofs = A._dof_list(dofs, "dofs")
+        config.dofs = A.dof_list(dofs, "dofs")
     config.check()
     notes = []
     vo = config.vertex
@@ -792,12 +793,12 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     tmp = f"{path}.tmp{os.getpid()}"
 
     def one_pass(params):
-        spec = A._spec_arrays(cur, alignables, frames, params)
+        spec = A.spec_arrays(cur, alignables, frames, params)
         plane_al = spec[0]
         # the records carry the measurement derivatives (gradient fixed, see the note above)
-        spec_core = core().AlignSpec(*spec, max(int(np.max(spec[3], initial=-1)) + 1, 0), gradient="fixed")
+        spec_core = core.AlignSpec(*spec, max(int(np.max(spec[3], initial=-1)) + 1, 0), gradient="fixed")
         batch = track_batch(plane, mm, sg, off, pp, qq)
-        vertex_core = core().VertexOptions(**vkw) if vo is not None else None
+        vertex_core = core.VertexOptions(**vkw) if vo is not None else None
         hits_al = np.zeros(len(alignables), np.int64)
         status = np.zeros(len(A.TRACK_STATUS), np.int64)
         vstatus = np.zeros(len(A.VERTEX_STATUS), np.int64)
@@ -827,7 +828,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
             reals, ints = rec.encoded(double)
             if not np.all(np.isfinite(reals)):
                 undo()
-                status[3] += n_tracks  # numerical failure
+                status[A.TRACK_STATUS.index("numerical failure")] += n_tracks
                 return
             w.add_encoded(reals, ints)
             w.end()
@@ -848,14 +849,14 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
                     try:
                         mdl = det.track_model(batch, spec_core, track=t0, **core_kw)
                     except ValueError:
-                        status[7] += 1  # no derivative: track parallel to a plane
+                        status[A.TRACK_STATUS.index("no derivative")] += 1  # a track parallel to a plane
                         continue
                     st = int(mdl["status"])
                     ndf = int(mdl["ndf"])
                     if st != 0:
                         status[st] += 1
                     elif ndf > 0 and float(mdl["chi2"]) / ndf > cut:
-                        status[6] += 1
+                        status[A.TRACK_STATUS.index("outlier")] += 1
                     else:
                         single(mdl)
                     continue
@@ -902,7 +903,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the sets of the constraints are selected among the alignables in use (the config's, if it has any);
         # redundant ones are dropped and contradictory ones raise, as in kfalign.solve
-        cons, surv = A._constraints(geometry, geo_al, alignables, params, config, fixed)
+        cons, surv = A.build_constraints(geometry, geo_al, alignables, params, config, fixed)
         _, _, kept, _, cnotes, _ = solver._prepare_constraints(cons, len(params), alpha0)
         notes.extend(cnotes)
         os.replace(tmp, path)
@@ -1023,12 +1024,12 @@ def pede_deltas(result, parameters, start: Optional[dict] = None) -> dict:
     for i, p in enumerate(moves.parse_params(parameters)):
         n, d = p
         v = result.get(i + 1, (0.0, float("nan")))[0]
-        step.setdefault(n, np.zeros(6))[DOFS.index(d)] = v
+        step.setdefault(n, np.zeros(NDOF))[DOFS.index(d)] = v
     out = {}
     names = set(step) | set(start or {})
     for n in names:
-        s0 = np.asarray((start or {}).get(n, np.zeros(6)), float)
-        out[n] = moves.compose(s0, step.get(n, np.zeros(6)))
+        s0 = np.asarray((start or {}).get(n, np.zeros(NDOF)), float)
+        out[n] = moves.compose(s0, step.get(n, np.zeros(NDOF)))
     return out
 
 
@@ -1077,9 +1078,9 @@ def run(args) -> int:
     if len(parts) == 1:
         hits = parts[0]
     else:
-        from .cli import _concat_hits
+        from .io import concat_hits
 
-        hits = _concat_hits(parts)
+        hits = concat_hits(parts)
     start = None
     if args.start:
         c = read_constants(args.start)

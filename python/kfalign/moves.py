@@ -33,7 +33,7 @@ from typing import Mapping, Optional
 import numpy as np
 
 from .errors import InputError
-from .geometry import DOFS, Alignable, Geometry, rot_x, rot_y, rot_z
+from .geometry import DOFS, NDOF, Alignable, Geometry, rot_x, rot_y, rot_z
 
 __all__ = [
     "ALL_MODES",
@@ -160,12 +160,12 @@ def _delta_vector(name, value) -> np.ndarray:
         bad = [k for k in value if k not in _DOF_INDEX]
         if bad:
             raise InputError(f"delta of {name!r}: unknown dof(s) {_names_list(bad)}; valid: {', '.join(DOFS)}")
-        out = np.zeros(6)
+        out = np.zeros(NDOF)
         for k, v in value.items():
             out[_DOF_INDEX[k]] = float(v)
         return out
     arr = np.asarray(value, dtype=float).ravel()
-    if arr.shape != (6,):
+    if arr.shape != (NDOF,):
         raise InputError(f"delta of {name!r}: expected 6 values ({', '.join(DOFS)}), got {arr.size}")
     if not np.all(np.isfinite(arr)):
         raise InputError(f"delta of {name!r}: values must be finite, got {arr.tolist()}")
@@ -298,7 +298,7 @@ def deltas_from_params(params, values) -> dict:
         raise InputError(f"expected {len(params)} parameter values, got {values.size}")
     out = {}
     for (name, dof), v in zip(params, values):
-        out.setdefault(name, np.zeros(6))[_DOF_INDEX[dof]] += v
+        out.setdefault(name, np.zeros(NDOF))[_DOF_INDEX[dof]] += v
     return out
 
 
@@ -409,7 +409,7 @@ def mode_constraints(geometry: Geometry, names, params, modes=None, frames=None,
             continue
         o, Q = fr[n]
         k = _DOF_INDEX[d]
-        e = np.zeros(6)
+        e = np.zeros(NDOF)
         e[k] = 1.0
         W = Q @ e[3:]
         T = Q @ e[:3] - np.cross(W, o - c)
@@ -460,7 +460,7 @@ def random_misalignment(geometry: Geometry, sigma: Mapping, seed, alignables=Non
     bad = [k for k in sigma if k not in _DOF_INDEX]
     if bad:
         raise InputError(f"random_misalignment: unknown dof(s) {_names_list(bad)}; valid: {', '.join(DOFS)}")
-    s = np.zeros(6)
+    s = np.zeros(NDOF)
     for k, v in sigma.items():
         v = float(v)
         if not np.isfinite(v) or v < 0:
@@ -471,7 +471,7 @@ def random_misalignment(geometry: Geometry, sigma: Mapping, seed, alignables=Non
     if exclude:
         chosen -= set(select_alignables(geometry, [exclude] if isinstance(exclude, str) else list(exclude)))
     rng = np.random.default_rng(seed)
-    draws = rng.standard_normal((len(all_names), 6))
+    draws = rng.standard_normal((len(all_names), NDOF))
     return {n: draws[i] * s for i, n in enumerate(all_names) if n in chosen}
 
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from . import moves
 from .errors import InputError
-from .geometry import DOFS, Alignable, Geometry, default_alignables
+from .geometry import DOFS, NDOF, Alignable, Geometry, default_alignables
 
 __all__ = [
     "SCENARIOS",
@@ -102,7 +102,7 @@ def misalign(geometry: Geometry, spec: Optional[Mapping], seed=0, source: str = 
     selections that match nothing raise InputError starting with ``source``.
     """
     names = [a.name for a in geometry.alignables]
-    out = {n: np.zeros(6) for n in names}
+    out = {n: np.zeros(NDOF) for n in names}
     if not spec:
         return out
     if not isinstance(spec, Mapping):
@@ -124,7 +124,7 @@ def misalign(geometry: Geometry, spec: Optional[Mapping], seed=0, source: str = 
             raise InputError(f"{source}: exclude: must be a name, a pattern or a list of them, got {ex!r}")
         try:
             for n in moves.select_alignables(geometry, ex):
-                out[n] = np.zeros(6)
+                out[n] = np.zeros(NDOF)
         except InputError as e:
             raise InputError(f"{source}: exclude: {e}") from None
     return out

@@ -74,7 +74,7 @@ def _one_or_list(x):
     return [x] if isinstance(x, str) else x
 
 
-def _dof_list(x):
+def dof_list(x):
     if isinstance(x, str):
         return [s.strip() for s in x.split(",") if s.strip()]
     return x
@@ -89,7 +89,7 @@ Num = Annotated[float, BeforeValidator(_number_from_text), Field(allow_inf_nan=F
 PosNum = Annotated[float, BeforeValidator(_number_from_text), Field(gt=0, allow_inf_nan=False)]
 NonNegNum = Annotated[float, BeforeValidator(_number_from_text), Field(ge=0, allow_inf_nan=False)]
 Dof = Literal[DOFS]  # type: ignore[valid-type]
-DofList = Annotated[list[Dof], BeforeValidator(_dof_list)]
+DofList = Annotated[list[Dof], BeforeValidator(dof_list)]
 NameList = Annotated[list[StrictStr], BeforeValidator(_one_or_list)]
 # an alignable selection: a name, a glob pattern ("mod0*"), "all", or a list of them
 Selection = Annotated[list[StrictStr], BeforeValidator(_one_or_list)]
@@ -108,7 +108,7 @@ class AlignableSchema(_Model):
 
 class LagrangeSchema(_Model):
     alignables: Selection = ["all"]
-    modes: Annotated[list[Literal[MODES]], BeforeValidator(_dof_list)] = list(MODES)  # type: ignore[valid-type]
+    modes: Annotated[list[Literal[MODES]], BeforeValidator(dof_list)] = list(MODES)  # type: ignore[valid-type]
     value: Union[Num, dict[Literal[MODES], Num]] = 0.0  # type: ignore[valid-type]
 
 
