@@ -13,6 +13,8 @@ with ``repr`` precision) and replace the target atomically.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import os
@@ -24,7 +26,9 @@ from typing import Callable, Optional
 
 import numpy as np
 import yaml
+from pydantic import ValidationError
 
+from . import schema_files as _schema
 from .errors import InputError
 from .geometry import (
     DOFS,
@@ -34,7 +38,6 @@ from .geometry import (
     Geometry,
     Module,
     Scatterer,
-    rotation_from_orientation,
 )
 
 __all__ = [
@@ -53,9 +56,9 @@ __all__ = [
     "CONSTANTS_FORMAT",
 ]
 
-CONSTANTS_FORMAT = "alignment-constants/1"
-FIELD_TYPES = ("none", "constant")
-FRAMES = ("local", "global")
+CONSTANTS_FORMAT = _schema.CONSTANTS_FORMAT
+FIELD_TYPES = _schema.FIELD_TYPES
+FRAMES = _schema.FRAMES
 ROTATION_TOL = 1e-6
 _INT32 = np.iinfo(np.int32)
 
@@ -354,11 +357,13 @@ class _DuplicateKey(ValueError):
 
 
 def _json_pairs(pairs):
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise _DuplicateKey(k)
-        out[k] = v
+    out = dict(pairs)
+    if len(out) != len(pairs):  # a key given twice: name the first one
+        seen = set()
+        for k, _ in pairs:
+            if k in seen:
+                raise _DuplicateKey(k)
+            seen.add(k)
     return out
 
 
@@ -412,49 +417,76 @@ def _fast_yaml(text: str):
     constructor's per-node machinery (several times faster on a large geometry). Only plain
     documents: anything else (tags, anchors and aliases, merge keys, duplicate keys, several
     documents) raises _NotPlain and goes to the full loader, which gives the same value (a
-    fuzz test compares them) or the error with its line and column."""
-    loader = _Loader("")
+    fuzz test compares them) or the error with its line and column.
+
+    Linear time, and cheap per event: the events are pulled from the parser directly (no
+    generator), and a plain scalar's value is resolved once per distinct text (a geometry
+    repeats its keys and most of its numbers), so the resolver's regular expressions run
+    once per distinct scalar, not once per scalar."""
+    loader = _Loader(text)
+    resolver = _Loader("")
+    memo: dict = {}
     stack = []  # [container, pending key or _NO_KEY]
     root, done = None, False
     no_key = _NotPlain  # a sentinel
-    for ev in yaml.parse(text, Loader=_Loader):
-        t = type(ev)
-        if t is yaml.ScalarEvent:
-            if ev.anchor is not None or ev.tag not in (None, "!"):
-                raise _NotPlain("tag or anchor")
-            val = _plain_scalar(loader, ev.value) if ev.implicit[0] and ev.tag is None else ev.value
-        elif t is yaml.MappingStartEvent or t is yaml.SequenceStartEvent:
-            if ev.anchor is not None or ev.tag is not None:
-                raise _NotPlain("tag or anchor")
-            stack.append([{} if t is yaml.MappingStartEvent else [], no_key])
-            continue
-        elif t is yaml.MappingEndEvent or t is yaml.SequenceEndEvent:
-            val = stack.pop()[0]
-        elif t is yaml.AliasEvent:
-            raise _NotPlain("alias")
-        elif t is yaml.DocumentStartEvent:
-            if done:
-                raise _NotPlain("several documents")
-            continue
-        elif t is yaml.DocumentEndEvent:
-            done = True
-            continue
-        else:  # stream start / end
-            continue
-        if not stack:
-            root = val
-            continue
-        top = stack[-1]
-        c = top[0]
-        if type(c) is list:
-            c.append(val)
-        elif top[1] is no_key:
-            if isinstance(val, (dict, list)) or val in c or val == "<<":
-                raise _NotPlain("complex, duplicate or merge key")
-            top[1] = val
-        else:
-            c[top[1]] = val
-            top[1] = no_key
+    get_event = loader.get_event
+    Scalar, MapStart, SeqStart = yaml.ScalarEvent, yaml.MappingStartEvent, yaml.SequenceStartEvent
+    MapEnd, SeqEnd, Alias = yaml.MappingEndEvent, yaml.SequenceEndEvent, yaml.AliasEvent
+    DocStart, DocEnd = yaml.DocumentStartEvent, yaml.DocumentEndEvent
+    try:
+        while True:
+            ev = get_event()
+            if ev is None:
+                break
+            t = type(ev)
+            if t is Scalar:
+                if ev.anchor is not None:
+                    raise _NotPlain("tag or anchor")
+                tag = ev.tag
+                value = ev.value
+                if tag is None and ev.implicit[0]:
+                    try:
+                        val = memo[value]
+                    except KeyError:
+                        val = memo[value] = _plain_scalar(resolver, value)
+                elif tag is None or tag == "!":
+                    val = value
+                else:
+                    raise _NotPlain("tag or anchor")
+            elif t is MapStart or t is SeqStart:
+                if ev.anchor is not None or ev.tag is not None:
+                    raise _NotPlain("tag or anchor")
+                stack.append([{} if t is MapStart else [], no_key])
+                continue
+            elif t is MapEnd or t is SeqEnd:
+                val = stack.pop()[0]
+            elif t is Alias:
+                raise _NotPlain("alias")
+            elif t is DocStart:
+                if done:
+                    raise _NotPlain("several documents")
+                continue
+            elif t is DocEnd:
+                done = True
+                continue
+            else:  # stream start / end
+                continue
+            if not stack:
+                root = val
+                continue
+            top = stack[-1]
+            c = top[0]
+            if type(c) is list:
+                c.append(val)
+            elif top[1] is no_key:
+                if isinstance(val, (dict, list)) or val in c or val == "<<":
+                    raise _NotPlain("complex, duplicate or merge key")
+                top[1] = val
+            else:
+                c[top[1]] = val
+                top[1] = no_key
+    finally:
+        loader.dispose()
     return root
 
 
@@ -495,97 +527,76 @@ def _load_document(path):
 # geometry
 
 
+def _rotation_stack(o: np.ndarray) -> np.ndarray:
+    """R = Rz(c) @ Ry(b) @ Rx(a) for each row [a, b, c] of o, at once (the same floats as
+    geometry.rotation_from_orientation, one module at a time)."""
+    a, b, c = o[:, 0], o[:, 1], o[:, 2]
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+    n = len(o)
+    z, one = np.zeros(n), np.ones(n)
+    rx = np.stack([one, z, z, z, ca, -sa, z, sa, ca], -1).reshape(n, 3, 3)
+    ry = np.stack([cb, z, sb, z, one, z, -sb, z, cb], -1).reshape(n, 3, 3)
+    rz = np.stack([cc, -sc, z, sc, cc, z, z, z, one], -1).reshape(n, 3, 3)
+    return rz @ ry @ rx
+
+
 class _GeometryReader:
+    """A validated document (schema_files.GeometrySchema, one pydantic call for the whole
+    file) -> Geometry. What the schema cannot say alone is checked here, vectorised where it
+    is per module: orientation xor rotation, orthonormal rotations, resolution lengths,
+    bounds, duplicate ids and names, references of alignables and constraints."""
+
     def __init__(self, src: str):
         self.src = src
 
     def fail(self, where: str, msg: str):
         raise InputError(f"{self.src}: {where}: {msg}" if where else f"{self.src}: {msg}")
 
-    # -- scalars and vectors
-    def mapping(self, where, x, what="an entry"):
-        if not isinstance(x, dict):
-            self.fail(where, f"must be a mapping (key: value), got {_typename(x)} {_short(x)}")
-        return x
+    def rotations(self, entries, labels) -> np.ndarray:
+        """(n, 3, 3): each entry's rotation, from its orientation or its (checked) matrix."""
+        n = len(entries)
+        out = np.empty((n, 3, 3))
+        oi, ri = [], []
+        for i, e in enumerate(entries):
+            has_o, has_r = e.orientation is not None, e.rotation is not None
+            if has_o and has_r:
+                self.fail(labels(i), "give either 'orientation' or 'rotation', not both")
+            if not has_o and not has_r:
+                self.fail(labels(i), "missing required key 'orientation' or 'rotation' (exactly one of them)")
+            (oi if has_o else ri).append(i)
+        if oi:
+            out[oi] = _rotation_stack(np.array([entries[i].orientation for i in oi], dtype=np.float64))
+        if ri:
+            m = np.array([entries[i].rotation for i in ri], dtype=np.float64)
+            ortho = np.abs(np.einsum("nki,nkj->nij", m, m) - np.eye(3)).max(axis=(1, 2))
+            det = np.linalg.det(m)
+            bad = ~(ortho <= ROTATION_TOL) | (np.abs(det - 1.0) > ROTATION_TOL)
+            if bad.any():
+                k = int(np.argmax(bad))
+                if not ortho[k] <= ROTATION_TOL:
+                    self.fail(labels(ri[k]),
+                              f"rotation is not orthonormal (max |R^T R - 1| = {ortho[k]:.3g} > {ROTATION_TOL:g})")
+                self.fail(labels(ri[k]), f"rotation must have determinant +1 (a proper rotation), got {det[k]:.9g}")
+            out[ri] = m
+        return out
 
-    def required(self, where, d, key):
-        if d.get(key) is None:
-            self.fail(where, f"missing required key '{key}'")
-        return d[key]
-
-    def number(self, where, key, x):
-        if (type(x) is float or type(x) is int) and math.isfinite(x):  # the common case, fast
-            return float(x)
-        if not _is_number(x):
-            self.fail(where, f"{key} must be a number, got {_typename(x)} {_short(x)}")
-        x = float(x)
-        if not math.isfinite(x):
-            self.fail(where, f"{key} must be finite, got {x!r}")
-        return x
-
-    def vector(self, where, key, x, n):
-        if type(x) is list and len(x) == n and all((type(v) is float or type(v) is int) and math.isfinite(v)
-                                                   for v in x):  # the common case, fast
-            return np.array(x, dtype=np.float64)
-        if not isinstance(x, (list, tuple)) or len(x) != n:
-            got = f"{len(x)} values" if isinstance(x, (list, tuple)) else f"{_typename(x)} {_short(x)}"
-            self.fail(where, f"{key} must be a list of {n} numbers, got {got}")
-        return np.array([self.number(where, f"{key}[{k}]", v) for k, v in enumerate(x)], dtype=np.float64)
-
-    def string(self, where, key, x):
-        if not isinstance(x, str):
-            self.fail(where, f"{key} must be a string, got {_typename(x)} {_short(x)} (quote it)")
-        return x
-
-    def choice(self, where, key, x, valid):
-        if not isinstance(x, str) or x not in valid:
-            self.fail(where, f"unknown {key} {_short(x)}; valid: {', '.join(valid)}")
-        return x
-
-    # -- pieces
-    def rotation(self, where, d):
-        has_o, has_r = d.get("orientation") is not None, d.get("rotation") is not None
-        if has_o and has_r:
-            self.fail(where, "give either 'orientation' or 'rotation', not both")
-        if not has_o and not has_r:
-            self.fail(where, "missing required key 'orientation' or 'rotation' (exactly one of them)")
-        if has_o:
-            a, b, c = self.vector(where, "orientation", d["orientation"], 3)
-            return rotation_from_orientation(a, b, c)
-        rows = d["rotation"]
-        if not isinstance(rows, (list, tuple)) or len(rows) != 3:
-            got = f"{len(rows)} rows" if isinstance(rows, (list, tuple)) else f"{_typename(rows)} {_short(rows)}"
-            self.fail(where, f"rotation must be a 3x3 matrix (a list of 3 rows of 3 numbers), got {got}")
-        R = np.array([self.vector(where, f"rotation[{k}]", r, 3) for k, r in enumerate(rows)])
-        # R^T R - 1 and det R in plain floats: a few microseconds (numpy's small-matrix calls cost more)
-        cols = list(zip(*R.tolist()))
-        ortho = max(abs(sum(p * q for p, q in zip(cols[i], cols[j])) - (1.0 if i == j else 0.0))
-                    for i in range(3) for j in range(i, 3))
-        if not ortho <= ROTATION_TOL:
-            self.fail(where, f"rotation is not orthonormal (max |R^T R - 1| = {ortho:.3g} > {ROTATION_TOL:g})")
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = cols
-        det = a0 * (b1 * c2 - b2 * c1) - a1 * (b0 * c2 - b2 * c0) + a2 * (b0 * c1 - b1 * c0)
-        if abs(det - 1.0) > ROTATION_TOL:
-            self.fail(where, f"rotation must have determinant +1 (a proper rotation), got {det:.9g}")
-        return R
-
-    def bounds(self, where, b):
+    def bounds(self, where, b, raw):
         if b is None:
             return None
         hint = "{u: [lo, hi], v: [lo, hi]} or {r: [lo, hi], phi: [lo, hi]} (either key alone allowed)"
-        if not isinstance(b, dict):
-            self.fail(where, f"bounds must be a mapping {hint}, got {_typename(b)} {_short(b)}")
-        if not b:
-            return None
-        cart = [k for k in ("u", "v") if k in b]
-        polar = [k for k in ("r", "phi") if k in b]
+        cart = [k for k in ("u", "v") if k in raw]
+        polar = [k for k in ("r", "phi") if k in raw]
         if cart and polar:
             self.fail(where, f"bounds mixes u/v with r/phi; use {hint}")
         if not cart and not polar:
-            self.fail(where, f"bounds has none of the keys u, v, r, phi (found: {_list_names(b)}); use {hint}")
+            if raw:
+                self.fail(where, f"bounds has none of the keys u, v, r, phi (found: {_list_names(raw)}); use {hint}")
+            return None
         out = {}
         for k in cart or polar:
-            lo, hi = self.vector(where, f"bounds.{k}", b[k], 2)
+            if getattr(b, k) is None:
+                self.fail(where, f"bounds.{k} must be a list of 2 numbers, got null None")
+            lo, hi = getattr(b, k)
             if not lo < hi:
                 self.fail(where, f"bounds.{k} must be [lo, hi] with lo < hi, got [{_fmt(lo)}, {_fmt(hi)}]")
             if k == "r" and lo < 0:
@@ -593,183 +604,138 @@ class _GeometryReader:
             out[k] = (float(lo), float(hi))
         return out
 
-    def x_over_x0(self, where, d, required=False):
-        if required:
-            self.required(where, d, "x_over_x0")
-        x = d.get("x_over_x0")
-        if x is None:
-            return 0.0
-        x = self.number(where, "x_over_x0", x)
-        if x < 0:
-            self.fail(where, f"x_over_x0 must be >= 0, got {x!r}")
-        return x
+    def modules(self, mods, raw) -> list:
+        ids = [m.id for m in mods]
+        index, by_name = {}, {}
+        for i, mid in enumerate(ids):
+            j = index.setdefault(mid, i)
+            if j != i:
+                self.fail(f"modules[{i}] (id {mid})", f"duplicate module id, also modules[{j}]")
 
-    def resolution(self, where, res, meas):
-        k = MEAS_DIM[meas]
-        want = f"{k} number{'s' if k > 1 else ''}"
-        if isinstance(res, (list, tuple)):
-            if len(res) != k:
-                self.fail(where, f"resolution must have {want} for a {meas} module, got {len(res)}")
-            values, keys = list(res), [f"resolution[{j}]" for j in range(k)]
-        elif k == 1 and not isinstance(res, dict):
-            values, keys = [res], ["resolution"]  # a scalar for a 1-D measurement
-        else:
-            self.fail(where, f"resolution must be a list of {want} for a {meas} module, got {_typename(res)} {_short(res)}")
-        out = np.array([self.number(where, key, v) for key, v in zip(keys, values)], dtype=np.float64)
-        for key, v in zip(keys, out):
-            if not v > 0:
-                self.fail(where, f"{key} must be > 0, got {_fmt(v)}")
+        def label(i):
+            return f"modules[{i}] (id {ids[i]})"
+
+        rot = self.rotations(mods, label)
+        pos = np.array([m.position for m in mods], dtype=np.float64)
+        # resolutions: one array per measurement type, a row per module
+        res = [None] * len(mods)
+        for meas, k in MEAS_DIM.items():
+            rows = [i for i, m in enumerate(mods) if m.measurement == meas]
+            if not rows:
+                continue
+            bad = [i for i in rows if len(mods[i].resolution) != k]
+            if bad:
+                i, want = bad[0], f"{k} number{'s' if k > 1 else ''}"
+                r = raw[i]["resolution"]
+                if isinstance(r, (list, tuple)):
+                    self.fail(label(i), f"resolution must have {want} for a {meas} module, got {len(r)}")
+                self.fail(label(i), f"resolution must be a list of {want} for a {meas} module, got {_typename(r)} {_short(r)}")
+            arr = np.array([mods[i].resolution for i in rows], dtype=np.float64)
+            for i, row in zip(rows, arr):
+                res[i] = row
+        seen_bounds: dict = {}  # most modules share a few acceptances: check each once
+        out = []
+        for i, m in enumerate(mods):
+            bounds = None
+            if m.bounds is not None:
+                b = m.bounds
+                rb = raw[i]["bounds"]
+                key = (tuple(rb), b.u and tuple(b.u), b.v and tuple(b.v), b.r and tuple(b.r), b.phi and tuple(b.phi))
+                if key not in seen_bounds:
+                    seen_bounds[key] = self.bounds(label(i), b, rb)
+                bounds = seen_bounds[key]
+                bounds = None if bounds is None else dict(bounds)
+            if m.name is not None:
+                j = by_name.setdefault(m.name, i)
+                if j != i:
+                    self.fail(label(i), f"duplicate module name {m.name!r}, also modules[{j}] (id {ids[j]})")
+            out.append(Module(
+                id=m.id, position=pos[i], rotation=rot[i], measurement=m.measurement, resolution=res[i],
+                x_over_x0=0.0 if m.x_over_x0 is None else m.x_over_x0, bounds=bounds, name=m.name,
+            ))  # fmt: skip
         return out
 
-    def module(self, i, m) -> Module:
-        where = f"modules[{i}]"
-        self.mapping(where, m)
-        mid = self.required(where, m, "id")
-        if not _is_int(mid):
-            self.fail(where, f"id must be an integer, got {_typename(mid)} {_short(mid)}")
-        if not _INT32.min <= mid <= _INT32.max:
-            self.fail(where, f"id {mid} does not fit the hits table's int32 module column")
-        where = f"modules[{i}] (id {mid})"
-        position = self.vector(where, "position", self.required(where, m, "position"), 3)
-        rotation = self.rotation(where, m)
-        meas = self.choice(where, "measurement type", self.required(where, m, "measurement"), MEASUREMENTS)
-        resolution = self.resolution(where, self.required(where, m, "resolution"), meas)
-        x0 = self.x_over_x0(where, m)
-        bounds = self.bounds(where, m.get("bounds"))
-        name = m.get("name")
-        if name is not None:
-            name = self.string(where, "name", name)
-        return Module(
-            id=int(mid), position=position, rotation=rotation, measurement=meas, resolution=resolution,
-            x_over_x0=x0, bounds=bounds, name=name,
-        )  # fmt: skip
-
-    def scatterer(self, i, s) -> Scatterer:
-        where = f"scatterers[{i}]"
-        self.mapping(where, s)
-        position = self.vector(where, "position", self.required(where, s, "position"), 3)
-        rotation = self.rotation(where, s)
-        x0 = self.x_over_x0(where, s, required=True)
-        return Scatterer(position=position, rotation=rotation, x_over_x0=x0, bounds=self.bounds(where, s.get("bounds")))
-
-    def field(self, f):
-        if f is None:
-            return None
-        self.mapping("field", f)
-        ftype = self.choice("field", "field type", self.required("field", f, "type"), FIELD_TYPES)
-        if ftype == "none":
-            return None
-        return self.vector("field", "B", self.required("field", f, "B"), 3)
-
-    def alignable(self, i, a, module_ids: dict) -> Alignable:
-        where = f"alignables[{i}]"
-        self.mapping(where, a)
-        name = self.string(where, "name", self.required(where, a, "name"))
-        if not name:
-            self.fail(where, "name must not be empty")
-        where = f"alignables[{i}] (name {name!r})"
-        mods = self.required(where, a, "modules")
-        if not isinstance(mods, (list, tuple)) or not mods:
-            self.fail(where, f"modules must be a non-empty list of module ids, got {_typename(mods)} {_short(mods)}")
-        seen = set()
-        for k, mid in enumerate(mods):
-            if not _is_int(mid):
-                self.fail(where, f"modules[{k}] must be an integer module id, got {_typename(mid)} {_short(mid)}")
-            if mid not in module_ids:
-                self.fail(where, f"modules[{k}]: unknown module id {mid} (known: {_list_names(sorted(module_ids))})")
-            if mid in seen:
-                self.fail(where, f"modules[{k}]: module id {mid} listed twice")
-            seen.add(mid)
-        dofs = a.get("dofs")
-        if dofs is None:
+    def alignable(self, i, a, module_ids: dict, dof_memo: dict) -> Alignable:
+        mods = a.modules
+        if len(mods) == 1 and mods[0] in module_ids:  # the common case, fast
+            mods = [mods[0]]
+        else:
+            where = f"alignables[{i}] (name {a.name!r})"
+            seen = set()
+            for k, mid in enumerate(mods):
+                if mid not in module_ids:
+                    self.fail(where, f"modules[{k}]: unknown module id {mid} (known: {_list_names(sorted(module_ids))})")
+                if mid in seen:
+                    self.fail(where, f"modules[{k}]: module id {mid} listed twice")
+                seen.add(mid)
+            mods = list(mods)
+        if a.dofs is None:
             dofs = list(DOFS)
         else:
-            if not isinstance(dofs, (list, tuple)):
-                self.fail(where, f"dofs must be a list of dof names ({', '.join(DOFS)}), got {_short(dofs)}")
-            for k, d in enumerate(dofs):
-                if not isinstance(d, str) or d not in DOFS:
-                    self.fail(where, f"dofs[{k}]: unknown dof {_short(d)}; valid: {', '.join(DOFS)}")
-            dup = [d for d in DOFS if list(dofs).count(d) > 1]
-            if dup:
-                self.fail(where, f"dof {dup[0]} listed twice")
-            dofs = [d for d in DOFS if d in dofs]  # canonical order
-        frame = a.get("frame")
-        frame = "local" if frame is None else self.choice(where, "frame", frame, FRAMES)
-        return Alignable(name=name, modules=[int(m) for m in mods], dofs=dofs, frame=frame)
+            key = tuple(a.dofs)
+            if key not in dof_memo:
+                dup = [d for d in DOFS if a.dofs.count(d) > 1]
+                if dup:
+                    self.fail(f"alignables[{i}] (name {a.name!r})", f"dof {dup[0]} listed twice")
+                dof_memo[key] = [d for d in DOFS if d in a.dofs]  # canonical order
+            dofs = list(dof_memo[key])
+        return Alignable(name=a.name, modules=mods, dofs=dofs, frame=a.frame or "local")
 
     def read(self, doc, default_name: str) -> Geometry:
         if doc is None:
             self.fail("", "empty document; the top level must be a mapping with at least 'modules'")
         if not isinstance(doc, dict):
             self.fail("", f"the top level must be a mapping (name, field, modules, ...), got {_typename(doc)}")
-        name = doc.get("name")
-        name = default_name if name is None else self.string("", "name", name)
-        field = self.field(doc.get("field"))
+        try:
+            g = _schema.GEOMETRY.validate_python(doc)
+        except ValidationError as e:
+            raise InputError(_schema.geometry_message(self.src, e, doc)) from None
+        except (TypeError, ValueError, RecursionError) as e:  # e.g. unhashable keys
+            raise InputError(f"{self.src}: not a valid geometry ({type(e).__name__}: {e})") from None
+        name = default_name if g.name is None else g.name
+        field = None
+        if g.field is not None and g.field.type == "constant":
+            if g.field.B is None:
+                self.fail("field", "missing required key 'B'")
+            field = np.array(g.field.B, dtype=np.float64)
 
-        mods = doc.get("modules")
-        if mods is None:
-            self.fail("", "missing required key 'modules'")
-        if not isinstance(mods, list):
-            self.fail("modules", f"must be a list of modules, got {_typename(mods)}")
-        if not mods:
-            self.fail("modules", "the list is empty; a geometry needs at least one module")
-        modules, index, by_name = [], {}, {}
-        for i, m in enumerate(mods):
-            mod = self.module(i, m)
-            if mod.id in index:
-                self.fail(f"modules[{i}] (id {mod.id})", f"duplicate module id, also modules[{index[mod.id]}]")
-            if mod.name is not None:
-                if mod.name in by_name:
-                    j = by_name[mod.name]
-                    self.fail(f"modules[{i}] (id {mod.id})",
-                              f"duplicate module name {mod.name!r}, also modules[{j}] (id {modules[j].id})")
-                by_name[mod.name] = i
-            index[mod.id] = i
-            modules.append(mod)
+        modules = self.modules(g.modules, doc["modules"])
+        index = {m.id: i for i, m in enumerate(modules)}
 
-        scat = doc.get("scatterers")
-        if scat is None:
-            scat = []
-        if not isinstance(scat, list):
-            self.fail("scatterers", f"must be a list, got {_typename(scat)}")
-        scatterers = [self.scatterer(i, s) for i, s in enumerate(scat)]
+        scatterers = []
+        if g.scatterers:
+            rot = self.rotations(g.scatterers, lambda i: f"scatterers[{i}]")
+            for i, s in enumerate(g.scatterers):
+                scatterers.append(Scatterer(
+                    position=np.array(s.position, dtype=np.float64), rotation=rot[i], x_over_x0=s.x_over_x0,
+                    bounds=self.bounds(f"scatterers[{i}]", s.bounds, doc["scatterers"][i].get("bounds")),
+                ))  # fmt: skip
 
-        al = doc.get("alignables")
         alignables, names = [], {}
-        if al is None:  # the contract's default: every module its own alignable, all six dofs
+        if g.alignables is None:  # the contract's default: every module its own alignable, all six dofs
             for i, mod in enumerate(modules):
                 a = Alignable(name=mod.name or f"mod{mod.id:02d}", modules=[mod.id])
-                if a.name in names:
-                    j = names[a.name]
+                j = names.setdefault(a.name, i)
+                if j != i:
                     self.fail(
                         f"modules[{i}] (id {mod.id})",
                         f"default alignable name {a.name!r} is also that of modules[{j}] (id {modules[j].id}); "
                         "rename a module or list the alignables explicitly",
                     )
-                names[a.name] = i
                 alignables.append(a)
         else:
-            if not isinstance(al, list):
-                self.fail("alignables", f"must be a list, got {_typename(al)}")
-            if not al:
-                self.fail("alignables", "the list is empty (omit the key for the default: every module its own alignable)")
-            for i, a in enumerate(al):
-                a = self.alignable(i, a, index)
-                if a.name in names:
-                    self.fail(f"alignables[{i}] (name {a.name!r})", f"duplicate alignable name, also alignables[{names[a.name]}]")
-                names[a.name] = i
+            dof_memo: dict = {}
+            for i, a in enumerate(g.alignables):
+                a = self.alignable(i, a, index, dof_memo)
+                j = names.setdefault(a.name, i)
+                if j != i:
+                    self.fail(f"alignables[{i}] (name {a.name!r})", f"duplicate alignable name, also alignables[{j}]")
                 alignables.append(a)
 
-        cons = doc.get("constraints")
-        cons = {} if cons is None else dict(self.mapping("constraints", cons))
+        cons = dict(doc.get("constraints") or {})
         if "fix" in cons:
-            fix = cons["fix"]
-            fix = [] if fix is None else fix
-            if not isinstance(fix, list):
-                self.fail("constraints.fix", f"must be a list of alignable names, got {_typename(fix)} {_short(fix)}")
+            fix = g.constraints.fix or []
             for k, n in enumerate(fix):
-                if not isinstance(n, str):
-                    self.fail(f"constraints.fix[{k}]", f"must be an alignable name (string), got {_typename(n)} {_short(n)}")
                 if n not in names:
                     self.fail(f"constraints.fix[{k}]", f"unknown alignable {n!r} (known: {_list_names(names)})")
             cons["fix"] = list(fix)
@@ -779,11 +745,30 @@ class _GeometryReader:
         )  # fmt: skip
 
 
+@contextlib.contextmanager
+def _no_gc():
+    """The cyclic garbage collector paused while a large document is built and validated.
+
+    Loading 10^5 modules allocates millions of lists and dicts and nothing cyclic; each
+    allocation burst triggers a collection that walks the whole (growing) heap, which made
+    loading grow faster than linearly. Paused, the time is linear; the previous state is
+    restored however the block ends."""
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
 def read_geometry(path) -> Geometry:
-    """Read a geometry file (YAML, or JSON for ``.json``) and validate it against the contract."""
+    """Read a geometry file (YAML, or JSON for ``.json``) and validate it against the contract
+    (the typed schema kfalign.schema_files.GeometrySchema, then the cross-checks)."""
     src = str(path)
-    doc = _load_document(path)
-    return _GeometryReader(src).read(doc, default_name=Path(src).stem)
+    with _no_gc():
+        doc = _load_document(path)
+        return _GeometryReader(src).read(doc, default_name=Path(src).stem)
 
 
 def _vec(a) -> list:
@@ -1255,71 +1240,38 @@ def write_hits(hits: Hits, path) -> None:
 # alignment constants
 
 
-_DIGEST_RE = re.compile(r"^sha256:[0-9a-f]{64}$")
-
-
 class _ConstantsChecker:
+    """A constants document -> its checked content: the types and ranges from the typed schema
+    (kfalign.schema_files.ConstantsSchema, one pydantic call), then what it cannot say alone:
+    the parameters' names against the alignables, the covariance's shape, symmetry and
+    variances."""
+
     def __init__(self, src):
         self.src = src
 
     def fail(self, where, msg):
         raise InputError(f"{self.src}: {where}: {msg}" if where else f"{self.src}: {msg}")
 
-    def number(self, where, x):
-        if not _is_number(x):
-            self.fail(where, f"must be a number, got {_typename(x)} {_short(x)}")
-        x = float(x)
-        if not math.isfinite(x):
-            self.fail(where, f"must be finite, got {x!r}")
-        return x
-
-    def dofs(self, where, d, nonneg=False) -> dict:
-        if not isinstance(d, dict):
-            self.fail(where, f"must be a mapping dof -> value ({', '.join(DOFS)}), got {_typename(d)} {_short(d)}")
-        for k in d:
-            if k not in DOFS:
-                self.fail(where, f"unknown dof {_short(k)}; valid: {', '.join(DOFS)}")
-        out = {}
-        for dof in DOFS:
-            x = self.number(f"{where}.{dof}", d[dof]) if d.get(dof) is not None else 0.0
-            if nonneg and x < 0:
-                self.fail(f"{where}.{dof}", f"an error must be >= 0, got {x!r}")
-            out[dof] = x
-        return out
-
     def check(self, doc) -> dict:
         if not isinstance(doc, dict):
             self.fail("", f"the top level must be a mapping, got {_typename(doc)}")
-        fmt = doc.get("format")
-        if fmt is None:
-            self.fail("", f"missing required key 'format' (expected {CONSTANTS_FORMAT!r})")
-        if fmt != CONSTANTS_FORMAT:
-            self.fail("format", f"unsupported format {_short(fmt)} (expected {CONSTANTS_FORMAT!r})")
-        al = doc.get("alignables")
-        if al is None:
-            self.fail("", "missing required key 'alignables'")
-        if not isinstance(al, dict):
-            self.fail("alignables", f"must be a mapping name -> {{delta, error}}, got {_typename(al)}")
-        alignables = {}
-        for name, entry in al.items():
-            where = f"alignables.{name}"
-            if not isinstance(entry, dict):
-                self.fail(where, f"must be a mapping with 'delta' (and optionally 'error'), got {_typename(entry)}")
-            if entry.get("delta") is None:
-                self.fail(where, "missing required key 'delta'")
-            delta = self.dofs(f"{where}.delta", entry["delta"])
-            err = entry.get("error")
-            err = None if err is None else self.dofs(f"{where}.error", err, nonneg=True)
-            alignables[name] = {"delta": delta, "error": err}
+        try:
+            c = _schema.CONSTANTS.validate_python(doc)
+        except ValidationError as e:
+            raise InputError(_schema.constants_message(self.src, e, doc)) from None
+        except (TypeError, ValueError, RecursionError) as e:
+            raise InputError(f"{self.src}: not valid alignment constants ({type(e).__name__}: {e})") from None
 
-        params = doc.get("parameters")
-        params = [] if params is None else params
-        if not isinstance(params, list):
-            self.fail("parameters", f"must be a list of 'alignable.dof' names, got {_typename(params)}")
+        def dofs(d) -> dict:
+            return {dof: (0.0 if getattr(d, dof) is None else getattr(d, dof)) for dof in DOFS}
+
+        alignables = {name: {"delta": dofs(e.delta), "error": None if e.error is None else dofs(e.error)}
+                      for name, e in c.alignables.items()}
+        params = c.parameters or []
         seen = {}
         for k, p in enumerate(params):
             where = f"parameters[{k}]"
-            if not isinstance(p, str) or "." not in p:
+            if "." not in p:
                 self.fail(where, f"must be a string 'alignable.dof', got {_short(p)}")
             name, dof = p.rsplit(".", 1)
             if dof not in DOFS:
@@ -1330,21 +1282,17 @@ class _ConstantsChecker:
                 self.fail(where, f"{p!r} listed twice, also parameters[{seen[p]}]")
             seen[p] = k
 
-        cov = doc.get("covariance")
+        cov = c.covariance
         if cov is not None:
-            if doc.get("parameters") is None:
+            if c.parameters is None:
                 self.fail("covariance", "is given but 'parameters' (the names of its rows) is missing")
             n = len(params)
-            if not isinstance(cov, list) or len(cov) != n:
-                got = f"{len(cov)} rows" if isinstance(cov, list) else _typename(cov)
-                self.fail("covariance", f"must be a {n}x{n} matrix (one row per parameter), got {got}")
-            rows = []
+            if len(cov) != n:
+                self.fail("covariance", f"must be a {n}x{n} matrix (one row per parameter), got {len(cov)} rows")
             for i, row in enumerate(cov):
-                if not isinstance(row, list) or len(row) != n:
-                    got = f"{len(row)} values" if isinstance(row, list) else _typename(row)
-                    self.fail(f"covariance[{i}]", f"must be a row of {n} numbers (one per parameter), got {got}")
-                rows.append([self.number(f"covariance[{i}][{j}]", x) for j, x in enumerate(row)])
-            cov = np.array(rows, dtype=np.float64).reshape(n, n)
+                if len(row) != n:
+                    self.fail(f"covariance[{i}]", f"must be a row of {n} numbers (one per parameter), got {len(row)} values")
+            cov = np.array(cov, dtype=np.float64).reshape(n, n)
             asym = np.abs(cov - cov.T)
             scale = float(np.max(np.abs(cov))) if n else 0.0
             if n and float(asym.max()) > 1e-9 * scale:
@@ -1354,29 +1302,16 @@ class _ConstantsChecker:
                     f"is not symmetric: [{i}][{j}] = {_fmt(cov[i, j])} but [{j}][{i}] = {_fmt(cov[j, i])} "
                     f"({params[i]} / {params[j]})",
                 )
-            for i in range(n):
-                if cov[i, i] < 0:
-                    self.fail(f"covariance[{i}][{i}]", f"variance of {params[i]} must be >= 0, got {_fmt(cov[i, i])}")
-        geo = doc.get("geometry")
-        if geo is not None:
-            geo = self.geometry(geo)
+            neg = np.flatnonzero(np.diag(cov) < 0)
+            if len(neg):
+                i = int(neg[0])
+                self.fail(f"covariance[{i}][{i}]", f"variance of {params[i]} must be >= 0, got {_fmt(cov[i, i])}")
+        geo = None if c.geometry is None else {"name": c.geometry.name, "digest": c.geometry.digest}
         out = {"format": CONSTANTS_FORMAT, "alignables": alignables, "parameters": list(params), "covariance": cov,
                "geometry": geo}
         if doc.get("gauge") is not None:  # extension: the gauge the alignment was solved in (kfalign.compare)
             out["gauge"] = doc["gauge"]
         return out
-
-    def geometry(self, g) -> dict:
-        """The optional ``geometry`` key: {name, digest} of the nominal geometry the constants belong to."""
-        if not isinstance(g, dict):
-            self.fail("geometry", f"must be a mapping {{name, digest}}, got {_typename(g)} {_short(g)}")
-        dig = g.get("digest")
-        if not isinstance(dig, str) or not _DIGEST_RE.match(dig):
-            self.fail("geometry.digest", f"must be 'sha256:' and 64 hex digits, got {_short(dig)}")
-        name = g.get("name")
-        if name is not None and not isinstance(name, str):
-            self.fail("geometry.name", f"must be a string, got {_typename(name)} {_short(name)}")
-        return {"name": name, "digest": dig}
 
 
 def read_constants(path) -> dict:
