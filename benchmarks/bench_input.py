@@ -1,25 +1,27 @@
 """Figures, not tests: the cost of reading and checking hostile or large inputs (issue 13).
 
-Prints seconds for: reading a geometry of N modules (YAML), setting up an alignment over
-it (alignables, frames, constraints, the fit's arrays), and preparing a hits table whose
-every track names a module that is not in the geometry (the bad rows' messages).
-Each should grow linearly with N. Run from the repository root:
+Prints seconds for: reading a geometry of N modules (YAML and JSON: parse, validate against
+the typed schema, build the objects), setting up an alignment over it (alignables, frames,
+constraints, the fit's arrays), and preparing a hits table whose every track names a module
+that is not in the geometry (the bad rows' messages). Each should grow linearly with N.
+Run from the repository root:
 
-    python benchmarks/bench_input.py [--quick]
+    python benchmarks/bench_input.py [--quick] [--baseline PYTHONPATH]
+
+``--baseline``: the same measurements with another kfalign (e.g. an older commit's
+``python/`` directory with the extension copied in), run side by side on the same files,
+each reading in a fresh process, alternating, so that a noisy machine affects both alike.
 """
+import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "python"))
-
-from kfalign import simulate as S  # noqa: E402
-from kfalign.align import AlignConfig, setup_run  # noqa: E402
-from kfalign.fit import FitOptions, prepare  # noqa: E402
-from kfalign.io import Hits, read_geometry, write_geometry  # noqa: E402
+HERE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "python")
 
 
 def timed(fn):
@@ -28,22 +30,49 @@ def timed(fn):
     return time.perf_counter() - t, out
 
 
+def worker(path):
+    """In a fresh process: read one geometry file and set up an alignment over it."""
+    from kfalign.align import AlignConfig, setup_run
+    from kfalign.io import read_geometry
+
+    t_read, g = timed(lambda: read_geometry(path))
+    t_setup, _ = timed(lambda: setup_run(g, AlignConfig()))
+    print(json.dumps({"read": t_read, "setup": t_setup, "modules": len(g.modules)}))
+
+
+def measure(pythonpath, path):
+    env = dict(os.environ, PYTHONPATH=pythonpath)
+    out = subprocess.run([sys.executable, __file__, "--worker", path], env=env, capture_output=True, text=True)
+    if out.returncode != 0:
+        raise SystemExit(f"worker failed ({pythonpath}): {out.stderr.strip().splitlines()[-1:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main():
+    if "--worker" in sys.argv:
+        return worker(sys.argv[sys.argv.index("--worker") + 1])
+    sys.path.insert(0, HERE)
+    from kfalign import simulate as S
+    from kfalign.fit import FitOptions, prepare
+    from kfalign.io import Hits, write_geometry
+
     quick = "--quick" in sys.argv
-    sizes = (1000, 10000) if quick else (5000, 10000, 20000, 100000)
+    base = sys.argv[sys.argv.index("--baseline") + 1] if "--baseline" in sys.argv else None
+    kinds = [("now", HERE)] + ([("base", os.path.abspath(base))] if base else [])
+    sizes = (1000, 10000) if quick else (10000, 100000)
     with tempfile.TemporaryDirectory() as d:
-        print(f"{'modules':>8s} {'read YAML s':>12s} {'read JSON s':>12s} {'setup_run s':>12s}")
+        head = f"{'modules':>8s} {'format':>6s} " + " ".join(f"{k + ' read s':>12s} {k + ' setup s':>13s}" for k, _ in kinds)
+        print(head, flush=True)
         for n in sizes:
             geo = S.telescope(n_planes=n)
-            times = []
             for ext in ("yaml", "json"):
                 path = os.path.join(d, f"g{n}.{ext}")
                 write_geometry(geo, path)
-                t_read, g = timed(lambda: read_geometry(path))
-                times.append(t_read)
+                res = {k: measure(pp, path) for k, pp in (kinds if n % 2 else kinds[::-1])}
+                assert len({r["modules"] for r in res.values()}) == 1
+                cells = " ".join(f"{res[k]['read']:12.2f} {res[k]['setup']:13.2f}" for k, _ in kinds)
+                print(f"{n:8d} {ext:>6s} {cells}", flush=True)
                 os.remove(path)
-            t_setup, _ = timed(lambda: setup_run(g, AlignConfig()))
-            print(f"{n:8d} {times[0]:12.2f} {times[1]:12.2f} {t_setup:12.2f}", flush=True)
     geo = S.telescope(n_planes=6)
     print(f"{'tracks':>8s} {'prepare s (every track has an unknown module)':>46s}")
     for nt in ((1000, 3000) if quick else (3000, 10000, 100000)):

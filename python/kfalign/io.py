@@ -833,9 +833,10 @@ def write_geometry(geometry: Geometry, path) -> None:
 # --------------------------------------------------------------------------
 # hits
 
-_REQUIRED_COLUMNS = ("event", "track", "module", "u", "v")
-_INT_COLUMNS = {"event": np.int64, "track": np.int64, "module": np.int32, "q": np.int8, "vertex": np.int64}
-_INT_DEFAULT = {"q": 0, "vertex": -1}
+# the hits table's columns, from their declared schema (schema_files.HIT_COLUMNS)
+_REQUIRED_COLUMNS = tuple(c.name for c in _schema.HIT_COLUMNS.values() if c.required)
+_INT_COLUMNS = {c.name: np.dtype(c.dtype).type for c in _schema.HIT_COLUMNS.values() if c.dtype != "float64"}
+_INT_DEFAULT = {c.name: int(c.default) for c in _schema.HIT_COLUMNS.values() if c.default is not None}
 _FLOAT_COLUMNS = ("u", "v", "sigma_u", "sigma_v", "p")
 
 
@@ -1110,18 +1111,25 @@ def _hit_checks(hits: Hits, geometry: Optional[Geometry]):
         known = ids[pos_c] == mod
         dim = np.where(known, dims[pos_c], 0)
         checks.append((~known, lambda i: f"module {int(hits.module[i])} is not in the geometry"))
-    u, v = hits.u, hits.v
-    checks.append((~np.isfinite(u), lambda i: f"u must be finite, got {_fmt(u[i])}"))
-    if dim is not None:
-        checks.append(((dim == 2) & ~np.isfinite(v), lambda i: f"v must be finite for a pixel module, got {_fmt(v[i])}"))
-    for name in ("sigma_u", "sigma_v", "p"):
-        x = getattr(hits, name)
-        checks.append((x <= 0, lambda i, x=x, name=name: f"{name} must be > 0, got {_fmt(x[i])}"))
-        checks.append((np.isposinf(x), lambda i, x=x, name=name: f"{name} must be finite, got {_fmt(x[i])}"))
-    q = hits.q
-    checks.append(((q != -1) & (q != 0) & (q != 1), lambda i: f"q must be -1, 0 or 1, got {int(q[i])}"))
-    vx = hits.vertex
-    checks.append((vx < -1, lambda i: f"vertex must be >= 0 or -1 (none), got {int(vx[i])}"))
+    for c in _schema.HIT_COLUMNS.values():  # each column's declared range, on the whole column
+        name, x = c.name, getattr(hits, c.name)
+        fmt = _fmt if c.dtype == "float64" else int
+        if c.finite:
+            checks.append((~np.isfinite(x), lambda i, x=x, name=name: f"{name} must be finite, got {_fmt(x[i])}"))
+        if name == "v" and dim is not None:
+            checks.append(((dim == 2) & ~np.isfinite(x),
+                           lambda i, x=x: f"v must be finite for a pixel module, got {_fmt(x[i])}"))
+        bad = None
+        if c.values is not None:
+            bad = ~np.isin(x, c.values)
+        elif c.gt is not None:
+            bad = x <= c.gt
+        elif c.ge is not None:
+            bad = x < c.ge
+        if bad is not None:
+            checks.append((bad, lambda i, x=x, c=c, fmt=fmt: f"{c.name} {c.words()}, got {fmt(x[i])}"))
+        if c.dtype == "float64" and not c.finite and (c.gt is not None or c.ge is not None):
+            checks.append((np.isposinf(x), lambda i, x=x, name=name: f"{name} must be finite, got {_fmt(x[i])}"))
     dup, first = _duplicate_rows(hits)
     checks.append((dup, lambda i: f"duplicate hit: same event, track and module as row {int(first[i])} "
                               "(a track has one measurement per module)"))

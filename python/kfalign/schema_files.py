@@ -188,16 +188,30 @@ class ConstantsSchema(_FileModel):
 
 
 class HitColumn(BaseModel):
-    """One column of the hits table: its stored type, whether it is required, and its range."""
+    """One column of the hits table: its contract dtype, whether it is required, the value
+    an absent optional column reads as, and its range. kfalign.io checks the declared
+    Parquet/ROOT type against ``dtype`` before reading and the range on the whole column at
+    once (numpy), so a bad row costs nothing until its message is asked for."""
 
-    model_config = ConfigDict(frozen=True)
+    model_config = ConfigDict(frozen=True, extra="forbid")
     name: str
     dtype: Literal["int8", "int32", "int64", "float64"]
-    required: bool
-    nan: bool = False  # NaN allowed (v of a one-dimensional measurement)
-    gt: Optional[float] = None  # values must be > gt (NaN excepted where nan)
-    ge: Optional[float] = None
-    values: Optional[tuple] = None  # the only values allowed
+    required: bool = False
+    default: Optional[float] = None  # an absent optional column: NaN for floats where None
+    finite: bool = False  # NaN and infinities refused
+    gt: Optional[float] = None  # values must be > gt (NaN: absent, allowed)
+    ge: Optional[float] = None  # values must be >= ge
+    values: Optional[tuple[int, ...]] = None  # the only values allowed
+    rule: Optional[str] = None  # the range in words, for messages (default: from gt / ge / values)
+
+    def words(self) -> str:
+        if self.rule:
+            return self.rule
+        if self.values is not None:
+            return "must be " + ", ".join(str(v) for v in self.values)
+        if self.gt is not None:
+            return f"must be > {self.gt:g}"
+        return f"must be >= {self.ge:g}"
 
 
 HIT_COLUMNS = {
@@ -206,13 +220,13 @@ HIT_COLUMNS = {
         HitColumn(name="event", dtype="int64", required=True),
         HitColumn(name="track", dtype="int64", required=True),
         HitColumn(name="module", dtype="int32", required=True),
-        HitColumn(name="u", dtype="float64", required=True),
-        HitColumn(name="v", dtype="float64", required=True, nan=True),
-        HitColumn(name="sigma_u", dtype="float64", required=False, nan=True, gt=0.0),
-        HitColumn(name="sigma_v", dtype="float64", required=False, nan=True, gt=0.0),
-        HitColumn(name="p", dtype="float64", required=False, nan=True, gt=0.0),
-        HitColumn(name="q", dtype="int8", required=False, values=(-1, 0, 1)),
-        HitColumn(name="vertex", dtype="int64", required=False, ge=-1),
+        HitColumn(name="u", dtype="float64", required=True, finite=True),
+        HitColumn(name="v", dtype="float64", required=True),  # NaN for 1-D measurements; finite on 2-D modules
+        HitColumn(name="sigma_u", dtype="float64", gt=0.0),
+        HitColumn(name="sigma_v", dtype="float64", gt=0.0),
+        HitColumn(name="p", dtype="float64", gt=0.0),
+        HitColumn(name="q", dtype="int8", default=0, values=(-1, 0, 1), rule="must be -1, 0 or 1"),
+        HitColumn(name="vertex", dtype="int64", default=-1, ge=-1, rule="must be >= 0 or -1 (none)"),
     )
 }
 
