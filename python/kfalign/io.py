@@ -33,7 +33,6 @@ from .errors import InputError
 from .geometry import (
     DOFS,
     MEAS_DIM,
-    MEASUREMENTS,
     Alignable,
     Geometry,
     Module,
@@ -60,7 +59,6 @@ CONSTANTS_FORMAT = _schema.CONSTANTS_FORMAT
 FIELD_TYPES = _schema.FIELD_TYPES
 FRAMES = _schema.FRAMES
 ROTATION_TOL = 1e-6
-_INT32 = np.iinfo(np.int32)
 
 
 @dataclass
@@ -181,10 +179,6 @@ def _typename(x) -> str:
 
 def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
-
-
-def _is_int(x) -> bool:
-    return isinstance(x, int) and not isinstance(x, bool)
 
 
 def _fmt(x) -> str:
