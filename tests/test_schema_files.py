@@ -109,3 +109,12 @@ def test_reading_pauses_the_gc_and_restores_it(tmp_path, enabled):
         assert gc.isenabled() is enabled
     finally:
         (gc.enable if was else gc.disable)()
+
+
+def test_an_integer_too_large_for_a_float_is_one_line(tmp_path):
+    p = tmp_path / "g.json"
+    p.write_text('{"modules": [{"id": 0, "position": [1' + "0" * 400 + ', 0, 0], "orientation": [0, 0, 0], '
+                 '"measurement": "pixel", "resolution": [0.1, 0.1]}]}')
+    with pytest.raises(InputError, match=r"g\.json: modules\[0\] \(id 0\): position\[0\] must be a number that fits "
+                                         r"a float64, got int 1000"):
+        read_geometry(p)

@@ -253,6 +253,11 @@ def _got(x) -> str:
     return f"{_typename(x)} {_short(x)}"
 
 
+def _fits(x) -> str:
+    """An integer too large for a float64 is refused as a number: say why."""
+    return " that fits a float64" if isinstance(x, int) and not isinstance(x, bool) else ""
+
+
 def _num(x) -> str:
     try:
         return repr(float(x))
@@ -307,7 +312,7 @@ def _geometry_phrase(err: dict, loc: tuple, key: str, doc) -> str:
     if t == "missing":
         return f"missing required key {leaf!r}"
     if t in ("float_type", "float_parsing"):
-        return f"{key} must be a number, got {_got(x)}"
+        return f"{key} must be a number{_fits(x)}, got {_got(x)}"
     if t == "finite_number":
         return f"{key} must be finite, got {_num(x)}"
     if t == "greater_than":
@@ -419,7 +424,7 @@ def constants_message(src: str, e, doc) -> str:
     if t == "extra_forbidden":  # a key of delta / error that is not a dof
         return f"{src}: {_key(loc[:-1])}: unknown dof {_short(loc[-1])}; valid: {', '.join(DOFS)}"
     if t in ("float_type", "float_parsing"):
-        return f"{src}: {path}: must be a number, got {_got(x)}"
+        return f"{src}: {path}: must be a number{_fits(x)}, got {_got(x)}"
     if t == "finite_number":
         return f"{src}: {path}: must be finite, got {_num(x)}"
     if t == "greater_than_equal":
