@@ -18,7 +18,7 @@ pub(super) struct Shape {
     pub linear_hits: bool,
     /// the whole track is linear (its material planes untilted too): one pass
     pub linear: bool,
-    /// the Kalman path (`kalman::smoother`)
+    /// the Kalman path (`kalman::smooth`)
     pub class: TrackClass,
 }
 

@@ -8,8 +8,8 @@
 //!
 //! Call sequence, per track:
 //! 1. the builder fills a `Chain` and says once which `TrackClass` it is;
-//! 2. `smooth` runs the filter and smoother of the path that `smoother` picks
-//!    for that class (the one place the choice is made);
+//! 2. `smooth` runs the filter and smoother of the path for that class (the one
+//!    place the choice is made);
 //! 3. `Smoothed::remove_prior` takes the seed prior out (Woodbury);
 //! 4. `Smoothed::row_hch`, `hch`, `state_covariance`, `cross_covariance` give the
 //!    covariances without the prior, whatever path ran.
@@ -114,21 +114,16 @@ pub trait Smoother<const D: usize>: Sync {
     }
 }
 
-/// The path for a chain of the given class: the one place the choice is made. The
-/// class is the builder's promise; the chain's form is checked (a chain of straight
-/// transports takes at least the straight path, one with general transports the
-/// general path whatever it was promised).
-pub fn smoother<const D: usize>(class: TrackClass, ch: &Chain<D>) -> &'static dyn Smoother<D> {
-    match (class, ch.is_straight()) {
-        (TrackClass::Split(_), true) if D == 4 => &Split,
-        (_, true) => &Straight,
-        _ => &General,
-    }
-}
-
-/// Run the filter and the smoother of the chain's path.
+/// Run the filter and the smoother of the chain's path: the one place the choice is
+/// made. The class is the builder's promise; the chain's form is checked once (a chain
+/// of straight transports takes at least the straight path, one with general
+/// transports the general path whatever it was promised).
 pub fn smooth<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
-    smoother(ch.class, ch).smooth(ch, out)
+    match (ch.class, ch.is_straight()) {
+        (TrackClass::Split(axes), true) if D == 4 => split::run(ch, out, axes),
+        (_, true) => straight::run(ch, out),
+        _ => General.smooth(ch, out),
+    }
 }
 
 impl<const D: usize> Smoothed<D> {

@@ -69,7 +69,7 @@ pub struct Chain<const D: usize> {
     pub straight_dz: Vec<f64>,
     /// per straight transport: the kink covariance Q_t as (xx, xy, yy)
     pub qt: Vec<[f64; 3]>,
-    /// which smoother fits the chain (`smoother`): the builder's word, set once per
+    /// which smoother fits the chain (`smooth`): the builder's word, set once per
     /// track (`TrackClass::Split` says the chain falls apart into projections)
     pub class: TrackClass,
     pub x0: Vecd<D>,

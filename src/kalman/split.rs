@@ -191,23 +191,10 @@ pub struct Split;
 
 impl<const D: usize> Smoother<D> for Split {
     fn smooth(&self, ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
-        let TrackClass::Split(axes) = ch.class else {
-            return Straight.smooth(ch, out);
-        };
-        let n = ch.n_sites();
-        if n == 0 {
-            return Err(KalmanError::Empty);
+        match ch.class {
+            TrackClass::Split(axes) if D == 4 && ch.is_straight() => run(ch, out, axes),
+            _ => Straight.smooth(ch, out),
         }
-        if D != 4 || !ch.is_straight() || !split_prepare(ch, &mut out.lanes.proj, axes) {
-            return Straight.smooth(ch, out);
-        }
-        out.start(n, ch.rows.len());
-        let (c, s) = axes;
-        out.chi2 = filter_lanes(ch, out, axes)?;
-        backward_lanes(ch, out, axes)?;
-        out.lanes.axes = (c, s);
-        out.path = TrackClass::Split((c, s));
-        Ok(())
     }
 
     /// The removal of the prior (x0, C0) from split-path results (see
@@ -385,6 +372,25 @@ impl<const D: usize> Smoother<D> for Split {
         put2(&mut m, 2, 2, rot2(cc, ss, cs, sm.lanes.c00[2]), true);
         m
     }
+}
+
+/// The split path on a straight chain (D = 4) with the axes (c, s); one whose sites do
+/// not fit (`split_prepare`) goes to the straight path.
+pub(super) fn run<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>, axes: (f64, f64)) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    if n == 0 {
+        return Err(KalmanError::Empty);
+    }
+    if !split_prepare(ch, &mut out.lanes.proj, axes) {
+        return super::straight::run(ch, out);
+    }
+    out.start(n, ch.rows.len());
+    let (c, s) = axes;
+    out.chi2 = filter_lanes(ch, out, axes)?;
+    backward_lanes(ch, out, axes)?;
+    out.lanes.axes = (c, s);
+    out.path = TrackClass::Split((c, s));
+    Ok(())
 }
 
 /// The filter of both projections side by side; returns the chi2.

@@ -38,20 +38,25 @@ pub struct Straight;
 
 impl<const D: usize> Smoother<D> for Straight {
     fn smooth(&self, ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
-        let n = ch.n_sites();
-        if n == 0 {
-            return Err(KalmanError::Empty);
-        }
         if !ch.is_straight() {
             return General.smooth(ch, out);
         }
-        out.start(n, ch.rows.len());
-        filter(ch, out)?;
-        gains(ch, out)?;
-        backward(ch, out);
-        out.path = TrackClass::Straight;
-        Ok(())
+        run(ch, out)
     }
+}
+
+/// The straight path on a chain known to be straight (`Chain::is_straight`).
+pub(super) fn run<const D: usize>(ch: &Chain<D>, out: &mut Smoothed<D>) -> Result<(), KalmanError> {
+    let n = ch.n_sites();
+    if n == 0 {
+        return Err(KalmanError::Empty);
+    }
+    out.start(n, ch.rows.len());
+    filter(ch, out)?;
+    gains(ch, out)?;
+    backward(ch, out);
+    out.path = TrackClass::Straight;
+    Ok(())
 }
 
 /// The filter: prediction F C F^T + Q by row and column additions (upper triangle).
