@@ -145,6 +145,7 @@ pub struct Crossing {
 
 /// Intersect the line p + s d, p = (x, y, z), d = (tx, ty, 1), with the plane.
 /// Returns None if the line runs (almost) parallel to the plane.
+#[inline]
 pub fn cross(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Option<Crossing> {
     let r = &plane.rot;
     let n = Vector3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]);
@@ -194,6 +195,7 @@ pub fn cross_uv(plane: &Plane, x: f64, y: f64, z: f64, tx: f64, ty: f64) -> Opti
 /// Measured value(s) of a crossing and their derivatives d h / d(x, y, tx, ty)
 /// (the kind's model, `measurement.rs`, chained with d(u, v)/d(x, y, tx, ty)).
 /// Returns the number of coordinates (1 or 2).
+#[inline]
 pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4]; 2]) -> usize {
     let (k, hv, g) = kind.measure(c.uv[0], c.uv[1]);
     for row in 0..k {
