@@ -199,22 +199,8 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
 
 #[cfg(test)]
 mod tests {
+    use crate::sparse_solve::tests::to_csc;
     use crate::sparse_solve::SparseLdlt;
-
-    fn to_csc(a: &[Vec<f64>]) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
-        let n = a.len();
-        let (mut cp, mut ri, mut v) = (vec![0], vec![], vec![]);
-        for j in 0..n {
-            for i in 0..n {
-                if a[i][j] != 0.0 {
-                    ri.push(i);
-                    v.push(a[i][j]);
-                }
-            }
-            cp.push(ri.len());
-        }
-        (cp, ri, v)
-    }
 
     /// dense inverse by Gauss-Jordan with partial pivoting (the independent truth)
     fn dense_inverse(a: &[Vec<f64>]) -> Vec<Vec<f64>> {

@@ -423,10 +423,11 @@ impl SparseLdlt {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
-    fn to_csc(a: &[Vec<f64>]) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
+    /// A dense matrix's non-zeros as CSC (both triangles); also the selected inversion's tests.
+    pub(crate) fn to_csc(a: &[Vec<f64>]) -> (Vec<usize>, Vec<usize>, Vec<f64>) {
         let n = a.len();
         let (mut cp, mut ri, mut v) = (vec![0], vec![], vec![]);
         for j in 0..n {
