@@ -194,10 +194,17 @@ def _cases(name):
         truth = moves.random_misalignment(geo, {"Tx": 0.03, "Ty": 0.03}, seed=5, exclude=("mod00", "mod07"))
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=2.0)
         cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty"], fix=["mod00", "mod03", "mod07"])
+    elif name == "velo_field":
+        # R/phi sensors in a field, 0.5-5 GeV: the most non-linear fits (q/p, curved crossings)
+        geo = scenarios.with_alignables(S.velo(n_stations=7, field=(0.0, 0.3, 0.0)), "modules")
+        truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01}, seed=5)
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 1500, seed=6, kind="vertex", momentum=(0.5, 5.0))
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"],
+                          lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Rz", "Szx", "Szy"]}])
     return geo, hits, cfg
 
 
-@pytest.mark.parametrize("case", ["telescope", "tilted", "velo", "field"])
+@pytest.mark.parametrize("case", ["telescope", "tilted", "velo", "field", "velo_field"])
 def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
     geo, hits, cfg = _cases(case)
     # tilted: records written at start deltas (constraint and survey values shift to the corrections)
@@ -215,8 +222,9 @@ def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
                                                        res.chi2_ndf_cut, False, gradient="fixed")
     assert acc["tracks"] == res.tracks_used
     C, g, chi2, corr = _pede_system(path, n)
-    # the local fit of every record at the written (fitted) track: no correction
-    assert corr.max() < 1e-6
+    # the local fit of every record at the written (fitted) track: no correction (in a
+    # field too: the record is the last linearisation, whose minimum the fit's states are)
+    assert corr.max() < 1e-7
     scale_M, scale_b = np.abs(acc["M"]).max(), np.abs(acc["b"]).max()
     assert np.abs(C - acc["M"]).max() < 1e-8 * scale_M
     assert np.abs(g + acc["b"]).max() < 1e-8 * scale_b  # pede: C p = g with g = -b
@@ -241,8 +249,13 @@ def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
     assert ref.parameters == params
     got = mille.pede_deltas({i + 1: (v, 0.0) for i, v in enumerate(p)}, params, start=start)
     want = moves.params_from_deltas(params, ref.deltas)
-    step = want - res.alpha0
-    assert np.abs(moves.params_from_deltas(params, got) - want).max() < 1e-6 * np.abs(step).max()
+    # the same step to 1e-6 of an error (1e-12 to 1e-9 measured). velo_field: 7e-6. There
+    # kfalign's M carries 3.5e-10 of relative rounding from removing the wide seed prior
+    # (10 mm, 0.1, 1/GeV; 1e-12 with a prior of 1 mm, 0.01, 0.3/GeV) that a weak mode
+    # amplifies; the records, without a prior, are the exact side.
+    diff = np.abs(moves.params_from_deltas(params, got) - want)
+    print(f"{case}: pede - kfalign step, largest in errors {np.max(diff / ref.errors):.1e}")
+    assert np.all(diff < (1e-5 if case == "velo_field" else 1e-6) * ref.errors)
 
 
 def test_record_chi2_and_zero_local_correction_per_track():
@@ -425,6 +438,13 @@ def _vertex_case(name):
         hits, _ = S.simulate_tracks(geo, 400, seed=2, kind="decay", beam_spot_center=(0, 0, -150),
                                     eta_range=(2.5, 3.2), momentum=(20, 60))
         cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
+    elif name == "decay_mass_low_ndf":
+        # tracks of 3-10 hits (ndf 1-15): q/p of some known to tens of percent, where a
+        # Gauss-Newton with the constraint linearised cycled off the mass surface
+        geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
+        hits, _ = S.simulate_tracks(geo, 7000, seed=3, kind="decay", beam_spot_center=(0, 0, -150),
+                                    eta_range=(2.5, 3.2), momentum=(20, 60), efficiency=0.35, min_hits=3)
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
     return geo, hits, cfg
 
 
@@ -435,7 +455,8 @@ def _kfalign_vertex_acc(geo, hits, cfg, res):
                          res.chi2_ndf_cut, False, gradient="fixed")
 
 
-@pytest.mark.parametrize("case", ["velo", "velo_beamspot", "velo_field", "telescope_field_backward", "decay_mass"])
+@pytest.mark.parametrize("case", ["velo", "velo_beamspot", "velo_field", "telescope_field_backward", "decay_mass",
+                                  "decay_mass_low_ndf"])
 def test_vertex_records_give_kfalign_vertex_normal_equations(tmp_path, case):
     """pede's reduced system from the vertex records (all local parameters of each record
     eliminated) is kfalign's vertex-constrained b and M."""

@@ -384,3 +384,93 @@ def test_vertex_fit_with_beam_spot_and_mass_equals_constrained_least_squares():
         np.testing.assert_allclose(out["theta_cov"], cov, rtol=0, atol=1e-6 * np.abs(cov).max())
         assert abs(out["chi2_vertex"] - chi2) < 1e-6 * max(1.0, chi2)
         assert out["ndf_vertex"] == 1 + (2 if "beamspot" in kw else 1)
+
+
+def _mass2(q, masses):
+    E, P = 0.0, np.zeros(3)
+    for (tx, ty, qop), mi in zip(q, masses):
+        pm = 1 / abs(qop)
+        E += np.sqrt(pm**2 + mi**2)
+        P += pm * np.array([tx, ty, 1.0]) / np.sqrt(1 + tx**2 + ty**2)
+    return E**2 - P @ P
+
+
+def _eliminated_mass_fit(p, C, z0, masses, mother, starts):
+    """Independent truth for the mass-constrained vertex fit, by another method than
+    kfalign's: the constraint is solved for |p| of track 0 (Brent; above ~1 GeV m^2 rises
+    with it), and the other parameters are found by Levenberg-Marquardt on the whitened
+    residuals, from each start (the best minimum is kept; the charges are the starts')."""
+    from scipy.optimize import brentq, least_squares
+    n = len(p)
+    Li = [np.linalg.inv(np.linalg.cholesky(c)) for c in C]
+    sign0 = np.sign(p[0, 4])
+
+    def full(phi):
+        q = [np.r_[phi[3:5], np.nan]] + [phi[5 + 3 * i: 8 + 3 * i] for i in range(n - 1)]
+        f = lambda pm: _mass2([np.r_[q[0][:2], sign0 / pm]] + q[1:], masses) - mother**2
+        if not f(1.0) < 0 < f(1e5):
+            return None
+        q[0][2] = sign0 / brentq(f, 1.0, 1e5, xtol=1e-14, rtol=1e-15)
+        return np.r_[phi[:3], np.concatenate(q)]
+
+    def resid(phi):
+        th = full(phi)
+        if th is None:
+            return np.full(5 * n, 1e6)
+        r = []
+        for i in range(n):
+            q = th[3 + 3 * i: 6 + 3 * i]
+            dz = z0 - th[2]
+            r.append(Li[i] @ (p[i] - np.r_[th[0] + q[0] * dz, th[1] + q[1] * dz, q]))
+        return np.concatenate(r)
+
+    best = None
+    for th0 in starts:
+        r = least_squares(resid, np.r_[th0[:5], th0[6:]], method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15,
+                          x_scale="jac")
+        th = full(r.x)
+        if th is not None and (best is None or r.fun @ r.fun < best[1]):
+            best = (th, float(r.fun @ r.fun))
+    return best
+
+
+def test_mass_constrained_vertex_fit_reaches_the_constrained_minimum_on_low_ndf_tracks():
+    """J/psi -> mu mu vertices whose tracks have 3 or 4 hits (ndf 1-3, q/p known to tens of
+    percent): kfalign's fit lands on m = M exactly and at the minimum of the chi2 on that
+    surface, against an independent eliminated fit started from kfalign's solution and from
+    the tracks' own parameters. (Gauss-Newton with the constraint linearised cycled between
+    two points off the surface on some of these, with a chi2 0.3 below the minimum.)"""
+    mu, mj = [0.10566, 0.10566], 3.0969
+    geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
+    hits, _ = S.simulate_tracks(geo, 7000, seed=3, kind="decay", beam_spot_center=(0, 0, -150), eta_range=(2.5, 3.2),
+                                momentum=(20, 60), efficiency=0.35, min_hits=3)
+    prep = prepare(geo, hits, FitOptions())
+    det = build_detector(geo)
+    nh = np.diff(prep.offsets)
+    ev = prep.event
+    tested = 0
+    for e in np.flatnonzero(np.bincount(ev) == 2):
+        tr = np.flatnonzero(ev == e)
+        if tested == 80:  # the 58th is one where the linearised-constraint Gauss-Newton cycled
+            break
+        if nh[tr].min() != 3 or nh[tr].max() > 4:
+            continue
+        rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in tr])
+        batch = track_batch(prep.plane[rows], prep.m[rows], prep.sigma[rows], np.r_[0, np.cumsum(nh[tr])],
+                            prep.p[tr], prep.q[tr])
+        try:
+            out = det.vertex_fit(batch, _core.VertexOptions(mother_mass=mj, daughter_masses=mu))
+        except ValueError as err:  # a 3-hit track with too few measurements left
+            assert "failed" in str(err)
+            continue
+        p, C, z0 = out["ref_p"], out["ref_cov"], out["z0"]
+        own = np.r_[p[:, :2].mean(0), z0, p[:, 2:].ravel()]
+        truth = _eliminated_mass_fit(p, C, z0, mu, mj, [out["theta"], own])
+        assert truth is not None
+        th, chi2 = truth
+        assert abs(_mass2(out["theta"][3:].reshape(-1, 3), mu) - mj**2) < 1e-9 * mj**2
+        assert abs(out["chi2_vertex"] - chi2) < 1e-8 * (1 + chi2), (e, out["chi2_vertex"], chi2)
+        sig = np.sqrt(np.diag(out["theta_cov"]))
+        assert np.all(np.abs(out["theta"] - th) < 1e-4 * sig), (e, (out["theta"] - th) / sig)
+        tested += 1
+    assert tested == 80

@@ -1,11 +1,11 @@
 //! The vertex fit of the tracks' reference states p_i = h_i(v, q_i): Billoir's
-//! form without a mass constraint (3 x 3 for the vertex, the tracks eliminated),
-//! dense normal equations with a beam spot and the exact mass constraint by a
-//! Lagrange multiplier.
+//! form without a mass constraint (3 x 3 for the vertex, the tracks eliminated);
+//! with the exact mass constraint, dense normal equations minimised on the surface
+//! m^2 = M^2 (a beam spot in either).
 
-use nalgebra::{DMatrix, DVector, SMatrix};
+use nalgebra::{Cholesky, DMatrix, DVector, Dyn, SMatrix};
 
-use super::{BeamSpot, TrackRef, VertexConfig, VertexFit};
+use super::{BeamSpot, MassHypothesis, TrackRef, VertexConfig, VertexFit};
 use crate::kalman::{spd_solve, Matd, Vecd};
 
 type M3 = nalgebra::Matrix3<f64>;
@@ -197,12 +197,13 @@ pub fn fit_vertex<const D: usize>(
         let mut cov = DMatrix::<f64>::zeros(m, m);
         let mut blocks = None;
         for _inner in 0..cfg.max_inner {
-            let small = if cfg.mass.is_none() {
-                let (small, b) = billoir_iteration(&mut theta, &refs, &g, z0, cfg, &mut cov)?;
-                blocks = Some(b);
-                small
-            } else {
-                dense_iteration(&mut theta, &refs, &g, z0, cfg, &mut cov)?
+            let small = match &cfg.mass {
+                None => {
+                    let (small, b) = billoir_iteration(&mut theta, &refs, &g, z0, cfg, &mut cov)?;
+                    blocks = Some(b);
+                    small
+                }
+                Some(mh) => mass_iteration(&mut theta, &refs, &g, z0, cfg, mh, &mut cov)?,
             };
             if small {
                 break;
@@ -298,10 +299,8 @@ fn billoir_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<
     Some((small, (cv, ub)))
 }
 
-/// One Gauss-Newton step on the dense normal equations (with a beam spot, and with the
-/// mass constraint m^2 = M^2 by a Lagrange multiplier): theta moved, C_theta. Returns
-/// whether the step was negligible.
-fn dense_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<D>], g: &[Matd<D>], z0: f64, cfg: &VertexConfig, cov: &mut DMatrix<f64>) -> Option<bool> {
+/// The dense normal equations N, b of the vertex chi2 at theta (the beam spot included).
+fn dense_normal<const D: usize>(theta: &DVector<f64>, refs: &[TrackRef<D>], g: &[Matd<D>], z0: f64, cfg: &VertexConfig) -> (DMatrix<f64>, DVector<f64>) {
     let m = theta.len();
     let mut nm = DMatrix::<f64>::zeros(m, m);
     let mut b = DVector::<f64>::zeros(m);
@@ -321,12 +320,113 @@ fn dense_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<D>
             b[c] += w * (bs.xy[c] - theta[c]);
         }
     }
-    let step;
-    if let Some(mh) = &cfg.mass {
-        // exact constraint m^2 = M^2 with a Lagrange multiplier: [[N, g], [g^T, 0]]
-        let (m2, grad) = mass2(theta, &mh.daughters);
+    (nm, b)
+}
+
+/// C_theta of the mass-constrained linearised model at theta: the top-left block of
+/// [[N, g], [g^T, 0]]^-1 (the Gauss-Newton N: the covariance of the linear model the
+/// alignment and the Millepede records use).
+fn constrained_cov(nm: &DMatrix<f64>, grad: &DVector<f64>) -> Option<DMatrix<f64>> {
+    let m = nm.nrows();
+    let mut big = DMatrix::<f64>::zeros(m + 1, m + 1);
+    big.view_mut((0, 0), (m, m)).copy_from(nm);
+    for c in 0..m {
+        big[(c, m)] = grad[c];
+        big[(m, c)] = grad[c];
+    }
+    let inv = big.lu().try_inverse()?;
+    Some(inv.view((0, 0), (m, m)).into_owned())
+}
+
+/// The Hessian of m^2(theta) by central differences of its analytic gradient. It only
+/// sets the Newton steps' rate: the fit's fixed point (b = lambda grad, m^2 = M^2) is
+/// that of the analytic gradient.
+fn mass2_hessian(theta: &DVector<f64>, masses: &[f64]) -> DMatrix<f64> {
+    let m = theta.len();
+    let mut h = DMatrix::<f64>::zeros(m, m);
+    let mut t = theta.clone();
+    for j in 3..m {
+        let e = 1e-6 * (theta[j].abs() + 1e-3);
+        t[j] = theta[j] + e;
+        let (_, gp) = mass2(&t, masses);
+        t[j] = theta[j] - e;
+        let (_, gm) = mass2(&t, masses);
+        t[j] = theta[j];
+        h.set_column(j, &((gp - gm) / (2.0 * e)));
+    }
+    (&h + h.transpose()) * 0.5
+}
+
+/// The largest fraction (at most 1) of `step` that changes no q/p by more than half of
+/// itself: a track's charge is not the fit's to change (m^2 sees only |q/p|, and a flipped
+/// track lies on another branch of the surface, with its own local minimum).
+fn qop_limit(theta: &DVector<f64>, step: &DVector<f64>) -> f64 {
+    let mut t: f64 = 1.0;
+    for q in (5..theta.len()).step_by(3) {
+        if step[q].abs() > 0.5 * theta[q].abs() {
+            t = t.min(0.5 * theta[q].abs() / step[q].abs());
+        }
+    }
+    t
+}
+
+/// Move theta onto m^2(theta) = M^2 by the least change in the chi2's metric N:
+/// Newton steps -c N^-1 g / (g^T N^-1 g), each limited by `qop_limit` and halved until
+/// |c| falls. None if the constraint cannot be met.
+fn onto_mass(theta: &mut DVector<f64>, nm: &Cholesky<f64, Dyn>, mh: &MassHypothesis) -> Option<()> {
+    let target = mh.mother * mh.mother;
+    let (mut m2, mut grad) = mass2(theta, &mh.daughters);
+    for _ in 0..60 {
+        let c = m2 - target;
+        // m^2 = E^2 - |P|^2 cancels: its rounding is a few 1e-16 E^2
+        if c.abs() <= 1e-11 * target {
+            return Some(());
+        }
+        let dir = nm.solve(&grad);
+        let slope = grad.dot(&dir);
+        if !(slope > 0.0 && slope.is_finite()) {
+            return None;
+        }
+        let step = dir * (-c / slope);
+        let mut t = qop_limit(theta, &step);
+        let mut moved = false;
+        for _ in 0..30 {
+            let trial = &*theta + &step * t;
+            let (m2t, gt) = mass2(&trial, &mh.daughters);
+            if (m2t - target).abs() < c.abs() {
+                (*theta, m2, grad, moved) = (trial, m2t, gt, true);
+                break;
+            }
+            t *= 0.5;
+        }
+        if !moved {
+            return None;
+        }
+    }
+    None
+}
+
+/// One step of the mass-constrained fit: minimise the vertex chi2 on the surface
+/// m^2(theta) = M^2. Gauss-Newton with the constraint linearised (the step of
+/// [[N, g], [g^T, 0]]) ignores the surface's curvature and can cycle between two
+/// points that both miss the constraint (low-ndf tracks, where q/p is known to tens
+/// of percent); here every iterate lies on the surface (moved onto it along N^-1 g, the
+/// least change in the chi2's metric), the Newton step uses the Lagrangian's
+/// curvature N + lambda d2m^2 (lambda the least-squares multiplier b = lambda g), and a
+/// step is halved until the chi2 decreases. Returns whether the step was negligible.
+fn mass_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<D>], g: &[Matd<D>], z0: f64, cfg: &VertexConfig, mh: &MassHypothesis, cov: &mut DMatrix<f64>) -> Option<bool> {
+    let m = theta.len();
+    let (nm, _) = dense_normal(theta, refs, g, z0, cfg);
+    onto_mass(theta, &nm.cholesky()?, mh)?;
+    let (nm, b) = dense_normal(theta, refs, g, z0, cfg);
+    let (m2, grad) = mass2(theta, &mh.daughters);
+    let ch = nm.clone().cholesky()?;
+    let (ninv_g, ninv_b) = (ch.solve(&grad), ch.solve(&b));
+    let lambda = grad.dot(&ninv_b) / grad.dot(&ninv_g);
+    *cov = constrained_cov(&nm, &grad)?;
+    let kkt_step = |w: &DMatrix<f64>| -> Option<DVector<f64>> {
         let mut big = DMatrix::<f64>::zeros(m + 1, m + 1);
-        big.view_mut((0, 0), (m, m)).copy_from(&nm);
+        big.view_mut((0, 0), (m, m)).copy_from(w);
         for c in 0..m {
             big[(c, m)] = grad[c];
             big[(m, c)] = grad[c];
@@ -334,18 +434,37 @@ fn dense_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<D>
         let mut rr = DVector::<f64>::zeros(m + 1);
         rr.rows_mut(0, m).copy_from(&b);
         rr[m] = mh.mother * mh.mother - m2;
-        let lu = big.clone().lu();
-        let sol = lu.solve(&rr)?;
-        step = sol.rows(0, m).into_owned();
-        let inv = lu.try_inverse()?;
-        *cov = inv.view((0, 0), (m, m)).into_owned();
-    } else {
-        let ch = nm.clone().cholesky()?;
-        step = ch.solve(&b);
-        *cov = ch.inverse();
+        Some(big.lu().solve(&rr)?.rows(0, m).into_owned())
+    };
+    let w = &nm + mass2_hessian(theta, &mh.daughters) * lambda;
+    let mut step = kkt_step(&w)?;
+    if step.dot(&(&w * &step)) <= 0.0 {
+        step = kkt_step(&nm)?; // the curvature is not positive along the step: Gauss-Newton
     }
-    *theta += &step;
-    Some(step.iter().enumerate().all(|(c, s)| s.abs() <= 1e-12 * (1.0 + theta[c].abs())))
+    // Near the minimum (a step below 1e-4 of an error) Newton's step is taken whole: a line
+    // search there compares chi2 values that differ by their rounding and would stall.
+    let size = step.dot(&(&nm * &step));
+    if size < 1e-8 {
+        let mut last = &*theta + &step;
+        onto_mass(&mut last, &ch, mh)?;
+        *theta = last;
+        return Some(size < 1e-24);
+    }
+    let chi0 = vertex_chi2(theta, refs, g, z0, cfg).0;
+    let mut alpha = qop_limit(theta, &step);
+    for _ in 0..40 {
+        let mut trial = &*theta + &step * alpha;
+        if onto_mass(&mut trial, &ch, mh).is_some() {
+            let chi = vertex_chi2(&trial, refs, g, z0, cfg).0;
+            if chi <= chi0 + 1e-13 * (1.0 + chi0) {
+                let small = (&trial - &*theta).iter().enumerate().all(|(c, s)| s.abs() <= 1e-12 * (1.0 + trial[c].abs()));
+                *theta = trial;
+                return Some(small);
+            }
+        }
+        alpha *= 0.5;
+    }
+    Some(true) // no step lowers the chi2: at its minimum to rounding
 }
 
 /// The vertex chi2 at theta and the fitted reference states p'.
