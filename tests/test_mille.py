@@ -249,13 +249,12 @@ def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
     assert ref.parameters == params
     got = mille.pede_deltas({i + 1: (v, 0.0) for i, v in enumerate(p)}, params, start=start)
     want = moves.params_from_deltas(params, ref.deltas)
-    # the same step to 1e-6 of an error (1e-12 to 1e-9 measured). velo_field: 7e-6. There
-    # kfalign's M carries 3.5e-10 of relative rounding from removing the wide seed prior
-    # (10 mm, 0.1, 1/GeV; 1e-12 with a prior of 1 mm, 0.01, 0.3/GeV) that a weak mode
-    # amplifies; the records, without a prior, are the exact side.
+    # the same step to 1e-6 of an error (1e-11 to 1e-10 measured; velo_field 2e-7, where a
+    # weak mode amplifies the filter's rounding: 7e-6 before the passes after the first
+    # took a prior 100 errors wide instead of the seed's 10 mm, 0.1, 1/GeV)
     diff = np.abs(moves.params_from_deltas(params, got) - want)
     print(f"{case}: pede - kfalign step, largest in errors {np.max(diff / ref.errors):.1e}")
-    assert np.all(diff < (1e-5 if case == "velo_field" else 1e-6) * ref.errors)
+    assert np.all(diff < 1e-6 * ref.errors)
 
 
 def test_record_chi2_and_zero_local_correction_per_track():

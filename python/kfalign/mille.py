@@ -116,8 +116,9 @@ API: ``MilleWriter`` (mille/special/end/kill, like Mille), ``read_mille``
 ``write_steering``, ``read_pede_result``, ``pede_deltas``, and for the CLI
 ``add_arguments`` / ``run``. Cost: about 0.4 ms per track (one core; the fits in
 Rust, the records in numpy); a VELO track of 40 sites has about 80 local parameters.
-A vertex record costs about 2 ms more (a VELO vertex of 15 tracks has 300-550 local
-parameters).
+A vertex record is dearer: 12-25 ms for a VELO vertex of 10-20 tracks (about 290 local
+parameters; one core), 45-90 times kfalign's own accumulation of the vertex
+(benchmarks/bench_mille.py).
 """
 from __future__ import annotations
 

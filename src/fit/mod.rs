@@ -158,10 +158,13 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
 /// smooth, move the reference, until the chi2 changes by less than the tolerance
 /// (one pass for a linear track). Returns (converged, iterations).
 fn iterate<const D: usize>(det: &Detector, hits: &[Hit], p: f64, cfg: &FitConfig, shape: &Shape, ws: &mut Workspace<D>) -> Result<(bool, u32), Status> {
-    let c0 = seed::prior_covariance::<D>(cfg, det.field.is_some());
+    let mut c0 = seed::prior_covariance::<D>(cfg, det.field.is_some());
     let max_iter = cfg.max_iter.max(1);
     let mut prev_chi2 = f64::INFINITY;
     for it in 0..max_iter {
+        if it == 1 {
+            c0 = seed::narrowed_prior(&c0, &ws.sm.c[0]);
+        }
         linearise::build_chain(det, hits, p, cfg, shape, &c0, ws)?;
         smooth(&ws.chain, &mut ws.sm).map_err(|_| Status::Numerical)?;
         let chi2 = ws.sm.chi2;

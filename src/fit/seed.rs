@@ -164,6 +164,23 @@ pub fn seed_sigma(cfg: &FitConfig, field: bool) -> [f64; 3] {
     }
 }
 
+/// The prior of the passes after the first: each diagonal element at most 10^4 times
+/// the first pass's variance at site 0 (100 errors wide), never wider than the seed's.
+/// The prior is removed exactly (`Smoothed::remove_prior`), so its width only sets the
+/// filter's precision: a gain near 1 against a prior (sigma_prior / sigma)^2 times the
+/// data's variance cancels to eps times that ratio (1e-10 of kfalign's M with the field
+/// prior of 1/GeV on a q/p known to 1e-3), 1e-12 with this one.
+pub(super) fn narrowed_prior<const D: usize>(c0: &Matd<D>, c00: &Matd<D>) -> Matd<D> {
+    let mut out = *c0;
+    for i in 0..D {
+        let v = 1e4 * c00[(i, i)];
+        if v.is_finite() && v > 0.0 && v < out[(i, i)] {
+            out[(i, i)] = v;
+        }
+    }
+    out
+}
+
 /// The prior covariance of the seed: diagonal, from `seed_sigma`.
 pub(super) fn prior_covariance<const D: usize>(cfg: &FitConfig, field: bool) -> Matd<D> {
     let mut c0 = Matd::<D>::zeros();
