@@ -1,11 +1,11 @@
 """Cost of Millepede-II vertex records beside kfalign's own vertex accumulation.
 
 A VELO-like detector (21 stations, module alignables, Tx Ty Rz), primary vertices of
-10-20 tracks. Prints, per accepted vertex at 1 thread: the time of
-``mille.vertex_record`` (the record from ``det.vertex_model``), of the whole
-``write_mille`` pass, and of kfalign's accumulation of the same vertices, with the
-ratio of record writing to accumulation (issue 13 asks for at most 2). Not a test:
-figures only.
+10-20 tracks, 1 thread. Prints per accepted vertex: the whole `write_mille` pass
+(vertex records built in Rust, `Detector.vertex_record`), the same records through the
+Python reference (`det.vertex_model` + `mille.vertex_record`), and kfalign's
+accumulation of the same vertices, with the ratios (issue 13 asks for records within 2x
+of the accumulation). Not a test: figures only.
 
     python benchmarks/bench_mille.py [--tracks N]
 """
@@ -18,9 +18,10 @@ import time
 
 import numpy as np
 
-from kfalign import mille, moves, scenarios
+from kfalign import _core, mille, moves, scenarios
 from kfalign import simulate as S
 from kfalign.align import AlignConfig, LocalBackend, VertexOptions, spec_arrays
+from kfalign.fit import build_detector, prepare, track_batch
 
 
 def main() -> None:
@@ -32,23 +33,10 @@ def main() -> None:
     cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"],
                       lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Rz", "Szx", "Szy"]}],
                       vertex=VertexOptions(max_chi2_ndf=1e6))
-    spent = {"t": 0.0, "n": 0, "local": []}
-    original = mille.vertex_record
-
-    def timed(vm, beamspot=None):
-        t = time.perf_counter()
-        rec = original(vm, beamspot=beamspot)
-        spent["t"] += time.perf_counter() - t
-        spent["n"] += 1
-        spent["local"].append(rec.local.shape[1])
-        return rec
-
-    mille.vertex_record = timed
     with tempfile.TemporaryDirectory() as d:
         t = time.perf_counter()
         res = mille.write_mille(geo, hits, os.path.join(d, "v.bin"), config=cfg, threads=1)
         total = time.perf_counter() - t
-    mille.vertex_record = original
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     spec = spec_arrays(geo, geo.alignables, frames, res.parameters)
     be = LocalBackend(geo, hits, cfg.fit, 1, vertex=cfg.vertex)
@@ -58,13 +46,40 @@ def main() -> None:
         acc = be.accumulate(geo, spec, len(res.parameters), res.chi2_ndf_cut, False, gradient="fixed")
         best = min(best, time.perf_counter() - t)
     nv = int((acc["vertex_status"] == 0).sum())
+    # the Python reference on the same vertices (the first 100)
+    prep = prepare(geo, hits, cfg.fit)
+    det = build_detector(geo)
+    spec_core = _core.AlignSpec(*spec, len(res.parameters), gradient="fixed")
+    vcore = _core.VertexOptions(**cfg.vertex.core_kwargs(geo))
+    ev = np.asarray(prep.event)  # one vertex per simulated event, its tracks contiguous
+    groups = np.r_[0, np.flatnonzero(np.diff(ev)) + 1, len(ev)]
+    n_ref, t_ref, t_rust = 0, 0.0, 0.0
+    for g in range(len(groups) - 1):
+        t0, t1 = int(groups[g]), int(groups[g + 1])
+        if t1 - t0 < 2 or n_ref == 100:
+            continue
+        a, b = prep.offsets[t0], prep.offsets[t1]
+        batch = track_batch(prep.plane[a:b], prep.m[a:b], prep.sigma[a:b], prep.offsets[t0:t1 + 1] - a,
+                            prep.p[t0:t1], prep.q[t0:t1])
+        t = time.perf_counter()
+        vm = det.vertex_model(batch, spec_core, vcore, max_chi2_ndf=res.chi2_ndf_cut, **cfg.fit.core_kwargs())
+        if int(vm["vertex_status"]) != 0 or any(int(vm["tracks"][i]["status"]) for i in vm["vertex_tracks"]):
+            continue
+        mille.vertex_record(vm).encoded(False)
+        t_ref += time.perf_counter() - t
+        t = time.perf_counter()
+        det.vertex_record(batch, spec_core, vcore, res.chi2_ndf_cut, **cfg.fit.core_kwargs())
+        t_rust += time.perf_counter() - t
+        n_ref += 1
     per_acc = 1e3 * best / nv
-    per_rec = 1e3 * spent["t"] / spent["n"]
-    print(f"{spent['n']} vertex records (median {np.median(spent['local']):.0f} local parameters), 1 thread")
-    print(f"  vertex_record            {per_rec:8.2f} ms per vertex")
-    print(f"  write_mille, whole pass  {1e3 * total / spent['n']:8.2f} ms per vertex (single-track records included)")
-    print(f"  kfalign accumulation     {per_acc:8.2f} ms per vertex ({nv} vertices, best of 3)")
-    print(f"  record / accumulation    {per_rec / per_acc:8.1f}")
+    per_pass = 1e3 * total / res.vertex_records
+    print(f"{res.vertex_records} vertex records, 1 thread")
+    print(f"  write_mille, whole pass            {per_pass:8.2f} ms per vertex (single-track records included)")
+    print(f"  Detector.vertex_record (Rust)      {1e3 * t_rust / n_ref:8.2f} ms per vertex ({n_ref} vertices)")
+    print(f"  vertex_model + mille.vertex_record {1e3 * t_ref / n_ref:8.2f} ms per vertex (the Python reference)")
+    print(f"  kfalign accumulation               {per_acc:8.2f} ms per vertex ({nv} vertices, best of 3)")
+    print(f"  Rust record / accumulation         {1e3 * t_rust / n_ref / per_acc:8.1f}")
+    print(f"  whole pass / accumulation          {per_pass / per_acc:8.1f}")
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ pub mod fit;
 pub mod geometry;
 pub mod kalman;
 pub mod measurement;
+pub mod mille;
 pub mod propagation;
 pub mod scatterers;
 pub mod selinv;

@@ -658,3 +658,47 @@ def test_records_say_which_gradient_pede_solves(tmp_path):
     res = mille.write_mille(geo, hits, tmp_path / "f.bin", config=AlignConfig(gradient="fixed", dofs=["Tx", "Ty"],
                                                                              fix=["mod00", "mod05"]))
     assert not any("pede solves" in n for n in res.notes)
+
+
+@pytest.mark.parametrize("case", ["velo_beamspot", "velo_field", "telescope_field_backward", "decay_mass_low_ndf"])
+def test_rust_vertex_records_are_the_python_reference(tmp_path, case):
+    """Per vertex, the record `Detector.vertex_record` builds (what write_mille writes)
+    and the Python reference (`mille.vertex_record` of `det.vertex_model`) give pede the
+    same reduced system and chi2 (kink columns may differ in sign or rotation: the
+    comparison is of what pede derives from a record)."""
+    geo, hits, cfg = _vertex_case(case)
+    vkw = cfg.vertex.core_kwargs(geo)
+    bs = vkw.get("beamspot")
+    bs_rust = None
+    if bs is not None:
+        c, w = mille._beamspot_whitening(bs)
+        bs_rust = [c[0], c[1]] + list(np.ravel(w))
+    params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty")]
+    det = build_detector(geo)
+    core = cfg.fit.core_kwargs()
+    vcore = _core.VertexOptions(**vkw)
+    n = 0
+    with open(tmp_path / "rust.bin", "wb") as fr, open(tmp_path / "py.bin", "wb") as fp, \
+            mille.MilleWriter(fr, double=True) as wr, mille.MilleWriter(fp, double=True) as wp:
+        for args, spec in _groups(geo, hits, cfg, params):
+            sc = _core.AlignSpec(*spec, len(params), gradient="fixed")
+            vr = det.vertex_record(track_batch(*args), sc, vcore, 1e6, beamspot=bs_rust, double=True, **core)
+            if "reals" not in vr or not vr["has_derivatives"]:
+                continue
+            vm = det.vertex_model(track_batch(*args), sc, vcore, max_chi2_ndf=1e6, **core)
+            rec = mille.vertex_record(vm, beamspot=bs)
+            assert abs(vr["record_chi2"] - rec.chi2) < 1e-9 * max(1.0, rec.chi2)
+            wr.add_encoded(vr["reals"], vr["ints"])
+            wr.end()
+            wp.add_encoded(*rec.encoded(True))
+            wp.end()
+            n += 1
+            if n == 40:
+                break
+    assert n >= 10
+    Cr, gr, chi2r, corr = _pede_system(tmp_path / "rust.bin", len(params))
+    Cp, gp, chi2p, _ = _pede_system(tmp_path / "py.bin", len(params))
+    assert corr.max() < 1e-6  # written at the local minimum
+    np.testing.assert_allclose(chi2r, chi2p, rtol=1e-9)
+    assert np.abs(Cr - Cp).max() < 1e-9 * np.abs(Cp).max()
+    assert np.abs(gr - gp).max() < 1e-9 * np.abs(gp).max()

@@ -800,6 +800,10 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         spec_core = core.AlignSpec(*spec, max(int(np.max(spec[3], initial=-1)) + 1, 0), gradient="fixed")
         batch = track_batch(plane, mm, sg, off, pp, qq)
         vertex_core = core.VertexOptions(**vkw) if vo is not None else None
+        bs_rust = None
+        if vkw.get("beamspot") is not None:
+            bsc, bsw = _beamspot_whitening(vkw["beamspot"])
+            bs_rust = [float(bsc[0]), float(bsc[1])] + [float(v) for v in np.ravel(bsw)]
         hits_al = np.zeros(len(alignables), np.int64)
         status = np.zeros(len(A.TRACK_STATUS), np.int64)
         vstatus = np.zeros(len(A.VERTEX_STATUS), np.int64)
@@ -807,15 +811,19 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
                  "vertex_parallel": 0}
 
         def use(mdls, extra_chi2=0.0, extra_ndf=0):
-            """Count accepted tracks (one record's); returns a function that undoes it."""
+            """Count accepted tracks (one record's: models, or (chi2, ndf, planes of the
+            measured sites) triples); returns a function that undoes it."""
             before = (status[0], stats["tracks"], stats["chi2"], stats["ndf"], hits_al.copy())
             for mdl in mdls:
+                if isinstance(mdl, dict):
+                    rs = np.unique(np.asarray(mdl["row_site"], np.int64))
+                    mdl = (mdl["chi2"], mdl["ndf"], np.asarray(mdl["site_plane"], np.int64)[rs])
+                chi2, ndf, planes = mdl
                 status[0] += 1
                 stats["tracks"] += 1
-                stats["chi2"] += float(mdl["chi2"])
-                stats["ndf"] += int(mdl["ndf"])
-                rs = np.unique(np.asarray(mdl["row_site"], np.int64))
-                al = plane_al[np.asarray(mdl["site_plane"], np.int64)[rs]]
+                stats["chi2"] += float(chi2)
+                stats["ndf"] += int(ndf)
+                al = plane_al[planes]
                 np.add.at(hits_al, al[al >= 0], 1)
             stats["chi2"] += extra_chi2
             stats["ndf"] += extra_ndf
@@ -826,7 +834,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
             return undo
 
         def write(rec, undo, n_tracks) -> None:
-            reals, ints = rec.encoded(double)
+            reals, ints = rec if isinstance(rec, tuple) else rec.encoded(double)
             if not np.all(np.isfinite(reals)):
                 undo()
                 status[A.TRACK_STATUS.index("numerical failure")] += n_tracks
@@ -834,7 +842,8 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
             w.add_encoded(reals, ints)
             w.end()
             stats["records"] += 1
-            stats["measurements"] += len(rec.residual)
+            # two zero labels per measurement (its residual and its sigma)
+            stats["measurements"] += len(rec.residual) if not isinstance(rec, tuple) else int(np.sum(ints == 0)) // 2
 
         def single(mdl) -> None:
             """A fitted track (status 0) alone: bookkeeping and its record."""
@@ -861,8 +870,22 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
                     else:
                         single(mdl)
                     continue
-                # a vertex: the same track cuts and vertex selection as kfalign's accumulation
+                # a vertex: the same track cuts and vertex selection as kfalign's accumulation.
+                # An accepted vertex whose tracks all have derivatives: its record built in Rust
+                # (the same as vertex_record's); anything else through the vertex model.
                 group = track_batch(plane[a:b], mm[a:b], sg[a:b], off[t0:t1 + 1] - a, pp[t0:t1], qq[t0:t1])
+                vr = det.vertex_record(group, spec_core, vertex_core, cut, beamspot=bs_rust, double=bool(double),
+                                       **core_kw)
+                if "reals" in vr:
+                    vstatus[0] += 1
+                    po = vr["track_planes_offsets"]
+                    vt = np.asarray(vr["vertex_tracks"], np.int64)
+                    undo = use([(vr["track_chi2"][t], vr["track_ndf"][t], vr["track_planes"][po[t]:po[t + 1]])
+                                for t in vt], float(vr["vertex_chi2"]), int(vr["vertex_ndf"]))
+                    if vr["has_derivatives"]:
+                        write((vr["reals"], vr["ints"]), undo, len(vt))
+                        stats["vertex_records"] += 1
+                    continue
                 vm = det.vertex_model(group, spec_core, vertex_core, max_chi2_ndf=cut, **core_kw)
                 tracks = vm["tracks"]
                 vs = int(vm["vertex_status"])

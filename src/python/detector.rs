@@ -275,6 +275,61 @@ impl PyDetector {
         vertex_model_into(py, vm)
     }
 
+    /// The Millepede-II record of the batch's tracks as one vertex (`mille.vertex_record`
+    /// built here): the vertex outcome, per track its outcome, chi2, ndf and the planes of
+    /// its measured sites; for an accepted vertex whose tracks all have derivatives, the
+    /// record's interleaved `reals` and `ints` (rounded to float32 unless `double`), its
+    /// chi2 and local correction. `beamspot`: (x, y, W00, W01, W10, W11), W^T W = cov^-1.
+    #[pyo3(signature = (batch, spec, vertex, max_chi2_ndf, beamspot=None, double=false, fit=None))]
+    #[allow(clippy::too_many_arguments)]
+    fn vertex_record<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, spec: PyRef<'_, PyAlignSpec>, vertex: PyRef<'_, PyVertexOptions>, max_chi2_ndf: f64, beamspot: Option<[f64; 6]>, double: bool, fit: Option<PyRef<'_, PyFitConfig>>) -> PyResult<Bound<'py, PyDict>> {
+        let cfg = cfg_of(fit);
+        let (tr, spec) = (self.checked(&batch, &cfg)?, self.checked_spec(&spec)?);
+        let (det, vo) = (&self.det, &vertex.0);
+        let bs = beamspot.map(|b| ([b[0], b[1]], [[b[2], b[3]], [b[4], b[5]]]));
+        let (vm, rec) = run(py, 1, || -> Result<_, String> {
+            let vm = by_state_dim!(det, vertex_model_of(det, tr, 0, tr.len(), &cfg, vo, spec, max_chi2_ndf))?;
+            let usable = vm.outcome.0 == VertexOutcome::Used && !vm.theta.is_empty()
+                && vm.vertex_tracks.iter().all(|&t| vm.tracks[t as usize].0 .0 == TrackOutcome::Ok);
+            let rec = if usable { crate::mille::vertex_record(&vm, bs).map(|r| (r.encoded(double), r.chi2, r.local_correction)) } else { None };
+            Ok((vm, rec))
+        })?
+        .map_err(PyRuntimeError::new_err)?;
+        let dict = PyDict::new(py);
+        let (st, chi2, ndf, _, _) = vm.outcome;
+        dict.set_item("vertex_status", st as i32)?;
+        dict.set_item("vertex_chi2", chi2)?;
+        dict.set_item("vertex_ndf", ndf)?;
+        dict.set_item("vertex_tracks", a1(py, vm.vertex_tracks.clone()))?;
+        let mut derivatives = false;
+        let (mut status, mut tchi2, mut tndf, mut planes, mut offsets) = (vec![], vec![], vec![], vec![], vec![0i64]);
+        for (info, m) in &vm.tracks {
+            status.push(info.0 as i32);
+            tchi2.push(info.1);
+            tndf.push(info.2);
+            if let Some(m) = m {
+                derivatives |= m.dalpha_index.iter().any(|&x| x >= 0);
+                let mut sites: Vec<i64> = m.row_site.clone();
+                sites.dedup(); // rows are in site order
+                planes.extend(sites.iter().map(|&s| m.site_plane[s as usize]));
+            }
+            offsets.push(planes.len() as i64);
+        }
+        dict.set_item("track_status", a1(py, status))?;
+        dict.set_item("track_chi2", a1(py, tchi2))?;
+        dict.set_item("track_ndf", a1(py, tndf))?;
+        dict.set_item("track_planes", a1(py, planes))?;
+        dict.set_item("track_planes_offsets", a1(py, offsets))?;
+        dict.set_item("has_derivatives", derivatives)?;
+        if let Some(((reals, ints), c2, corr)) = rec {
+            dict.set_item("reals", a1(py, reals))?;
+            dict.set_item("ints", a1(py, ints))?;
+            dict.set_item("record_chi2", c2)?;
+            dict.set_item("local_correction", corr)?;
+        }
+        Ok(dict)
+    }
+
     /// Fit track `track` of the batch and return its full residual covariance
     /// R = V - H C H^T over the measured coordinates, with the hit index and coordinate
     /// (0 = u, 1 = v) of each row, the residuals, and the smoothed states and z of all sites.
