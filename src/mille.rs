@@ -15,8 +15,8 @@ use crate::batch::{TrackModel, VertexModel};
 /// (`KINK_EIGEN_RTOL` in mille.py).
 const KINK_EIGEN_RTOL: f64 = 1e-10;
 
-/// One record as dense rows: residual, sigma, local derivatives (`local`, m x n_local),
-/// the global labels (0: none) and derivatives, and which track each row belongs to.
+/// A track's record as dense rows: residual, sigma, local derivatives (`local`, m x
+/// n_local), the global labels (0: none) and derivatives.
 #[derive(Clone, Debug, Default)]
 pub struct Record {
     pub residual: Vec<f64>,
@@ -25,25 +25,57 @@ pub struct Record {
     pub glab: Vec<[i64; NDOF]>,
     pub gder: Vec<[f64; NDOF]>,
     pub chi2: f64,
+}
+
+/// A vertex's record with its local derivatives by row (a vertex row touches the
+/// vertex's columns and its own track's, a few percent of the record's): row a has the
+/// columns `col[ptr[a]..ptr[a + 1]]` (ascending) with values `val[..]`.
+#[derive(Clone, Debug, Default)]
+pub struct Rows {
+    pub residual: Vec<f64>,
+    pub sigma: Vec<f64>,
+    pub ptr: Vec<usize>,
+    pub col: Vec<usize>,
+    pub val: Vec<f64>,
+    pub glab: Vec<[i64; NDOF]>,
+    pub gder: Vec<[f64; NDOF]>,
+    pub chi2: f64,
     /// largest |correction| of the local fit moved into the residuals
     pub local_correction: f64,
 }
 
-impl Record {
+impl Rows {
+    fn push_row(&mut self, entries: impl IntoIterator<Item = (usize, f64)>, res: f64, sig: f64, glab: [i64; NDOF], gder: [f64; NDOF]) {
+        for (c, v) in entries {
+            self.col.push(c);
+            self.val.push(v);
+        }
+        self.ptr.push(self.col.len());
+        self.residual.push(res);
+        self.sigma.push(sig);
+        self.glab.push(glab);
+        self.gder.push(gder);
+    }
+
+    fn row(&self, a: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        (self.ptr[a]..self.ptr[a + 1]).map(move |e| (self.col[e], self.val[e]))
+    }
+
     /// (reals, ints) of the measurements interleaved as in a record, zeros suppressed
-    /// after rounding to the record's precision (`TrackRecord.encoded`).
-    pub fn encoded(&self, double: bool) -> (Vec<f64>, Vec<i32>) {
+    /// after rounding to the record's precision (`TrackRecord.encoded`); `label[c]` is
+    /// column c's 1-based local label.
+    pub fn encoded(&self, double: bool, label: &[i32]) -> (Vec<f64>, Vec<i32>) {
         let round = |v: f64| if double { v } else { v as f32 as f64 };
-        let (m, nl) = self.local.shape();
-        let (mut reals, mut ints) = (Vec::with_capacity(m * 16), Vec::with_capacity(m * 16));
+        let m = self.residual.len();
+        let (mut reals, mut ints) = (Vec::with_capacity(self.col.len() + 4 * m), Vec::with_capacity(self.col.len() + 4 * m));
         for a in 0..m {
             reals.push(round(self.residual[a]));
             ints.push(0);
-            for c in 0..nl {
-                let v = round(self.local[(a, c)]);
+            for (c, v) in self.row(a) {
+                let v = round(v);
                 if v != 0.0 {
                     reals.push(v);
-                    ints.push(c as i32 + 1);
+                    ints.push(label[c]);
                 }
             }
             reals.push(round(self.sigma[a]));
@@ -160,7 +192,6 @@ pub fn track_linear(m: &TrackModel) -> (Record, Vec<DMatrix<f64>>) {
         glab: order.iter().map(|&i| glab[i]).collect(),
         gder: order.iter().map(|&i| gder[i]).collect(),
         chi2,
-        local_correction: 0.0,
     };
     (rec, jac)
 }
@@ -177,34 +208,30 @@ fn kink_factor(q: &DMatrix<f64>) -> DMatrix<f64> {
 
 /// The record of one accepted vertex (`vertex_record` in mille.py): per track its
 /// material kinks between the vertex and its reference site, then its own rows; then
-/// the beam spot (`bs`: centre and W with W^T W = cov^-1). None on a singular block.
-pub fn vertex_record(vm: &VertexModel, bs: Option<([f64; 2], [[f64; 2]; 2])>) -> Option<Record> {
+/// the beam spot (`bs`: centre and W with W^T W = cov^-1). Returns the rows and each
+/// column's local label (0: a column the mass constraint eliminated). None on a
+/// singular block.
+pub fn vertex_record(vm: &VertexModel, bs: Option<([f64; 2], [[f64; 2]; 2])>) -> Option<(Rows, Vec<i32>)> {
     let d = vm.d;
     let k = d - 2;
-    let nv = vm.vertex_tracks.len();
     let theta = &vm.theta;
-    struct Part {
-        rec: Record,
-        x: DMatrix<f64>,
-        ls: Vec<DMatrix<f64>>,
-        tz: DMatrix<f64>,
-        c0: usize,
-        nmat: usize,
-        nloc: usize,
-    }
-    let mut parts = Vec::with_capacity(nv);
+    let mut rows = Rows { ptr: vec![0], ..Default::default() };
     let mut ncol = 3;
-    let mut tcol: Vec<usize> = vec![0, 1, 2];
+    let mut tcol: Vec<usize> = vec![0, 1, 2]; // the record column of each theta component
+    let mut own = Vec::new(); // per track: its rows and its own columns (first, end)
     let mut kink_at = 0;
     for (i, &t) in vm.vertex_tracks.iter().enumerate() {
         let m = vm.tracks[t as usize].1.as_ref()?;
         let (rec, jac) = track_linear(m);
         let nloc = rec.local.ncols();
+        // x_r = Phi_r x_0 + J_r,z z: x_0 from the reference state and the track's own kinks
         let jr = &jac[vm.ref_site[i] as usize];
         let tx = jr.columns(0, d).into_owned().try_inverse()?;
         let tz = -(&tx * jr.columns(d, nloc - d));
         let ftot = mat(&vm.f_tot[i * d * d..(i + 1) * d * d], d, d).try_inverse()?;
-        let x = rec.local.columns(0, d) * &tx * ftot;
+        // the measurements' derivative w.r.t. p_i (the state at z0)
+        let a0 = rec.local.columns(0, d);
+        let x = &a0 * &tx * ftot;
         let mut ls = Vec::new();
         while kink_at < vm.kink_track.len() && vm.kink_track[kink_at] == i as i64 {
             let g = mat(&vm.kink_g[kink_at * d * d..(kink_at + 1) * d * d], d, d);
@@ -212,157 +239,205 @@ pub fn vertex_record(vm: &VertexModel, bs: Option<([f64; 2], [[f64; 2]; 2])>) ->
             ls.push(g * kink_factor(&q));
             kink_at += 1;
         }
-        let nmat = ls.iter().map(|l| l.ncols()).sum();
-        tcol.extend(ncol..ncol + k);
-        parts.push(Part { rec, x, ls, tz, c0: ncol, nmat, nloc });
-        ncol += k + nmat + nloc - d;
-    }
-    let bs_rows = if bs.is_some() { 2 } else { 0 };
-    let m: usize = parts.iter().map(|p| p.rec.residual.len() + p.nmat).sum::<usize>() + bs_rows;
-    let mut loc = DMatrix::<f64>::zeros(m, ncol);
-    let mut res = vec![0.0; m];
-    let mut sig = vec![1.0; m];
-    let mut glab = vec![[0i64; NDOF]; m];
-    let mut gder = vec![[0.0; NDOF]; m];
-    let mut row_start = Vec::with_capacity(nv + 1);
-    let mut row = 0;
-    for (i, p) in parts.iter().enumerate() {
-        row_start.push(row);
-        let mut cm = p.c0 + k;
-        for l in &p.ls {
-            for _ in 0..l.ncols() {
-                loc[(row, cm)] = 1.0;
-                row += 1;
-                cm += 1;
-            }
+        let nmat: usize = ls.iter().map(|l| l.ncols()).sum();
+        let c0 = ncol;
+        tcol.extend(c0..c0 + k);
+        let r0 = rows.residual.len();
+        // the material kinks' pseudo-measurements (z = 0 at the written point, sigma 1)
+        for c in 0..nmat {
+            rows.push_row([(c0 + k + c, 1.0)], 0.0, 1.0, [0; NDOF], [0.0; NDOF]);
         }
-        let nm = p.rec.residual.len();
-        let jv = mat(&vm.dp_dv[i * d * 3..(i + 1) * d * 3], d, 3);
-        let jq = mat(&vm.dp_dq[i * d * k..(i + 1) * d * k], d, k);
-        loc.view_mut((row, 0), (nm, 3)).copy_from(&(&p.x * jv));
-        loc.view_mut((row, p.c0), (nm, k)).copy_from(&(&p.x * jq));
-        let mut cm = p.c0 + k;
-        for l in &p.ls {
-            loc.view_mut((row, cm), (nm, l.ncols())).copy_from(&(-(&p.x * l)));
+        // p_i = h(v, q_i) linearised at the fitted vertex: the written point has p_i = p_i'
+        let jv = &x * mat(&vm.dp_dv[i * d * 3..(i + 1) * d * 3], d, 3);
+        let jq = &x * mat(&vm.dp_dq[i * d * k..(i + 1) * d * k], d, k);
+        let mut xl = DMatrix::<f64>::zeros(x.nrows(), nmat);
+        let mut cm = 0;
+        for l in &ls {
+            xl.columns_mut(cm, l.ncols()).copy_from(&(-(&x * l)));
             cm += l.ncols();
         }
-        let own = p.rec.local.columns(d, p.nloc - d) + p.rec.local.columns(0, d) * &p.tz;
-        loc.view_mut((row, cm), (nm, p.nloc - d)).copy_from(&own);
-        let dp: DVector<f64> = DVector::from_fn(d, |c, _| vm.p_new[i * d + c] - vm.ref_p[i * d + c]);
-        let xdp = &p.x * dp;
-        for a in 0..nm {
-            res[row + a] = p.rec.residual[a] - xdp[a];
-            sig[row + a] = p.rec.sigma[a];
-            glab[row + a] = p.rec.glab[a];
-            gder[row + a] = p.rec.gder[a];
+        let ownl = rec.local.columns(d, nloc - d) + &a0 * &tz;
+        let dp = DVector::from_fn(d, |c, _| vm.p_new[i * d + c] - vm.ref_p[i * d + c]);
+        let xdp = &x * dp;
+        for a in 0..rec.residual.len() {
+            let entries = (0..3)
+                .map(|c| (c, jv[(a, c)]))
+                .chain((0..k).map(|c| (c0 + c, jq[(a, c)])))
+                .chain((0..nmat).map(|c| (c0 + k + c, xl[(a, c)])))
+                .chain((0..nloc - d).map(|c| (c0 + k + nmat + c, ownl[(a, c)])))
+                .filter(|e| e.1 != 0.0);
+            rows.push_row(entries, rec.residual[a] - xdp[a], rec.sigma[a], rec.glab[a], rec.gder[a]);
         }
-        row += nm;
+        ncol += k + nmat + nloc - d;
+        let first = if vm.mass.is_some() { c0 + k } else { c0 }; // with a mass constraint the q_i are shared
+        own.push((r0, rows.residual.len(), first, ncol));
     }
-    row_start.push(row);
     if let Some((c, w)) = bs {
-        for a in 0..2 {
-            loc[(row + a, 0)] = w[a][0];
-            loc[(row + a, 1)] = w[a][1];
-            res[row + a] = w[a][0] * (c[0] - theta[0]) + w[a][1] * (c[1] - theta[1]);
+        // whitened beam-spot measurements of (v_x, v_y): W (b - v)
+        for wa in w {
+            let r = wa[0] * (c[0] - theta[0]) + wa[1] * (c[1] - theta[1]);
+            rows.push_row([(0, wa[0]), (1, wa[1])].into_iter().filter(|e| e.1 != 0.0), r, 1.0, [0; NDOF], [0.0; NDOF]);
         }
     }
-    // which columns are a track's own (-1: shared by all rows)
-    let mut owner = vec![-1i64; ncol];
-    for (i, p) in parts.iter().enumerate() {
-        let first = if vm.mass.is_some() { p.c0 + k } else { p.c0 };
-        for o in owner.iter_mut().take(p.c0 + k + p.nmat + p.nloc - d).skip(first) {
-            *o = i as i64;
-        }
-    }
-    let mut keep: Vec<usize> = (0..ncol).collect();
+    let mut label: Vec<i32> = (1..=ncol as i32).collect();
     if let Some((_, g)) = &vm.mass {
-        // the exact mass constraint linearised where it holds, g . dtheta = 0: the theta
-        // component best determined by it is eliminated from the local parameters
-        let nt = g.len();
-        let score = |j: usize| g[j].abs() * vm.theta_cov[j * nt + j].abs().sqrt();
-        let j = (0..nt).fold(0, |b, c| if score(c) > score(b) { c } else { b });
-        for (l, &tc) in tcol.iter().enumerate() {
-            if l != j {
-                let f = g[l] / g[j];
-                for r in 0..m {
-                    loc[(r, tc)] -= loc[(r, tcol[j])] * f;
-                }
-            }
-        }
-        keep.retain(|&c| c != tcol[j]);
+        eliminate_mass_column(&mut rows, g, &vm.theta_cov, &tcol, &mut label);
     }
-    let u = local_minimum(&loc, &res, &sig, &keep, &owner, &row_start)?;
-    let mut corr = 0.0f64;
-    for v in u.iter() {
-        corr = corr.max(v.abs());
+    let u = local_minimum(&rows, ncol, &own)?;
+    let mut chi2 = 0.0;
+    for a in 0..rows.residual.len() {
+        let fit: f64 = rows.row(a).map(|(c, v)| v * u[c]).sum();
+        rows.residual[a] -= fit;
+        chi2 += (rows.residual[a] / rows.sigma[a]).powi(2);
     }
-    let local = DMatrix::from_fn(m, keep.len(), |r, c| loc[(r, keep[c])]);
-    let fit = &local * &u;
-    for r in 0..m {
-        res[r] -= fit[r];
-    }
-    let chi2 = res.iter().zip(&sig).map(|(r, s)| (r / s) * (r / s)).sum();
-    Some(Record { residual: res, sigma: sig, local, glab, gder, chi2, local_correction: corr })
+    rows.chi2 = chi2;
+    rows.local_correction = u.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    Some((rows, label))
 }
 
-/// The minimum u of sum_r ((res_r - loc_r . u) / sig_r)^2 over the columns `keep`:
-/// each track's own columns (`owner`) appear only in its rows (`row_start`), so they
-/// are eliminated per track and the shared columns solved by their Schur complement.
-fn local_minimum(loc: &DMatrix<f64>, res: &[f64], sig: &[f64], keep: &[usize], owner: &[i64], row_start: &[usize]) -> Option<DVector<f64>> {
-    let shared: Vec<usize> = (0..keep.len()).filter(|&c| owner[keep[c]] < 0).collect();
-    let nb = shared.len();
-    let m = loc.nrows();
-    let w: Vec<f64> = sig.iter().map(|s| 1.0 / (s * s)).collect();
-    let mut s = DMatrix::<f64>::zeros(nb, nb);
-    let mut rb = DVector::<f64>::zeros(nb);
-    // rows outside the tracks (the beam spot) touch shared columns only
-    let tracks = row_start.len() - 1;
-    let mut blocks = Vec::with_capacity(tracks);
-    let add_shared = |s: &mut DMatrix<f64>, rb: &mut DVector<f64>, r: usize| {
-        for (a, &ca) in shared.iter().enumerate() {
-            let va = loc[(r, keep[ca])] * w[r];
-            if va == 0.0 {
-                continue;
+/// The exact mass constraint linearised at the fitted vertex, where it holds:
+/// g . dtheta = 0. The theta component best determined by it (largest |g_j| sigma_j) is
+/// eliminated, dtheta_j = -sum_{l != j} g_l dtheta_l / g_j: its column's entries move to
+/// the other theta columns, and the column loses its label.
+fn eliminate_mass_column(rows: &mut Rows, g: &[f64], cov: &[f64], tcol: &[usize], label: &mut [i32]) {
+    let nt = g.len();
+    let score = |j: usize| g[j].abs() * cov[j * nt + j].abs().sqrt();
+    let j = (0..nt).fold(0, |b, c| if score(c) > score(b) { c } else { b });
+    let cj = tcol[j];
+    let mut out = Rows { ptr: vec![0], ..Default::default() };
+    let mut dense = vec![0.0; label.len()];
+    for a in 0..rows.residual.len() {
+        let vj = rows.row(a).find(|e| e.0 == cj).map_or(0.0, |e| e.1);
+        let entries: Vec<(usize, f64)> = if vj == 0.0 {
+            rows.row(a).collect()
+        } else {
+            let mut touched: Vec<usize> = rows.row(a).map(|e| e.0).filter(|&c| c != cj).collect();
+            for (c, v) in rows.row(a) {
+                dense[c] = v;
             }
-            rb[a] += va * res[r];
-            for (b, &cb) in shared.iter().enumerate() {
-                s[(a, b)] += va * loc[(r, keep[cb])];
+            for (l, &tc) in tcol.iter().enumerate() {
+                if l != j && g[l] != 0.0 {
+                    if dense[tc] == 0.0 {
+                        touched.push(tc);
+                    }
+                    dense[tc] -= vj * g[l] / g[j];
+                }
+            }
+            touched.sort_unstable();
+            touched.dedup();
+            let e = touched.iter().map(|&c| (c, dense[c])).collect();
+            for (c, _) in rows.row(a) {
+                dense[c] = 0.0;
+            }
+            for &c in &touched {
+                dense[c] = 0.0;
+            }
+            e
+        };
+        out.push_row(entries, rows.residual[a], rows.sigma[a], rows.glab[a], rows.gder[a]);
+    }
+    *rows = out;
+    label[cj] = 0;
+    for l in label.iter_mut().skip(cj + 1) {
+        *l -= 1;
+    }
+}
+
+/// One track's block of the local normal equations: A (own x own), its right-hand
+/// side, and C (own x shared).
+struct Block {
+    c0: usize,
+    a: DMatrix<f64>,
+    r: DVector<f64>,
+    c: DMatrix<f64>,
+}
+
+/// Row a's terms into the shared part (s, rb) and, for a track's row, its block
+/// (`buf`: two scratch lists, the row's shared and own entries).
+#[allow(clippy::too_many_arguments)]
+fn add_row(rows: &Rows, a: usize, is_own: &[bool], shared_ix: &[usize], s: &mut DMatrix<f64>, rb: &mut DVector<f64>, blk: Option<&mut Block>, buf: &mut (Vec<(usize, f64)>, Vec<(usize, f64)>)) {
+    let w = 1.0 / (rows.sigma[a] * rows.sigma[a]);
+    let z = rows.residual[a];
+    let (b_e, o_e) = (&mut buf.0, &mut buf.1);
+    b_e.clear();
+    o_e.clear();
+    for (c, v) in rows.row(a) {
+        if is_own[c] {
+            o_e.push((c, v));
+        } else {
+            b_e.push((shared_ix[c], v));
+        }
+    }
+    for &(i, vi) in b_e.iter() {
+        rb[i] += w * vi * z;
+        for &(j, vj) in b_e.iter() {
+            s[(i, j)] += w * vi * vj;
+        }
+    }
+    if let Some(b) = blk {
+        for &(ci, vi) in o_e.iter() {
+            let i = ci - b.c0;
+            b.r[i] += w * vi * z;
+            for &(cj, vj) in o_e.iter() {
+                b.a[(i, cj - b.c0)] += w * vi * vj;
+            }
+            for &(j, vj) in b_e.iter() {
+                b.c[(i, j)] += w * vi * vj;
             }
         }
-    };
-    for t in 0..tracks {
-        let own: Vec<usize> = (0..keep.len()).filter(|&c| owner[keep[c]] == t as i64).collect();
-        let (r0, r1) = (row_start[t], row_start[t + 1]);
-        let lo = DMatrix::from_fn(r1 - r0, own.len(), |r, c| loc[(r0 + r, keep[own[c]])]);
-        let lb = DMatrix::from_fn(r1 - r0, nb, |r, c| loc[(r0 + r, keep[shared[c]])]);
-        let wr = DVector::from_fn(r1 - r0, |r, _| w[r0 + r]);
-        let rr = DVector::from_fn(r1 - r0, |r, _| res[r0 + r] * w[r0 + r]);
-        let low = DMatrix::from_fn(r1 - r0, own.len(), |r, c| lo[(r, c)] * wr[r]);
-        let a = low.transpose() * &lo;
-        let c = low.transpose() * &lb;
-        let ro = lo.transpose() * &rr;
-        let lbw = DMatrix::from_fn(r1 - r0, nb, |r, c| lb[(r, c)] * wr[r]);
-        s += lbw.transpose() * &lb;
-        rb += lb.transpose() * &rr;
-        let ch = a.cholesky()?;
-        let ainv_c = ch.solve(&c);
-        let ainv_r = ch.solve(&ro);
-        s -= c.transpose() * &ainv_c;
-        rb -= c.transpose() * &ainv_r;
-        blocks.push((own, ainv_c, ainv_r));
     }
-    for r in row_start[tracks]..m {
-        add_shared(&mut s, &mut rb, r);
+}
+
+/// The minimum u of sum_a ((res_a - row_a . u) / sig_a)^2 (u over all `ncol` columns, 0
+/// for an eliminated one): each track's own columns (`own`: its rows r0..r1, columns
+/// c0..c1) appear only in its rows, so they are eliminated per track, and the shared
+/// columns (the vertex's, and the q_i under a mass constraint) solved by their Schur
+/// complement.
+fn local_minimum(rows: &Rows, ncol: usize, own: &[(usize, usize, usize, usize)]) -> Option<DVector<f64>> {
+    let mut is_own = vec![false; ncol];
+    for &(_, _, c0, c1) in own {
+        is_own[c0..c1].iter_mut().for_each(|x| *x = true);
+    }
+    let mut seen = vec![false; ncol];
+    for &c in &rows.col {
+        seen[c] = true;
+    }
+    let shared: Vec<usize> = (0..ncol).filter(|&c| seen[c] && !is_own[c]).collect();
+    let mut shared_ix = vec![usize::MAX; ncol];
+    for (i, &c) in shared.iter().enumerate() {
+        shared_ix[c] = i;
+    }
+    let nb = shared.len();
+    let mut s = DMatrix::<f64>::zeros(nb, nb);
+    let mut rb = DVector::<f64>::zeros(nb);
+    let mut solved = Vec::with_capacity(own.len());
+    let mut buf = (Vec::new(), Vec::new());
+    let mut end = 0;
+    for &(r0, r1, c0, c1) in own {
+        let n = c1 - c0;
+        let mut b = Block { c0, a: DMatrix::zeros(n, n), r: DVector::zeros(n), c: DMatrix::zeros(n, nb) };
+        for a in r0..r1 {
+            add_row(rows, a, &is_own, &shared_ix, &mut s, &mut rb, Some(&mut b), &mut buf);
+        }
+        end = r1;
+        let ch = b.a.cholesky()?;
+        let (ainv_c, ainv_r) = (ch.solve(&b.c), ch.solve(&b.r));
+        s -= b.c.transpose() * &ainv_c;
+        rb -= b.c.transpose() * &ainv_r;
+        solved.push((c0, ainv_c, ainv_r));
+    }
+    for a in end..rows.residual.len() {
+        add_row(rows, a, &is_own, &shared_ix, &mut s, &mut rb, None, &mut buf);
     }
     let ub = if nb > 0 { s.lu().solve(&rb)? } else { DVector::zeros(0) };
-    let mut u = DVector::<f64>::zeros(keep.len());
-    for (a, &c) in shared.iter().enumerate() {
-        u[c] = ub[a];
+    let mut u = DVector::<f64>::zeros(ncol);
+    for (i, &c) in shared.iter().enumerate() {
+        u[c] = ub[i];
     }
-    for (own, ainv_c, ainv_r) in blocks {
+    for (c0, ainv_c, ainv_r) in solved {
         let uo = ainv_r - ainv_c * &ub;
-        for (a, &c) in own.iter().enumerate() {
-            u[c] = uo[a];
+        for (i, v) in uo.iter().enumerate() {
+            u[c0 + i] = *v;
         }
     }
     Some(u)

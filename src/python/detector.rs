@@ -291,7 +291,7 @@ impl PyDetector {
             let vm = by_state_dim!(det, vertex_model_of(det, tr, 0, tr.len(), &cfg, vo, spec, max_chi2_ndf))?;
             let usable = vm.outcome.0 == VertexOutcome::Used && !vm.theta.is_empty()
                 && vm.vertex_tracks.iter().all(|&t| vm.tracks[t as usize].0 .0 == TrackOutcome::Ok);
-            let rec = if usable { crate::mille::vertex_record(&vm, bs).map(|r| (r.encoded(double), r.chi2, r.local_correction)) } else { None };
+            let rec = if usable { crate::mille::vertex_record(&vm, bs).map(|(r, label)| (r.encoded(double, &label), r.chi2, r.local_correction)) } else { None };
             Ok((vm, rec))
         })?
         .map_err(PyRuntimeError::new_err)?;

@@ -44,11 +44,26 @@ pub(crate) fn run<T: Send>(py: Python<'_>, threads: usize, f: impl FnOnce() -> T
         return Err(PyValueError::new_err(format!("threads: {threads} is more than {cap} (0 uses every core)")));
     }
     let out = py.detach(|| {
+        let guarded = |pool: &rayon::ThreadPool| {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pool.install(f))).map_err(|p| {
+                let msg = p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default();
+                format!("internal error in kfalign's core (please report): {msg}")
+            })
+        };
+        if threads == 1 {
+            // the per-track and per-vertex entries (Millepede records, models) are called
+            // once per group: a one-thread pool per calling thread, kept, not one per call
+            thread_local! {
+                static ONE: Result<rayon::ThreadPool, String> =
+                    rayon::ThreadPoolBuilder::new().num_threads(1).build().map_err(|e| e.to_string());
+            }
+            return ONE.with(|p| match p {
+                Ok(pool) => guarded(pool),
+                Err(e) => Err(e.clone()),
+            });
+        }
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pool.install(f))).map_err(|p| {
-            let msg = p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_default();
-            format!("internal error in kfalign's core (please report): {msg}")
-        })
+        guarded(&pool)
     });
     out.map_err(PyRuntimeError::new_err)
 }
