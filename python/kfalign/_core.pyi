@@ -1,7 +1,7 @@
 """Type stubs of kfalign's Rust extension (src/python.rs). Arrays are numpy arrays:
 float64 unless named otherwise; N hits, T tracks, P planes, A alignables, D the
 state dimension (4 without a field, 5 with q/p)."""
-from typing import Optional, Sequence, Tuple
+from typing import Any, Callable, Optional, Sequence, Tuple
 
 import numpy as np
 import numpy.typing as npt
@@ -78,6 +78,13 @@ def sparse_ldlt_factor_values(n: int, indptr: I64, indices: I64, n_last: int = 0
                               amd_dense: Optional[float] = None) -> Tuple[int, float]:
     """(values of the LDL^T factor, flops of the factorisation) from the ordering and the
     symbolic analysis alone."""
+
+def parse_plain_yaml(text: str, resolve: Callable[[str], Any], not_plain: Callable[[str], BaseException]) -> Any:
+    """A plain YAML document as Python values (yaml-rust2's events; kfalign.io._rust_yaml):
+    ``resolve(s)`` gives a plain scalar's value, once per distinct ``s``. Raises
+    ``not_plain(reason)`` where the full loader must read it (anchors, aliases, tags, merge,
+    duplicate, empty or complex keys, several documents, parse errors) and ValueError where
+    yaml-rust2 and libyaml might read the text differently (tabs, CR, indicator characters, ...)."""
 
 class SparseLdlt:
     """Sparse LDL^T of a symmetric (indefinite) matrix given in full as CSC."""

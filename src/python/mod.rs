@@ -23,6 +23,7 @@ use crate::scatterers::Gradient;
 mod classes;
 mod detector;
 mod sparse;
+mod yaml;
 
 use classes::{PyAlignSpec, PyFitConfig, PyTrackBatch, PyVertexOptions};
 use sparse::{sparse_ldlt_factor_values, PySparseLdlt};
@@ -74,6 +75,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyFitConfig>()?;
     m.add_class::<PySparseLdlt>()?;
     m.add_function(wrap_pyfunction!(sparse_ldlt_factor_values, m)?)?;
+    m.add_function(wrap_pyfunction!(yaml::parse_plain_yaml, m)?)?;
     // the one source of the names and of the number of dofs
     m.add("STATUS_NAMES", TrackOutcome::NAMES.to_vec())?;
     m.add("TRACK_OUTCOMES", TrackOutcome::NAMES.to_vec())?;
