@@ -14,6 +14,7 @@ with ``repr`` precision) and replace the target atomically.
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 import json
 import math
@@ -28,6 +29,7 @@ import numpy as np
 import yaml
 from pydantic import ValidationError
 
+from . import _core
 from . import schema_files as _schema
 from .errors import InputError
 from .geometry import (
@@ -484,9 +486,37 @@ def _fast_yaml(text: str):
     return root
 
 
+_rust_parse_plain_yaml = getattr(_core, "parse_plain_yaml", None)  # absent from an older extension
+
+
+def _rust_yaml(text: str):
+    """The plain document from the extension's YAML reader (yaml-rust2's events, built into Python
+    values in Rust: a 10^5-module geometry in about 4 s, two thirds of it yaml-rust2's own
+    parse, where _fast_yaml takes 13-30 s). Plain scalars are resolved here, by _plain_scalar,
+    once per distinct text, so the values are the full loader's. Raises _NotPlain where the full loader must read the text
+    (tags, anchors, merge, duplicate or complex keys, several documents, parse errors), and
+    ValueError where the text has what yaml-rust2 (YAML 1.2) and libyaml (YAML 1.1) might read
+    differently (tabs, CR, indicator characters such as & * ! ? %, ...: see src/python/yaml.rs),
+    for _fast_yaml to read. A fuzz test compares it with the full loader."""
+    if _rust_parse_plain_yaml is None:
+        raise ValueError("the extension has no YAML reader")
+    return _rust_parse_plain_yaml(text, functools.partial(_plain_scalar, _Loader("")), _NotPlain)
+
+
+def _plain_yaml(text: str):
+    """The plain document: the extension's reader, else libyaml's events (_fast_yaml); _NotPlain
+    (or a parse error) where the full loader must read it."""
+    try:
+        return _rust_yaml(text)
+    except _NotPlain:
+        raise
+    except Exception:  # text the Rust reader leaves to libyaml's events (or no Rust reader)
+        return _fast_yaml(text)
+
+
 def _parse_yaml(src: str, text: str):
     try:
-        return _fast_yaml(text)
+        return _plain_yaml(text)
     except (_NotPlain, yaml.YAMLError, TypeError, ValueError, RecursionError):
         pass  # the full loader: the same value, or the error with its position
     try:
