@@ -445,9 +445,9 @@ def _fast_yaml(text: str):
                         val = memo[value]
                     except KeyError:
                         val = memo[value] = _plain_scalar(resolver, value)
-                elif tag is None or tag == "!":
+                elif tag is None:
                     val = value
-                else:
+                else:  # "!" too: the full loader resolves `! 1` (even `! "1"`) to 1
                     raise _NotPlain("tag or anchor")
             elif t is MapStart or t is SeqStart:
                 if ev.anchor is not None or ev.tag is not None:
