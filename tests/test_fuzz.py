@@ -126,6 +126,83 @@ def test_fuzz_fast_yaml_is_the_full_loader(text):
     assert repr(fast) == repr(yaml.load(text, Loader=kio._Loader))
 
 
+# YAML's syntax in pieces: the places where yaml-rust2 (YAML 1.2, the extension's reader) and
+# libyaml (YAML 1.1, the full loader) might read the same text differently
+_YAML_PIECES = [
+    "a", "b", "c d", "1", "-1", "1e3", "0x1f", "0o17", "1_000", "~", "null", "true", "yes", "=", "é", "x:y", "-x",
+    ".inf", ".nan", "2001-12-14", " ", "  ", "\n", "\n", "\n  ", "\n    ", "\n- ", "- ", "-", ": ", ":", ",", ", ",
+    "[", "]", "{", "}", "[]", "{}", "#", " #c", "'", '"', "'q'", '"q"', "'it''s'", '"\\n"', '"\\x41"', '"\\u00e9"',
+    '"\\\n"', '"a\nb"', "'a\n\n b'", "|", ">", "|-", ">+", "|2", "| ", "> \n", "---", "...", "--- ", "\\", "''",
+    '""', "a:", "a: b", "k: v\n", "- a\n", "  - b\n", "\n\n", " \n", "0", "00", "+1", "1.5", "_", "<<", "a b: c",
+    "-- ", "- - ", "[a, b]", "{a: b}", "{a}", "[a: b]", ":x", "#x\n", "a#b", "a #b", "]: ", "}: ", "\n---\n",
+    "--- a", "a: 'x\n  y'", '"a\\\n  b"', " - ", "\n -", "\n  a: b", "\n  - c", "a:\n", "- {", "- [",
+    "\u00e9: x", "'': a", '"": b', "\u4e2d", "\U0001f600", "\n   ", " \n  ", "a:b", "[a:b]", "{a:b}", '{"a":b}',
+    "x\n  y", "-\n", "- -", "\u00a0", "  # c\n", "\t", "\r\n", "\ufeff", "&x ", "*x", "!!str ", "! ", "? ",
+    "%YAML 1.1\n", "@", "`", "\x85", "\u2028",
+]
+_yaml_pieces = st.lists(st.sampled_from(_YAML_PIECES), min_size=1, max_size=40).map("".join)
+
+# hand-written: what a geometry or a config may hold, and what the fast readers must leave alone
+_YAML_CASES = [
+    "modules:\n  - id: 0\n    position: [0.0, 0.0, 1.5e-3]\n    measurement: pixel\n  - {id: 1, position: [0, 0, 1]}\n",
+    "a: [1, [2, []], {}]\nb: {c: {d: {}}, e: []}\n", "a:\n- 1\n- - 2\n  - 3\n- {x: y}\n",
+    "text: |\n  line one\n  line two\n", "text: >\n  folded\n  lines\n\n  para\n", "t: |-\n  x\n", "t: >+\n  x\n\n",
+    "a: 1 # comment\n# whole line\nb: 2\n", "a:\nb: ~\nc: null\nd: ''\n", "e: {}\nf: []\ng: {h: {}}\n",
+    "name: \u00e9t\u00e9 \u4e2d \U0001f600\n'\u00e9': \"\\u00e9\\x41\"\n", "1: a\n2.5: b\n-3: c\nfalse: d\n~: e\n", "1: a\ntrue: b\n",
+    "? a\n: b\n", "? [a, b]\n: c\n", "[a, b]: c\n", "a:\tb\n", "a: 1\r\nb: 2\r\n", "\ufeffa: 1\n", "42\n", "'x'\n",
+    "", "# only a comment\n", "---\n", "--- 1\n", "---\na: 1\n...\n", "a: 1\n---\nb: 2\n", "...\n", "a: 1\na: 2\n",
+    "a: 1\n1: b\n1.0: c\n", "a: &x 1\nb: *x\n", "base: &b {x: 1}\nc:\n  <<: *b\n", "<<: {a: 1}\n",
+    "a: !!str 1\n", "a: ! 1\n", "a: !foo 1\n", "%YAML 1.1\n---\na: 1\n", ": a\n", "{: a}\n", "a: b: c\n",
+    "a: 'multi\n  line'\nb: \"x\\\n  y\"\nc: plain\n  continued\n", "a: 0x1f\nb: 0o17\nc: -2_000\nd: .inf\ne: yes\n",
+    "a: 2001-12-14\n", "a: 1e-3\nb: 1E3\nc: 1.0e+3\nd: .5\ne: 5.\n", "- " * 50 + "x\n", "[" * 300 + "]" * 300,
+    "k: " + "x" * 300 + "\n", "x" * 300 + ": 1\n", '"' + "y" * 1100 + '": 1\n', "a: b #c\n  #d\n",
+]
+
+
+def _rust_yaml_or_defer(text):
+    """The extension's YAML reader (io._rust_yaml) either leaves the text to the other readers or
+    gives what the full loader gives."""
+    import yaml
+
+    from kfalign import io as kio
+
+    if kio._rust_parse_plain_yaml is None:
+        pytest.skip("the extension has no YAML reader")
+    try:
+        fast = kio._rust_yaml(text)
+    except (kio._NotPlain, ValueError):
+        return  # read by _fast_yaml or the full loader instead
+    assert repr(fast) == repr(yaml.load(text, Loader=kio._Loader))
+
+
+@pytest.mark.parametrize("text", _YAML_CASES)
+def test_rust_yaml_cases_are_the_full_loader(text):
+    _rust_yaml_or_defer(text)
+
+
+@settings(max_examples=max(300, _N), **_COMMON)
+@given(text=st.one_of(_yaml_pieces, st.text(max_size=200), st.builds(_dump, _json, st.booleans()),
+                      st.sampled_from(_YAML_CASES)))
+def test_fuzz_rust_yaml_is_the_full_loader(text):
+    """The extension's reading of plain YAML gives what the full loader gives (or defers)."""
+    _rust_yaml_or_defer(text)
+
+
+@FAST
+@given(text=st.one_of(_yaml_pieces, st.sampled_from(_YAML_CASES)))
+def test_fuzz_fast_yaml_pieces_are_the_full_loader(text):
+    """The same pieces through _fast_yaml, the reader behind the extension's."""
+    import yaml
+
+    from kfalign import io as kio
+
+    try:
+        fast = kio._fast_yaml(text)
+    except (kio._NotPlain, yaml.YAMLError, TypeError, ValueError, RecursionError):
+        return
+    assert repr(fast) == repr(yaml.load(text, Loader=kio._Loader))
+
+
 @FAST
 @given(text=st.one_of(st.text(max_size=200), st.binary(max_size=200).map(lambda b: b.decode("latin-1"))))
 def test_fuzz_config_yaml_text(tmp_path_factory, text):

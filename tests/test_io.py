@@ -409,6 +409,52 @@ def test_geometry_parse_errors(tmp_path, name, text, expected):
     assert str(e.value).startswith(f"{p}: ") and expected in str(e.value), str(e.value)
 
 
+def test_geometry_yaml_rust_reader_is_the_full_loader(tmp_path):
+    """A large geometry read by the extension's YAML reader (io._rust_yaml) is the full loader's
+    document, and read_geometry gives the same geometry as from JSON."""
+    from kfalign import io as kio
+    from kfalign import simulate as S
+
+    g = S.telescope(n_planes=2000, spacing=1.0)
+    py, pj = tmp_path / "g.yaml", tmp_path / "g.json"
+    write_geometry(g, py)
+    write_geometry(g, pj)
+    text = py.read_text()
+    doc = kio._rust_yaml(text)  # raises where it would leave the text to the slower readers
+    assert repr(doc) == repr(yaml.load(text, Loader=kio._Loader))
+    assert len(doc["modules"]) == 2000
+    assert geometry_to_dict(read_geometry(py)) == geometry_to_dict(read_geometry(pj))
+
+
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("a: &x 1\nb: *x\nmodules: []\n", None),  # anchors: the full loader's value
+        ("base: &b {x: 1}\nc:\n  <<: *b\nmodules: []\n", None),  # merge key
+        ("modules: []\nname: a\nmodules: []\n", "malformed YAML at line 3, column 1: while constructing a mapping; found duplicate key 'modules'"),
+        ("modules: []\n1: a\n1.0: b\n", "malformed YAML at line 3, column 1: while constructing a mapping; found duplicate key 1.0"),
+        ("modules: []\n: a\n", "malformed YAML at line 2, column 1"),  # an empty key: yaml-rust2 takes it, libyaml not
+        ("modules: [\n", "malformed YAML at line 2"),
+        ("modules: []\n---\nname: x\n", "malformed YAML at line 2, column 1"),  # two documents
+    ],
+)
+def test_geometry_yaml_rust_reader_defers(tmp_path, text, expected):
+    """What the extension's YAML reader does not take plain goes to the full loader: its value, or
+    its error with line and column."""
+    from kfalign import io as kio
+
+    with pytest.raises((kio._NotPlain, ValueError)):
+        kio._rust_yaml(text)
+    p = tmp_path / "g.yaml"
+    p.write_text(text)
+    if expected is None:
+        assert kio._parse_yaml(str(p), text) == yaml.load(text, Loader=kio._Loader)
+        return
+    with pytest.raises(InputError) as e:
+        read_geometry(p)
+    assert expected in str(e.value), str(e.value)
+
+
 def test_geometry_json_nan_token(tmp_path):
     doc = json.dumps(full_geometry_doc()).replace("0.0032", "NaN")
     p = tmp_path / "g.json"
