@@ -1,7 +1,7 @@
 //! `parse_plain_yaml`: a plain YAML document (no anchors, aliases, tags, merge keys, duplicate
 //! or complex keys, one document) built into Python dicts, lists and scalars directly from
-//! yaml-rust2's events: a 10^5-module geometry in about a second, where the event loop in
-//! Python (kfalign.io._fast_yaml) takes half a minute (issue 13).
+//! yaml-rust2's events: a 10^5-module geometry in about 4 s (2.6 s of it yaml-rust2's parse),
+//! where the event loop in Python (kfalign.io._fast_yaml) takes 13-30 s (issue 13).
 //!
 //! The values must be exactly what kfalign.io's full loader (PyYAML over libyaml, YAML 1.1)
 //! gives, so:
