@@ -9,6 +9,7 @@
 use nalgebra::{DMatrix, DVector, SymmetricEigen};
 
 use crate::alignment::derivative::NDOF;
+use crate::alignment::TrackOutcome;
 use crate::batch::{TrackModel, VertexModel};
 
 /// An eigenvalue of Q below this fraction of its largest is not a kink direction
@@ -97,22 +98,29 @@ fn mat(v: &[f64], r: usize, c: usize) -> DMatrix<f64> {
 }
 
 /// The kink directions of a process noise Q: (unit eigenvectors, sqrt of the
-/// eigenvalues), in ascending eigenvalue order, those above the tolerance.
-fn kink_directions(q: &DMatrix<f64>) -> Vec<(DVector<f64>, f64)> {
-    let e = SymmetricEigen::new((q + q.transpose()) * 0.5);
+/// eigenvalues), in ascending eigenvalue order, those above the tolerance. None for a Q
+/// that is not finite or whose eigen-decomposition does not converge (bounded: a NaN
+/// must not spin the QR iteration).
+fn kink_directions(q: &DMatrix<f64>) -> Option<Vec<(DVector<f64>, f64)>> {
+    if !q.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let e = SymmetricEigen::try_new((q + q.transpose()) * 0.5, f64::EPSILON, 1000)?;
     let mut order: Vec<usize> = (0..e.eigenvalues.len()).collect();
     order.sort_by(|&a, &b| e.eigenvalues[a].total_cmp(&e.eigenvalues[b]));
     let lmax = e.eigenvalues.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-    order
-        .into_iter()
-        .filter(|&i| lmax > 0.0 && e.eigenvalues[i] > KINK_EIGEN_RTOL * lmax)
-        .map(|i| (e.eigenvectors.column(i).into_owned(), e.eigenvalues[i].sqrt()))
-        .collect()
+    Some(
+        order
+            .into_iter()
+            .filter(|&i| lmax > 0.0 && e.eigenvalues[i] > KINK_EIGEN_RTOL * lmax)
+            .map(|i| (e.eigenvectors.column(i).into_owned(), e.eigenvalues[i].sqrt()))
+            .collect(),
+    )
 }
 
 /// The record of one fitted track and J_s = dx_s / d(local parameters) per site (the
-/// columns: x_0, then the kinks in transport order).
-pub fn track_linear(m: &TrackModel) -> (Record, Vec<DMatrix<f64>>) {
+/// columns: x_0, then the kinks in transport order). None on a non-finite Q.
+pub fn track_linear(m: &TrackModel) -> Option<(Record, Vec<DMatrix<f64>>)> {
     let d = m.d;
     let n = m.site_z.len();
     let x: Vec<DVector<f64>> = (0..n).map(|s| DVector::from_column_slice(&m.states[s * d..(s + 1) * d])).collect();
@@ -121,7 +129,7 @@ pub fn track_linear(m: &TrackModel) -> (Record, Vec<DMatrix<f64>>) {
         let f = mat(&m.f[s * d * d..(s + 1) * d * d], d, d);
         let q = mat(&m.q[s * d * d..(s + 1) * d * d], d, d);
         let w = &x[s + 1] - &f * &x[s] - DVector::from_column_slice(&m.b[s * d..(s + 1) * d]);
-        for (u, sq) in kink_directions(&q) {
+        for (u, sq) in kink_directions(&q)? {
             let z = u.dot(&w) / sq;
             kinks.push((s, u, sq, z));
         }
@@ -193,24 +201,24 @@ pub fn track_linear(m: &TrackModel) -> (Record, Vec<DMatrix<f64>>) {
         gder: order.iter().map(|&i| gder[i]).collect(),
         chi2,
     };
-    (rec, jac)
+    Some((rec, jac))
 }
 
 /// L with L L^T = Q over Q's kink directions (D x n).
-fn kink_factor(q: &DMatrix<f64>) -> DMatrix<f64> {
-    let dirs = kink_directions(q);
+fn kink_factor(q: &DMatrix<f64>) -> Option<DMatrix<f64>> {
+    let dirs = kink_directions(q)?;
     let mut l = DMatrix::<f64>::zeros(q.nrows(), dirs.len());
     for (c, (u, sq)) in dirs.iter().enumerate() {
         l.column_mut(c).copy_from(&(u * *sq));
     }
-    l
+    Some(l)
 }
 
 /// The record of one accepted vertex (`vertex_record` in mille.py): per track its
 /// material kinks between the vertex and its reference site, then its own rows; then
 /// the beam spot (`bs`: centre and W with W^T W = cov^-1). Returns the rows and each
-/// column's local label (0: a column the mass constraint eliminated). None on a
-/// singular block.
+/// column's local label (0: a column the mass constraint eliminated). None when a
+/// track has no derivatives, or on a singular block.
 pub fn vertex_record(vm: &VertexModel, bs: Option<([f64; 2], [[f64; 2]; 2])>) -> Option<(Rows, Vec<i32>)> {
     let d = vm.d;
     let k = d - 2;
@@ -221,8 +229,11 @@ pub fn vertex_record(vm: &VertexModel, bs: Option<([f64; 2], [[f64; 2]; 2])>) ->
     let mut own = Vec::new(); // per track: its rows and its own columns (first, end)
     let mut kink_at = 0;
     for (i, &t) in vm.vertex_tracks.iter().enumerate() {
-        let m = vm.tracks[t as usize].1.as_ref()?;
-        let (rec, jac) = track_linear(m);
+        let (info, m) = &vm.tracks[t as usize];
+        if info.0 != TrackOutcome::Ok {
+            return None; // no derivatives: its model is partial
+        }
+        let (rec, jac) = track_linear(m.as_ref()?)?;
         let nloc = rec.local.ncols();
         // x_r = Phi_r x_0 + J_r,z z: x_0 from the reference state and the track's own kinks
         let jr = &jac[vm.ref_site[i] as usize];
@@ -236,7 +247,7 @@ pub fn vertex_record(vm: &VertexModel, bs: Option<([f64; 2], [[f64; 2]; 2])>) ->
         while kink_at < vm.kink_track.len() && vm.kink_track[kink_at] == i as i64 {
             let g = mat(&vm.kink_g[kink_at * d * d..(kink_at + 1) * d * d], d, d);
             let q = mat(&vm.kink_q[kink_at * d * d..(kink_at + 1) * d * d], d, d);
-            ls.push(g * kink_factor(&q));
+            ls.push(g * kink_factor(&q)?);
             kink_at += 1;
         }
         let nmat: usize = ls.iter().map(|l| l.ncols()).sum();

@@ -289,8 +289,7 @@ impl PyDetector {
         let bs = beamspot.map(|b| ([b[0], b[1]], [[b[2], b[3]], [b[4], b[5]]]));
         let (vm, rec) = run(py, 1, || -> Result<_, String> {
             let vm = by_state_dim!(det, vertex_model_of(det, tr, 0, tr.len(), &cfg, vo, spec, max_chi2_ndf))?;
-            let usable = vm.outcome.0 == VertexOutcome::Used && !vm.theta.is_empty()
-                && vm.vertex_tracks.iter().all(|&t| vm.tracks[t as usize].0 .0 == TrackOutcome::Ok);
+            let usable = vm.outcome.0 == VertexOutcome::Used && !vm.theta.is_empty();
             let rec = if usable { crate::mille::vertex_record(&vm, bs).map(|(r, label)| (r.encoded(double, &label), r.chi2, r.local_correction)) } else { None };
             Ok((vm, rec))
         })?
