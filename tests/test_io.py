@@ -821,3 +821,18 @@ def test_write_constants_validates_and_is_atomic(tmp_path):
     assert os.listdir(tmp_path) == ["c.json"]
     with pytest.raises(InputError, match="cannot write"):
         write_constants(tmp_path / "no" / "such" / "dir.json", al)
+
+
+@pytest.mark.parametrize("suffix,text", [
+    (".yaml", "name: x\nmodules: " + "9" * 5000 + "\n"),
+    (".json", '{"name": "x", "modules": ' + "9" * 5000 + "}"),
+    (".yaml", "a: " + "[" * 3000 + "]" * 3000 + "\n"),
+    (".json", '{"a": ' + "[" * 3000 + "]" * 3000 + "}"),
+])
+def test_unreadable_values_are_input_errors(tmp_path, suffix, text):
+    """An integer beyond Python's 4300-digit conversion limit, or nesting beyond the
+    recursion limit, is an InputError naming the file, not a bare ValueError."""
+    p = tmp_path / f"g{suffix}"
+    p.write_text(text)
+    with pytest.raises(InputError, match=str(p.name)):
+        read_geometry(p)

@@ -370,6 +370,8 @@ def _parse_json(src: str, text: str):
         raise InputError(f"{src}: malformed JSON: duplicate key {e.args[0]!r}") from None
     except json.JSONDecodeError as e:
         raise InputError(f"{src}: malformed JSON at line {e.lineno}, column {e.colno}: {e.msg}") from None
+    except (ValueError, RecursionError) as e:  # an integer of more than 4300 digits, deep nesting
+        raise InputError(f"{src}: unreadable JSON: {e}") from None
 
 
 class _NotPlain(Exception):
@@ -528,6 +530,8 @@ def _parse_yaml(src: str, text: str):
         raise InputError(f"{src}: malformed YAML{where}: {what}") from None
     except yaml.YAMLError as e:
         raise InputError(f"{src}: malformed YAML: {e}") from None
+    except (ValueError, RecursionError) as e:  # an integer of more than 4300 digits, deep nesting
+        raise InputError(f"{src}: unreadable YAML: {e}") from None
 
 
 def _load_document(path):

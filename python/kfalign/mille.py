@@ -116,8 +116,10 @@ API: ``MilleWriter`` (mille/special/end/kill, like Mille), ``read_mille``
 ``write_steering``, ``read_pede_result``, ``pede_deltas``, and for the CLI
 ``add_arguments`` / ``run``. Cost: about 0.4 ms per track (one core; the fits in
 Rust, the records in numpy); a VELO track of 40 sites has about 80 local parameters.
-A vertex record is dearer: 12-25 ms for a VELO vertex of 10-20 tracks (about 290 local
-parameters; one core), 45-90 times kfalign's own accumulation of the vertex
+``write_mille`` builds the records of accepted vertices in Rust (``Detector.vertex_record``,
+the same construction as ``vertex_record`` here, which stays the reference): about 2 ms
+for a VELO vertex of 10-20 tracks (about 290 local parameters; one core), where this
+module's ``vertex_record`` takes 14 ms and kfalign's own accumulation of the vertex 0.3 ms
 (benchmarks/bench_mille.py).
 """
 from __future__ import annotations
