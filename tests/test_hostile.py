@@ -413,3 +413,32 @@ def test_config_built_in_python_is_checked_like_a_file(small):
         align(geo, hits, dofs=["Tx"], iterations="2")
     # numpy integers are integers
     AlignConfig(min_hits=np.int64(5), max_iterations=np.int32(2)).check()
+
+
+def _fit_in_child(args, q):
+    det, batch = args
+    q.put(int(det.fit(batch, threads=1)["status"][0]))
+
+
+def test_one_thread_core_calls_work_after_a_fork():
+    """The one-thread entries keep a pool per thread; a fork copies it without its worker
+    thread, so the child must build its own (a call there must not hang)."""
+    import multiprocessing as mp
+    from kfalign.fit import build_detector, track_batch
+
+    geo = S.telescope(n_planes=6)
+    hits, _ = S.simulate_tracks(geo, 5, seed=1)
+    prep = prepare(geo, hits, FitOptions())
+    det = build_detector(geo)
+    batch = track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+    want = int(det.fit(batch, threads=1)["status"][0])  # the parent's pool exists now
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    child = ctx.Process(target=_fit_in_child, args=((det, batch), q))
+    child.start()
+    child.join(60)
+    hung = child.is_alive()
+    if hung:
+        child.kill()
+    assert not hung, "a one-thread core call hung in a forked child"
+    assert q.get(timeout=5) == want

@@ -53,15 +53,26 @@ pub(crate) fn run<T: Send>(py: Python<'_>, threads: usize, f: impl FnOnce() -> T
         };
         if threads == 1 {
             // the per-track and per-vertex entries (Millepede records, models) are called
-            // once per group: a one-thread pool per calling thread, kept, not one per call
+            // once per group: a one-thread pool per calling thread, kept, not one per call.
+            // Kept per process too: a fork (multiprocessing) copies the pool but not its
+            // worker thread, so a child builds its own.
             thread_local! {
-                static ONE: Result<rayon::ThreadPool, String> =
-                    rayon::ThreadPoolBuilder::new().num_threads(1).build().map_err(|e| e.to_string());
+                static ONE: std::cell::RefCell<Option<(u32, std::sync::Arc<rayon::ThreadPool>)>> = const { std::cell::RefCell::new(None) };
             }
-            return ONE.with(|p| match p {
-                Ok(pool) => guarded(pool),
-                Err(e) => Err(e.clone()),
-            });
+            let pool = ONE.with(|cell| -> Result<std::sync::Arc<rayon::ThreadPool>, String> {
+                let mut c = cell.borrow_mut();
+                match &*c {
+                    Some((pid, pool)) if *pid == std::process::id() => Ok(pool.clone()),
+                    _ => {
+                        // a stale pool (a fork's copy) is not dropped: its thread is not here
+                        std::mem::forget(c.take());
+                        let pool = std::sync::Arc::new(rayon::ThreadPoolBuilder::new().num_threads(1).build().map_err(|e| e.to_string())?);
+                        *c = Some((std::process::id(), pool.clone()));
+                        Ok(pool)
+                    }
+                }
+            })?;
+            return guarded(&pool);
         }
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().map_err(|e| e.to_string())?;
         guarded(&pool)
