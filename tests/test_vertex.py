@@ -323,14 +323,7 @@ def _constrained_vertex_fit(p, C, z0, masses=None, mother=None, beamspot=None):
         return out, jac
 
     def mass2(th):
-        E, P = 0.0, np.zeros(3)
-        for i in range(n):
-            tx, ty, qop = th[3 + k * i: 3 + k * (i + 1)]
-            d = np.array([tx, ty, 1.0]) / np.sqrt(1 + tx**2 + ty**2)
-            pm = 1 / abs(qop)
-            E += np.sqrt(pm**2 + masses[i] ** 2)
-            P += pm * d
-        return E**2 - P @ P
+        return _mass2(th[3:].reshape(n, k), masses)
 
     for _ in range(50):
         hs, Js = model(th)

@@ -328,14 +328,20 @@ fn dense_normal<const D: usize>(theta: &DVector<f64>, refs: &[TrackRef<D>], g: &
 /// alignment and the Millepede records use).
 fn constrained_cov(nm: &DMatrix<f64>, grad: &DVector<f64>) -> Option<DMatrix<f64>> {
     let m = nm.nrows();
+    let inv = bordered(nm, grad).lu().try_inverse()?;
+    Some(inv.view((0, 0), (m, m)).into_owned())
+}
+
+/// [[w, g], [g^T, 0]]: the normal equations bordered by the constraint's gradient.
+fn bordered(w: &DMatrix<f64>, grad: &DVector<f64>) -> DMatrix<f64> {
+    let m = w.nrows();
     let mut big = DMatrix::<f64>::zeros(m + 1, m + 1);
-    big.view_mut((0, 0), (m, m)).copy_from(nm);
+    big.view_mut((0, 0), (m, m)).copy_from(w);
     for c in 0..m {
         big[(c, m)] = grad[c];
         big[(m, c)] = grad[c];
     }
-    let inv = big.lu().try_inverse()?;
-    Some(inv.view((0, 0), (m, m)).into_owned())
+    big
 }
 
 /// The Hessian of m^2(theta) by central differences of its analytic gradient. It only
@@ -370,6 +376,11 @@ fn qop_limit(theta: &DVector<f64>, step: &DVector<f64>) -> f64 {
     t
 }
 
+/// Whether m^2 meets M^2 (m^2 = E^2 - |P|^2 cancels: its rounding is a few 1e-16 E^2).
+fn on_mass(m2: f64, mh: &MassHypothesis) -> bool {
+    (m2 - mh.mother * mh.mother).abs() <= 1e-11 * mh.mother * mh.mother
+}
+
 /// Move theta onto m^2(theta) = M^2 by the least change in the chi2's metric N:
 /// Newton steps -c N^-1 g / (g^T N^-1 g), each limited by `qop_limit` and halved until
 /// |c| falls. None if the constraint cannot be met.
@@ -378,8 +389,7 @@ fn onto_mass(theta: &mut DVector<f64>, nm: &Cholesky<f64, Dyn>, mh: &MassHypothe
     let (mut m2, mut grad) = mass2(theta, &mh.daughters);
     for _ in 0..60 {
         let c = m2 - target;
-        // m^2 = E^2 - |P|^2 cancels: its rounding is a few 1e-16 E^2
-        if c.abs() <= 1e-11 * target {
+        if on_mass(m2, mh) {
             return Some(());
         }
         let dir = nm.solve(&grad);
@@ -416,8 +426,10 @@ fn onto_mass(theta: &mut DVector<f64>, nm: &Cholesky<f64, Dyn>, mh: &MassHypothe
 /// step is halved until the chi2 decreases. Returns whether the step was negligible.
 fn mass_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<D>], g: &[Matd<D>], z0: f64, cfg: &VertexConfig, mh: &MassHypothesis, cov: &mut DMatrix<f64>) -> Option<bool> {
     let m = theta.len();
-    let (nm, _) = dense_normal(theta, refs, g, z0, cfg);
-    onto_mass(theta, &nm.cholesky()?, mh)?;
+    if !on_mass(mass2(theta, &mh.daughters).0, mh) {
+        let (nm, _) = dense_normal(theta, refs, g, z0, cfg);
+        onto_mass(theta, &nm.cholesky()?, mh)?;
+    }
     let (nm, b) = dense_normal(theta, refs, g, z0, cfg);
     let (m2, grad) = mass2(theta, &mh.daughters);
     let ch = nm.clone().cholesky()?;
@@ -425,12 +437,7 @@ fn mass_iteration<const D: usize>(theta: &mut DVector<f64>, refs: &[TrackRef<D>]
     let lambda = grad.dot(&ninv_b) / grad.dot(&ninv_g);
     *cov = constrained_cov(&nm, &grad)?;
     let kkt_step = |w: &DMatrix<f64>| -> Option<DVector<f64>> {
-        let mut big = DMatrix::<f64>::zeros(m + 1, m + 1);
-        big.view_mut((0, 0), (m, m)).copy_from(w);
-        for c in 0..m {
-            big[(c, m)] = grad[c];
-            big[(m, c)] = grad[c];
-        }
+        let big = bordered(w, &grad);
         let mut rr = DVector::<f64>::zeros(m + 1);
         rr.rows_mut(0, m).copy_from(&b);
         rr[m] = mh.mother * mh.mother - m2;
