@@ -50,6 +50,35 @@ pub fn propagate<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vecto
     }
 }
 
+/// The state at z1 alone (`propagate` without the Jacobian's variational equations).
+pub fn propagate_state<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vector3<f64>>) -> Vecd<D> {
+    let dz = z1 - z0;
+    match b {
+        Some(b) if D == 5 && dz != 0.0 => {
+            if !(dz.abs() <= MAX_TRANSPORT) {
+                return Vecd::<D>::from_element(f64::NAN);
+            }
+            let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
+            let h = dz / nsteps as f64;
+            let mut s = [x[0], x[1], x[2], x[3], x[4]];
+            for _ in 0..nsteps {
+                rk4_state_step(&mut s, h, b);
+            }
+            let mut out = *x;
+            for r in 0..5 {
+                out[r] = s[r];
+            }
+            out
+        }
+        _ => {
+            let mut out = *x;
+            out[0] += x[2] * dz;
+            out[1] += x[3] * dz;
+            out
+        }
+    }
+}
+
 /// Straight-line transport over dz: x += tx dz, y += ty dz.
 pub fn straight<const D: usize>(x: &Vecd<D>, dz: f64) -> (Vecd<D>, Matd<D>) {
     let mut out = *x;
@@ -134,6 +163,34 @@ fn rk4_step(s: &mut [f64; 5], j: &mut SMatrix<f64, 5, 5>, h: f64, b: &Vector3<f6
         s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
     *j += (j1 + j2 * 2.0 + j3 * 2.0 + j4) * (h / 6.0);
+}
+
+/// One RK4 step of the state alone: the same stages as `rk4_step`, so the same numbers.
+fn rk4_state_step(s: &mut [f64; 5], h: f64, b: &Vector3<f64>) {
+    let add = |s: &[f64; 5], k: &[f64; 5], c: f64| -> [f64; 5] {
+        let mut o = *s;
+        for i in 0..5 {
+            o[i] += c * k[i];
+        }
+        o
+    };
+    let k1 = rhs_state(s, b);
+    let k2 = rhs_state(&add(s, &k1, 0.5 * h), b);
+    let k3 = rhs_state(&add(s, &k2, 0.5 * h), b);
+    let k4 = rhs_state(&add(s, &k3, h), b);
+    for i in 0..5 {
+        s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
+    }
+}
+
+/// ds/dz alone (as `rhs`).
+fn rhs_state(s: &[f64; 5], b: &Vector3<f64>) -> [f64; 5] {
+    let (tx, ty, qop) = (s[2], s[3], s[4]);
+    let n = (1.0 + tx * tx + ty * ty).sqrt();
+    let a0 = tx * ty * b[0] - (1.0 + tx * tx) * b[1] + ty * b[2];
+    let b0 = (1.0 + ty * ty) * b[0] - tx * ty * b[1] - tx * b[2];
+    let k = KAPPA * qop;
+    [tx, ty, k * (n * a0), k * (n * b0), 0.0]
 }
 
 /// Highland: the width of the projected scattering angle [rad].

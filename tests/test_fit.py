@@ -299,3 +299,76 @@ def test_fit_options_reach_the_core_and_pickle():
     with_mat = fit(geo, hits).tracks["chi2"]
     no_mat = fit(geo, hits, options=FitOptions(material=False)).tracks["chi2"]
     assert np.all(no_mat >= with_mat - 1e-9) and np.mean(no_mat) > 1.2 * np.mean(with_mat)
+
+
+def _tilted_telescope(seed=3, sigma=1e-4):
+    geo = S.telescope(n_planes=12)
+    rng = np.random.default_rng(seed)
+    for m in geo.modules:
+        a, b = rng.normal(0.0, sigma, 2)
+        m.rotation = S.rot_y(b) @ S.rot_x(a) @ m.rotation
+    return geo
+
+
+STOP_CASES = {
+    # (geometry, simulation keywords, passes the default fit may take at most)
+    "tilted-0.1mrad": (lambda: _tilted_telescope(), dict(), 1),
+    "field-2T-known-p": (lambda: S.telescope(n_planes=12, field=(0.0, 2.0, 0.0)), dict(), 1),
+    "field-tilted-strips": (lambda: S.telescope(measurement="strip", tilt=(0.25, -0.15), field=[0.0, 1.0, 0.3]),
+                            dict(momentum=(1.0, 5.0)), 3),
+    "velo-rphi": (lambda: S.velo(), dict(kind="vertex"), 3),
+}
+
+
+@pytest.mark.parametrize("case", sorted(STOP_CASES))
+def test_stopping_rule_is_the_fixed_point(case):
+    """The fit stops when the next Gauss-Newton pass could not move the chi2 by
+    tol_chi2 (`next_change`, from the exact model at the pass's solution), and its
+    measurement derivatives did not move (the alignment's zero modes): the answer is the
+    one iterated to the fixed point to far below the errors, in fewer passes (one for
+    slightly tilted planes and for bent tracks of known momentum from the curved seed)."""
+    make, kw, max_passes = STOP_CASES[case]
+    geo = make()
+    hits, _ = S.simulate_tracks(geo, 400, seed=5, **kw)
+    tol = FitOptions().tol_chi2
+    quick = fit(geo, hits, threads=1)
+    fixed = fit(geo, hits, threads=1, options=FitOptions(tol_chi2=1e-11, max_iterations=30))
+    ok = (quick.tracks["status"] == "ok") & (fixed.tracks["status"] == "ok")
+    assert ok.mean() > 0.97
+    assert quick.tracks["niter"][ok].max() <= max_passes, np.bincount(quick.tracks["niter"][ok])
+    # a looser rule (the old one: two passes that agree) takes more passes
+    assert fixed.tracks["niter"][ok].mean() > quick.tracks["niter"][ok].mean()
+    dchi2 = np.abs(quick.tracks["chi2"][ok] - fixed.tracks["chi2"][ok])
+    assert dchi2.max() < tol, dchi2.max()
+    err = np.sqrt(np.einsum("nii->ni", fixed.tracks["covariance"][ok]))
+    dstate = np.abs(quick.tracks["state"][ok] - fixed.tracks["state"][ok]) / err
+    assert dstate.max() < 1e-3, dstate.max(axis=0)
+    for k in ("pull_u", "pull_v"):
+        a, b = np.asarray(quick.hits[k], float), np.asarray(fixed.hits[k], float)
+        m = np.isfinite(a) & np.isfinite(b)
+        assert np.abs(a[m] - b[m]).max(initial=0.0) < 1e-3
+
+
+def test_field_scattering_uses_the_tracks_momentum():
+    """In a field the kinks' widths come from the track's p where the hits give one (the
+    contract's p, 'for the multiple-scattering noise'), not from the fitted q/p: the
+    same hits with p scaled by 2 are fitted with half the kink widths, so a track's
+    chi2 changes; with p missing the fitted q/p sets them."""
+    geo = S.telescope(n_planes=10, field=(0.0, 1.0, 0.0), x_over_x0=0.03)
+    hits, _ = S.simulate_tracks(geo, 300, seed=2, momentum=2.0)
+    base = fit(geo, hits, threads=1)
+    assert (base.tracks["status"] == "ok").all()
+    scaled = Hits(event=hits.event, track=hits.track, module=hits.module, u=hits.u, v=hits.v, p=hits.p * 2.0, q=hits.q)
+    other = fit(geo, scaled, threads=1)
+    # the fitted momentum is the data's: the same to well within its error
+    qop, qop2 = base.tracks["state"][:, 4], other.tracks["state"][:, 4]
+    assert np.median(np.abs(qop2 / qop - 1)) < 0.05
+    # narrower kinks: a larger chi2 (the scattering is under-estimated)
+    assert np.mean(other.tracks["chi2"]) > 1.5 * np.mean(base.tracks["chi2"])
+    no_p = Hits(event=hits.event, track=hits.track, module=hits.module, u=hits.u, v=hits.v,
+                p=np.full(len(hits), np.nan), q=hits.q)
+    free = fit(geo, no_p, threads=1)
+    ok = free.tracks["status"] == "ok"
+    assert ok.mean() > 0.95
+    # with p missing the widths follow the fitted q/p, close to the true momentum
+    np.testing.assert_allclose(np.mean(free.tracks["chi2"][ok]), np.mean(base.tracks["chi2"][ok]), rtol=0.1)

@@ -436,14 +436,22 @@ def _vertex_case(name):
         geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
         hits, _ = S.simulate_tracks(geo, 400, seed=2, kind="decay", beam_spot_center=(0, 0, -150),
                                     eta_range=(2.5, 3.2), momentum=(20, 60))
-        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
+        # fitted to their fixed point (the default tolerance stops a pass earlier, off it by
+        # a step far below the errors, which the two constructions compared here treat
+        # differently at 1e-9: q/p known to tens of percent moves the transports)
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI),
+                          fit=FitOptions(tol_chi2=1e-9))
     elif name == "decay_mass_low_ndf":
         # tracks of 3-10 hits (ndf 1-15): q/p of some known to tens of percent, where a
         # Gauss-Newton with the constraint linearised cycled off the mass surface
         geo = S.telescope(n_planes=10, spacing=50.0, half_size=(80.0, 80.0), field=[0.0, 1.0, 0.0])
         hits, _ = S.simulate_tracks(geo, 7000, seed=3, kind="decay", beam_spot_center=(0, 0, -150),
                                     eta_range=(2.5, 3.2), momentum=(20, 60), efficiency=0.35, min_hits=3)
-        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI))
+        # fitted to their fixed point (the default tolerance stops a pass earlier, off it by
+        # a step far below the errors, which the two constructions compared here treat
+        # differently at 1e-9: q/p known to tens of percent moves the transports)
+        cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"], fix=["mod00"], vertex=VertexOptions(max_chi2_ndf=1e6, mass=JPSI),
+                          fit=FitOptions(tol_chi2=1e-9))
     return geo, hits, cfg
 
 

@@ -6,22 +6,24 @@ use super::sites::Shape;
 use super::{FitConfig, Hit, Site, Status, Workspace};
 use crate::geometry::{cross, measure, wrap_angle, Detector, MeasKind, Plane};
 use crate::kalman::{Chain, Matd, Row, Vecd};
-use crate::propagation::{highland_theta0, propagate, slope_noise};
+use crate::propagation::{highland_theta0, propagate, propagate_state, slope_noise};
 
-/// The momentum that sets the scattering: |1/(q/p)| of the state where it has one,
-/// else the track's, else the configured default.
+/// The momentum that sets the scattering: the track's p where the hits give one (the
+/// contract's p, "for the multiple-scattering noise"), else |1/(q/p)| of the state where
+/// it has one, else the configured default. With p given the kinks' widths do not move
+/// with the fitted q/p, so a track in a field is fitted in one pass from a good
+/// reference (`seed::curved_line`, `next_change`).
 pub(crate) fn momentum_of<const D: usize>(x: &Vecd<D>, p_track: f64, cfg: &FitConfig) -> f64 {
+    if p_track.is_finite() && p_track > 0.0 {
+        return p_track;
+    }
     if D == 5 {
         let qop = x[4].abs();
         if qop > 1e-6 {
             return (1.0 / qop).clamp(0.01, 1e5);
         }
     }
-    if p_track.is_finite() && p_track > 0.0 {
-        p_track
-    } else {
-        cfg.default_p
-    }
+    cfg.default_p
 }
 
 /// Highland's kink covariance is a log and square roots: reused while its inputs
@@ -132,4 +134,138 @@ fn transport<const D: usize>(det: &Detector, xr: &Vecd<D>, z0: f64, z1: f64, qt:
     }
     ch.f.push(f);
     ch.q.push(q);
+}
+
+/// How much one more Gauss-Newton pass could change the chi2, from the pass just made
+/// and without making another (theory.md 9.4a).
+///
+/// The pass minimised the chi2 of the model linearised at the reference. Take its
+/// solution as it is: the start state x_0 and the fitted kinks theta_s. Followed
+/// through the exact model (exact transports, each kink at the plane's true crossing,
+/// the measurement at that crossing, Highland's widths at the new slopes and
+/// momentum), it predicts the hits differently by d_k, and weighs the kinks
+/// differently by dq. The next pass minimises the model linearised there, whose
+/// residuals are r + d (r the pass's residuals, orthogonal to the model's range), so
+/// its chi2 lies in [chi2 + 2 r.d + |d|^2 - |P d|^2, chi2 + 2 r.d + |d|^2] (weights
+/// V^-1, P the projection onto the range): it moves by at most 2 |r.d| + |d|^2 + |dq|,
+/// to first order in the kinks' reweighting. Infinite when a crossing fails.
+///
+/// The alignment needs more: its derivatives, taken at the fitted states, must be
+/// those of the model the fit linearised (a move of the whole detector is then an
+/// exact zero mode of every track). So a pass also counts as the last only when no
+/// measurement row's derivative moved by more than `ROW_CHANGE` of its size (the slope
+/// columns over the track's length; R and phi
+/// hits from a straight seed take a second pass, tilted planes and bent tracks from a
+/// good reference do not); else infinite.
+pub(super) fn next_change<const D: usize>(det: &Detector, hits: &[Hit], p: f64, cfg: &FitConfig, ws: &Workspace<D>) -> f64 {
+    let field = det.field.as_ref();
+    let (ch, sm) = (&ws.chain, &ws.sm);
+    let n = ws.sites.len();
+    let mut hl = HighlandCache { key: [f64::NAN; 7], q: [[0.0; 2]; 2] };
+    let (mut rd, mut dd, mut dq) = (0.0, 0.0, 0.0);
+    let span = (ws.sites[n - 1].z - ws.sites[0].z).abs().max(1.0);
+    // the exact trajectory, as a state at the current site's z
+    let mut xt = sm.x[0];
+    for (si, s) in ws.sites.iter().enumerate() {
+        let pl = &det.planes[s.plane];
+        let x = &sm.x[si];
+        let Some(c0) = cross(pl, xt[0], xt[1], s.z, xt[2], xt[3]) else {
+            return f64::INFINITY;
+        };
+        let c = c0;
+        // the exact trajectory where it crosses this plane
+        let zc = s.z + c.dz;
+        let (xc, c) = if field.is_some() {
+            let xc = propagate_state(&xt, s.z, zc, field);
+            match cross(pl, xc[0], xc[1], zc, xc[2], xc[3]) {
+                Some(c) => (xc, c),
+                None => return f64::INFINITY,
+            }
+        } else {
+            let mut xc = xt;
+            xc[0] += xt[2] * c.dz;
+            xc[1] += xt[3] * c.dz;
+            (xc, c)
+        };
+        if s.hit >= 0 {
+            let hit = &hits[s.hit as usize];
+            let Some(kind) = pl.kind else {
+                return f64::INFINITY;
+            };
+            let mut hv = [0.0; 2];
+            let mut dh = [[0.0; 4]; 2];
+            // the rows' derivatives where the next pass would take them (at this site's z)
+            measure(kind, &c0, &mut hv, &mut dh);
+            let (a, b) = ch.site_rows[si];
+            for (k, row) in ch.rows[a as usize..b as usize].iter().enumerate() {
+                // slope columns over the track's length: a move of the detector shifts a
+                // track by up to its length times the change of its slopes
+                let (mut dmax, mut hmax) = (0.0f64, 0.0f64);
+                for i in 0..4 {
+                    let scale = if i < 2 { 1.0 } else { 1.0 / span };
+                    dmax = dmax.max((dh[k][i] - row.h[i]).abs() * scale);
+                    hmax = hmax.max(row.h[i].abs() * scale);
+                }
+                if !(dmax <= ROW_CHANGE * hmax) {
+                    return f64::INFINITY;
+                }
+            }
+            if field.is_some() {
+                measure(kind, &c, &mut hv, &mut dh);
+            }
+            for (k, row) in ch.rows[a as usize..b as usize].iter().enumerate() {
+                let r_lin = row.m - row.dot(x);
+                let mut r_true = hit.m[k] - hv[k];
+                if kind == MeasKind::Azimuthal {
+                    r_true = wrap_angle(r_true);
+                }
+                let d = r_true - r_lin;
+                rd += r_lin * d / row.v;
+                dd += d * d / row.v;
+            }
+        }
+        if si + 1 < n {
+            let mut y = xc;
+            if cfg.material && s.material && pl.x_over_x0 > 0.0 {
+                // the pass's kink: w = x_{s+1} - F x_s - b = F G theta (G the slope columns)
+                let (f, _) = ch.transport(si);
+                let w = sm.x[si + 1] - f * x - ch.b[si];
+                let (a, b, cc, dd_) = (f[(2, 2)], f[(2, 3)], f[(3, 2)], f[(3, 3)]);
+                let det2 = a * dd_ - b * cc;
+                let th = [(dd_ * w[2] - b * w[3]) / det2, (a * w[3] - cc * w[2]) / det2];
+                y[2] += th[0];
+                y[3] += th[1];
+                let xr = &ws.xref[si];
+                let q_old = hl.kink(pl, (xr[2], xr[3]), momentum_of(xr, p, cfg), cfg.mass);
+                let q_new = hl.kink(pl, (xc[2], xc[3]), momentum_of(&xc, p, cfg), cfg.mass);
+                dq += kink_chi2(&q_new, &th) - kink_chi2(&q_old, &th);
+            }
+            let z1 = ws.sites[si + 1].z;
+            xt = if field.is_some() {
+                propagate_state(&y, zc, z1, field)
+            } else {
+                let mut o = y;
+                o[0] += y[2] * (z1 - zc);
+                o[1] += y[3] * (z1 - zc);
+                o
+            };
+        }
+    }
+    let out = 2.0 * rd.abs() + dd + dq.abs();
+    if out.is_finite() {
+        out
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// The largest change of a row's derivative, relative to the row, that `next_change`
+/// lets pass: a zero mode of the alignment then keeps an eigenvalue of order 1e-12 of M's
+/// (the solver calls a mode unconstrained below 1e-9)
+const ROW_CHANGE: f64 = 1e-6;
+
+/// theta^T Q^-1 theta of a 2x2 kink covariance.
+fn kink_chi2(q: &[[f64; 2]; 2], th: &[f64; 2]) -> f64 {
+    let det = q[0][0] * q[1][1] - q[0][1] * q[1][0];
+    (q[1][1] * th[0] * th[0] - 2.0 * q[0][1] * th[0] * th[1] + q[0][0] * th[1] * th[1]) / det
 }

@@ -24,6 +24,7 @@ pub use tracks::Tracks;
 
 use crate::geometry::Detector;
 use crate::kalman::{smooth, Chain, Matd, Smoothed, Vecd};
+use crate::propagation::propagate_state;
 use sites::Shape;
 
 #[derive(Clone, Debug)]
@@ -133,17 +134,36 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     let zref = hits.iter().map(|h| det.planes[h.plane].origin.z).fold(f64::INFINITY, f64::min);
     let shape = Shape::of_hits::<D>(det, hits);
     let seed = if shape.iso { seed::seed_iso(det, hits, zref) } else { seed::seed_line(det, hits, zref, shape.linear_hits) };
-    let Some(line) = seed else {
+    let Some(mut line) = seed else {
         return fail(Status::SeedFailed);
     };
+    let qop0 = if D == 5 && q != 0.0 && p.is_finite() && p > 0.0 { q / p } else { 0.0 };
+    // in a field with a known q/p: the reference follows the bending from the start
+    let curved = D == 5 && qop0 != 0.0 && det.field.is_some();
+    let mut seed_var = None;
+    if curved {
+        match seed::curved_line(det, hits, zref, qop0, line) {
+            Some((l, v)) => (line, seed_var) = (l, v),
+            None => return fail(Status::SeedFailed),
+        }
+    }
     if let Err(status) = sites::build(det, hits, cfg.material, &line, zref, shape.iso, ws) {
         return fail(status);
     }
     let shape = shape.with_sites(det, &ws.sites, &line);
-    let qop0 = if D == 5 && q != 0.0 && p.is_finite() && p > 0.0 { q / p } else { 0.0 };
     ws.xref.clear();
-    ws.xref.extend(ws.sites.iter().map(|s| sites::seed_state::<D>(&line, zref, qop0, s.z)));
-    let (converged, niter) = match iterate(det, hits, p, cfg, &shape, ws) {
+    if curved {
+        // the seed's trajectory through the field, site by site
+        let (mut x, mut z) = (sites::seed_state::<D>(&line, zref, qop0, zref), zref);
+        for s in &ws.sites {
+            x = propagate_state(&x, z, s.z, det.field.as_ref());
+            z = s.z;
+            ws.xref.push(x);
+        }
+    } else {
+        ws.xref.extend(ws.sites.iter().map(|s| sites::seed_state::<D>(&line, zref, qop0, s.z)));
+    }
+    let (converged, niter) = match iterate(det, hits, p, cfg, &shape, seed_var, ws) {
         Ok(it) => it,
         Err(status) => return fail(status),
     };
@@ -157,8 +177,16 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
 /// Gauss-Newton on the chi2 of hits and kinks: linearise around the reference,
 /// smooth, move the reference, until the chi2 changes by less than the tolerance
 /// (one pass for a linear track). Returns (converged, iterations).
-fn iterate<const D: usize>(det: &Detector, hits: &[Hit], p: f64, cfg: &FitConfig, shape: &Shape, ws: &mut Workspace<D>) -> Result<(bool, u32), Status> {
+fn iterate<const D: usize>(det: &Detector, hits: &[Hit], p: f64, cfg: &FitConfig, shape: &Shape, seed_var: Option<[f64; 5]>, ws: &mut Workspace<D>) -> Result<(bool, u32), Status> {
     let mut c0 = seed::prior_covariance::<D>(cfg, det.field.is_some());
+    if let (Some(v), true) = (seed_var, D == 5) {
+        // q/p's prior 100 of the curved seed's errors wide, as the later passes' (the
+        // position and slope stay wide: a prior centred on the reference damps the step
+        // from a seed still far from the hits)
+        let mut c = c0;
+        c[(4, 4)] = v[4];
+        c0[(4, 4)] = seed::narrowed_prior(&c0, &c)[(4, 4)];
+    }
     let max_iter = cfg.max_iter.max(1);
     let mut prev_chi2 = f64::INFINITY;
     for it in 0..max_iter {
@@ -171,7 +199,9 @@ fn iterate<const D: usize>(det: &Detector, hits: &[Hit], p: f64, cfg: &FitConfig
         if !chi2.is_finite() {
             return Err(Status::Numerical);
         }
-        if shape.linear || (it > 0 && (chi2 - prev_chi2).abs() < cfg.tol_chi2) {
+        // converged when the next pass could not move the chi2 by the tolerance: known
+        // without making it from the exact model at this solution (`next_change`)
+        if shape.linear || (it > 0 && (chi2 - prev_chi2).abs() < cfg.tol_chi2) || linearise::next_change(det, hits, p, cfg, ws) < cfg.tol_chi2 {
             return Ok((true, it as u32 + 1));
         }
         prev_chi2 = chi2;

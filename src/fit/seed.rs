@@ -4,6 +4,7 @@
 use super::{FitConfig, Hit};
 use crate::geometry::{cross, measure, wrap_angle, Detector, MeasKind};
 use crate::kalman::{spd_solve, Matd};
+use crate::propagation::propagate_state;
 
 /// Straight-line seed (x, y, tx, ty at z_ref) by Gauss-Newton on the hits.
 /// `linear`: the hits measure linear functions of the line (untilted pixel/strip
@@ -11,6 +12,62 @@ use crate::kalman::{spd_solve, Matd};
 pub(super) fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -> Option<[f64; 4]> {
     let start = if linear { [0.0; 4] } else { line_through(&space_points(det, hits), zref) };
     refine(det, hits, zref, linear, start)
+}
+
+/// In a field, with the track's q/p known: the line (x, y, tx, ty at z_ref) whose
+/// trajectory (the line's state with that q/p, transported through the field) passes
+/// through the hits. Gauss-Newton from the straight seed `line`, with the straight
+/// line's derivatives: the bending's dependence on the line is of second order, so
+/// two steps bring the reference within far less than an error of the hits, and the
+/// first Kalman pass is already at the solution (`linearise::next_change`).
+///
+/// Also the variances of (x, y, tx, ty, q/p) that the hits alone would give (no
+/// scattering; the q/p column is the bending itself, h(curved) - h(straight) over q/p):
+/// the first pass's prior on q/p is then 100 of those errors wide (`narrowed_prior`),
+/// not the wide field prior whose rounding costs 1e-10 of M (theory.md 9.4). None where
+/// the hits do not measure all five.
+pub(super) fn curved_line(det: &Detector, hits: &[Hit], zref: f64, qop: f64, mut line: [f64; 4]) -> Option<([f64; 4], Option<[f64; 5]>)> {
+    let field = det.field.as_ref()?;
+    let mut var = None;
+    for _ in 0..2 {
+        let x0 = nalgebra::Vector5::new(line[0], line[1], line[2], line[3], qop);
+        let mut a = nalgebra::Matrix5::<f64>::zeros();
+        let mut g = nalgebra::Vector4::<f64>::zeros();
+        for hit in hits {
+            let pl = &det.planes[hit.plane];
+            let kind = pl.kind?;
+            let straight = cross(pl, line[0], line[1], zref, line[2], line[3])?;
+            let zc = zref + straight.dz;
+            let xc = propagate_state(&x0, zref, zc, Some(field));
+            let c = cross(pl, xc[0], xc[1], zc, xc[2], xc[3])?;
+            let (mut hs, mut hv, mut dh, mut dh_c) = ([0.0; 2], [0.0; 2], [[0.0; 4]; 2], [[0.0; 4]; 2]);
+            let k = measure(kind, &straight, &mut hs, &mut dh);
+            measure(kind, &c, &mut hv, &mut dh_c);
+            for r in 0..k {
+                let mut res = hit.m[r] - hv[r];
+                let mut bend = hv[r] - hs[r];
+                if kind == MeasKind::Azimuthal {
+                    res = wrap_angle(res);
+                    bend = wrap_angle(bend);
+                }
+                let w = 1.0 / (hit.sigma[r] * hit.sigma[r]);
+                let d = nalgebra::Vector5::new(dh[r][0], dh[r][1], dh[r][2], dh[r][3], bend / qop);
+                a += d * d.transpose() * w;
+                g += d.fixed_rows::<4>(0) * (res * w);
+            }
+        }
+        let a4: nalgebra::Matrix4<f64> = a.fixed_view::<4, 4>(0, 0).into_owned();
+        let step = spd_solve(&a4, &g)?;
+        for i in 0..4 {
+            line[i] += step[i];
+        }
+        var = a.cholesky().map(|ch| {
+            let inv = ch.inverse();
+            [inv[(0, 0)], inv[(1, 1)], inv[(2, 2)], inv[(3, 3)], inv[(4, 4)]]
+        });
+    }
+    let var = var.filter(|v| v.iter().all(|x| x.is_finite() && *x > 0.0));
+    line.iter().all(|p| p.is_finite()).then_some((line, var))
 }
 
 /// The space points a track's hits give directly: pixels, and azimuthal hits paired
