@@ -6,16 +6,23 @@ built a second time as an ACTS TelescopeDetector; the tracks are simulated once
 with kfalign.simulate (5 GeV beam, multiple scattering, no energy loss) and the
 same measurements are fed to both fitters:
 
+Three cases (issue 15): 0 T with the planes exactly normal to z; 0 T with every
+plane tilted about x and y by N(0, 0.1 mrad), as planes are after an alignment (ACTS's
+TelescopeDetector builds its planes exactly normal to z, so ACTS fits those hits on
+the nominal planes: its navigator and stepper do the same work whatever the planes'
+orientation); 2 T along y (ACTS in the same ConstantBField, kfalign with q/p fitted).
+
 - ACTS: acts.examples.TrackFittingAlgorithm with makeKalmanFitterFunction
   (KalmanFitter, gain-matrix updater, MBF smoother, multiple scattering on,
-  energy loss off, zero ConstantBField), run by a one-thread Sequencer. Its time
+  energy loss off, ConstantBField), run by a one-thread Sequencer. Its time
   is the Sequencer's own per-algorithm timer for TrackFittingAlgorithm (the
   conversion of the hits into ACTS containers runs as a separate algorithm and
   is not counted). The start parameters are a straight line through each
   track's first and last hit, with a wide covariance (10 mm, 0.1 rad).
 - kfalign: kfalign.fit.build_detector(geo).fit(...) on the prepared arrays,
   threads=1, without and with the global covariance (global_cov=True), as in
-  benchmarks/bench_fit.py.
+  benchmarks/bench_fit.py; and kfalign.fit(geometry, hits) as a user calls it (the
+  validation, grouping and result assembly in Python included).
 
 Prints microseconds per track (best of --reps passes, ACTS and kfalign taking
 turns) and the ratios ACTS / kfalign, and, as a check that both solved the same
@@ -25,7 +32,7 @@ first plane.
 pyacts is a benchmark-only dependency, not installed by the Makefile:
 
     .venv/bin/pip install pyacts
-    .venv/bin/python benchmarks/bench_acts.py [--tracks N] [--per-event M] [--reps R]
+    .venv/bin/python benchmarks/bench_acts.py [--tracks N] [--per-event M] [--reps R] [--case all|nominal|tilted|field]
 
 Without pyacts (or where its API does not offer what is needed) the script says
 so and exits 0.
@@ -82,11 +89,12 @@ def to_acts_dir(d):
 
 
 def check_telescope(geo):
+    """The telescope's plane half sizes; the planes must be pixel planes centred on the z
+    axis, normal to it within 1 mrad (ACTS's TelescopeDetector builds them exactly
+    normal: a tilted telescope is timed on its nominal planes, see the module text)."""
     mods = geo.modules
-    if geo.field is not None and np.any(np.asarray(geo.field) != 0):
-        raise ValueError("only a field-free telescope is mapped onto ACTS here")
     for m in mods:
-        if m.measurement != "pixel" or not np.allclose(m.rotation, np.eye(3)) or not np.allclose(m.position[:2], 0):
+        if m.measurement != "pixel" or not np.allclose(m.rotation, np.eye(3), atol=1e-3) or not np.allclose(m.position[:2], 0):
             raise ValueError("expects untilted pixel planes centred on the z axis")
         if m.bounds != mods[0].bounds or m.x_over_x0 != mods[0].x_over_x0:
             raise ValueError("expects identical planes")
@@ -163,7 +171,11 @@ class ActsRun:
         self.par = start_parameters(geo, prep)
         nt = len(prep.event)
         self.events = [np.arange(s, min(s + per_event, nt)) for s in range(0, nt, per_event)]
-        self.field = acts.ConstantBField(acts.Vector3(0.0, 0.0, 0.0))
+        # kfalign's field in ACTS's frame (X, Y, Z) = (z, -x, -y)
+        b = np.zeros(3) if geo.field is None else np.asarray(geo.field, float)
+        self.field = acts.ConstantBField(acts.Vector3(float(b[2]) * acts.UnitConstants.T,
+                                                      float(-b[0]) * acts.UnitConstants.T,
+                                                      float(-b[1]) * acts.UnitConstants.T))
         self.fit = ae.makeKalmanFitterFunction(
             self.tg, self.field, multipleScattering=True, energyLoss=False,
             reverseFilteringMomThreshold=0.0, reverseFilteringCovarianceScaling=1.0,
@@ -273,62 +285,67 @@ def read_timing(path, name):
     raise RuntimeError(f"{name} not in {path}")
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--tracks", type=int, default=20000)
-    ap.add_argument("--per-event", type=int, default=500, help="tracks per ACTS event")
-    ap.add_argument("--reps", type=int, default=5, help="best of this many (interleaved) passes")
-    ap.add_argument("--seed", type=int, default=11)
-    a = ap.parse_args()
+def tilted(geo, sigma=1e-4, seed=3):
+    """The same telescope with every plane rotated about x and y by N(0, sigma) rad (as
+    planes are after an alignment)."""
+    rng = np.random.default_rng(seed)
+    for m in geo.modules:
+        ax, by = rng.normal(0.0, sigma, 2)
+        m.rotation = S.rot_y(by) @ S.rot_x(ax) @ m.rotation
+    return geo
 
-    try:
-        acts, ae, acts_version = import_acts()
-    except (ImportError, OSError) as e:  # not installed, or its libraries do not load here
-        print(f"bench_acts: pyacts is not available ({e}); install it with `.venv/bin/pip install pyacts`.")
-        print("bench_acts: skipped, no ACTS figures.")
-        return 0
 
-    geo = S.telescope(n_planes=12)
+CASES = [
+    ("0 T, planes normal to z", lambda: S.telescope(n_planes=12)),
+    ("0 T, planes tilted by 0.1 mrad", lambda: tilted(S.telescope(n_planes=12))),
+    ("2 T (along y)", lambda: S.telescope(n_planes=12, field=(0.0, 2.0, 0.0))),
+]
+
+
+def run_case(acts, ae, acts_version, label, geo, a):
+    import kfalign
+
     hits, _ = S.simulate_tracks(geo, a.tracks, seed=a.seed)
     prep = prepare(geo, hits, FitOptions())
     nt = len(prep.event)
     args = core_batch((prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q))
-
     try:
         run = ActsRun(acts, ae, geo, prep, a.per_event)
         t_acts, acts_out = run.run_once()  # warm-up, and the setup check
     except (AttributeError, TypeError, ValueError, RuntimeError) as e:
         print(f"bench_acts: the pyacts API did not allow the comparison ({acts_version}): "
               f"{type(e).__name__}: {e}")
-        print("bench_acts: skipped, no ACTS figures (see benchmarks/README.md).")
-        return 0
-
+        return None
     det = build_detector(geo)
     out = core_fit(det, args, threads=1)
     core_fit(det, args, threads=1, global_cov=True)
+    kfalign.fit(geo, hits, threads=1)
     # interleaved passes, best of each: a load change on the (shared) machine then
     # hits both fitters alike instead of one of them
-    t_acts = t_fit = t_gc = np.inf
+    t_acts = t_fit = t_gc = t_api = np.inf
     for _ in range(a.reps):
         t, acts_out = run.run_once()
         t_acts = min(t_acts, t)
         t_fit = min(t_fit, best_of(lambda: core_fit(det, args, threads=1), 1))
         t_gc = min(t_gc, best_of(lambda: core_fit(det, args, threads=1, global_cov=True), 1))
+        t_api = min(t_api, best_of(lambda: kfalign.fit(geo, hits, threads=1), 1))
 
     sites = float(np.mean(np.diff(prep.offsets)))
     niter = float(np.mean(out["niter"]))
-    print(f"12-plane pixel telescope, {nt} tracks (5 GeV beam, {sites:.1f} hits each), the same hits in both,")
+    print(f"\n{label}: 12-plane pixel telescope, {nt} tracks (5 GeV beam, {sites:.1f} hits each), the same hits "
+          f"in both,")
     print(f"one thread each, us per track (best of {a.reps} interleaved passes); {acts_version}")
-    hdr = f"{'fitter':52s} {'us/track':>9s} {'ACTS / this':>12s}"
+    hdr = f"{'fitter':56s} {'us/track':>9s} {'ACTS / this':>12s}"
     print(hdr)
     print("-" * len(hdr))
     rows = [
         ("ACTS KalmanFitter + MBF smoother (TrackFittingAlg.)", t_acts),
-        (f"kfalign fit (filter + smoother, {niter:.2f} iterations)", t_fit),
-        ("kfalign fit + global covariance", t_gc),
+        (f"kfalign Detector.fit on prepared arrays ({niter:.2f} passes)", t_fit),
+        ("kfalign Detector.fit + global covariance", t_gc),
+        ("kfalign.fit(geometry, hits), as a user calls it", t_api),
     ]
     for name, t in rows:
-        print(f"{name:52s} {1e6 * t / nt:9.2f} {t_acts / t:11.1f}x")
+        print(f"{name:56s} {1e6 * t / nt:9.2f} {t_acts / t:11.1f}x")
 
     # same problem? per-track chi2 and the fitted position at the first plane
     ev = sorted(acts_out)
@@ -340,18 +357,51 @@ def main():
     print(f"fitted: ACTS {len(chi2)}/{nt}, kfalign {int(ok.sum())}/{nt}")
     if len(chi2) == nt:
         rel = np.abs(chi2 - kchi2) / np.maximum(kchi2, 1e-12)
-        at0 = ok & (np.abs(np.asarray(out["z"]) - geo.modules[0].position[2]) < 1e-9)  # state at plane 0
+        at0 = ok & (np.abs(np.asarray(out["z"]) - geo.modules[0].position[2]) < 1e-6)  # state at plane 0
         st = np.asarray(out["state"])
         dx = par[at0, 1] + st[at0, 0]  # loc1 = -x
         dy = par[at0, 0] - st[at0, 1]  # loc0 = y
         print(f"chi2 ACTS vs kfalign: median |rel. diff| {np.median(rel):.1e}, max {np.max(rel):.1e}; "
-              f"mean chi2/ndf {np.mean(chi2 / (ndf - 4)):.3f} vs {np.mean(kchi2 / kndf):.3f} "
-              f"(ndf: ACTS counts {int(np.median(ndf))} measurements, kfalign {int(np.median(kndf))} = minus 4 parameters)")
+              f"mean chi2/ndf {np.mean(chi2 / (ndf - len(st[0]))):.3f} vs {np.mean(kchi2 / kndf):.3f}")
         print(f"position at the first plane, ACTS - kfalign: rms {1e6 * np.sqrt(np.mean(dx**2)):.2f} nm (x), "
               f"{1e6 * np.sqrt(np.mean(dy**2)):.2f} nm (y) over {int(at0.sum())} tracks")
-    print("ACTS: 6 bound parameters, SympyStepper (RK4) + Navigator at B = 0, Highland scattering on the plane material,")
-    print("      no energy loss; its time is the Sequencer's timer of TrackFittingAlgorithm (hit conversion excluded).")
-    print("kfalign: 4-parameter straight-line state at B = 0; fit(...) on prepared arrays, threads=1.")
+    return t_acts / nt, t_fit / nt, t_api / nt
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--tracks", type=int, default=20000)
+    ap.add_argument("--per-event", type=int, default=500, help="tracks per ACTS event")
+    ap.add_argument("--reps", type=int, default=5, help="best of this many (interleaved) passes")
+    ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--case", choices=["all", "nominal", "tilted", "field"], default="all")
+    a = ap.parse_args()
+
+    try:
+        acts, ae, acts_version = import_acts()
+    except (ImportError, OSError) as e:  # not installed, or its libraries do not load here
+        print(f"bench_acts: pyacts is not available ({e}); install it with `.venv/bin/pip install pyacts`.")
+        print("bench_acts: skipped, no ACTS figures.")
+        return 0
+    keys = {"nominal": 0, "tilted": 1, "field": 2}
+    cases = CASES if a.case == "all" else [CASES[keys[a.case]]]
+    summary = []
+    for label, make in cases:
+        r = run_case(acts, ae, acts_version, label, make(), a)
+        if r is None:
+            print("bench_acts: skipped, no ACTS figures (see benchmarks/README.md).")
+            return 0
+        summary.append((label, *r))
+    print("\nsummary (us per track, one thread):")
+    print(f"{'case':34s} {'ACTS':>8s} {'Detector.fit':>13s} {'ratio':>7s} {'kfalign.fit':>12s} {'ratio':>7s}")
+    for label, ta, tf, tp in summary:
+        print(f"{label:34s} {1e6 * ta:8.2f} {1e6 * tf:13.2f} {ta / tf:6.1f}x {1e6 * tp:12.2f} {ta / tp:6.1f}x")
+    print("ACTS: 6 bound parameters, SympyStepper (RK4) + Navigator in a ConstantBField, Highland scattering on the")
+    print("      plane material, no energy loss; its time is the Sequencer's timer of TrackFittingAlgorithm (hit")
+    print("      conversion excluded). Its telescope planes are exactly normal to z: in the tilted case it fits the")
+    print("      tilted telescope's hits on the nominal planes (the same work for its navigator and stepper).")
+    print("kfalign: 4-parameter straight-line state at 0 T, 5-parameter state with q/p in the field; Detector.fit on")
+    print("      prepared arrays, and kfalign.fit with the validation, grouping and result assembly; threads=1.")
     return 0
 
 

@@ -32,16 +32,22 @@ pub fn propagate<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vecto
             let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
             let h = dz / nsteps as f64;
             let mut s = [x[0], x[1], x[2], x[3], x[4]];
-            let mut j = SMatrix::<f64, 5, 5>::identity();
+            // the Jacobian's only moving part: rows x, y, tx, ty of the columns tx, ty,
+            // q/p (a field does not depend on the position, and q/p is carried unchanged)
+            let mut j = [[0.0; 3]; 4];
+            j[2][0] = 1.0;
+            j[3][1] = 1.0;
             for _ in 0..nsteps {
                 rk4_step(&mut s, &mut j, h, b);
             }
             let mut out = Vecd::<D>::zeros();
-            let mut jac = Matd::<D>::zeros();
+            let mut jac = Matd::<D>::identity();
             for r in 0..5 {
                 out[r] = s[r];
-                for c in 0..5 {
-                    jac[(r, c)] = j[(r, c)];
+            }
+            for r in 0..4 {
+                for c in 0..3 {
+                    jac[(r, 2 + c)] = j[r][c];
                 }
             }
             (out, jac)
@@ -100,8 +106,12 @@ pub fn motion<const D: usize>(x: &Vecd<D>, b: Option<&Vector3<f64>>) -> (Vecd<D>
             let (g, dg) = rhs(&[x[0], x[1], x[2], x[3], x[4]], b);
             for r in 0..5 {
                 f[r] = g[r];
-                for c in 0..5 {
-                    df[(r, c)] = dg[(r, c)];
+            }
+            df[(0, 2)] = 1.0;
+            df[(1, 3)] = 1.0;
+            for r in 0..2 {
+                for c in 0..3 {
+                    df[(2 + r, 2 + c)] = dg[r][c];
                 }
             }
         }
@@ -115,8 +125,10 @@ pub fn motion<const D: usize>(x: &Vecd<D>, b: Option<&Vector3<f64>>) -> (Vecd<D>
     (f, df)
 }
 
-/// Right-hand side ds/dz of the equations of motion and its Jacobian.
-fn rhs(s: &[f64; 5], b: &Vector3<f64>) -> ([f64; 5], SMatrix<f64, 5, 5>) {
+/// Right-hand side ds/dz of the equations of motion and the moving part of its
+/// Jacobian: rows tx, ty of the columns tx, ty, q/p (rows x, y are the slopes' unit
+/// columns; nothing depends on the position, and q/p does not move).
+fn rhs(s: &[f64; 5], b: &Vector3<f64>) -> ([f64; 5], [[f64; 3]; 2]) {
     let (tx, ty, qop) = (s[2], s[3], s[4]);
     let n = (1.0 + tx * tx + ty * ty).sqrt();
     let a0 = tx * ty * b[0] - (1.0 + tx * tx) * b[1] + ty * b[2];
@@ -128,19 +140,26 @@ fn rhs(s: &[f64; 5], b: &Vector3<f64>) -> ([f64; 5], SMatrix<f64, 5, 5>) {
     let da_dty = ty / n * a0 + n * (tx * b[0] + b[2]);
     let db_dtx = tx / n * b0 + n * (-ty * b[1] - b[2]);
     let db_dty = ty / n * b0 + n * (2.0 * ty * b[0] - tx * b[1]);
-    let mut df = SMatrix::<f64, 5, 5>::zeros();
-    df[(0, 2)] = 1.0;
-    df[(1, 3)] = 1.0;
-    df[(2, 2)] = k * da_dtx;
-    df[(2, 3)] = k * da_dty;
-    df[(2, 4)] = KAPPA * a;
-    df[(3, 2)] = k * db_dtx;
-    df[(3, 3)] = k * db_dty;
-    df[(3, 4)] = KAPPA * bb;
-    (f, df)
+    (f, [[k * da_dtx, k * da_dty, KAPPA * a], [k * db_dtx, k * db_dty, KAPPA * bb]])
 }
 
-fn rk4_step(s: &mut [f64; 5], j: &mut SMatrix<f64, 5, 5>, h: f64, b: &Vector3<f64>) {
+/// d/dz of the Jacobian's moving part J (rows x, y, tx, ty of the columns tx, ty, q/p)
+/// at the state with derivatives `d`: the variational equations, in the block form.
+#[inline(always)]
+fn var_rhs(d: &[[f64; 3]; 2], j: &[[f64; 3]; 4]) -> [[f64; 3]; 4] {
+    let mut o = [[0.0; 3]; 4];
+    for c in 0..3 {
+        o[0][c] = j[2][c];
+        o[1][c] = j[3][c];
+        let e4 = if c == 2 { 1.0 } else { 0.0 };
+        for r in 0..2 {
+            o[2 + r][c] = d[r][0] * j[2][c] + d[r][1] * j[3][c] + d[r][2] * e4;
+        }
+    }
+    o
+}
+
+fn rk4_step(s: &mut [f64; 5], j: &mut [[f64; 3]; 4], h: f64, b: &Vector3<f64>) {
     let add = |s: &[f64; 5], k: &[f64; 5], c: f64| -> [f64; 5] {
         let mut o = *s;
         for i in 0..5 {
@@ -148,21 +167,34 @@ fn rk4_step(s: &mut [f64; 5], j: &mut SMatrix<f64, 5, 5>, h: f64, b: &Vector3<f6
         }
         o
     };
+    let addj = |j: &[[f64; 3]; 4], k: &[[f64; 3]; 4], c: f64| -> [[f64; 3]; 4] {
+        let mut o = *j;
+        for r in 0..4 {
+            for q in 0..3 {
+                o[r][q] += c * k[r][q];
+            }
+        }
+        o
+    };
     let (k1, d1) = rhs(s, b);
-    let j1 = d1 * *j;
+    let j1 = var_rhs(&d1, j);
     let s2 = add(s, &k1, 0.5 * h);
     let (k2, d2) = rhs(&s2, b);
-    let j2 = d2 * (*j + j1 * (0.5 * h));
+    let j2 = var_rhs(&d2, &addj(j, &j1, 0.5 * h));
     let s3 = add(s, &k2, 0.5 * h);
     let (k3, d3) = rhs(&s3, b);
-    let j3 = d3 * (*j + j2 * (0.5 * h));
+    let j3 = var_rhs(&d3, &addj(j, &j2, 0.5 * h));
     let s4 = add(s, &k3, h);
     let (k4, d4) = rhs(&s4, b);
-    let j4 = d4 * (*j + j3 * h);
+    let j4 = var_rhs(&d4, &addj(j, &j3, h));
     for i in 0..5 {
         s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
-    *j += (j1 + j2 * 2.0 + j3 * 2.0 + j4) * (h / 6.0);
+    for r in 0..4 {
+        for q in 0..3 {
+            j[r][q] += h / 6.0 * (j1[r][q] + 2.0 * j2[r][q] + 2.0 * j3[r][q] + j4[r][q]);
+        }
+    }
 }
 
 /// One RK4 step of the state alone: the same stages as `rk4_step`, so the same numbers.

@@ -372,3 +372,34 @@ def test_field_scattering_uses_the_tracks_momentum():
     assert ok.mean() > 0.95
     # with p missing the widths follow the fitted q/p, close to the true momentum
     np.testing.assert_allclose(np.mean(free.tracks["chi2"][ok]), np.mean(base.tracks["chi2"][ok]), rtol=0.1)
+
+
+def test_a_shuffled_table_is_fitted_as_the_sorted_one():
+    """The grouping by track (the core's `group_hits`: a linear pass for a sorted table,
+    one sort otherwise) gives the same tracks, results in the input's row order, and the
+    same duplicate found, whatever the order of the rows."""
+    from kfalign.io import _duplicate_rows
+
+    geo = S.telescope(n_planes=6)
+    hits, _ = S.simulate_tracks(geo, 300, seed=4)
+    rng = np.random.default_rng(1)
+    perm = rng.permutation(len(hits))
+    cols = {k: getattr(hits, k)[perm] for k in ("event", "track", "module", "u", "v", "p", "q")}
+    shuffled = Hits(**cols)
+    a, b = fit(geo, hits, threads=1), fit(geo, shuffled, threads=1)
+    # the same to rounding (a track's hits come in another order)
+    np.testing.assert_array_equal(a.tracks["ndf"], b.tracks["ndf"])
+    for k in ("chi2", "state"):
+        np.testing.assert_allclose(a.tracks[k], b.tracks[k], rtol=1e-9, atol=1e-12)
+    for k in ("res_u", "pull_v"):
+        np.testing.assert_allclose(a.hits[k][perm], b.hits[k], rtol=1e-7, atol=1e-12)
+    # a duplicate: its earlier row named in both orders
+    cols = {k: np.append(v, v[:1]) for k, v in ((k, getattr(hits, k)) for k in cols)}
+    dup = Hits(**cols)
+    mask, first = _duplicate_rows(dup)
+    assert list(np.flatnonzero(mask)) == [len(hits)] and first[len(hits)] == 0
+    perm2 = rng.permutation(len(dup))
+    mask2, first2 = _duplicate_rows(Hits(**{k: v[perm2] for k, v in cols.items()}))
+    (i, j), = [(int(np.flatnonzero(perm2 == 0)[0]), int(np.flatnonzero(perm2 == len(hits))[0]))]
+    later, earlier = max(i, j), min(i, j)
+    assert list(np.flatnonzero(mask2)) == [later] and first2[later] == earlier

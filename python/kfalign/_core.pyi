@@ -85,6 +85,12 @@ def sparse_ldlt_factor_values(n: int, indptr: I64, indices: I64, n_last: int = 0
     """(values of the LDL^T factor, flops of the factorisation) from the ordering and the
     symbolic analysis alone."""
 
+def group_hits(event: np.ndarray, track: np.ndarray, module: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A hits table grouped by track (int64 columns): (order, starts, duplicate_first), the
+    rows sorted by (event, track) stably (the identity for a sorted table, one linear
+    pass), the first sorted row of each track, and per row the earliest row of its track
+    with the same module (-1: none)."""
+
 def parse_plain_yaml(text: str, resolve: Callable[[str], Any], not_plain: Callable[[str], BaseException]) -> Any:
     """A plain YAML document as Python values (yaml-rust2's events; kfalign.io._rust_yaml):
     ``resolve(s)`` gives a plain scalar's value, once per distinct ``s``. Raises

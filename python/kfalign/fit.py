@@ -15,7 +15,7 @@ import numpy as np
 from .errors import InputError
 from . import _core
 from .geometry import MEASUREMENTS, Geometry
-from .io import Hits, bad_hits_mask, hit_problem, hit_problems
+from .io import Hits, bad_hits_mask, group_hits, hit_problem, hit_problems, module_planes
 
 KIND_CODE = {m: i for i, m in enumerate(MEASUREMENTS)}
 STATUS_OK = "ok"
@@ -119,6 +119,7 @@ class PreparedHits:
     q: np.ndarray
     bad: list  # per track: None or the reason it cannot be fitted
     n_meas: np.ndarray  # measured coordinates per track
+    in_order: bool = False  # the hits table was sorted by track already (order is the identity)
 
 
 def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "fail") -> PreparedHits:
@@ -134,38 +135,41 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
     if isinstance(mh, bool) or not isinstance(mh, (int, np.integer)) or mh < 1:
         raise InputError(f"fit options: max_hits_per_track must be an integer >= 1, got {mh!r}")
     src = hits.source or "hits"
-    bad_rows = np.flatnonzero(bad_hits_mask(hits, geometry))
+    order, starts, dup_first = group_hits(hits)
+    bad_rows = np.flatnonzero(bad_hits_mask(hits, geometry, dup_first))
     if len(bad_rows) and on_bad == "raise":
         more = f" (and {len(bad_rows) - 1} more bad rows)" if len(bad_rows) > 1 else ""
         raise InputError(f"{src}: {hit_problem(hits, geometry, int(bad_rows[0]))}{more}")
-    order = np.lexsort((hits.track, hits.event))
-    ev, tr = hits.event[order], hits.track[order]
+    # a table already sorted by track (the usual file) is not copied by the gathers
+    in_order = bool(len(order) == 0 or (order[0] == 0 and order[-1] == len(order) - 1
+                                        and np.all(order[1:] > order[:-1])))
+    take = (lambda a: a) if in_order else (lambda a: a[order])  # noqa: E731
+    ev, tr = take(hits.event), take(hits.track)
     n = len(order)
-    if n:
-        new = np.ones(n, bool)
-        new[1:] = (ev[1:] != ev[:-1]) | (tr[1:] != tr[:-1])
-        starts = np.flatnonzero(new)
-    else:
-        starts = np.zeros(0, np.int64)
     offsets = np.append(starts, n).astype(np.int64)
     nt = len(starts)
     # plane index of each hit (unknown modules map to 0; their tracks are marked bad)
-    ids = np.array([m.id for m in geometry.modules], np.int64)
-    sort_ids = np.argsort(ids)
-    mod = hits.module[order].astype(np.int64)
-    pos = np.clip(np.searchsorted(ids[sort_ids], mod), 0, len(ids) - 1)
-    known = ids[sort_ids][pos] == mod
-    plane = np.where(known, sort_ids[pos], 0).astype(np.int64)
-    res = np.ones((len(ids), 2))
-    dims = np.zeros(len(ids), np.int64)
+    plane, known = module_planes(geometry, take(hits.module))
+    res = np.ones((len(geometry.modules), 2))
+    dims = np.zeros(len(geometry.modules), np.int64)
     for i, mdl in enumerate(geometry.modules):
         r = np.asarray(mdl.resolution, float).ravel()
         res[i, : len(r)] = r
         dims[i] = mdl.dim
-    su, sv = hits.sigma_u[order], hits.sigma_v[order]
-    sigma = np.stack([np.where(np.isfinite(su), su, res[plane, 0]), np.where(np.isfinite(sv), sv, res[plane, 1])], axis=1)
-    u, v = hits.u[order], hits.v[order]
-    m = np.stack([np.nan_to_num(u), np.where(dims[plane] == 2, np.nan_to_num(v), 0.0)], axis=1)
+    su, sv = take(hits.sigma_u), take(hits.sigma_v)
+    sigma = np.empty((n, 2))
+    np.copyto(sigma[:, 0], su)
+    np.copyto(sigma[:, 1], sv)
+    for k, s_ in enumerate((su, sv)):
+        nf = ~np.isfinite(s_)
+        if nf.any():
+            sigma[nf, k] = res[plane[nf], k]
+    u, v = take(hits.u), take(hits.v)
+    m = np.zeros((n, 2))
+    np.copyto(m[:, 0], u)
+    np.copyto(m[:, 1], v, where=dims[plane] == 2)
+    if not np.isfinite(m).all():
+        np.nan_to_num(m, copy=False)
     dim_hit = np.where(known, dims[plane], 0)
     n_meas = np.add.reduceat(dim_hit, starts) if nt else np.zeros(0, np.int64)
 
@@ -180,18 +184,23 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
         for msg, t in zip(hit_problems(hits, geometry, bad_rows[first]), t_bad[first]):
             bad[t] = f"bad input: {src}: {msg}"
     # per-track momentum and charge: the contract repeats them on every hit of a track
-    pr, qr = hits.p[order], hits.q[order].astype(np.float64)
+    pr, qr = take(hits.p), take(hits.q).astype(np.float64)
     p = pr[starts] if nt else np.zeros(0)
     q = qr[starts] if nt else np.zeros(0)
     if nt:
-        t_of = np.repeat(np.arange(nt), np.diff(offsets))
-        p_first = np.repeat(p, np.diff(offsets))
-        q_first = np.repeat(q, np.diff(offsets))
-        incons_p = ~((pr == p_first) | (np.isnan(pr) & np.isnan(p_first)))
-        incons_q = qr != q_first
+        # a hit whose p or q differs from the one before it in its track (so, the track's
+        # first one where none before did)
+        first_of = np.zeros(n, bool)
+        first_of[starts] = True
+        incons_p = np.zeros(n, bool)
+        incons_q = np.zeros(n, bool)
+        incons_p[1:] = ~((pr[1:] == pr[:-1]) | (np.isnan(pr[1:]) & np.isnan(pr[:-1])))
+        incons_q[1:] = qr[1:] != qr[:-1]
+        incons_p &= ~first_of
+        incons_q &= ~first_of
         for name, mask in (("p", incons_p), ("q", incons_q)):
             for k in np.flatnonzero(mask)[:1000]:
-                t = t_of[k]
+                t = int(np.searchsorted(starts, k, side="right") - 1)
                 if bad[t] is None:
                     msg = (f"bad input: {src}: row {int(order[k])} (event {int(ev[k])}, track {int(tr[k])}): "
                            f"{name} differs between the hits of the track")
@@ -216,7 +225,7 @@ def prepare(geometry: Geometry, hits: Hits, options: FitOptions, on_bad: str = "
                 raise InputError(msg[len("too few measurements: "):])
             bad[t] = msg
     return PreparedHits(order=order, offsets=offsets, event=ev[starts], track=tr[starts], plane=plane, m=m,
-                        sigma=sigma, p=p, q=q, bad=bad, n_meas=n_meas)
+                        sigma=sigma, p=p, q=q, bad=bad, n_meas=n_meas, in_order=in_order)
 
 
 @dataclass
@@ -396,12 +405,17 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
 
         bar = tqdm(total=len(gidx), unit="track", desc="fit")
     for ch in chunks:
-        lens = prep.offsets[ch + 1] - prep.offsets[ch]
-        rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in ch]) if len(ch) < 64 else \
-            hit_ranges(prep.offsets[ch], lens)
-        off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-        out = det.fit(track_batch(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[ch], prep.q[ch]),
-                      threads=int(threads or 0), **core_kw)
+        if len(ch) == nt:
+            # every track, in one chunk: the prepared arrays as they are
+            rows, off = slice(None), prep.offsets
+            batch = track_batch(prep.plane, prep.m, prep.sigma, off, prep.p, prep.q)
+        else:
+            lens = prep.offsets[ch + 1] - prep.offsets[ch]
+            rows = np.concatenate([np.arange(prep.offsets[t], prep.offsets[t + 1]) for t in ch]) if len(ch) < 64 \
+                else hit_ranges(prep.offsets[ch], lens)
+            off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+            batch = track_batch(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[ch], prep.q[ch])
+        out = det.fit(batch, threads=int(threads or 0), **core_kw)
         codes[ch] = out["status"]
         chi2[ch] = out["chi2"]
         ndf[ch] = out["ndf"]
@@ -409,28 +423,37 @@ def fit(geometry: Geometry, hits: Hits, threads: Optional[int] = None, options: 
         z[ch] = out["z"]
         state[ch] = out["state"]
         cov[ch] = out["covariance"]
-        res[rows] = out["residual"]
-        pull[rows] = out["pull"]
+        if isinstance(rows, slice):
+            res, pull = out["residual"], out["pull"]
+        else:
+            res[rows] = out["residual"]
+            pull[rows] = out["pull"]
         if bar is not None:
             bar.update(len(ch))
     if bar is not None:
         bar.close()
-    status = np.empty(nt, dtype=object)
-    for t in range(nt):
-        status[t] = prep.bad[t] if prep.bad[t] is not None else names[codes[t]]
+    # the status names by code (one object array of the few names, indexed), then the bad
+    # tracks' reasons
+    status = np.array(list(names) + [None], dtype=object)[np.where(codes >= 0, codes, len(names))]
+    for t in np.flatnonzero(~good):
+        status[t] = prep.bad[t]
     failed = codes > 0
     chi2[~good | failed] = np.nan
     # per-hit arrays back in the input row order
-    inv = np.empty(nh, np.int64)
-    inv[prep.order] = np.arange(nh)
+    if prep.in_order:
+        back = lambda a: np.ascontiguousarray(a)  # noqa: E731
+    else:
+        inv = np.empty(nh, np.int64)
+        inv[prep.order] = np.arange(nh)
+        back = lambda a: a[inv]  # noqa: E731
     hit_out = {
         "event": hits.event,
         "track": hits.track,
         "module": hits.module,
-        "res_u": res[inv, 0],
-        "res_v": res[inv, 1],
-        "pull_u": pull[inv, 0],
-        "pull_v": pull[inv, 1],
+        "res_u": back(res[:, 0]),
+        "res_v": back(res[:, 1]),
+        "pull_u": back(pull[:, 0]),
+        "pull_v": back(pull[:, 1]),
     }
     tracks = {"event": prep.event, "track": prep.track, "chi2": chi2, "ndf": ndf, "status": status, "niter": niter,
               "z": z, "state": state, "covariance": cov, "n_hits": np.diff(prep.offsets)}

@@ -1125,19 +1125,37 @@ def _check_root_type(src, c, t, pa) -> None:
         raise InputError(f"{src}: column '{c}' must have {want}, found {t}")
 
 
-def _hit_checks(hits: Hits, geometry: Optional[Geometry]):
-    """The value checks as (bad-row mask, reason(row) -> str) pairs, all vectorised."""
+def module_planes(geometry: Geometry, module: np.ndarray):
+    """(plane, known): each module id's index in geometry.modules (0 where unknown), and
+    whether the geometry has it. A table lookup where the ids are dense enough, else a
+    binary search."""
+    ids = np.fromiter((m.id for m in geometry.modules), dtype=np.int64, count=len(geometry.modules))
+    mod = np.asarray(module).astype(np.int64, copy=False)
+    if len(ids) == 0:
+        return np.zeros(len(mod), np.int64), np.zeros(len(mod), bool)
+    lo, hi = int(ids.min()), int(ids.max())
+    if lo >= 0 and hi < 4 * len(ids) + 4096:
+        lut = np.full(hi + 2, -1, np.int64)
+        lut[ids] = np.arange(len(ids))
+        # out-of-range ids read the -1 in the last slot
+        plane = lut[np.where((mod >= 0) & (mod <= hi), mod, hi + 1)]
+        known = plane >= 0
+        return np.maximum(plane, 0), known
+    sort_ids = np.argsort(ids)
+    pos = np.clip(np.searchsorted(ids[sort_ids], mod), 0, len(ids) - 1)
+    known = ids[sort_ids][pos] == mod
+    return np.where(known, sort_ids[pos], 0).astype(np.int64), known
+
+
+def _hit_checks(hits: Hits, geometry: Optional[Geometry], dup_first=None):
+    """The value checks as (bad-row mask, reason(row) -> str) pairs, all vectorised.
+    dup_first: the duplicates' earlier rows from `group_hits`, where already known."""
     checks = []
     dim = None
     if geometry is not None:
-        ids = np.array(sorted(m.id for m in geometry.modules), dtype=np.int64)
-        dims_by_id = {m.id: m.dim for m in geometry.modules}
-        dims = np.array([dims_by_id[i] for i in ids], dtype=np.int8)
-        mod = hits.module.astype(np.int64)
-        pos = np.searchsorted(ids, mod)
-        pos_c = np.minimum(pos, len(ids) - 1)
-        known = ids[pos_c] == mod
-        dim = np.where(known, dims[pos_c], 0)
+        plane, known = module_planes(geometry, hits.module)
+        dims = np.array([m.dim for m in geometry.modules], dtype=np.int8)
+        dim = np.where(known, dims[plane], 0)
         checks.append((~known, lambda i: f"module {int(hits.module[i])} is not in the geometry"))
     for c in _schema.HIT_COLUMNS.values():  # each column's declared range, on the whole column
         name, x = c.name, getattr(hits, c.name)
@@ -1158,29 +1176,32 @@ def _hit_checks(hits: Hits, geometry: Optional[Geometry]):
             checks.append((bad, lambda i, x=x, c=c, fmt=fmt: f"{c.name} {c.words()}, got {fmt(x[i])}"))
         if c.dtype == "float64" and not c.finite and (c.gt is not None or c.ge is not None):
             checks.append((np.isposinf(x), lambda i, x=x, name=name: f"{name} must be finite, got {_fmt(x[i])}"))
-    dup, first = _duplicate_rows(hits)
+    dup, first = _duplicate_rows(hits, dup_first)
     checks.append((dup, lambda i: f"duplicate hit: same event, track and module as row {int(first[i])} "
                               "(a track has one measurement per module)"))
     return checks
 
 
-def _duplicate_rows(hits: Hits):
+def _duplicate_rows(hits: Hits, first=None):
     """(mask of the rows whose (event, track, module) an earlier row has, that earlier row
-    for each row): one sort, linear after it."""
+    for each row; the row itself where none): the core's grouping by track, linear on a
+    table sorted by track (`first`: its duplicate_first, where already known)."""
     n = len(hits)
     if n < 2:
         return np.zeros(n, bool), np.arange(n)
-    order = np.lexsort((np.arange(n), hits.module, hits.track, hits.event))
-    e, t, m = hits.event[order], hits.track[order], hits.module[order]
-    same = np.zeros(n, bool)
-    same[1:] = (e[1:] == e[:-1]) & (t[1:] == t[:-1]) & (m[1:] == m[:-1])
-    dup = np.zeros(n, bool)
-    dup[order] = same
-    # the first row of each run of equal keys
-    run_start = np.maximum.accumulate(np.where(~same, np.arange(n), 0))
-    first = np.empty(n, np.int64)
-    first[order] = order[run_start]
-    return dup, first
+    if first is None:
+        _, _, first = group_hits(hits)
+    dup = first >= 0
+    return dup, np.where(dup, first, np.arange(n))
+
+
+def group_hits(hits: Hits):
+    """(order, starts, duplicate_first) of `_core.group_hits`: the rows sorted by (event,
+    track) (stable), the first sorted row of each track, and per row the earliest row of
+    its track with the same module (-1: none)."""
+    # contiguous and aligned (a table from Dask or Arrow buffers may be neither)
+    i64 = lambda a: np.require(a, dtype=np.int64, requirements=["C", "A"])  # noqa: E731
+    return _core.group_hits(i64(hits.event), i64(hits.track), i64(hits.module))
 
 
 def _row_label(hits: Hits, i: int) -> str:
@@ -1210,10 +1231,11 @@ def check_hits(hits: Hits, geometry: Optional[Geometry] = None, limit: Optional[
     return [(int(rows[o]), f"{_row_label(hits, rows[o])}: {checks[kinds[o]][1](rows[o])}") for o in order]
 
 
-def bad_hits_mask(hits: Hits, geometry: Optional[Geometry] = None) -> np.ndarray:
-    """Boolean mask of the rows check_hits would report (vectorised; builds no messages)."""
+def bad_hits_mask(hits: Hits, geometry: Optional[Geometry] = None, dup_first=None) -> np.ndarray:
+    """Boolean mask of the rows check_hits would report (vectorised; builds no messages).
+    dup_first: `group_hits`'s third array, where the caller has it."""
     bad = np.zeros(len(hits), bool)
-    for mask, _ in _hit_checks(hits, geometry):
+    for mask, _ in _hit_checks(hits, geometry, dup_first):
         bad |= mask
     return bad
 

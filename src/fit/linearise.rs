@@ -54,6 +54,7 @@ pub(super) fn build_chain<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
     let n = ws.sites.len();
     let ch = &mut ws.chain;
     ch.clear();
+    ws.kink_q.clear();
     for (si, s) in ws.sites.iter().enumerate() {
         let xr = &ws.xref[si];
         let pl = &det.planes[s.plane];
@@ -65,6 +66,7 @@ pub(super) fn build_chain<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
         ch.site_rows.push((start, ch.rows.len() as u32));
         if si + 1 < n {
             let qt = if cfg.material && s.material && pl.x_over_x0 > 0.0 { hl.kink(pl, (xr[2], xr[3]), momentum_of(xr, p, cfg), cfg.mass) } else { [[0.0; 2]; 2] };
+            ws.kink_q.push(qt);
             transport(det, xr, s.z, ws.sites[si + 1].z, qt, ch);
         }
     }
@@ -227,17 +229,26 @@ pub(super) fn next_change<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
         if si + 1 < n {
             let mut y = xc;
             if cfg.material && s.material && pl.x_over_x0 > 0.0 {
-                // the pass's kink: w = x_{s+1} - F x_s - b = F G theta (G the slope columns)
-                let (f, _) = ch.transport(si);
-                let w = sm.x[si + 1] - f * x - ch.b[si];
-                let (a, b, cc, dd_) = (f[(2, 2)], f[(2, 3)], f[(3, 2)], f[(3, 3)]);
-                let det2 = a * dd_ - b * cc;
-                let th = [(dd_ * w[2] - b * w[3]) / det2, (a * w[3] - cc * w[2]) / det2];
+                // the pass's kink: w = x_{s+1} - F x_s - b = F G theta (G the slope columns;
+                // a straight transport's slope block is I)
+                let th = if ch.straight_dz.get(si).is_some_and(|d| d.is_finite()) {
+                    [sm.x[si + 1][2] - x[2], sm.x[si + 1][3] - x[3]]
+                } else {
+                    let f = &ch.f[si];
+                    let w = sm.x[si + 1] - f * x - ch.b[si];
+                    let (a, b, cc, dd_) = (f[(2, 2)], f[(2, 3)], f[(3, 2)], f[(3, 3)]);
+                    let det2 = a * dd_ - b * cc;
+                    [(dd_ * w[2] - b * w[3]) / det2, (a * w[3] - cc * w[2]) / det2]
+                };
                 y[2] += th[0];
                 y[3] += th[1];
                 let xr = &ws.xref[si];
-                let q_old = hl.kink(pl, (xr[2], xr[3]), momentum_of(xr, p, cfg), cfg.mass);
-                let q_new = hl.kink(pl, (xc[2], xc[3]), momentum_of(&xc, p, cfg), cfg.mass);
+                let q_old = ws.kink_q[si];
+                let (p_old, p_new) = (momentum_of(xr, p, cfg), momentum_of(&xc, p, cfg));
+                let q_new = match (p_old == p_new).then(|| rescaled_kink(pl, &q_old, (xr[2], xr[3]), (xc[2], xc[3]), p_old, cfg.mass)).flatten() {
+                    Some(q) => q,
+                    None => hl.kink(pl, (xc[2], xc[3]), p_new, cfg.mass),
+                };
                 dq += kink_chi2(&q_new, &th) - kink_chi2(&q_old, &th);
             }
             let z1 = ws.sites[si + 1].z;
@@ -264,8 +275,67 @@ pub(super) fn next_change<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
 /// (the solver calls a mode unconstrained below 1e-9)
 const ROW_CHANGE: f64 = 1e-6;
 
+/// Highland's kink covariance at new slopes t1 from the one at t0 (`q0`), the momentum
+/// the same: only the path length x / cos(incidence) and Q_t's slope factors move, and
+/// theta0^2 ~ x (1 + 0.038 ln x)^2 moves by r (1 + 0.038 ln r / g)^2 with r the ratio
+/// of the paths and g = 1 + 0.038 ln x read back from q0 (no logarithm: ln r by its
+/// series, |r - 1| < 1e-3). None where that does not hold or q0 is degenerate.
+fn rescaled_kink(pl: &Plane, q0: &[[f64; 2]; 2], t0: (f64, f64), t1: (f64, f64), p: f64, mass: f64) -> Option<[[f64; 2]; 2]> {
+    let nrm = pl.normal();
+    let cosi = |t: (f64, f64)| {
+        let d2 = 1.0 + t.0 * t.0 + t.1 * t.1;
+        ((nrm.x * t.0 + nrm.y * t.1 + nrm.z).abs() / d2.sqrt(), d2)
+    };
+    let ((c0, n0), (c1, _)) = (cosi(t0), cosi(t1));
+    if !(c0 > 1e-6 && c1 > 1e-6) {
+        return None;
+    }
+    let r = c0 / c1; // x1 / x0
+    let u = r - 1.0;
+    if !(u.abs() < 1e-3) {
+        return None;
+    }
+    let ln_r = u * (1.0 - u * (0.5 - u * (1.0 / 3.0 - u * 0.25)));
+    // theta0^2 at t0, and g = theta0 beta p / (13.6e-3 sqrt(x0))
+    let th2 = q0[0][0] / ((1.0 + t0.0 * t0.0) * n0);
+    let x0 = pl.x_over_x0 / c0;
+    let beta_p = p * p / (p * p + mass * mass).sqrt();
+    let g = th2.sqrt() * beta_p / (13.6e-3 * x0.sqrt());
+    if !(th2 > 0.0 && g > 0.05) {
+        return None;
+    }
+    let f = 1.0 + 0.038 * ln_r / g;
+    Some(slope_noise(t1.0, t1.1, (th2 * r * f * f).sqrt()))
+}
+
 /// theta^T Q^-1 theta of a 2x2 kink covariance.
 fn kink_chi2(q: &[[f64; 2]; 2], th: &[f64; 2]) -> f64 {
     let det = q[0][0] * q[1][1] - q[0][1] * q[1][0];
     (q[1][1] * th[0] * th[0] - 2.0 * q[0][1] * th[0] * th[1] + q[0][0] * th[1] * th[1]) / det
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::Bounds;
+
+    #[test]
+    fn rescaled_kink_is_highlands_at_the_new_slopes() {
+        let rot = nalgebra::Rotation3::from_euler_angles(0.21, -0.13, 0.4).into_inner();
+        for (xx0, p) in [(0.0032, 5.0), (0.03, 0.4), (1e-4, 120.0)] {
+            let pl = Plane { origin: nalgebra::Vector3::new(1.0, 2.0, 30.0), rot, kind: Some(MeasKind::Pixel), sigma: [0.01, 0.01], x_over_x0: xx0, bounds: Bounds::None };
+            let mass = 0.13957;
+            let t0 = (0.05, -0.02);
+            let t1 = (0.05 + 3e-4, -0.02 - 2e-4);
+            let mut hl = HighlandCache { key: [f64::NAN; 7], q: [[0.0; 2]; 2] };
+            let q0 = hl.kink(&pl, t0, p, mass);
+            let want = hl.kink(&pl, t1, p, mass);
+            let got = rescaled_kink(&pl, &q0, t0, t1, p, mass).unwrap();
+            for a in 0..2 {
+                for b in 0..2 {
+                    assert!((got[a][b] - want[a][b]).abs() < 1e-12 * want[0][0].abs(), "{xx0} {p}: {got:?} {want:?}");
+                }
+            }
+        }
+    }
 }

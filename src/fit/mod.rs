@@ -16,7 +16,7 @@
 mod linearise;
 mod seed;
 mod sites;
-mod tracks;
+pub mod tracks;
 
 pub(crate) use linearise::momentum_of;
 pub use seed::seed_sigma;
@@ -94,6 +94,8 @@ pub struct Workspace<const D: usize> {
     stamp: u32,
     /// buffers of the moving-scatterer gradient (`scatterers`)
     pub ms: crate::scatterers::Scratch<D>,
+    /// per site but the last: the kink covariance Q_t of the pass (zero: no material)
+    kink_q: Vec<[[f64; 2]; 2]>,
 }
 
 impl<const D: usize> Default for Workspace<D> {
@@ -109,6 +111,7 @@ impl<const D: usize> Default for Workspace<D> {
             plane_stamp: Vec::new(),
             stamp: 0,
             ms: Default::default(),
+            kink_q: Vec::new(),
         }
     }
 }

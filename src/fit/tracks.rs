@@ -71,3 +71,96 @@ impl Tracks {
         Ok(())
     }
 }
+
+/// A hits table grouped by track: (order, starts, duplicate_first), the rows sorted by
+/// (event, track) stably (the identity where the table is sorted already, as files
+/// written track by track are: one linear pass), the first sorted row of each track, and
+/// per row (in the table's order) the earliest row of its track with the same module,
+/// -1 where none.
+pub fn group_rows(ev: &[i64], tr: &[i64], module: &[i64]) -> (Vec<i64>, Vec<i64>, Vec<i64>) {
+    let order = track_order(ev, tr);
+    let mut starts = Vec::new();
+    for (k, &r) in order.iter().enumerate() {
+        let r = r as usize;
+        if k == 0 || {
+            let p = order[k - 1] as usize;
+            (ev[p], tr[p]) != (ev[r], tr[r])
+        } {
+            starts.push(k as i64);
+        }
+    }
+    let first = duplicate_first(&order, &starts, module);
+    (order, starts, first)
+}
+
+/// The rows ordered by (event, track), stably (the identity where already so).
+fn track_order(ev: &[i64], tr: &[i64]) -> Vec<i64> {
+    let n = ev.len();
+    let sorted = (1..n).all(|i| (ev[i - 1], tr[i - 1]) <= (ev[i], tr[i]));
+    let mut order: Vec<i64> = (0..n as i64).collect();
+    if !sorted {
+        // the row number in the key keeps the sort stable
+        order.sort_unstable_by_key(|&i| (ev[i as usize], tr[i as usize], i));
+    }
+    order
+}
+
+/// For each row, the earliest row of the same track with the same module (-1: none),
+/// given the rows in track order: rows of a track are in increasing row order there.
+fn duplicate_first(order: &[i64], starts: &[i64], module: &[i64]) -> Vec<i64> {
+    let n = order.len();
+    let mut first = vec![-1i64; n];
+    let mut buf: Vec<(i64, i64)> = Vec::new();
+    for (g, &a) in starts.iter().enumerate() {
+        let a = a as usize;
+        let b = starts.get(g + 1).map_or(n, |&s| s as usize);
+        let rows = &order[a..b];
+        if rows.len() <= 32 {
+            for (k, &r) in rows.iter().enumerate() {
+                let m = module[r as usize];
+                if let Some(&e) = rows[..k].iter().find(|&&e| module[e as usize] == m) {
+                    first[r as usize] = e;
+                }
+            }
+        } else {
+            buf.clear();
+            buf.extend(rows.iter().map(|&r| (module[r as usize], r)));
+            buf.sort_unstable();
+            for w in 1..buf.len() {
+                let (m, r) = buf[w];
+                if buf[w - 1].0 == m {
+                    let e = buf[w - 1].1;
+                    first[r as usize] = if first[e as usize] >= 0 { first[e as usize] } else { e };
+                }
+            }
+        }
+    }
+    first
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grouping_is_stable_and_finds_each_duplicates_first_row() {
+        let ev = [1, 0, 1, 0, 1, 0];
+        let tr = [2, 5, 2, 5, 2, 3];
+        let md = [7, 4, 7, 4, 8, 4];
+        let order = track_order(&ev, &tr);
+        assert_eq!(order, vec![5, 1, 3, 0, 2, 4]);
+        let starts = [0, 1, 3];
+        let first = duplicate_first(&order, &starts, &md);
+        assert_eq!(first, vec![-1, -1, 0, 1, -1, -1]);
+        // a long track takes the sorting branch: every copy points at the first row
+        let n = 100;
+        let ev = vec![0i64; n];
+        let tr = vec![0i64; n];
+        let md: Vec<i64> = (0..n as i64).map(|i| i % 40).collect();
+        let order = track_order(&ev, &tr);
+        let first = duplicate_first(&order, &[0], &md);
+        for i in 0..n {
+            assert_eq!(first[i], if i < 40 { -1 } else { (i % 40) as i64 });
+        }
+    }
+}

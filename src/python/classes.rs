@@ -24,9 +24,36 @@ impl PyTrackBatch {
         if mv.ncols() != 2 || sv.ncols() != 2 {
             return Err(PyValueError::new_err("m and sigma must have shape (N, 2)"));
         }
+        // the arrays as they are where contiguous (the Python side makes them so), copies
+        // where not
         let flat = |a: numpy::ndarray::ArrayView2<f64>| a.iter().copied().collect::<Vec<f64>>();
-        let vec = |a: &PyReadonlyArray1<f64>| a.as_array().to_vec();
-        Tracks::new(&plane.as_array().to_vec(), &flat(mv), &flat(sv), &offsets.as_array().to_vec(), &vec(&p), &vec(&q)).map(PyTrackBatch).map_err(PyValueError::new_err)
+        let (m_own, s_own);
+        let ms = match m.as_slice() {
+            Ok(x) => x,
+            Err(_) => {
+                m_own = flat(mv);
+                &m_own
+            }
+        };
+        let ss = match sigma.as_slice() {
+            Ok(x) => x,
+            Err(_) => {
+                s_own = flat(sv);
+                &s_own
+            }
+        };
+        let (pl, off, pv, qv) = (plane.as_array(), offsets.as_array(), p.as_array(), q.as_array());
+        let owned = |a: &numpy::ndarray::ArrayView1<i64>| a.as_slice().map_or_else(|| a.to_vec(), |x| x.to_vec());
+        let ownf = |a: &numpy::ndarray::ArrayView1<f64>| a.as_slice().map_or_else(|| a.to_vec(), |x| x.to_vec());
+        let pl_v;
+        let pls = match pl.as_slice() {
+            Some(x) => x,
+            None => {
+                pl_v = owned(&pl);
+                &pl_v
+            }
+        };
+        Tracks::new(pls, ms, ss, &owned(&off), &ownf(&pv), &ownf(&qv)).map(PyTrackBatch).map_err(PyValueError::new_err)
     }
     #[getter]
     fn n_tracks(&self) -> usize {

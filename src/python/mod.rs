@@ -9,7 +9,7 @@
 
 //!
 //! Files: `classes.rs` (the argument classes), `detector.rs` (`Detector` and its
-//! methods), `sparse.rs` (`SparseLdlt`).
+//! methods), `sparse.rs` (`SparseLdlt`), `group.rs` (a hits table grouped by track).
 
 use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::IntoPyArray;
@@ -22,6 +22,7 @@ use crate::scatterers::Gradient;
 
 mod classes;
 mod detector;
+mod group;
 mod sparse;
 mod yaml;
 
@@ -114,6 +115,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PySparseLdlt>()?;
     m.add_function(wrap_pyfunction!(sparse_ldlt_factor_values, m)?)?;
     m.add_function(wrap_pyfunction!(yaml::parse_plain_yaml, m)?)?;
+    m.add_function(wrap_pyfunction!(group::group_hits, m)?)?;
     // the one source of the names and of the number of dofs
     m.add("STATUS_NAMES", TrackOutcome::NAMES.to_vec())?;
     m.add("TRACK_OUTCOMES", TrackOutcome::NAMES.to_vec())?;
