@@ -71,10 +71,10 @@ def build_detector(geometry: Geometry):
 class FitOptions:
     """Settings of the track fit."""
 
-    momentum: float = 10.0  # GeV, for the scattering of tracks without a p column (and the start in a field)
+    momentum: float = 10.0  # GeV, for the scattering of tracks without a p column (the hits' p sets it, in a field too)
     mass: float = 0.13957  # GeV, mass hypothesis for beta in Highland
     max_iterations: int = 10
-    tol_chi2: float = 1e-3  # converged when the chi2 changes less than this
+    tol_chi2: float = 1e-3  # converged when one more pass could not move the chi2 by more (theory 9.4a)
     # prior widths of the seed (position mm, slope, q/p 1/GeV), removed exactly after the
     # fit; None: automatic, (1, 0.01, 1) without a field, (10, 0.1, 1) in one (rounding
     # grows like the widths squared; in a field the straight seed misses the bending)

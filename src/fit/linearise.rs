@@ -296,16 +296,21 @@ fn rescaled_kink(pl: &Plane, q0: &[[f64; 2]; 2], t0: (f64, f64), t1: (f64, f64),
         return None;
     }
     let ln_r = u * (1.0 - u * (0.5 - u * (1.0 / 3.0 - u * 0.25)));
-    // theta0^2 at t0, and g = theta0 beta p / (13.6e-3 sqrt(x0))
+    // theta0^2 at t0, and g = theta0 beta p / (13.6e-3 sqrt(x0)) (one square root)
     let th2 = q0[0][0] / ((1.0 + t0.0 * t0.0) * n0);
     let x0 = pl.x_over_x0 / c0;
-    let beta_p = p * p / (p * p + mass * mass).sqrt();
-    let g = th2.sqrt() * beta_p / (13.6e-3 * x0.sqrt());
+    let p2 = p * p;
+    let beta_p2 = p2 * p2 / (p2 + mass * mass);
+    let g = (th2 * beta_p2 / (13.6e-3 * 13.6e-3 * x0)).sqrt();
     if !(th2 > 0.0 && g > 0.05) {
         return None;
     }
     let f = 1.0 + 0.038 * ln_r / g;
-    Some(slope_noise(t1.0, t1.1, (th2 * r * f * f).sqrt()))
+    // slope_noise with theta0^2 given
+    let t2 = th2 * r * f * f;
+    let n2 = 1.0 + t1.0 * t1.0 + t1.1 * t1.1;
+    let c = t2 * n2;
+    Some([[c * (1.0 + t1.0 * t1.0), c * t1.0 * t1.1], [c * t1.0 * t1.1, c * (1.0 + t1.1 * t1.1)]])
 }
 
 /// theta^T Q^-1 theta of a 2x2 kink covariance.
