@@ -177,7 +177,9 @@ pub(super) fn next_change<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
         let c = c0;
         // the exact trajectory where it crosses this plane
         let zc = s.z + c.dz;
-        let (xc, c) = if field.is_some() {
+        // (in a field a crossing within 1 um of the site is reached on the tangent: the
+        // bending's part is below 1e-10 mm there)
+        let (xc, c) = if field.is_some() && c0.dz.abs() > 1e-3 {
             let xc = propagate_state(&xt, s.z, zc, field);
             match cross(pl, xc[0], xc[1], zc, xc[2], xc[3]) {
                 Some(c) => (xc, c),
@@ -212,7 +214,7 @@ pub(super) fn next_change<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
                     return f64::INFINITY;
                 }
             }
-            if field.is_some() {
+            if field.is_some() && c0.dz.abs() > 1e-3 {
                 measure(kind, &c, &mut hv, &mut dh);
             }
             for (k, row) in ch.rows[a as usize..b as usize].iter().enumerate() {

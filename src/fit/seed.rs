@@ -29,16 +29,27 @@ pub(super) fn seed_line(det: &Detector, hits: &[Hit], zref: f64, linear: bool) -
 pub(super) fn curved_line(det: &Detector, hits: &[Hit], zref: f64, qop: f64, mut line: [f64; 4]) -> Option<([f64; 4], Option<[f64; 5]>)> {
     let field = det.field.as_ref()?;
     let mut var = None;
+    // the hits in the order the line crosses their planes: the trajectory is carried
+    // from one to the next (a transport per gap, not one from z_ref per hit)
+    let mut order: Vec<(f64, usize)> = Vec::with_capacity(hits.len());
     for _ in 0..2 {
         let x0 = nalgebra::Vector5::new(line[0], line[1], line[2], line[3], qop);
         let mut a = nalgebra::Matrix5::<f64>::zeros();
         let mut g = nalgebra::Vector4::<f64>::zeros();
-        for hit in hits {
+        order.clear();
+        for (i, hit) in hits.iter().enumerate() {
+            let c = cross(&det.planes[hit.plane], line[0], line[1], zref, line[2], line[3])?;
+            order.push((zref + c.dz, i));
+        }
+        order.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap_or(std::cmp::Ordering::Equal));
+        let (mut xt, mut zt) = (x0, zref);
+        for &(zc, i) in &order {
+            let hit = &hits[i];
             let pl = &det.planes[hit.plane];
             let kind = pl.kind?;
             let straight = cross(pl, line[0], line[1], zref, line[2], line[3])?;
-            let zc = zref + straight.dz;
-            let xc = propagate_state(&x0, zref, zc, Some(field));
+            let xc = propagate_state(&xt, zt, zc, Some(field));
+            (xt, zt) = (xc, zc);
             let c = cross(pl, xc[0], xc[1], zc, xc[2], xc[3])?;
             let (mut hs, mut hv, mut dh, mut dh_c) = ([0.0; 2], [0.0; 2], [[0.0; 4]; 2], [[0.0; 4]; 2]);
             let k = measure(kind, &straight, &mut hs, &mut dh);
