@@ -73,6 +73,8 @@ pub(super) fn build_chain<const D: usize>(det: &Detector, hits: &[Hit], p: f64, 
     ch.x0 = ws.xref[0];
     ch.c0 = *c0;
     ch.class = shape.class;
+    // `propagate`'s Jacobians in the (homogeneous) field have the block form
+    ch.f_block = D == 5 && det.field.is_some();
     Ok(())
 }
 

@@ -72,6 +72,11 @@ pub struct Chain<const D: usize> {
     /// which smoother fits the chain (`smooth`): the builder's word, set once per
     /// track (`TrackClass::Split` says the chain falls apart into projections)
     pub class: TrackClass,
+    /// the builder's word that every F has the form of a transport in a homogeneous
+    /// field (D = 5): the position columns are the identity's and q/p is carried (row 4
+    /// is e4), so only rows x, y, tx, ty of the columns tx, ty, q/p move; the products
+    /// with F then use that block alone
+    pub f_block: bool,
     pub x0: Vecd<D>,
     pub c0: Matd<D>,
 }
@@ -87,6 +92,7 @@ impl<const D: usize> Default for Chain<D> {
             straight_dz: Vec::new(),
             qt: Vec::new(),
             class: TrackClass::General,
+            f_block: false,
             x0: Vecd::<D>::zeros(),
             c0: Matd::<D>::identity(),
         }
@@ -103,6 +109,7 @@ impl<const D: usize> Chain<D> {
         self.straight_dz.clear();
         self.qt.clear();
         self.class = TrackClass::General;
+        self.f_block = false;
     }
 
     /// F_s M (M square), using the straight-line form where known.
@@ -110,6 +117,20 @@ impl<const D: usize> Chain<D> {
     pub(super) fn f_times(&self, s: usize, m: &Matd<D>) -> Matd<D> {
         let dz = self.straight_dz.get(s).copied().unwrap_or(f64::NAN);
         if dz.is_nan() {
+            if self.f_block && D == 5 {
+                // F = I + N, N in rows 0..4 of the columns 2..5
+                let f = &self.f[s];
+                let mut o = *m;
+                for c in 0..D {
+                    let (m2, m3, m4) = (m[(2, c)], m[(3, c)], m[(4, c)]);
+                    for r in 0..4 {
+                        let n2 = if r == 2 { f[(r, 2)] - 1.0 } else { f[(r, 2)] };
+                        let n3 = if r == 3 { f[(r, 3)] - 1.0 } else { f[(r, 3)] };
+                        o[(r, c)] += n2 * m2 + n3 * m3 + f[(r, 4)] * m4;
+                    }
+                }
+                return o;
+            }
             return self.f[s] * m;
         }
         let mut o = *m;
@@ -125,6 +146,20 @@ impl<const D: usize> Chain<D> {
     pub(super) fn f_c_ft(&self, s: usize, c: &Matd<D>) -> Matd<D> {
         let dz = self.straight_dz.get(s).copied().unwrap_or(f64::NAN);
         if dz.is_nan() {
+            if self.f_block && D == 5 {
+                // (F C) F^T = F C + (F C) N^T, N as in f_times
+                let f = &self.f[s];
+                let mut o = self.f_times(s, c);
+                for r in 0..D {
+                    let (o2, o3, o4) = (o[(r, 2)], o[(r, 3)], o[(r, 4)]);
+                    for q in 0..4 {
+                        let n2 = if q == 2 { f[(q, 2)] - 1.0 } else { f[(q, 2)] };
+                        let n3 = if q == 3 { f[(q, 3)] - 1.0 } else { f[(q, 3)] };
+                        o[(r, q)] += o2 * n2 + o3 * n3 + o4 * f[(q, 4)];
+                    }
+                }
+                return o;
+            }
             return self.f[s] * c * self.f[s].transpose();
         }
         let mut o = self.f_times(s, c);

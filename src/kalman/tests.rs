@@ -351,3 +351,46 @@ fn split_path_equals_dense_and_straight() {
         assert!(split_basis(&bad).is_none());
     }
 }
+
+/// A chain whose transports have the form of a field's (`Chain::f_block`: identity
+/// position columns, q/p carried, a random 4 x 3 block): the block products give the
+/// dense products' smoothing to rounding.
+#[test]
+fn field_block_transports_smooth_as_dense_ones() {
+    let mut rng = R::seed_from_u64(17);
+    let mut ch = model::<5>(&mut rng, 9, 2);
+    for f in ch.f.iter_mut() {
+        let mut g = Matd::<5>::identity();
+        for r in 0..4 {
+            for c in 2..5 {
+                g[(r, c)] += f[(r, c)] - if r == c { 1.0 } else { 0.0 };
+            }
+        }
+        g[(0, 2)] += 20.0;
+        g[(1, 3)] += 20.0;
+        *f = g;
+    }
+    for q in ch.q.iter_mut() {
+        // noise on the slopes only, carried into the positions
+        let mut m = Matd::<5>::zeros();
+        for r in 0..5 {
+            for c in 0..5 {
+                if r < 4 && c < 4 {
+                    m[(r, c)] = q[(r, c)];
+                }
+            }
+        }
+        *q = m;
+    }
+    let mut dense = Smoothed::<5>::default();
+    smooth(&ch, &mut dense).unwrap();
+    ch.f_block = true;
+    let mut block = Smoothed::<5>::default();
+    smooth(&ch, &mut block).unwrap();
+    assert!((dense.chi2 - block.chi2).abs() < 1e-12 * dense.chi2.abs().max(1.0));
+    for s in 0..ch.n_sites() {
+        let scale = dense.c[s].amax().max(1.0);
+        assert!((dense.x[s] - block.x[s]).amax() < 1e-10 * dense.x[s].amax().max(1.0), "x at {s}");
+        assert!((dense.c[s] - block.c[s]).amax() < 1e-10 * scale, "C at {s}");
+    }
+}
