@@ -142,12 +142,13 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
     };
     let qop0 = if D == 5 && q != 0.0 && p.is_finite() && p > 0.0 { q / p } else { 0.0 };
     // in a field with a known q/p: the reference follows the bending from the start
-    let curved = D == 5 && qop0 != 0.0 && det.field.is_some();
+    let mut curved = D == 5 && qop0 != 0.0 && det.field.is_some();
     let mut seed_var = None;
     if curved {
+        // where the curved seed cannot be had, the straight one starts the passes
         match seed::curved_line(det, hits, zref, qop0, line) {
             Some((l, v)) => (line, seed_var) = (l, v),
-            None => return fail(Status::SeedFailed),
+            None => curved = false,
         }
     }
     if let Err(status) = sites::build(det, hits, cfg.material, &line, zref, shape.iso, ws) {
