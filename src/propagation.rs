@@ -25,12 +25,9 @@ pub fn propagate<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vecto
     let dz = z1 - z0;
     match b {
         Some(b) if D == 5 && dz != 0.0 => {
-            if !(dz.abs() <= MAX_TRANSPORT) {
-                // a distance no detector has (or NaN): no state, rather than unbounded steps
+            let Some((nsteps, h)) = rk4_steps(dz) else {
                 return (Vecd::<D>::from_element(f64::NAN), Matd::<D>::from_element(f64::NAN));
-            }
-            let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
-            let h = dz / nsteps as f64;
+            };
             let mut s = [x[0], x[1], x[2], x[3], x[4]];
             // the Jacobian's only moving part: rows x, y, tx, ty of the columns tx, ty,
             // q/p (a field does not depend on the position, and q/p is carried unchanged)
@@ -56,16 +53,24 @@ pub fn propagate<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vecto
     }
 }
 
+/// The RK4 steps over dz: their number and length; None for a distance no detector has
+/// (or NaN): no state then, rather than unbounded steps.
+fn rk4_steps(dz: f64) -> Option<(usize, f64)> {
+    if !(dz.abs() <= MAX_TRANSPORT) {
+        return None;
+    }
+    let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
+    Some((nsteps, dz / nsteps as f64))
+}
+
 /// The state at z1 alone (`propagate` without the Jacobian's variational equations).
 pub fn propagate_state<const D: usize>(x: &Vecd<D>, z0: f64, z1: f64, b: Option<&Vector3<f64>>) -> Vecd<D> {
     let dz = z1 - z0;
     match b {
         Some(b) if D == 5 && dz != 0.0 => {
-            if !(dz.abs() <= MAX_TRANSPORT) {
+            let Some((nsteps, h)) = rk4_steps(dz) else {
                 return Vecd::<D>::from_element(f64::NAN);
-            }
-            let nsteps = (dz.abs() / MAX_STEP).ceil().max(1.0) as usize;
-            let h = dz / nsteps as f64;
+            };
             let mut s = [x[0], x[1], x[2], x[3], x[4]];
             for _ in 0..nsteps {
                 rk4_state_step(&mut s, h, b);
@@ -130,9 +135,7 @@ pub fn motion<const D: usize>(x: &Vecd<D>, b: Option<&Vector3<f64>>) -> (Vecd<D>
 /// columns; nothing depends on the position, and q/p does not move).
 fn rhs(s: &[f64; 5], b: &Vector3<f64>) -> ([f64; 5], [[f64; 3]; 2]) {
     let (tx, ty, qop) = (s[2], s[3], s[4]);
-    let n = (1.0 + tx * tx + ty * ty).sqrt();
-    let a0 = tx * ty * b[0] - (1.0 + tx * tx) * b[1] + ty * b[2];
-    let b0 = (1.0 + ty * ty) * b[0] - tx * ty * b[1] - tx * b[2];
+    let (n, a0, b0) = force(tx, ty, b);
     let (a, bb) = (n * a0, n * b0);
     let k = KAPPA * qop;
     let f = [tx, ty, k * a, k * bb, 0.0];
@@ -160,13 +163,6 @@ fn var_rhs(d: &[[f64; 3]; 2], j: &[[f64; 3]; 4]) -> [[f64; 3]; 4] {
 }
 
 fn rk4_step(s: &mut [f64; 5], j: &mut [[f64; 3]; 4], h: f64, b: &Vector3<f64>) {
-    let add = |s: &[f64; 5], k: &[f64; 5], c: f64| -> [f64; 5] {
-        let mut o = *s;
-        for i in 0..5 {
-            o[i] += c * k[i];
-        }
-        o
-    };
     let addj = |j: &[[f64; 3]; 4], k: &[[f64; 3]; 4], c: f64| -> [[f64; 3]; 4] {
         let mut o = *j;
         for r in 0..4 {
@@ -178,13 +174,13 @@ fn rk4_step(s: &mut [f64; 5], j: &mut [[f64; 3]; 4], h: f64, b: &Vector3<f64>) {
     };
     let (k1, d1) = rhs(s, b);
     let j1 = var_rhs(&d1, j);
-    let s2 = add(s, &k1, 0.5 * h);
+    let s2 = axpy5(s, &k1, 0.5 * h);
     let (k2, d2) = rhs(&s2, b);
     let j2 = var_rhs(&d2, &addj(j, &j1, 0.5 * h));
-    let s3 = add(s, &k2, 0.5 * h);
+    let s3 = axpy5(s, &k2, 0.5 * h);
     let (k3, d3) = rhs(&s3, b);
     let j3 = var_rhs(&d3, &addj(j, &j2, 0.5 * h));
-    let s4 = add(s, &k3, h);
+    let s4 = axpy5(s, &k3, h);
     let (k4, d4) = rhs(&s4, b);
     let j4 = var_rhs(&d4, &addj(j, &j3, h));
     for i in 0..5 {
@@ -199,17 +195,10 @@ fn rk4_step(s: &mut [f64; 5], j: &mut [[f64; 3]; 4], h: f64, b: &Vector3<f64>) {
 
 /// One RK4 step of the state alone: the same stages as `rk4_step`, so the same numbers.
 fn rk4_state_step(s: &mut [f64; 5], h: f64, b: &Vector3<f64>) {
-    let add = |s: &[f64; 5], k: &[f64; 5], c: f64| -> [f64; 5] {
-        let mut o = *s;
-        for i in 0..5 {
-            o[i] += c * k[i];
-        }
-        o
-    };
     let k1 = rhs_state(s, b);
-    let k2 = rhs_state(&add(s, &k1, 0.5 * h), b);
-    let k3 = rhs_state(&add(s, &k2, 0.5 * h), b);
-    let k4 = rhs_state(&add(s, &k3, h), b);
+    let k2 = rhs_state(&axpy5(s, &k1, 0.5 * h), b);
+    let k3 = rhs_state(&axpy5(s, &k2, 0.5 * h), b);
+    let k4 = rhs_state(&axpy5(s, &k3, h), b);
     for i in 0..5 {
         s[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
     }
@@ -218,11 +207,29 @@ fn rk4_state_step(s: &mut [f64; 5], h: f64, b: &Vector3<f64>) {
 /// ds/dz alone (as `rhs`).
 fn rhs_state(s: &[f64; 5], b: &Vector3<f64>) -> [f64; 5] {
     let (tx, ty, qop) = (s[2], s[3], s[4]);
+    let (n, a0, b0) = force(tx, ty, b);
+    let k = KAPPA * qop;
+    [tx, ty, k * (n * a0), k * (n * b0), 0.0]
+}
+
+/// The Lorentz force in the z parametrisation: |d| = sqrt(1 + tx^2 + ty^2) and the
+/// factors of dtx/dz = kappa q/p |d| a0, dty/dz = kappa q/p |d| b0.
+#[inline(always)]
+fn force(tx: f64, ty: f64, b: &Vector3<f64>) -> (f64, f64, f64) {
     let n = (1.0 + tx * tx + ty * ty).sqrt();
     let a0 = tx * ty * b[0] - (1.0 + tx * tx) * b[1] + ty * b[2];
     let b0 = (1.0 + ty * ty) * b[0] - tx * ty * b[1] - tx * b[2];
-    let k = KAPPA * qop;
-    [tx, ty, k * (n * a0), k * (n * b0), 0.0]
+    (n, a0, b0)
+}
+
+/// s + c k
+#[inline(always)]
+fn axpy5(s: &[f64; 5], k: &[f64; 5], c: f64) -> [f64; 5] {
+    let mut o = *s;
+    for i in 0..5 {
+        o[i] += c * k[i];
+    }
+    o
 }
 
 /// Highland: the width of the projected scattering angle [rad].
@@ -237,7 +244,11 @@ pub fn highland_theta0(p: f64, mass: f64, x: f64) -> f64 {
 
 /// Covariance of the slopes (tx, ty) from a thin scatterer with projected width theta0.
 pub fn slope_noise(tx: f64, ty: f64, theta0: f64) -> [[f64; 2]; 2] {
-    let t2 = theta0 * theta0;
+    slope_noise_var(tx, ty, theta0 * theta0)
+}
+
+/// `slope_noise` from theta0^2.
+pub fn slope_noise_var(tx: f64, ty: f64, t2: f64) -> [[f64; 2]; 2] {
     let n2 = 1.0 + tx * tx + ty * ty;
     [[t2 * (1.0 + tx * tx) * n2, t2 * tx * ty * n2], [t2 * tx * ty * n2, t2 * (1.0 + ty * ty) * n2]]
 }

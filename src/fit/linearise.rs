@@ -6,7 +6,7 @@ use super::sites::Shape;
 use super::{FitConfig, Hit, Site, Status, Workspace};
 use crate::geometry::{cross, measure, wrap_angle, Detector, MeasKind, Plane};
 use crate::kalman::{Chain, Matd, Row, Vecd};
-use crate::propagation::{highland_theta0, propagate, propagate_state, slope_noise};
+use crate::propagation::{highland_theta0, propagate, propagate_state, slope_noise, slope_noise_var};
 
 /// The momentum that sets the scattering: the track's p where the hits give one (the
 /// contract's p, "for the multiple-scattering noise"), else |1/(q/p)| of the state where
@@ -310,11 +310,7 @@ fn rescaled_kink(pl: &Plane, q0: &[[f64; 2]; 2], t0: (f64, f64), t1: (f64, f64),
         return None;
     }
     let f = 1.0 + 0.038 * ln_r / g;
-    // slope_noise with theta0^2 given
-    let t2 = th2 * r * f * f;
-    let n2 = 1.0 + t1.0 * t1.0 + t1.1 * t1.1;
-    let c = t2 * n2;
-    Some([[c * (1.0 + t1.0 * t1.0), c * t1.0 * t1.1], [c * t1.0 * t1.1, c * (1.0 + t1.1 * t1.1)]])
+    Some(slope_noise_var(t1.0, t1.1, th2 * r * f * f))
 }
 
 /// theta^T Q^-1 theta of a 2x2 kink covariance.

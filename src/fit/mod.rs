@@ -179,8 +179,9 @@ pub fn fit_track<const D: usize>(det: &Detector, hits: &[Hit], p: f64, q: f64, c
 }
 
 /// Gauss-Newton on the chi2 of hits and kinks: linearise around the reference,
-/// smooth, move the reference, until the chi2 changes by less than the tolerance
-/// (one pass for a linear track). Returns (converged, iterations).
+/// smooth, move the reference, until one more pass could not move the chi2 by the
+/// tolerance (`linearise::next_change`; one pass for a linear track). Returns
+/// (converged, iterations).
 fn iterate<const D: usize>(det: &Detector, hits: &[Hit], p: f64, cfg: &FitConfig, shape: &Shape, seed_var: Option<[f64; 5]>, ws: &mut Workspace<D>) -> Result<(bool, u32), Status> {
     let mut c0 = seed::prior_covariance::<D>(cfg, det.field.is_some());
     if let (Some(v), true) = (seed_var, D == 5) {

@@ -2,7 +2,7 @@
 //! starts the filter (removed again after the fit, `kalman::Smoothed::remove_prior`).
 
 use super::{FitConfig, Hit};
-use crate::geometry::{cross, measure, wrap_angle, Detector, MeasKind};
+use crate::geometry::{cross, measure, wrap_angle, Crossing, Detector, MeasKind};
 use crate::kalman::{spd_solve, Matd};
 use crate::propagation::propagate_state;
 
@@ -31,23 +31,22 @@ pub(super) fn curved_line(det: &Detector, hits: &[Hit], zref: f64, qop: f64, mut
     let mut var = None;
     // the hits in the order the line crosses their planes: the trajectory is carried
     // from one to the next (a transport per gap, not one from z_ref per hit)
-    let mut order: Vec<(f64, usize)> = Vec::with_capacity(hits.len());
+    let mut order: Vec<(Crossing, usize)> = Vec::with_capacity(hits.len());
     for _ in 0..2 {
         let x0 = nalgebra::Vector5::new(line[0], line[1], line[2], line[3], qop);
         let mut a = nalgebra::Matrix5::<f64>::zeros();
         let mut g = nalgebra::Vector4::<f64>::zeros();
         order.clear();
         for (i, hit) in hits.iter().enumerate() {
-            let c = cross(&det.planes[hit.plane], line[0], line[1], zref, line[2], line[3])?;
-            order.push((zref + c.dz, i));
+            order.push((cross(&det.planes[hit.plane], line[0], line[1], zref, line[2], line[3])?, i));
         }
-        order.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap_or(std::cmp::Ordering::Equal));
+        order.sort_by(|a, b| a.0.dz.partial_cmp(&b.0.dz).unwrap_or(std::cmp::Ordering::Equal));
         let (mut xt, mut zt) = (x0, zref);
-        for &(zc, i) in &order {
+        for &(straight, i) in &order {
             let hit = &hits[i];
             let pl = &det.planes[hit.plane];
             let kind = pl.kind?;
-            let straight = cross(pl, line[0], line[1], zref, line[2], line[3])?;
+            let zc = zref + straight.dz;
             let xc = propagate_state(&xt, zt, zc, Some(field));
             (xt, zt) = (xc, zc);
             let c = cross(pl, xc[0], xc[1], zc, xc[2], xc[3])?;
