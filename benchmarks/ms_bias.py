@@ -9,6 +9,7 @@ spread over seeds of the pull (estimate - truth) / error, with the mode's error
 from the full covariance.
 
     python benchmarks/ms_bias.py [--detector telescope|velo|both] [--seeds 10] [--tracks N] [--vertex]
+                                 [--gradients fixed,profile,marginal]
 
 The pytest version (tests/test_ms_bias.py) runs `study` with fewer seeds and tracks.
 """
@@ -133,15 +134,21 @@ def main():
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--iterations", type=int, default=None,
                     help="run exactly this many iterations (default: up to 8, until converged)")
+    ap.add_argument("--gradients", default=",".join(GRADIENTS),
+                    help="comma-separated, among " + ", ".join(GRADIENTS) + " (default all)")
     ap.add_argument("--vertex", action="store_true",
                     help="VELO: align with the primary-vertex constraint (theory section 6)")
     a = ap.parse_args()
+    gradients = tuple(g.strip() for g in a.gradients.split(",") if g.strip())
+    bad = [g for g in gradients if g not in GRADIENTS]
+    if bad or not gradients:
+        raise SystemExit(f"--gradients: unknown {bad or a.gradients!r}; choose among {', '.join(GRADIENTS)}")
     dets = ["telescope", "velo"] if a.detector == "both" else [a.detector]
     if a.vertex and "telescope" in dets:
         raise SystemExit("--vertex: the telescope's tracks have no vertices (use --detector velo)")
     for det in dets:
         n = a.tracks or (20000 if det == "telescope" else 30000)
-        r = study(det, range(a.seeds), n, threads=a.threads, iterations=a.iterations, vertex=a.vertex)
+        r = study(det, range(a.seeds), n, gradients, threads=a.threads, iterations=a.iterations, vertex=a.vertex)
         print(table(det + (" with vertices" if a.vertex else ""), r), flush=True)
 
 

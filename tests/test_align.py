@@ -334,3 +334,35 @@ def test_gradients_agree_without_scattering():
         np.testing.assert_array_equal(out[g]["M"], out["fixed"]["M"])
     with pytest.raises(ValueError, match="gradient"):
         _core.AlignSpec(*spec, len(params), gradient="x")
+
+
+def test_constants_covariance_does_not_depend_on_the_frame_origin():
+    """One problem in two parametrisations: the nominal frames with start deltas that move
+    the planes (off their nominal z), and the moved geometry taken as nominal. Between their
+    constants the map is a shift by the start translation (Jacobian 1), so the step and the
+    covariance must be the same. A step's rotation about the nominal origin also moves a
+    translated centre (moves.compose_jacobian); the solve in the total deltas accounts for
+    it. Without that, the Tx, Ty errors of planes with free tilts are wrong by
+    Tz x sigma(Ry) (the telescope's best-measured Tx, Ty modes came out 10 errors off)."""
+    geo = S.telescope(n_planes=8, x_over_x0=0.01)
+    names = [a.name for a in geo.alignables]
+    start = moves.random_misalignment(geo, {"Tx": 0.02, "Ty": 0.02, "Tz": 0.05}, seed=3, alignables=names[1:-1])
+    moved = moves.apply_deltas(geo, start)
+    hits, _ = S.simulate_tracks(moved, 3000, seed=4, kind="beam", momentum=2.0, divergence=0.01)
+    cfg = AlignConfig(fix=[names[0], names[-1]])
+    a = align(geo, hits, dofs=list(DOFS), config=cfg, iterations=1, start=start)
+    b = align(moved, hits, dofs=list(DOFS), config=cfg, iterations=1)
+    assert a.parameters == b.parameters
+    Ca, Cb = a.covariance, b.covariance
+    s = np.sqrt(np.diag(Cb))
+    assert np.max(np.abs(Ca - Cb) / np.outer(s, s)) < 1e-6
+    # the steps: the same in the total deltas, up to the step's second order (its tilts are
+    # up to 9 mrad here, the weak modes of 3000 tracks: w^2 / 2 x 50 um is 3e-3 of Tz's error)
+    pa = moves.params_from_deltas(a.parameters, {n: a.deltas[n] - start.get(n, 0.0) for n in a.deltas})
+    pb = moves.params_from_deltas(b.parameters, b.deltas)
+    assert np.max(np.abs(pa - pb) / s) < 1e-2
+    # the tilts' errors are mrad here: composed about the nominal origin, they move the
+    # translations of planes 50 um off their z by far more than the translations' errors
+    err = dict(zip(b.parameters, s))
+    mix = max(abs(start[n][2]) * err[(n, "Ry")] / err[(n, "Tx")] for n in names[1:-1])
+    assert mix > 1.0

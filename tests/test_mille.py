@@ -326,14 +326,20 @@ def test_steering_parameter_and_constraint_files(tmp_path):
     assert steer[1:5] == ["Cfiles", "mp2.bin", "mp2_parameters.txt", "mp2_constraints.txt"]
     assert "method inversion 1 0.001" in steer and "end" in steer
     assert any(ln.split("!")[0].split() == ["entries", "1", "1"] for ln in steer)
-    # the Lagrange rows are those of kfalign.moves.mode_constraints; values on the corrections
+    # the Lagrange rows are those of kfalign.moves.mode_constraints on the total deltas, on
+    # the corrections through the start's Jacobian (mod02 moved by 0.01 in x: a rotation
+    # correction about its frame origin moves its Ty and Tz); values on the corrections
     mnames, G = moves.mode_constraints(geo, names, params, ["Tz", "Rx", "Ry", "Szz"])
     cons, meas = _parse_constraints(res.files["constraints"], n)
     assert len(cons) == len(mnames) == len(res.constraints)
     alpha0 = np.zeros(n)
     alpha0[params.index(("mod02", "Tx"))] = 0.01
+    J = np.eye(n)
+    i0 = params.index(("mod02", "Tx"))
+    J[i0:i0 + 6, i0:i0 + 6] = moves.compose_jacobian([0.01, 0, 0, 0, 0, 0])
+    assert J[i0 + 1, i0 + 5] == 0.01 and J[i0 + 2, i0 + 4] == -0.01
     for (row, val), grow in zip(cons, G):
-        np.testing.assert_allclose(row, grow, rtol=1e-15, atol=0)
+        np.testing.assert_allclose(row, grow @ J, rtol=1e-15, atol=1e-18)
         assert val == pytest.approx(-grow @ alpha0, abs=1e-15)
     assert len(meas) == 1
     row, y, s = meas[0]

@@ -5,6 +5,7 @@ import warnings
 import numpy as np
 import pytest
 
+from kfalign import moves
 from kfalign.errors import InputError
 from kfalign.geometry import Alignable, Geometry, Module, Scatterer
 from kfalign.moves import (
@@ -568,3 +569,15 @@ def test_distortions_on_tilted_offaxis_geometry():
         for m0, m1 in zip(g.modules, moved.modules):
             dz = fr[owner[m0.id]][0][2] - c[2]
             assert np.allclose(m1.position, want(m0.position, dz), atol=1e-12)
+
+
+@pytest.mark.parametrize("alpha", [[0.0] * 6, [0.004, -0.003, 0.05, 2e-3, -1.5e-3, 3e-3], [1.0, -2.0, 0.5, 0.3, -0.4, 1.2]])
+def test_compose_jacobian_is_the_derivative_of_compose(alpha):
+    """d compose(alpha, delta)/d delta at 0 against central differences: the translations move
+    by -[t]x w (a rotation step about the frame origin), the angles by E^-1 w."""
+    alpha = np.array(alpha)
+    J = moves.compose_jacobian(alpha)
+    h = 1e-6
+    num = np.column_stack([(moves.compose(alpha, h * e) - moves.compose(alpha, -h * e)) / (2 * h) for e in np.eye(6)])
+    assert np.max(np.abs(J - num)) < 1e-8
+    assert np.array_equal(moves.compose_jacobian(np.zeros(6)), np.eye(6))

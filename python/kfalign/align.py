@@ -620,6 +620,39 @@ def _accumulate(backend: Backend, geometry, spec, n_par, cut, local, sparse, gra
     return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True, gradient=gradient)
 
 
+def step_map(params, deltas, inverse: bool = True):
+    """J^-1 (or J) over the free params, as a sparse block-diagonal matrix, or None where J = 1.
+
+    J (per alignable, moves.compose_jacobian restricted to its free dofs) maps a step of
+    the free dofs, composed after the current deltas, to the change of the total deltas:
+    with a rotation free and the alignable translated (the planes off their nominal z),
+    a rotation step about the frame origin also moves the translations. The derivatives
+    are taken with respect to the step; the solve is done in the total deltas, whose
+    covariance the constants report and on which the constraints and survey are stated.
+    """
+    import scipy.sparse as sps
+
+    by_name: dict = {}
+    for i, (n, d) in enumerate(params):
+        by_name.setdefault(n, []).append((i, DOFS.index(d)))
+    rows, cols, vals = [], [], []
+    identity = True
+    for n, entries in by_name.items():
+        idx = np.array([e[0] for e in entries])
+        dof = np.array([e[1] for e in entries])
+        Jb = moves.compose_jacobian(deltas[n])[np.ix_(dof, dof)]
+        if not np.array_equal(Jb, np.eye(len(dof))):
+            identity = False
+        blk = np.linalg.inv(Jb) if inverse else Jb
+        rows.append(np.repeat(idx, len(idx)))
+        cols.append(np.tile(idx, len(idx)))
+        vals.append(blk.ravel())
+    if identity:
+        return None
+    n_par = len(params)
+    return sps.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_par, n_par))
+
+
 def sparse_normal_matrix(acc: dict, n_par: int):
     """M of a sparse accumulation (``accumulate(..., sparse=True)``: the CSR arrays
     M_data, M_indices, M_indptr of the full symmetric M) as a scipy.sparse CSR matrix,
@@ -857,8 +890,14 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the alignables of the run (the config's may replace the geometry's) define the sets and frames
         cons, surv = build_constraints(geometry, geo_al, alignables, params, config, fixed)
+        # the system in the total deltas: a step dp moves them by J dp (moves.compose_jacobian),
+        # so the constraints, the survey and the covariance are those of the constants
+        Jinv = step_map(params, deltas)
+        b_tot = acc["b"] if Jinv is None else Jinv.T @ acc["b"]
         if sparse:
             M = sparse_normal_matrix(acc, len(params))
+            if Jinv is not None:
+                M = (Jinv.T @ M @ Jinv).tocsr()
             err_mode, why = config.sparse_errors()
             err_sel = None
             if err_mode == "selected":
@@ -869,17 +908,21 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                 err_sel = np.array([n in chosen for n, _ in params], bool)
             if it == start_it:
                 log(f"solver: sparse {config.sparse_method}, errors: {err_mode} ({why})")
-            sol = solver.solve_sparse(M, acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
+            sol = solver.solve_sparse(M, b_tot, params, constraints=cons, survey=surv, alpha0=alpha0,
                                       method=config.sparse_method, errors=err_mode, error_params=err_sel)
         else:
             modev = moves.mode_vectors(geo_al, [n for n in names if n not in fixed], params)
-            sol = solver.solve(acc["M"], acc["b"], params, constraints=cons, survey=surv, alpha0=alpha0,
+            M = acc["M"]
+            if Jinv is not None:
+                M = Jinv.T @ (Jinv.T @ M).T
+                M = 0.5 * (M + M.T)
+            sol = solver.solve(M, b_tot, params, constraints=cons, survey=surv, alpha0=alpha0,
                                eigenvalue_cut=config.eigenvalue_cut, precondition=config.precondition,
                                mode_vectors=modev)
         applied, accelerated = _accelerated_step(sol, params, prev_step, config.accelerate)
         prev_step = (list(params), np.asarray(sol.delta, float), applied)
         step = {n: np.zeros(NDOF) for n in names}
-        for (n, d), dv in zip(params, applied):
+        for (n, d), dv in zip(params, applied if Jinv is None else Jinv @ applied):
             step[n][DOFS.index(d)] = dv
         for n in names:
             if np.any(step[n]):

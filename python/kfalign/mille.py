@@ -715,6 +715,18 @@ def _beamspot_whitening(beamspot):
 # --------------------------------------------------------------------------------------
 
 @dataclass
+class SurveyRow:
+    """A survey of one total delta, as a pede Measurement on the corrections: value (minus
+    the start) and sigma of ``param_index``, measured by ``row`` . dp (None: dp of
+    ``param_index`` alone, the start deltas' Jacobian being 1)."""
+
+    param_index: int
+    value: float
+    sigma: float
+    row: Optional[np.ndarray] = None
+
+
+@dataclass
 class MilleResult:
     """What write_mille wrote."""
 
@@ -729,7 +741,7 @@ class MilleResult:
     chi2_ndf_cut: float
     fixed_low_hits: list
     constraints: list  # kfalign.solve.Constraint on the corrections (value minus row . start)
-    survey: list  # kfalign.solve.Survey on the corrections
+    survey: list  # SurveyRow on the corrections
     alpha0: np.ndarray  # start parameters
     files: dict = field(default_factory=dict)  # steering, parameters, constraints, labels
     double: bool = False
@@ -970,10 +982,17 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
-    cons_corr = [solver.Constraint(name=cons[k].name, row=np.asarray(cons[k].row, float).copy(),
+    # pede's parameters are the corrections dp, composed after the start deltas: the total
+    # deltas move by J dp (align.step_map), so a constraint row on them is row J on dp and
+    # a survey of one total delta measures a row of J
+    J = A.step_map(params, deltas, inverse=False)
+    cons_corr = [solver.Constraint(name=cons[k].name,
+                                   row=np.asarray(cons[k].row, float).copy() if J is None
+                                   else np.asarray(J.T @ np.asarray(cons[k].row, float)).ravel(),
                                    value=float(cons[k].value - np.dot(cons[k].row, alpha0))) for k in kept]
-    surv_corr = [solver.Survey(param_index=s.param_index, value=float(s.value - alpha0[s.param_index]),
-                               sigma=float(s.sigma)) for s in surv]
+    surv_corr = [SurveyRow(param_index=s.param_index, value=float(s.value - alpha0[s.param_index]),
+                           sigma=float(s.sigma),
+                           row=None if J is None else J.getrow(s.param_index).toarray().ravel()) for s in surv]
     counts = {A.TRACK_STATUS[k]: int(c) for k, c in enumerate(status) if c}
     if backend.n_bad_input:
         counts["bad input"] = int(backend.n_bad_input)
@@ -1032,7 +1051,12 @@ def write_steering(binary, parameters: Sequence, constraints: Sequence = (), sur
     for s in survey:
         i = int(s.param_index)
         clines.append(f"Measurement {_num(s.value)} {_num(s.sigma)} ! survey of {params[i][0]}.{params[i][1]}")
-        clines.append(f"{i + 1:d} 1.0")
+        row = getattr(s, "row", None)
+        if row is None:
+            clines.append(f"{i + 1:d} 1.0")
+        else:
+            for j in np.flatnonzero(row):
+                clines.append(f"{j + 1:d} {_num(row[j])} ! {params[j][0]}.{params[j][1]}")
     if clines:
         _atomic_text(files["constraints"], "\n".join(clines) + "\n")
         out["constraints"] = files["constraints"]

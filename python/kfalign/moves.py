@@ -235,6 +235,28 @@ def compose(alpha, delta) -> np.ndarray:
     return np.concatenate([t, angles_from_rotation(dRd @ dRa)])
 
 
+
+def compose_jacobian(alpha) -> np.ndarray:
+    """J = d compose(alpha, delta) / d delta at delta = 0 (6 x 6, dofs in DOFS order).
+
+    The alignment's steps are small deltas applied after the current ones, so the
+    constants' covariance is J C_step J^T and a constraint on the total deltas is
+    linear in the step through J. From compose: t = dR_d t_a + t_d with
+    dR_d = 1 + [w_d]x, so dt/dt_d = 1 and dt/dw_d = -[t_a]x (a rotation about the
+    frame origin moves the translated centre); the angles of dR_d dR_a change by
+    E^-1 w_d, where E = [Rz Ry e_x, Rz e_y, e_z] maps the rates of the angles
+    (rx, ry, rz) of Rz Ry Rx to the rotation vector.
+    """
+    a = _delta_vector("alpha", alpha)
+    tx, ty, tz = a[:3]
+    J = np.eye(NDOF)
+    J[:3, 3:] = -np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]])
+    Rz, Ry = rot_z(a[5]), rot_y(a[4])
+    E = np.column_stack([Rz @ Ry @ np.array([1.0, 0.0, 0.0]), Rz @ np.array([0.0, 1.0, 0.0]),
+                         np.array([0.0, 0.0, 1.0])])
+    J[3:, 3:] = np.linalg.inv(E)
+    return J
+
 # --------------------------------------------------------------------------------------
 # selections and parameter lists
 # --------------------------------------------------------------------------------------
