@@ -366,3 +366,19 @@ def test_constants_covariance_does_not_depend_on_the_frame_origin():
     err = dict(zip(b.parameters, s))
     mix = max(abs(start[n][2]) * err[(n, "Ry")] / err[(n, "Tx")] for n in names[1:-1])
     assert mix > 1.0
+
+
+def test_sparse_solve_in_the_total_deltas_is_the_dense_one():
+    """With the step's Jacobian not 1 (translated planes, Rz free), the sparse system is
+    transformed as the dense one: the same step and errors."""
+    geo = S.telescope(n_planes=8, x_over_x0=0.01)
+    names = [a.name for a in geo.alignables]
+    start = moves.random_misalignment(geo, {"Tx": 0.02, "Ty": 0.02, "Tz": 0.05, "Rz": 1e-3}, seed=3, alignables=names[1:-1])
+    hits, _ = S.simulate_tracks(moves.apply_deltas(geo, start), 3000, seed=4, kind="beam", momentum=2.0, divergence=0.01)
+    out = {}
+    for sp in (False, True):
+        cfg = AlignConfig(fix=[names[0], names[-1]], sparse=sp, errors="all" if sp else None, dofs=["Tx", "Ty", "Tz", "Rz"])
+        r = align(geo, hits, config=cfg, iterations=1, start=start, log=lambda *_: None)
+        out[sp] = (moves.params_from_deltas(r.parameters, r.deltas), r.errors)
+    assert np.max(np.abs(out[True][0] - out[False][0]) / out[False][1]) < 1e-9
+    assert np.max(np.abs(out[True][1] / out[False][1] - 1)) < 1e-9
