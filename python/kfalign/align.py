@@ -635,21 +635,24 @@ def step_map(params, deltas, inverse: bool = True):
     by_name: dict = {}
     for i, (n, d) in enumerate(params):
         by_name.setdefault(n, []).append((i, DOFS.index(d)))
-    rows, cols, vals = [], [], []
-    identity = True
+    n_par = len(params)
+    rows, cols, vals = [np.arange(n_par)], [np.arange(n_par)], [np.ones(n_par)]
     for n, entries in by_name.items():
-        idx = np.array([e[0] for e in entries])
         dof = np.array([e[1] for e in entries])
+        # without a free rotation, or at zero deltas, the block is 1 (the diagonal above)
+        if dof.max() < 3 or not np.any(deltas[n]):
+            continue
         Jb = moves.compose_jacobian(deltas[n])[np.ix_(dof, dof)]
-        if not np.array_equal(Jb, np.eye(len(dof))):
-            identity = False
-        blk = np.linalg.inv(Jb) if inverse else Jb
+        eye = np.eye(len(dof))
+        if np.array_equal(Jb, eye):
+            continue
+        idx = np.array([e[0] for e in entries])
+        blk = (np.linalg.inv(Jb) if inverse else Jb) - eye
         rows.append(np.repeat(idx, len(idx)))
         cols.append(np.tile(idx, len(idx)))
         vals.append(blk.ravel())
-    if identity:
+    if len(vals) == 1:
         return None
-    n_par = len(params)
     return sps.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_par, n_par))
 
 

@@ -235,7 +235,6 @@ def compose(alpha, delta) -> np.ndarray:
     return np.concatenate([t, angles_from_rotation(dRd @ dRa)])
 
 
-
 def compose_jacobian(alpha) -> np.ndarray:
     """J = d compose(alpha, delta) / d delta at delta = 0 (6 x 6, dofs in DOFS order).
 
@@ -256,6 +255,7 @@ def compose_jacobian(alpha) -> np.ndarray:
                          np.array([0.0, 0.0, 1.0])])
     J[3:, 3:] = np.linalg.inv(E)
     return J
+
 
 # --------------------------------------------------------------------------------------
 # selections and parameter lists
