@@ -327,3 +327,137 @@ fn marginal_correction_is_the_kink_log_det_derivative() {
     }
 }
 
+
+/// A Monte Carlo of the fit's own model at the truth (true kinks drawn from the fit's
+/// Highland covariances, Gaussian hit noise) on a VELO-like half of R and phi sensors
+/// (R at z, phi 2 mm behind, at the VELO's 21 station z, each sensor its own
+/// alignable): tracks from a beam spot 50 mm long in z, eta in [2, 5], a fraction
+/// `backward` flying to -z, momentum `p` (None: log-uniform in 2-100 GeV). Returns the
+/// pulls of the Newton step from the truth, -M^-1 b (b and M summed over the tracks,
+/// the first and last two stations fixed), along the common Tz, the z-scale, the
+/// common Tx, the x-shearing and the common Rx, for the fixed and the marginal
+/// gradient, and the number of tracks. For an unbiased gradient each pull is one draw
+/// of unit variance.
+fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: u64) -> ([f64; 5], [f64; 5], usize) {
+    let zs: Vec<f64> = (0..16).map(|i| -175.0 + 30.0 * i as f64).chain([435.0, 585.0, 635.0, 685.0, 735.0]).collect();
+    let mut planes = Vec::new();
+    for &z in &zs {
+        planes.push(Plane::new(Vector3::new(0.0, 0.0, z), nalgebra::Matrix3::identity(), Some(MeasKind::Radial), [0.01, 0.01], 0.0032, Bounds::None));
+        planes.push(Plane::new(Vector3::new(0.0, 0.0, z + 2.0), nalgebra::Matrix3::identity(), Some(MeasKind::Azimuthal), [4e-4, 4e-4], 0.0032, Bounds::None));
+    }
+    let det = Detector::new(planes, None);
+    let n = det.planes.len();
+    let npar = NDOF * n;
+    let cfg = FitConfig::default();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut accs: Vec<Accum> = (0..2).map(|_| Accum::new(npar, n)).collect();
+    let specs = [spec_for(&det, Gradient::Fixed), spec_for(&det, Gradient::Marginal)];
+    let mut scratch = RowDerivs::default();
+    let mut ws = crate::fit::Workspace::<4>::default();
+    let mut tracks = 0;
+    for _ in 0..n_generated {
+        let phi = rng.random::<f64>() * std::f64::consts::TAU;
+        let eta = 2.0 + 3.0 * rng.random::<f64>();
+        let t = (2.0 * (-eta).exp().atan()).tan();
+        let zv = 50.0 * rng.sample::<f64, _>(StandardNormal);
+        let bwd = rng.random::<f64>() < backward;
+        let mom = p.unwrap_or_else(|| 2.0 * 50f64.powf(rng.random::<f64>()));
+        let (xv, yv) = (0.05 * rng.sample::<f64, _>(StandardNormal), 0.05 * rng.sample::<f64, _>(StandardNormal));
+        // the planes ahead of the vertex that the line crosses at r in [8, 42] mm
+        let sel: Vec<usize> = (0..n)
+            .filter(|&k| {
+                let dz = det.planes[k].origin.z - zv;
+                (if bwd { dz < 0.0 } else { dz > 0.0 }) && (8.0..42.0).contains(&(t * dz.abs()))
+            })
+            .collect();
+        if sel.len() < 6 {
+            continue;
+        }
+        let sub: Vec<Plane> = sel.iter().map(|&k| det.planes[k].clone()).collect();
+        // the broken line in z order from z0 below its planes (for a backward track the
+        // same line, flown the other way): x, y, tx, ty at z0, one kink per plane but the last
+        let (tx, ty) = (t * phi.cos(), t * phi.sin());
+        let sgn = if bwd { -1.0 } else { 1.0 };
+        let z0 = sub[0].origin.z - 1.0;
+        let mut par = vec![xv + sgn * tx * (z0 - zv), yv + sgn * ty * (z0 - zv), sgn * tx, sgn * ty];
+        par.extend(std::iter::repeat_n(0.0, 2 * (sub.len() - 1)));
+        let hits_of = |truth: &[f64], rng: &mut rand::rngs::StdRng, noise: f64| -> Vec<Hit> {
+            sel.iter()
+                .zip(truth)
+                .map(|(&k, &m)| Hit { plane: k, m: [m + noise * det.planes[k].sigma[0] * rng.sample::<f64, _>(StandardNormal), 0.0], sigma: det.planes[k].sigma })
+                .collect()
+        };
+        // the fit's own kink covariances, from a fit of the line measured exactly
+        let exact = hits_of(&predict(&sub, z0, &par).unwrap(), &mut rng, 0.0);
+        if fit_track(&det, &exact, mom, 1.0, &cfg, &mut ws).status != Status::Ok {
+            continue;
+        }
+        for k in 0..sub.len() - 1 {
+            let q = ws.chain.qt[k];
+            let a = q[0].sqrt();
+            let (b, c) = (q[1] / a, (q[2] - q[1] * q[1] / q[0]).max(0.0).sqrt());
+            let (g1, g2): (f64, f64) = (rng.sample(StandardNormal), rng.sample(StandardNormal));
+            par[4 + 2 * k] = a * g1;
+            par[5 + 2 * k] = b * g1 + c * g2;
+        }
+        let hits = hits_of(&predict(&sub, z0, &par).unwrap(), &mut rng, 1.0);
+        let st = fit_track(&det, &hits, mom, 1.0, &cfg, &mut ws).status;
+        if st != Status::Ok && st != Status::NotConverged {
+            continue;
+        }
+        for (acc, spec) in accs.iter_mut().zip(&specs) {
+            let mut w = ws.clone();
+            assert!(accumulate_track(&det, spec, &mut w, false, &mut scratch, acc));
+        }
+        tracks += 1;
+    }
+    accs[0].finish();
+    // free: all but the first and the last two stations; an R sensor has no Rz
+    let free: Vec<usize> = (0..npar).filter(|&i| (4..n - 4).contains(&(i / NDOF)) && !(det.planes[i / NDOF].kind == Some(MeasKind::Radial) && i % NDOF == 5)).collect();
+    let nf = free.len();
+    let cov = DMatrix::from_fn(nf, nf, |i, j| accs[0].m[free[i] * npar + free[j]]).try_inverse().unwrap();
+    let z: Vec<f64> = free.iter().map(|&i| det.planes[i / NDOF].origin.z).collect();
+    let zm = z.iter().sum::<f64>() / nf as f64;
+    let mode = |dof: usize, scale: bool| DVector::from_fn(nf, |i, _| if free[i] % NDOF == dof { if scale { z[i] - zm } else { 1.0 } } else { 0.0 });
+    let modes = [mode(2, false), mode(2, true), mode(0, false), mode(0, true), mode(3, false)];
+    let pulls = |acc: &Accum| -> [f64; 5] {
+        let step = -(&cov * DVector::from_fn(nf, |i, _| acc.b[free[i]]));
+        std::array::from_fn(|k| modes[k].dot(&step) / modes[k].dot(&(&cov * &modes[k])).sqrt())
+    };
+    (pulls(&accs[0]), pulls(&accs[1]), tracks)
+}
+
+const RPHI_MODES: [&str; 5] = ["Tz", "z-scale", "Tx", "Szx", "Rx"];
+
+/// The marginal gradient has zero mean at the truth on R and phi sensors, backward
+/// tracks included, where the fixed-scattering gradient is biased along the common Tz
+/// and the z-scale by tens of its errors (`rphi_pulls_at_truth`).
+#[test]
+fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
+    let (fixed, marginal, tracks) = rphi_pulls_at_truth(70_000, 0.25, None, 5);
+    assert!(tracks > 45_000, "{tracks} tracks");
+    for (k, name) in RPHI_MODES.iter().enumerate() {
+        eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2}", fixed[k], marginal[k]);
+        assert!(marginal[k].abs() < 4.0, "{name}: the marginal gradient is biased at the truth by {:.2} errors ({tracks} tracks)", marginal[k]);
+    }
+    assert!(fixed[0].abs() > 20.0 && fixed[1].abs() > 20.0, "the fixed-scattering gradient is unbiased too: {fixed:?}");
+}
+
+/// Open (issue 11): at low momentum the marginal correction falls short by about 4%
+/// on R and phi sensors, in its own-derivative part (B) (the moving kinks' part, (A),
+/// matches to 1e-3). At 2 GeV, forward tracks only, 1.5M tracks, the step from the
+/// truth comes out at +12.1 errors along the common Tz and -7.2 along the z-scale
+/// (fixed-scattering gradient: -284 and -7.4); with the log-uniform 2-100 GeV spectrum
+/// of the test above the shortfall is below its resolution. Not run by default (about
+/// 60 s); fails today.
+#[test]
+#[ignore]
+fn marginal_gradient_has_zero_mean_at_low_momentum_on_rphi_sensors() {
+    let (fixed, marginal, tracks) = rphi_pulls_at_truth(1_500_000, 0.0, Some(2.0), 5);
+    for (k, name) in RPHI_MODES.iter().enumerate() {
+        eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2} ({tracks} tracks)", fixed[k], marginal[k]);
+    }
+    for (k, name) in RPHI_MODES.iter().enumerate() {
+        assert!(marginal[k].abs() < 4.0, "{name}: the marginal gradient is biased at the truth by {:.2} errors ({tracks} tracks)", marginal[k]);
+    }
+}
