@@ -443,13 +443,16 @@ fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
     assert!(fixed[0].abs() > 20.0 && fixed[1].abs() > 20.0, "the fixed-scattering gradient is unbiased too: {fixed:?}");
 }
 
-/// Open (issue 11): at low momentum the marginal correction falls short by about 4%
-/// on R and phi sensors, in its own-derivative part (B) (the moving kinks' part, (A),
-/// matches to 1e-3). At 2 GeV, forward tracks only, 1.5M tracks, the step from the
-/// truth comes out at +12.1 errors along the common Tz and -7.2 along the z-scale
-/// (fixed-scattering gradient: -284 and -7.4); with the log-uniform 2-100 GeV spectrum
-/// of the test above the shortfall is below its resolution. Not run by default (about
-/// 60 s); fails today.
+/// Open (issue 11): at low momentum the marginal correction falls short on the R
+/// sensors, in its own-derivative part (B) (the moving kinks' part, (A), matches to
+/// 1e-3). At 2 GeV, forward tracks only, 1.5M tracks, the step from the truth comes
+/// out at +12.1 errors along the common Tz and -7.2 along the z-scale (fixed-scattering
+/// gradient: -284 and -7.4). With only the R sensors' Tz free the fixed gradient is at
+/// +251 and (B) takes out 183 of it (+67.9 left); with only the phi sensors' Tz free
+/// the marginal gradient is unbiased (+0.4), and so is a pixel layout at 2 GeV. At 20
+/// GeV the R sensors' fixed bias is +0.6: it grows faster than theta0^2, a higher
+/// order than (B). With the 2-100 GeV spectrum of the test above it is below that
+/// test's resolution. Not run by default (about 60 s); fails today.
 #[test]
 #[ignore]
 fn marginal_gradient_has_zero_mean_at_low_momentum_on_rphi_sensors() {
