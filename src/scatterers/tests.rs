@@ -449,9 +449,11 @@ fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
 /// out at +12.1 errors along the common Tz and -7.2 along the z-scale (fixed-scattering
 /// gradient: -284 and -7.4). With only the R sensors' Tz free the fixed gradient is at
 /// +251 and (B) takes out 183 of it (+67.9 left); with only the phi sensors' Tz free
-/// the marginal gradient is unbiased (+0.4), and so is a pixel layout at 2 GeV. At 20
-/// GeV the R sensors' fixed bias is +0.6: it grows faster than theta0^2, a higher
-/// order than (B). With the 2-100 GeV spectrum of the test above it is below that
+/// the marginal gradient is unbiased (+0.4), and so is a pixel layout at 2 GeV; with
+/// the phi sensors replaced by pixel planes the R sensors' Tz is unbiased even with the
+/// fixed gradient (+0.18 at 500k tracks, against +145 beside phi sensors). At 20 GeV
+/// the R sensors' fixed bias is +0.6: it grows faster than theta0^2, a higher order
+/// than (B), and it needs the phi sensors (the tangential position known as an angle). With the 2-100 GeV spectrum of the test above it is below that
 /// test's resolution. Not run by default (about 60 s); fails today.
 #[test]
 #[ignore]
