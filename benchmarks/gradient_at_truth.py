@@ -82,6 +82,7 @@ def main():
         generated += a.tracks
         backend = LocalBackend(geo, hits, FitOptions(), threads=a.threads)
         for k, g in enumerate(grads):
+            # track cut chi2/ndf 10: align's adaptive cut, max(10, 5 x median), at a median near 1
             acc = backend.accumulate(geo_al, spec, n, 10.0, False, gradient=g)
             b[g] += acc["b"]
             if k == 0:
