@@ -207,6 +207,47 @@ pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4
     k
 }
 
+/// dh/d(x, y, tx, ty) of the measurement of a state given at z, as `cross` and
+/// `measure` form it, in any scalar type: on dual numbers it gives the curvature of
+/// the measurement (the second derivatives of h, for the marginal gradient's
+/// curvature term). (rows, gradient), None if the line runs parallel to the plane.
+#[inline]
+pub fn measure_gradient<T: crate::dual::Sc>(plane: &Plane, kind: MeasKind, s: [T; 4], z: f64) -> Option<(usize, [[T; 4]; 2])> {
+    let r = &plane.rot;
+    let n = [r[(0, 2)], r[(1, 2)], r[(2, 2)]];
+    let (tx, ty) = (s[2], s[3]);
+    let nd = tx * n[0] + ty * n[1] + n[2];
+    let ndv = nd.val();
+    if ndv * ndv < 1e-18 * (1.0 + tx.val() * tx.val() + ty.val() * ty.val()) {
+        return None;
+    }
+    let inv_nd = T::c(1.0) / nd;
+    let rel = [s[0] + (-plane.origin.x), s[1] + (-plane.origin.y), T::c(z - plane.origin.z)];
+    let sp = -(rel[0] * n[0] + rel[1] * n[1] + rel[2] * n[2]) * inv_nd;
+    let q = [rel[0] + tx * sp, rel[1] + ty * sp, rel[2] + sp];
+    let u = q[0] * r[(0, 0)] + q[1] * r[(1, 0)] + q[2] * r[(2, 0)];
+    let v = q[0] * r[(0, 1)] + q[1] * r[(1, 1)] + q[2] * r[(2, 1)];
+    // d(u, v)/d(x, y) = rows of R^T P e_{x,y}, P = I - d n^T / (n.d); d/d(tx, ty) = s times
+    let zero = T::c(0.0);
+    let mut duv = [[zero; 4]; 2];
+    for row in 0..2 {
+        let rd = tx * r[(0, row)] + ty * r[(1, row)] + r[(2, row)];
+        for c in 0..2 {
+            let val = -(rd * inv_nd * n[c]) + r[(c, row)];
+            duv[row][c] = val;
+            duv[row][c + 2] = sp * val;
+        }
+    }
+    let (k, _, g) = kind.measure(u, v);
+    let mut out = [[zero; 4]; 2];
+    for row in 0..k {
+        for i in 0..4 {
+            out[row][i] = g[row][0] * duv[0][i] + g[row][1] * duv[1][i];
+        }
+    }
+    Some((k, out))
+}
+
 /// Wrap an angle difference into (-pi, pi].
 pub fn wrap_angle(a: f64) -> f64 {
     // the usual case (a residual) needs no fmod, and stays exact

@@ -119,15 +119,18 @@ pub fn accumulate_track_with<const D: usize>(
         }
     }
 
-    // E = V^-1 D (row a scaled by 1/v_a); b += E_a r_a
+    // E = V^-1 D (row a scaled by 1/v_a); b += E_a r_a, with the marginal gradient
+    // b += E_a (r_a - E[r_a]), E[r_a] the curvature's expectation (scatterers, 8.6)
     scratch.eval.clear();
+    let eres = &ws.ms.eres;
     for a in 0..nr {
         let (sa, la) = scratch.span[a];
         let inv_v = 1.0 / ws.chain.rows[a].v;
+        let ra = if eres.is_empty() { res[a] } else { res[a] - eres[a] };
         for i in sa..sa + la {
             let e = scratch.val[i as usize] * inv_v;
             scratch.eval.push(e);
-            acc.b[scratch.idx[i as usize] as usize] += scratch.for_b(i as usize) * inv_v * res[a];
+            acc.b[scratch.idx[i as usize] as usize] += scratch.for_b(i as usize) * inv_v * ra;
         }
     }
     add_blocks(ws, scratch, local, acc);

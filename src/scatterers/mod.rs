@@ -74,6 +74,11 @@ pub struct Scratch<const D: usize> {
     /// per site: Pi_s = A_0 ... A_{s-1}, and F_{s<-0} (general transports only)
     pi: Vec<Matd<D>>,
     f0: Vec<Matd<D>>,
+    /// per chain row: the expectation of its residual at the truth from the curvature
+    /// of the measurement (8.6), empty when it vanishes (`Gradient::Marginal` only)
+    pub eres: Vec<f64>,
+    /// per chain row: tr(d2h/dx2 C'_ss)
+    curv: Vec<f64>,
 }
 
 /// The transport s -> s+1 as (F, F^-1), None if F is singular.
@@ -103,6 +108,7 @@ fn has_kink<const D: usize>(ws: &Workspace<D>, s: usize) -> bool {
 /// correction stays the track's own.
 #[allow(clippy::too_many_arguments)]
 pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, res: &[f64], mode: Gradient, vtx: Option<(usize, &[Vecd<D>], &Vecd<D>)>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+    ws.ms.eres.clear();
     if mode == Gradient::Fixed || ws.sites.is_empty() {
         return true;
     }
@@ -181,6 +187,9 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
     }
     forward_products(ws, straight, sc);
     if !own_derivative_terms(planes, spec, ws, straight, sc, sink) {
+        return false;
+    }
+    if !curvature_expectation(planes, ws, straight, sc) {
         return false;
     }
     !any || moving_kink_expectation(field, spec, ws, straight, sc, sink)
@@ -343,6 +352,127 @@ fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
         }
     }
     true
+}
+
+/// (C) of 8.6: the residuals of a curved measurement (an R or phi sensor's r = |(u, v)|
+/// or atan2, a tilted plane whose crossing depends on position times slope) have a
+/// non-zero mean at the truth, to second order in the track's errors
+///
+///   E[r] = y - H C' (H^T V^-1 y + w),   y_a = tr(h_a'' (X_a - C'_aa / 2)),
+///   w = sum_a G_a^T h_a'' T_a / v_a,
+///
+/// (h_a'' = d2h_a/dx2 at site s, X_a = C'_ss - F_{s<-0} C'_0s the covariance of the
+/// kinks' part of the state with the state, T_a = X_a h_a as in (B), G_a = dx_s/dp).
+/// y is the measurement's own curvature along the fit's errors, w the fit's normal
+/// equations taken with the Jacobian at the fitted state, which the true kinks move
+/// (on R and phi sensors w dominates: a phi sensor's d2phi/dr dt feeds the kinks'
+/// covariance with the tangential position into the radial fit). `sc.eres` gets E[r]
+/// per row (left empty when nothing is curved); the caller takes the gradient's
+/// measurement term with r - E[r]. C' (H^T V^-1 y + w) at every site is one backward and
+/// one forward pass over the smoother gains. The curvature of the transport in a field
+/// is left out. False if a measurement cannot be formed.
+fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight: bool, sc: &mut Scratch<D>) -> bool {
+    let (n, ch, sm) = (ws.sites.len(), &ws.chain, &ws.sm);
+    let k = &sm.prior.k;
+    let nr = ch.rows.len();
+    sc.curv.clear();
+    sc.curv.resize(nr, 0.0);
+    let mut us = vec![Vecd::<D>::zeros(); n];
+    let mut any = false;
+    let c00k = sm.c[0] * *k;
+    for (s, site) in ws.sites.iter().enumerate() {
+        let (ra, rb) = ch.site_rows[s];
+        let pl = &planes[site.plane];
+        let Some(kind) = pl.kind else { continue };
+        if ra == rb || !curved(pl, kind) || (rb - ra) as usize != kind.dim() {
+            continue;
+        }
+        // C'_ss = C_ss + C_s0 K C_0s, C'_0s = (I + C_00 K) C_0s, C_0s = Pi_s C_ss
+        let c = &sm.c[s];
+        let pc = sc.pi[s] * c;
+        let cp = c + pc.transpose() * k * pc;
+        let c0p = pc + c00k * pc;
+        let fc0 = if straight {
+            let dz = site.z - ws.sites[0].z;
+            let mut m = c0p;
+            for j in 0..D {
+                m[(0, j)] += dz * c0p[(2, j)];
+                m[(1, j)] += dz * c0p[(3, j)];
+            }
+            m
+        } else {
+            sc.f0[s] * c0p
+        };
+        let x_k = cp - fc0;
+        let z = x_k - cp * 0.5;
+        // one dual pass of dh/dx: directions 0..4 along the columns of Z = X - C'/2 (the
+        // trace), 4 + row along T_row = X h_row (h'' T for w)
+        let x = &sm.x[s];
+        let tt: [Vecd<D>; 2] = std::array::from_fn(|ri| if ri < (rb - ra) as usize { x_k * ch.rows[ra as usize + ri].h } else { Vecd::<D>::zeros() });
+        let sd: [Dual<6>; 4] = std::array::from_fn(|i| Dual { v: x[i], d: std::array::from_fn(|j| if j < 4 { z[(i, j)] } else { tt[j - 4][i] }) });
+        let Some((rows, g)) = crate::geometry::measure_gradient(pl, kind, sd, site.z) else {
+            return false;
+        };
+        for (ri, gr) in g.iter().enumerate().take(rows) {
+            let a = ra as usize + ri;
+            let row = &ch.rows[a];
+            let y: f64 = (0..4).map(|j| gr[j].d[j]).sum();
+            sc.curv[a] = y;
+            let mut q = Vecd::<D>::zeros();
+            for i in 0..4 {
+                q[i] = gr[i].d[4 + ri];
+            }
+            us[s] += (row.h * y + q) / row.v;
+            any |= y != 0.0 || q.iter().any(|&v| v != 0.0);
+        }
+    }
+    if !any {
+        return true;
+    }
+    // dx_s = sum_b C_sb u_b, C_sb = A_s..A_{b-1} C_bb (b > s), C_ss A_{s-1}^T..A_b^T
+    // (b < s): backward w_s = A_s (C_{s+1} u_{s+1} + w_{s+1}), forward
+    // y_s = A_{s-1}^T (u_{s-1} + y_{s-1}), dx_s = C_ss (u_s + y_s) + w_s
+    let mut dx = vec![Vecd::<D>::zeros(); n];
+    let mut w = Vecd::<D>::zeros();
+    for s in (0..n).rev() {
+        dx[s] = w;
+        if s > 0 {
+            w = sm.a[s - 1] * (sm.c[s] * us[s] + w);
+        }
+    }
+    let mut y = Vecd::<D>::zeros();
+    for s in 0..n {
+        if s > 0 {
+            y = sm.a[s - 1].tr_mul(&(us[s - 1] + y));
+        }
+        dx[s] += sm.c[s] * (us[s] + y);
+    }
+    // the prior removed: C'_sb = C_sb + C_s0 K C_0b, so dx'_s = dx_s + C_ss Pi_s^T K dx_0
+    let kd0 = k * dx[0];
+    sc.eres.clear();
+    sc.eres.resize(nr, 0.0);
+    for s in 0..n {
+        let dxp = dx[s] + sm.c[s] * sc.pi[s].tr_mul(&kd0);
+        let (ra, rb) = ch.site_rows[s];
+        for a in ra as usize..rb as usize {
+            sc.eres[a] = sc.curv[a] - ch.rows[a].dot(&dxp);
+        }
+    }
+    true
+}
+
+/// Whether a plane's measurement is curved in the track state: an R or phi sensor, or
+/// a pixel or strip plane tilted by more than 1 mrad (the crossing then depends on the
+/// product of position and slope; below, its bias is under 1e-6 of the hit error for
+/// any realistic track errors).
+#[inline]
+fn curved(plane: &Plane, kind: crate::geometry::MeasKind) -> bool {
+    use crate::geometry::MeasKind;
+    if matches!(kind, MeasKind::Radial | MeasKind::Azimuthal) {
+        return true;
+    }
+    let nrm = plane.normal();
+    nrm.x * nrm.x + nrm.y * nrm.y > 1e-6
 }
 
 /// (A) of 8.2: the expectation of the moving kinks' term. False if a transport cannot

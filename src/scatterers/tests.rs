@@ -338,7 +338,7 @@ fn marginal_correction_is_the_kink_log_det_derivative() {
 /// common Tx, the x-shearing and the common Rx, for the fixed and the marginal
 /// gradient, and the number of tracks. For an unbiased gradient each pull is one draw
 /// of unit variance.
-fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: u64) -> ([f64; 5], [f64; 5], usize) {
+fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: u64, only_r_tz: bool) -> ([f64; 5], [f64; 5], usize) {
     let zs: Vec<f64> = (0..16).map(|i| -175.0 + 30.0 * i as f64).chain([435.0, 585.0, 635.0, 685.0, 735.0]).collect();
     let mut planes = Vec::new();
     for &z in &zs {
@@ -413,7 +413,9 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
     }
     accs[0].finish();
     // free: all but the first and the last two stations; an R sensor has no Rz
-    let free: Vec<usize> = (0..npar).filter(|&i| (4..n - 4).contains(&(i / NDOF)) && !(det.planes[i / NDOF].kind == Some(MeasKind::Radial) && i % NDOF == 5)).collect();
+    // (only_r_tz: the R sensors' Tz alone)
+    let radial = |i: usize| det.planes[i / NDOF].kind == Some(MeasKind::Radial);
+    let free: Vec<usize> = (0..npar).filter(|&i| (4..n - 4).contains(&(i / NDOF)) && if only_r_tz { radial(i) && i % NDOF == 2 } else { !(radial(i) && i % NDOF == 5) }).collect();
     let nf = free.len();
     let cov = DMatrix::from_fn(nf, nf, |i, j| accs[0].m[free[i] * npar + free[j]]).try_inverse().unwrap();
     let z: Vec<f64> = free.iter().map(|&i| det.planes[i / NDOF].origin.z).collect();
@@ -422,7 +424,7 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
     let modes = [mode(2, false), mode(2, true), mode(0, false), mode(0, true), mode(3, false)];
     let pulls = |acc: &Accum| -> [f64; 5] {
         let step = -(&cov * DVector::from_fn(nf, |i, _| acc.b[free[i]]));
-        std::array::from_fn(|k| modes[k].dot(&step) / modes[k].dot(&(&cov * &modes[k])).sqrt())
+        std::array::from_fn(|k| if modes[k].norm() == 0.0 { 0.0 } else { modes[k].dot(&step) / modes[k].dot(&(&cov * &modes[k])).sqrt() })
     };
     (pulls(&accs[0]), pulls(&accs[1]), tracks)
 }
@@ -434,7 +436,7 @@ const RPHI_MODES: [&str; 5] = ["Tz", "z-scale", "Tx", "Szx", "Rx"];
 /// and the z-scale by tens of its errors (`rphi_pulls_at_truth`).
 #[test]
 fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
-    let (fixed, marginal, tracks) = rphi_pulls_at_truth(70_000, 0.25, None, 5);
+    let (fixed, marginal, tracks) = rphi_pulls_at_truth(70_000, 0.25, None, 5, false);
     assert!(tracks > 45_000, "{tracks} tracks");
     for (k, name) in RPHI_MODES.iter().enumerate() {
         eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2}", fixed[k], marginal[k]);
@@ -443,22 +445,35 @@ fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
     assert!(fixed[0].abs() > 20.0 && fixed[1].abs() > 20.0, "the fixed-scattering gradient is unbiased too: {fixed:?}");
 }
 
-/// Open (issue 11): at low momentum the marginal correction falls short on the R
-/// sensors, in its own-derivative part (B) (the moving kinks' part, (A), matches to
-/// 1e-3). At 2 GeV, forward tracks only, 1.5M tracks, the step from the truth comes
-/// out at +12.1 errors along the common Tz and -7.2 along the z-scale (fixed-scattering
-/// gradient: -284 and -7.4). With only the R sensors' Tz free the fixed gradient is at
-/// +251 and (B) takes out 183 of it (+67.9 left); with only the phi sensors' Tz free
-/// the marginal gradient is unbiased (+0.4), and so is a pixel layout at 2 GeV; with
-/// the phi sensors replaced by pixel planes the R sensors' Tz is unbiased even with the
-/// fixed gradient (+0.18 at 500k tracks, against +145 beside phi sensors). At 20 GeV
-/// the R sensors' fixed bias is +0.6: it grows faster than theta0^2, a higher order
-/// than (B), and it needs the phi sensors (the tangential position known as an angle). With the 2-100 GeV spectrum of the test above it is below that
-/// test's resolution. Not run by default (about 60 s); fails today.
+/// At low momentum the residuals of curved measurements are biased at the truth (8.2,
+/// (C)): with only the R sensors' Tz free, at 2 GeV, the step from the truth was +23
+/// errors along the common Tz and -21 along the z-scale at 200k tracks with (A) and (B)
+/// alone (fixed-scattering gradient: +85, -75). The bias needs the phi sensors: their
+/// d2phi/dr dt carries the kinks' covariance with the tangential position into the
+/// radial fit, so the R residuals' mean along D = -(radial slope) is not zero.
+#[test]
+fn marginal_gradient_has_zero_mean_on_r_sensors_at_low_momentum() {
+    let (fixed, marginal, tracks) = rphi_pulls_at_truth(200_000, 0.0, Some(2.0), 5, true);
+    for k in 0..2 {
+        eprintln!("{}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2} ({tracks} tracks)", RPHI_MODES[k], fixed[k], marginal[k]);
+        assert!(marginal[k].abs() < 4.0, "{}: the marginal gradient is biased at the truth by {:.2} errors", RPHI_MODES[k], marginal[k]);
+        assert!(fixed[k].abs() > 20.0, "{}: the fixed-scattering gradient is unbiased too ({:.2})", RPHI_MODES[k], fixed[k]);
+    }
+}
+
+/// The same at 2 GeV with every dof free, 1.5M forward tracks (about 60 s, not run by
+/// default): marginal +0.43 along the common Tz, -0.92 along the z-scale, -0.18, +0.31,
+/// -1.83 along Tx, Szx, Rx (fixed-scattering gradient: -284, -7.4, -5.5, +9.8, -1.0).
+/// Without the curvature term (C) it was +12.1 and -7.2 along Tz and the z-scale. For
+/// studies the environment sets NGEN (tracks generated), BACK (share of backward
+/// tracks), MOM (GeV; 0: the 2-100 GeV spectrum), SEED and ONLYR (1: the R sensors' Tz
+/// alone).
 #[test]
 #[ignore]
 fn marginal_gradient_has_zero_mean_at_low_momentum_on_rphi_sensors() {
-    let (fixed, marginal, tracks) = rphi_pulls_at_truth(1_500_000, 0.0, Some(2.0), 5);
+    let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
+    let mom = env("MOM", 2.0);
+    let (fixed, marginal, tracks) = rphi_pulls_at_truth(env("NGEN", 1.5e6) as usize, env("BACK", 0.0), if mom > 0.0 { Some(mom) } else { None }, env("SEED", 5.0) as u64, env("ONLYR", 0.0) > 0.0);
     for (k, name) in RPHI_MODES.iter().enumerate() {
         eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2} ({tracks} tracks)", fixed[k], marginal[k]);
     }
