@@ -12,9 +12,11 @@ from the convergence and the non-linearity that ms_bias.py also sees, and it rea
 
     python benchmarks/gradient_at_truth.py [--detector velo|velo-sensors|velo-left|velo-left-modules|telescope]
         [--chunks 20] [--tracks 40000] [--gradients fixed,profile,marginal] [--sim JSON]
-        [--per-alignable]
+        [--tracks-from upstream|beam_line] [--per-alignable]
 
 --sim: extra keywords of simulate_tracks, e.g. '{"backward_fraction": 0.0}'.
+--tracks-from: the marginal gradient's reference end (solver.tracks_from); default
+beam_line on the VELOs, upstream on the telescope.
 --per-alignable: b_alpha / sqrt(M_alpha,alpha) of every free Tz (where along z a bias
 sits).
 """
@@ -60,9 +62,11 @@ def main():
     ap.add_argument("--gradients", default=",".join(MB.GRADIENTS))
     ap.add_argument("--sim", default="{}", help="extra simulate_tracks keywords (JSON)")
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--tracks-from", choices=["upstream", "beam_line"], default=None)
     ap.add_argument("--per-alignable", action="store_true")
     a = ap.parse_args()
     grads = a.gradients.split(",")
+    tracks_from = a.tracks_from or ("upstream" if a.detector == "telescope" else "beam_line")
     geo, fixed, sim = detector(a.detector)
     sim.update(json.loads(a.sim))
     alignables, geo_al, names, _, frames, _ = setup_run(geo, AlignConfig())
@@ -83,14 +87,15 @@ def main():
         backend = LocalBackend(geo, hits, FitOptions(), threads=a.threads)
         for k, g in enumerate(grads):
             # track cut chi2/ndf 10: align's adaptive cut, max(10, 5 x median), at a median near 1
-            acc = backend.accumulate(geo_al, spec, n, 10.0, False, gradient=g)
+            acc = backend.accumulate(geo_al, spec, n, 10.0, False, gradient=g, tracks_from=tracks_from)
             b[g] += acc["b"]
             if k == 0:
                 m += np.asarray(acc["M"]).reshape(n, n)
     cov = np.linalg.inv(m)
     free = [nm for nm in names if nm not in fixed]
     modes = MB.collective_modes(geo_al, free, params)
-    print(f"{a.detector}: {generated} tracks generated in {a.chunks} chunks ({time.time() - t0:.0f} s), sim {sim}")
+    print(f"{a.detector}: {generated} tracks generated in {a.chunks} chunks ({time.time() - t0:.0f} s), sim {sim}, "
+          f"tracks_from {tracks_from}")
     print("pull of the Newton step from the truth along each mode (unit variance when unbiased)")
     print(f"{'gradient':>9s} " + " ".join(f"{mo:>9s}" for mo in modes))
     for g in grads:

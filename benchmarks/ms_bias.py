@@ -74,7 +74,9 @@ def one_seed(detector: str, seed: int, n_tracks: int, gradients=GRADIENTS, threa
     hits, _ = S.simulate_tracks(true_geo, n_tracks, seed=seed, **sim)
     out = {}
     for g in gradients:
+        # the VELO's tracks come from the beam line, a quarter of them backward
         cfg = AlignConfig(fix=list(fixed), gradient=g, max_iterations=iterations or 8,
+                          tracks_from="upstream" if detector == "telescope" else "beam_line",
                           vertex=VertexOptions() if vertex else None)
         if iterations:  # a fixed number of iterations, whatever the convergence criteria say
             cfg.delta_chi2_per_dof = cfg.max_mode_chi2 = cfg.max_step_sigma = 0.0

@@ -137,6 +137,7 @@ fn spec(n_planes: usize) -> impl Strategy<Value = AlignSpec> {
                 par_index,
                 n_par: n_par as usize,
                 gradient: [Gradient::Fixed, Gradient::Profile, Gradient::Marginal][g],
+                tracks_from: Default::default(),
             }
         })
 }

@@ -317,6 +317,41 @@ def test_gradient_and_convergence_keys_are_checked():
     assert (c.gradient, c.accelerate) == ("profile", False)
 
 
+def test_tracks_from_is_checked_and_reaches_the_core():
+    """solver.tracks_from takes upstream or beam_line (the error names the key). On a
+    VELO with forward tracks only the two rules take every track from its lowest z (the
+    same b to the bit); with backward tracks beam_line takes those from their top plane,
+    which changes the marginal gradient's expectation and nothing else (M, fixed b)."""
+    with pytest.raises(InputError, match="solver.tracks_from must be one of upstream, beam_line"):
+        AlignConfig.from_dict({"solver": {"tracks_from": "vertex"}}, "cfg.yaml")
+    with pytest.raises(InputError, match="solver.tracks_from must be one of upstream, beam_line"):
+        AlignConfig(tracks_from="downstream").check_errors()
+    assert AlignConfig.from_dict({"solver": {"tracks_from": "beam_line"}}).tracks_from == "beam_line"
+    geo = S.velo(n_stations=8)
+    params = [(a.name, d) for a in geo.alignables for d in ("Tx", "Ty", "Tz")]
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    spec = spec_arrays(geo, geo.alignables, frames, params)
+    det = build_detector(geo)
+    for backward in (0.0, 0.5):
+        hits, _ = S.simulate_tracks(geo, 400, seed=4, kind="vertex", backward_fraction=backward, momentum=3.0)
+        prep = prepare(geo, hits, FitOptions())
+        batch = track_batch(prep.plane, prep.m, prep.sigma, prep.offsets, prep.p, prep.q)
+        out = {(g, tf): det.accumulate(batch, _core.AlignSpec(*spec, len(params), gradient=g, tracks_from=tf))
+               for g in ("fixed", "marginal") for tf in ("upstream", "beam_line")}
+        np.testing.assert_array_equal(out["fixed", "beam_line"]["b"], out["fixed", "upstream"]["b"])
+        np.testing.assert_array_equal(out["marginal", "beam_line"]["M"], out["marginal", "upstream"]["M"])
+        # in units of each parameter's error per unit b, sqrt(M_ii)
+        diff = np.abs(out["marginal", "beam_line"]["b"] - out["marginal", "upstream"]["b"])
+        diff /= np.sqrt(np.diag(out["marginal", "upstream"]["M"])) + 1e-300  # (no hits: 0)
+        if backward == 0.0:
+            assert diff.max() == 0.0
+        else:  # the kinks' part of the states changes (B) and (C), largest on the Tz
+            assert diff.max() > 1e-3
+            assert params[int(np.argmax(diff))][1] == "Tz"
+    with pytest.raises(ValueError, match="tracks_from"):
+        _core.AlignSpec(*spec, len(params), tracks_from="x")
+
+
 def test_gradients_agree_without_scattering():
     """Without material there are no kinks: the three gradients are the same b (and M)."""
     geo = S.telescope(n_planes=6, x_over_x0=0.0)

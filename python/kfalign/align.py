@@ -24,7 +24,7 @@ from .fit import FitOptions, build_detector, prepare, track_batch
 from .geometry import DOFS, NDOF, Alignable, Geometry
 from .io import Hits, read_constants, write_constants, write_geometry
 from .outputs import check_threads
-from .schema import GRADIENTS, SPARSE_ERRORS, SPARSE_METHODS  # noqa: F401  (solver: gradient, method, errors: the values they take)
+from .schema import GRADIENTS, SPARSE_ERRORS, SPARSE_METHODS, TRACKS_FROM  # noqa: F401  (solver: gradient, method, errors, tracks_from: the values they take)
 from . import moves
 from . import solve as solver
 
@@ -128,6 +128,12 @@ class AlignConfig:
     # kinks move with their sensors, less the expectation of the gradient at the truth) |
     # profile (the exact gradient of the refitted chi2) | fixed (the scattering held: biased)
     gradient: str = "marginal"
+    # where a track without a vertex begins, the end whose state the scattering has not
+    # touched yet (the marginal gradient's reference, theory 8.2): upstream (at its lowest
+    # z: beam telescopes, tracks entering from one side) | beam_line (at the end nearer to
+    # where it passes closest to the z axis: a vertex detector around the interaction
+    # region, whose backward tracks fly to lower z). A track in a vertex begins there.
+    tracks_from: str = "upstream"
     fit: FitOptions = field(default_factory=FitOptions)
     vertex: "VertexOptions" = None  # vertex constraints (theory section 6); None: off
 
@@ -171,7 +177,7 @@ class AlignConfig:
         if s.solver is not None:
             for k, attr in (("eigenvalue_cut", "eigenvalue_cut"), ("precondition", "precondition"),
                             ("local", "local"), ("sparse", "sparse"), ("method", "sparse_method"),
-                            ("gradient", "gradient"), ("errors", "errors"), ("error_alignables", "error_alignables")):
+                            ("gradient", "gradient"), ("tracks_from", "tracks_from"), ("errors", "errors"), ("error_alignables", "error_alignables")):
                 setattr(c, attr, getattr(s.solver, k))
         if s.vertex is not None:
             v = s.vertex
@@ -202,7 +208,7 @@ class AlignConfig:
                                                           "max_step_sigma", "accelerate")}
         d["solver"] = {"eigenvalue_cut": self.eigenvalue_cut, "precondition": self.precondition, "local": self.local,
                        "sparse": self.sparse, "method": self.sparse_method, "gradient": self.gradient,
-                       "errors": self.errors, "error_alignables": self.error_alignables}
+                       "tracks_from": self.tracks_from, "errors": self.errors, "error_alignables": self.error_alignables}
         if isinstance(self.fit, FitOptions):
             f = dataclasses.asdict(self.fit)
             if isinstance(f.get("seed_sigma"), tuple):
@@ -225,6 +231,8 @@ class AlignConfig:
         self.check_errors(src)
 
     def check_errors(self, src: str = "config") -> None:
+        if self.tracks_from not in TRACKS_FROM:
+            raise InputError(f"{src}: solver.tracks_from must be one of {', '.join(TRACKS_FROM)}, got {self.tracks_from!r}")
         if self.errors is not None and self.errors not in SPARSE_ERRORS:
             raise InputError(f"{src}: solver.errors must be one of {', '.join(SPARSE_ERRORS)}, got {self.errors!r}")
         if self.errors == "selected" and self.error_alignables is None:
@@ -513,9 +521,10 @@ class LocalBackend:  # implements kfalign.backend.Backend
         return float(np.median(f["chi2"][ok] / f["ndf"][ok])) if ok.any() else 1.0
 
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                   sparse: bool = False, gradient: str = "marginal") -> dict:
+                   sparse: bool = False, gradient: str = "marginal", tracks_from: str = "upstream") -> dict:
         det = build_detector(geometry)
-        return det.accumulate(self.batch, _core.AlignSpec(*spec, n_par, gradient=gradient), max_chi2_ndf=max_chi2_ndf,
+        return det.accumulate(self.batch, _core.AlignSpec(*spec, n_par, gradient=gradient, tracks_from=tracks_from),
+                              max_chi2_ndf=max_chi2_ndf,
                               local=local, threads=self.threads, sparse=sparse, **self.core_kw, **self.vertex_kw)
 
 
@@ -611,13 +620,15 @@ def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hit
     return params
 
 
-def _accumulate(backend: Backend, geometry, spec, n_par, cut, local, sparse, gradient="marginal") -> dict:
+def _accumulate(backend: Backend, geometry, spec, n_par, cut, local, sparse, gradient="marginal",
+                tracks_from="upstream") -> dict:
+    kw = {"gradient": gradient} if tracks_from == "upstream" else {"gradient": gradient, "tracks_from": tracks_from}
     if not sparse:
-        return backend.accumulate(geometry, spec, n_par, cut, local, gradient=gradient)
+        return backend.accumulate(geometry, spec, n_par, cut, local, **kw)
     if not getattr(backend, "supports_sparse", False):
         raise InputError(f"{type(backend).__name__} does not support the sparse normal equations "
                          f"({n_par} parameters); run it in one process or add to the config: solver: {{sparse: false}}")
-    return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True, gradient=gradient)
+    return backend.accumulate(geometry, spec, n_par, cut, local, sparse=True, **kw)
 
 
 def step_map(params, deltas, inverse: bool = True):
@@ -877,7 +888,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             cut = min(max(10.0, 5.0 * median_chi2_ndf), float(config.chi2_ndf_ceiling))
         spec = spec_arrays(cur, alignables, frames, params)
         sparse = config.sparse if config.sparse is not None else len(params) > SPARSE_ABOVE
-        acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
+        acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient,
+                          config.tracks_from)
         # alignables without enough hits cannot be determined: fix them and redo this iteration
         try:
             low_params = fix_low_hits(alignables, names, acc["hits"], params, fixed, fixed_low_hits,
@@ -889,7 +901,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         if low_params is not None:
             params = low_params
             spec = spec_arrays(cur, alignables, frames, params)
-            acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient)
+            acc = _accumulate(backend, cur, spec, len(params), cut, bool(config.local), sparse, config.gradient,
+                          config.tracks_from)
         alpha0 = np.array([deltas[n][DOFS.index(d)] for n, d in params])
         # the alignables of the run (the config's may replace the geometry's) define the sets and frames
         cons, surv = build_constraints(geometry, geo_al, alignables, params, config, fixed)

@@ -27,7 +27,7 @@ class Backend(Protocol):
         ...
 
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                   sparse: bool = False, gradient: str = "marginal") -> dict:
+                   sparse: bool = False, gradient: str = "marginal", tracks_from: str = "upstream") -> dict:
         """Fit every track on `geometry` and sum the normal equations over the free
         parameters: the dict of `_core.Detector.accumulate` (b, M or its CSR arrays, chi2,
         ndf, hits per alignable, per-track and per-vertex outcomes). spec: the arrays

@@ -174,10 +174,10 @@ def _fit_part(p: _Prepared, geometry: Geometry, core_kw: dict, threads: int) -> 
 
 def _accumulate_part(p: _Prepared, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
                      core_kw: dict, threads: int, vertex_kw: Optional[dict], sparse: bool = False,
-                     gradient: str = "marginal") -> dict:
+                     gradient: str = "marginal", tracks_from: str = "upstream") -> dict:
     det = build_detector(geometry)
     kw = {} if vertex_kw is None else {"groups": p.groups, "vertex": _core.VertexOptions(**vertex_kw)}
-    return det.accumulate(track_batch(*p.hit_args), _core.AlignSpec(*spec, n_par, gradient=gradient),
+    return det.accumulate(track_batch(*p.hit_args), _core.AlignSpec(*spec, n_par, gradient=gradient, tracks_from=tracks_from),
                           max_chi2_ndf=max_chi2_ndf, local=local, threads=threads, sparse=sparse, **core_kw, **kw)
 
 
@@ -433,7 +433,7 @@ class DaskBackend:  # implements kfalign.backend.Backend
         return float(np.median(x)) if len(x) else 1.0
 
     def accumulate(self, geometry: Geometry, spec: tuple, n_par: int, max_chi2_ndf: float, local: bool,
-                   sparse: bool = False, gradient: str = "marginal") -> dict:
+                   sparse: bool = False, gradient: str = "marginal", tracks_from: str = "upstream") -> dict:
         """The summed normal equations, as LocalBackend.accumulate. sparse: M as CSR arrays
         (M_indptr, M_indices, M_data), the partitions' sparse M added in partition order."""
         spec = tuple(np.asarray(a) for a in spec)
@@ -465,7 +465,8 @@ class DaskBackend:  # implements kfalign.backend.Backend
                     entries.setdefault(k, []).append(v)
 
         self._map_ordered(_accumulate_part, (geometry, spec, n_par, float(max_chi2_ndf), bool(local), self.core_kw,
-                                             self.threads, self._vertex_kw, bool(sparse), str(gradient)), "accumulate", add)
+                                             self.threads, self._vertex_kw, bool(sparse), str(gradient), str(tracks_from)),
+                          "accumulate", add)
         if sparse:
             M = tot.pop("M").tocsr()
             M.sort_indices()

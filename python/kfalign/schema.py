@@ -35,9 +35,10 @@ from pydantic_core import PydanticCustomError
 from .errors import InputError
 from .geometry import DOFS
 
-__all__ = ["check_config", "check_constraints", "ConfigSchema", "GRADIENTS", "SPARSE_ERRORS", "SPARSE_METHODS"]
+__all__ = ["check_config", "check_constraints", "ConfigSchema", "GRADIENTS", "TRACKS_FROM", "SPARSE_ERRORS", "SPARSE_METHODS"]
 
 GRADIENTS = ("marginal", "profile", "fixed")
+TRACKS_FROM = ("upstream", "beam_line")
 # which errors the sparse solver computes (solver: errors:)
 SPARSE_ERRORS = ("all", "selected", "none")
 SPARSE_METHODS = ("ldlt", "direct", "minres")
@@ -148,6 +149,7 @@ class SolverSchema(_Model):
     sparse: Optional[StrictBool] = None
     method: Literal[SPARSE_METHODS] = "ldlt"  # type: ignore[valid-type]
     gradient: Literal[GRADIENTS] = "marginal"  # type: ignore[valid-type]
+    tracks_from: Literal[TRACKS_FROM] = "upstream"  # type: ignore[valid-type]
     # which errors the sparse solver computes (None: the method's default, AlignConfig.sparse_errors)
     errors: Optional[Literal[SPARSE_ERRORS]] = None  # type: ignore[valid-type]
     error_alignables: Optional[Union[StrictStr, list[StrictStr]]] = None

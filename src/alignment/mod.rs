@@ -39,6 +39,8 @@ pub struct AlignSpec {
     pub n_par: usize,
     /// the gradient's treatment of the scattering (theory section 8)
     pub gradient: crate::scatterers::Gradient,
+    /// where the tracks without a vertex begin (the marginal correction's reference end)
+    pub tracks_from: crate::scatterers::TracksFrom,
 }
 
 impl AlignSpec {

@@ -25,7 +25,7 @@ fn layout(dims: &[usize], interleaved: bool) -> BlockLayout {
         })
         .collect();
     let nal = dims.len();
-    let spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); nal], frame_axes: vec![Matrix3::identity(); nal], par_index, n_par: n, gradient: Default::default() };
+    let spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); nal], frame_axes: vec![Matrix3::identity(); nal], par_index, n_par: n, gradient: Default::default(), tracks_from: Default::default() };
     BlockLayout::new(&spec).unwrap()
 }
 
@@ -98,7 +98,7 @@ fn block_sparse_sums_every_entry_in_emission_order_whatever_the_chunks() {
 
 #[test]
 fn block_layout_rejects_shared_parameters() {
-    let mut spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); 2], frame_axes: vec![Matrix3::identity(); 2], par_index: vec![[0, 1, -1, -1, -1, -1], [2, 1, -1, -1, -1, -1]], n_par: 3, gradient: Default::default() };
+    let mut spec = AlignSpec { plane_alignable: vec![], frame_origin: vec![Vector3::zeros(); 2], frame_axes: vec![Matrix3::identity(); 2], par_index: vec![[0, 1, -1, -1, -1, -1], [2, 1, -1, -1, -1, -1]], n_par: 3, gradient: Default::default(), tracks_from: Default::default() };
     assert!(BlockLayout::new(&spec).unwrap_err().contains("parameter 1 belongs to two"));
     spec.par_index[1][1] = -1;
     assert!(BlockLayout::new(&spec).is_ok());

@@ -8,7 +8,7 @@ use pyo3::prelude::*;
 
 use crate::alignment::{AlignSpec, VertexOptions, NDOF};
 use crate::fit::{FitConfig, Tracks};
-use crate::scatterers::Gradient;
+use crate::scatterers::{Gradient, TracksFrom};
 use crate::vertex::{BeamSpot, MassHypothesis, VertexConfig};
 
 /// The hits of many tracks: track t is hits offsets[t]..offsets[t+1]; p [GeV] (NaN:
@@ -77,10 +77,14 @@ pub struct PyAlignSpec(pub(crate) AlignSpec);
 #[pymethods]
 impl PyAlignSpec {
     #[new]
-    #[pyo3(signature = (plane_alignable, frame_origin, frame_axes, par_index, n_par, gradient="marginal"))]
-    fn new(plane_alignable: PyReadonlyArray1<i32>, frame_origin: PyReadonlyArray2<f64>, frame_axes: PyReadonlyArray3<f64>, par_index: PyReadonlyArray2<i64>, n_par: usize, gradient: &str) -> PyResult<Self> {
+    #[pyo3(signature = (plane_alignable, frame_origin, frame_axes, par_index, n_par, gradient="marginal", tracks_from="upstream"))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(plane_alignable: PyReadonlyArray1<i32>, frame_origin: PyReadonlyArray2<f64>, frame_axes: PyReadonlyArray3<f64>, par_index: PyReadonlyArray2<i64>, n_par: usize, gradient: &str, tracks_from: &str) -> PyResult<Self> {
         let Some(gradient) = Gradient::from_name(gradient) else {
             return Err(PyValueError::new_err(format!("gradient {gradient:?}: one of {:?} expected", Gradient::NAMES)));
+        };
+        let Some(tracks_from) = TracksFrom::from_name(tracks_from) else {
+            return Err(PyValueError::new_err(format!("tracks_from {tracks_from:?}: one of {:?} expected", TracksFrom::NAMES)));
         };
         let (pa, fo, fa, pi) = (plane_alignable.as_array(), frame_origin.as_array(), frame_axes.as_array(), par_index.as_array());
         let nal = fo.shape()[0];
@@ -97,6 +101,7 @@ impl PyAlignSpec {
             par_index: (0..nal).map(|a| std::array::from_fn(|k| pi[[a, k]] as i32)).collect(),
             n_par,
             gradient,
+            tracks_from,
         }))
     }
     #[getter]
@@ -106,6 +111,10 @@ impl PyAlignSpec {
     #[getter]
     fn gradient(&self) -> &'static str {
         self.0.gradient.name()
+    }
+    #[getter]
+    fn tracks_from(&self) -> &'static str {
+        self.0.tracks_from.name()
     }
 }
 

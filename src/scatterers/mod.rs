@@ -64,6 +64,36 @@ impl Gradient {
     }
 }
 
+/// Where a track without a vertex begins, the end whose state is independent of the
+/// track's scattering: the marginal correction's (B) and (C) take the kinks' part of
+/// each state relative to it (8.2). `Upstream`: every track at its lowest z.
+/// `BeamLine`: at the end nearer to where the fitted line passes closest to the z axis
+/// (a vertex detector around the interaction region, backward tracks flying to lower
+/// z). A track in a vertex begins at the site nearest its vertex, whatever this says.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum TracksFrom {
+    #[default]
+    Upstream,
+    BeamLine,
+}
+
+impl TracksFrom {
+    pub const NAMES: [&'static str; 2] = ["upstream", "beam_line"];
+    pub fn from_name(s: &str) -> Option<TracksFrom> {
+        match s {
+            "upstream" => Some(TracksFrom::Upstream),
+            "beam_line" => Some(TracksFrom::BeamLine),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            TracksFrom::Upstream => "upstream",
+            TracksFrom::BeamLine => "beam_line",
+        }
+    }
+}
+
 /// Per-track buffers, kept in the workspace.
 #[derive(Clone, Debug, Default)]
 pub struct Scratch<const D: usize> {
@@ -74,6 +104,11 @@ pub struct Scratch<const D: usize> {
     /// per site: Pi_s = A_0 ... A_{s-1}, and F_{s<-0} (general transports only)
     pi: Vec<Matd<D>>,
     f0: Vec<Matd<D>>,
+    /// the track begins at its last site (`TracksFrom`); then per site A_s ... A_{n-2}
+    /// and F_{s<-n-1} (general transports only)
+    top: bool,
+    pin: Vec<Matd<D>>,
+    fn_: Vec<Matd<D>>,
     /// per chain row: the expectation of its residual at the truth from the curvature
     /// of the measurement (8.6), empty when it vanishes (`Gradient::Marginal` only)
     pub eres: Vec<f64>,
@@ -185,7 +220,10 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
     if mode != Gradient::Marginal {
         return true;
     }
-    forward_products(ws, straight, sc);
+    sc.top = begins_at_last_site(spec, ws, pull.as_ref().map(|p| p.0));
+    if !forward_products(ws, straight, sc) {
+        return false;
+    }
     if !own_derivative_terms(planes, spec, ws, straight, sc, sink) {
         return false;
     }
@@ -299,8 +337,33 @@ fn profile_term<const D: usize>(spec: &AlignSpec, ws: &Workspace<D>, res: &[f64]
     }
 }
 
-/// Forward products for the marginal correction: Pi_s = A_0 ... A_{s-1} and F_{s<-0}.
-fn forward_products<const D: usize>(ws: &Workspace<D>, straight: bool, sc: &mut Scratch<D>) {
+/// Whether the track begins at its last site: at the vertex's site r for a track in a
+/// vertex; with `TracksFrom::BeamLine` where the line's closest approach to the z axis
+/// is beyond the middle of its sites.
+fn begins_at_last_site<const D: usize>(spec: &AlignSpec, ws: &Workspace<D>, vertex_site: Option<usize>) -> bool {
+    let n = ws.sites.len();
+    if n < 2 {
+        return false;
+    }
+    if let Some(r) = vertex_site {
+        return r + 1 == n;
+    }
+    if spec.tracks_from != TracksFrom::BeamLine {
+        return false;
+    }
+    let x = &ws.sm.x[0];
+    let t2 = x[2] * x[2] + x[3] * x[3];
+    if !(t2 > 1e-12) {
+        return false;
+    }
+    let z_poca = ws.sites[0].z - (x[0] * x[2] + x[1] * x[3]) / t2;
+    z_poca > 0.5 * (ws.sites[0].z + ws.sites[n - 1].z)
+}
+
+/// Products for the marginal correction: Pi_s = A_0 ... A_{s-1} and F_{s<-0}; for a
+/// track that begins at its last site N also A_s ... A_{N-1} and F_{s<-N}. False if a
+/// transport cannot be inverted.
+fn forward_products<const D: usize>(ws: &Workspace<D>, straight: bool, sc: &mut Scratch<D>) -> bool {
     let (n, ch, sm) = (ws.sites.len(), &ws.chain, &ws.sm);
     sc.pi.clear();
     sc.f0.clear();
@@ -316,6 +379,56 @@ fn forward_products<const D: usize>(ws: &Workspace<D>, straight: bool, sc: &mut 
         sc.pi.push(pi);
         sc.f0.push(f0);
     }
+    sc.pin.clear();
+    sc.fn_.clear();
+    if sc.top {
+        sc.pin.resize(n, Matd::<D>::identity());
+        sc.fn_.resize(n, Matd::<D>::identity());
+        for s in (0..n - 1).rev() {
+            sc.pin[s] = mat_mul(&sm.a[s], &sc.pin[s + 1]);
+            if !straight {
+                let Some((_, finv)) = transport_pair(ws, s) else {
+                    return false;
+                };
+                sc.fn_[s] = finv * sc.fn_[s + 1];
+            }
+        }
+    }
+    true
+}
+
+/// At site s: C'_ss and F_{s<-ref} C'_{ref,s}, the reference the site where the track
+/// begins (0, or the last site N with `sc.top`); their difference X_s is the covariance
+/// of the kinks' part of the state, x_s - F_{s<-ref} x_ref, with the state (the prior
+/// removed: C'_ij = C_ij + C_i0 K C_0j).
+fn kink_part_cov<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool, c00k: &Matd<D>) -> (Matd<D>, Matd<D>) {
+    let (sm, k) = (&ws.sm, &ws.sm.prior.k);
+    let n = ws.sites.len();
+    let c = &sm.c[s];
+    let pc = sc.pi[s] * c; // C_0s
+    let cp = c + pc.transpose() * k * pc;
+    let (cref, zref) = if sc.top {
+        // C'_Ns = C_NN (A_s..A_{N-1})^T + C_N0 K C_0s, C_N0 = (Pi_N C_NN)^T
+        let cnn = &sm.c[n - 1];
+        let cn0 = (sc.pi[n - 1] * cnn).transpose();
+        (cnn * sc.pin[s].transpose() + cn0 * k * pc, ws.sites[n - 1].z)
+    } else {
+        (pc + c00k * pc, ws.sites[0].z)
+    };
+    let fc = if straight {
+        let dz = ws.sites[s].z - zref;
+        let mut m = cref;
+        for j in 0..D {
+            m[(0, j)] += dz * cref[(2, j)];
+            m[(1, j)] += dz * cref[(3, j)];
+        }
+        m
+    } else if sc.top {
+        sc.fn_[s] * cref
+    } else {
+        sc.f0[s] * cref
+    };
+    (cp, fc)
 }
 
 /// (B) of 8.2: each measurement's own derivative along T_a, for the sites whose
@@ -361,8 +474,9 @@ fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
 ///   E[r] = y - H C' (H^T V^-1 y + w),   y_a = tr(h_a'' (X_a - C'_aa / 2)),
 ///   w = sum_a G_a^T h_a'' T_a / v_a,
 ///
-/// (h_a'' = d2h_a/dx2 at site s, X_a = C'_ss - F_{s<-0} C'_0s the covariance of the
-/// kinks' part of the state with the state, T_a = X_a h_a as in (B), G_a = dx_s/dp).
+/// (h_a'' = d2h_a/dx2 at site s, X_a = C'_ss - F_{s<-ref} C'_{ref,s} the covariance of
+/// the kinks' part of the state with the state, `kink_part_cov`, T_a = X_a h_a as in
+/// (B), G_a = dx_s/dp).
 /// y is the measurement's own curvature along the fit's errors, w the fit's normal
 /// equations taken with the Jacobian at the fitted state, which the true kinks move
 /// (on R and phi sensors w dominates: a phi sensor's d2phi/dr dt feeds the kinks'
@@ -387,23 +501,8 @@ fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, st
         if ra == rb || !curved(pl, kind) || (rb - ra) as usize != kind.dim() {
             continue;
         }
-        // C'_ss = C_ss + C_s0 K C_0s, C'_0s = (I + C_00 K) C_0s, C_0s = Pi_s C_ss
-        let c = &sm.c[s];
-        let pc = sc.pi[s] * c;
-        let cp = c + pc.transpose() * k * pc;
-        let c0p = pc + c00k * pc;
-        let fc0 = if straight {
-            let dz = site.z - ws.sites[0].z;
-            let mut m = c0p;
-            for j in 0..D {
-                m[(0, j)] += dz * c0p[(2, j)];
-                m[(1, j)] += dz * c0p[(3, j)];
-            }
-            m
-        } else {
-            sc.f0[s] * c0p
-        };
-        let x_k = cp - fc0;
+        let (cp, fc) = kink_part_cov(ws, sc, s, straight, &c00k);
+        let x_k = cp - fc;
         let z = x_k - cp * 0.5;
         // one dual pass of dh/dx: directions 0..4 along the columns of Z = X - C'/2 (the
         // trace), 4 + row along T_row = X h_row (h'' T for w)
@@ -562,9 +661,14 @@ fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) 
 }
 
 /// T_a = (C'_aa - F_{a<-0} C'_{0a}) h_a of chain row a at site s: the covariance of the
-/// kinks' part of the state with the measurement (the prior removed).
+/// kinks' part of the state with the measurement (the prior removed); for a track that
+/// begins at its last site N, (C'_aa - F_{a<-N} C'_{Na}) h_a.
 #[inline]
 fn own_direction<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, a: usize, straight: bool, c00k: &Matd<D>) -> Vecd<D> {
+    if sc.top {
+        let (cp, fc) = kink_part_cov(ws, sc, s, straight, c00k);
+        return (cp - fc) * ws.chain.rows[a].h;
+    }
     let (sm, row, g) = (&ws.sm, &ws.chain.rows[a], &ws.sm.prior.g[a]);
     let c = &sm.c[s];
     let kg = ws.sm.prior.k * g;

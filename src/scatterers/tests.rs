@@ -150,6 +150,7 @@ fn spec_for(det: &Detector, gradient: Gradient) -> AlignSpec {
         par_index: (0..n).map(|a| std::array::from_fn(|k| (NDOF * a + k) as i32)).collect(),
         n_par: NDOF * n,
         gradient,
+        tracks_from: Default::default(),
     }
 }
 
@@ -338,7 +339,7 @@ fn marginal_correction_is_the_kink_log_det_derivative() {
 /// common Tx, the x-shearing and the common Rx, for the fixed and the marginal
 /// gradient, and the number of tracks. For an unbiased gradient each pull is one draw
 /// of unit variance.
-fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: u64, only_r_tz: bool) -> ([f64; 5], [f64; 5], usize) {
+fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: u64, only_r_tz: bool, physical_backward: bool) -> ([[f64; 5]; 3], usize) {
     let zs: Vec<f64> = (0..16).map(|i| -175.0 + 30.0 * i as f64).chain([435.0, 585.0, 635.0, 685.0, 735.0]).collect();
     let mut planes = Vec::new();
     for &z in &zs {
@@ -350,8 +351,10 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
     let npar = NDOF * n;
     let cfg = FitConfig::default();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let mut accs: Vec<Accum> = (0..2).map(|_| Accum::new(npar, n)).collect();
-    let specs = [spec_for(&det, Gradient::Fixed), spec_for(&det, Gradient::Marginal)];
+    let mut accs: Vec<Accum> = (0..3).map(|_| Accum::new(npar, n)).collect();
+    let mut beam = spec_for(&det, Gradient::Marginal);
+    beam.tracks_from = TracksFrom::BeamLine;
+    let specs = [spec_for(&det, Gradient::Fixed), spec_for(&det, Gradient::Marginal), beam];
     let mut scratch = RowDerivs::default();
     let mut ws = crate::fit::Workspace::<4>::default();
     let mut tracks = 0;
@@ -400,6 +403,23 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
             par[4 + 2 * k] = a * g1;
             par[5 + 2 * k] = b * g1 + c * g2;
         }
+        if bwd && physical_backward {
+            // a backward track begins at its top plane: there it is the nominal line,
+            // and the kinks act below (at the planes in flight order)
+            let ztop = sub[sub.len() - 1].origin.z;
+            let (mut dpx, mut dpy, mut dtx, mut dty) = (0.0, 0.0, 0.0, 0.0);
+            for k in 0..sub.len() - 1 {
+                let lever = ztop - sub[k].origin.z;
+                dpx += par[4 + 2 * k] * lever;
+                dpy += par[5 + 2 * k] * lever;
+                dtx += par[4 + 2 * k];
+                dty += par[5 + 2 * k];
+            }
+            par[0] += -dpx + dtx * (ztop - z0);
+            par[1] += -dpy + dty * (ztop - z0);
+            par[2] -= dtx;
+            par[3] -= dty;
+        }
         let hits = hits_of(&predict(&sub, z0, &par).unwrap(), &mut rng, 1.0);
         let st = fit_track(&det, &hits, mom, 1.0, &cfg, &mut ws).status;
         if st != Status::Ok && st != Status::NotConverged {
@@ -426,7 +446,7 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
         let step = -(&cov * DVector::from_fn(nf, |i, _| acc.b[free[i]]));
         std::array::from_fn(|k| if modes[k].norm() == 0.0 { 0.0 } else { modes[k].dot(&step) / modes[k].dot(&(&cov * &modes[k])).sqrt() })
     };
-    (pulls(&accs[0]), pulls(&accs[1]), tracks)
+    ([pulls(&accs[0]), pulls(&accs[1]), pulls(&accs[2])], tracks)
 }
 
 const RPHI_MODES: [&str; 5] = ["Tz", "z-scale", "Tx", "Szx", "Rx"];
@@ -436,13 +456,29 @@ const RPHI_MODES: [&str; 5] = ["Tz", "z-scale", "Tx", "Szx", "Rx"];
 /// and the z-scale by tens of its errors (`rphi_pulls_at_truth`).
 #[test]
 fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
-    let (fixed, marginal, tracks) = rphi_pulls_at_truth(70_000, 0.25, None, 5, false);
+    let ([fixed, marginal, _], tracks) = rphi_pulls_at_truth(70_000, 0.25, None, 5, false, false);
     assert!(tracks > 45_000, "{tracks} tracks");
     for (k, name) in RPHI_MODES.iter().enumerate() {
         eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2}", fixed[k], marginal[k]);
         assert!(marginal[k].abs() < 4.0, "{name}: the marginal gradient is biased at the truth by {:.2} errors ({tracks} tracks)", marginal[k]);
     }
     assert!(fixed[0].abs() > 20.0 && fixed[1].abs() > 20.0, "the fixed-scattering gradient is unbiased too: {fixed:?}");
+}
+
+/// Backward tracks begin at their top plane: there the state is independent of the
+/// scattering, and the kinks act below it. The marginal correction takes the kinks' part
+/// of each state relative to where the track begins (`TracksFrom`): with half the tracks
+/// backward and the reference at the lowest z for all of them the step from the truth
+/// is off by tens of errors along the common Tz (-20 at 700k tracks); with
+/// `TracksFrom::BeamLine` it is unbiased.
+#[test]
+fn marginal_gradient_takes_backward_tracks_from_their_top_plane() {
+    let ([fixed, upstream, beam], tracks) = rphi_pulls_at_truth(250_000, 0.5, None, 11, false, true);
+    for (k, name) in RPHI_MODES.iter().enumerate() {
+        eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal upstream {:+6.2}, beam_line {:+6.2} ({tracks} tracks)", fixed[k], upstream[k], beam[k]);
+        assert!(beam[k].abs() < 4.0, "{name}: the marginal gradient (beam_line) is biased at the truth by {:.2} errors", beam[k]);
+    }
+    assert!(upstream[0].abs() > 6.0, "every track taken from its lowest z is unbiased too: {upstream:?}");
 }
 
 /// At low momentum the residuals of curved measurements are biased at the truth (8.2,
@@ -453,7 +489,7 @@ fn marginal_gradient_has_zero_mean_at_the_truth_on_rphi_sensors() {
 /// radial fit, so the R residuals' mean along D = -(radial slope) is not zero.
 #[test]
 fn marginal_gradient_has_zero_mean_on_r_sensors_at_low_momentum() {
-    let (fixed, marginal, tracks) = rphi_pulls_at_truth(200_000, 0.0, Some(2.0), 5, true);
+    let ([fixed, marginal, _], tracks) = rphi_pulls_at_truth(200_000, 0.0, Some(2.0), 5, true, false);
     for k in 0..2 {
         eprintln!("{}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2} ({tracks} tracks)", RPHI_MODES[k], fixed[k], marginal[k]);
         assert!(marginal[k].abs() < 4.0, "{}: the marginal gradient is biased at the truth by {:.2} errors", RPHI_MODES[k], marginal[k]);
@@ -473,7 +509,10 @@ fn marginal_gradient_has_zero_mean_on_r_sensors_at_low_momentum() {
 fn marginal_gradient_has_zero_mean_at_low_momentum_on_rphi_sensors() {
     let env = |k: &str, d: f64| std::env::var(k).ok().and_then(|v| v.parse().ok()).unwrap_or(d);
     let mom = env("MOM", 2.0);
-    let (fixed, marginal, tracks) = rphi_pulls_at_truth(env("NGEN", 1.5e6) as usize, env("BACK", 0.0), if mom > 0.0 { Some(mom) } else { None }, env("SEED", 5.0) as u64, env("ONLYR", 0.0) > 0.0);
+    let ([fixed, marginal, beam], tracks) = rphi_pulls_at_truth(env("NGEN", 1.5e6) as usize, env("BACK", 0.0), if mom > 0.0 { Some(mom) } else { None }, env("SEED", 5.0) as u64, env("ONLYR", 0.0) > 0.0, env("PHYS", 0.0) > 0.0);
+    for (k, name) in RPHI_MODES.iter().enumerate() {
+        eprintln!("{name}: marginal with tracks_from beam_line {:+6.2}", beam[k]);
+    }
     for (k, name) in RPHI_MODES.iter().enumerate() {
         eprintln!("{name}: pull of the step from the truth, fixed {:+8.2}, marginal {:+6.2} ({tracks} tracks)", fixed[k], marginal[k]);
     }
