@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     results = {}
     for label, vo in (("tracks", None), ("tracks + vertices", VertexOptions())):
         t1 = time.perf_counter()
-        cfg = AlignConfig(lagrange=lag, vertex=vo)
+        cfg = AlignConfig(lagrange=lag, vertex=vo, tracks_from="beam_line")  # tracks from the beam line, some backward
         out = os.path.join(a.out, "constants.json" if vo is None else "constants-vertex.json")
         res = align(geo, hits, dofs=list(DOF_KINDS), config=cfg, threads=a.threads, out=out,
                     log=lambda s: print("  " + s))

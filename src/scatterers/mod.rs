@@ -109,6 +109,8 @@ pub struct Scratch<const D: usize> {
     top: bool,
     pin: Vec<Matd<D>>,
     fn_: Vec<Matd<D>>,
+    /// per chain row: T_a of (B), NaN where (B) did not form it
+    t_row: Vec<Vecd<D>>,
     /// per chain row: the expectation of its residual at the truth from the curvature
     /// of the measurement (8.6), empty when it vanishes (`Gradient::Marginal` only)
     pub eres: Vec<f64>,
@@ -227,7 +229,7 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
     if !own_derivative_terms(planes, spec, ws, straight, sc, sink) {
         return false;
     }
-    if !curvature_expectation(planes, ws, straight, sc) {
+    if !curvature_expectation(planes, ws, straight, true, sc) {
         return false;
     }
     !any || moving_kink_expectation(field, spec, ws, straight, sc, sink)
@@ -433,9 +435,12 @@ fn kink_part_cov<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, s
 
 /// (B) of 8.2: each measurement's own derivative along T_a, for the sites whose
 /// derivative depends on the state. False if a derivative cannot be formed.
-fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: &Workspace<D>, straight: bool, sc: &Scratch<D>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: &Workspace<D>, straight: bool, sc: &mut Scratch<D>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
     let (ch, sm) = (&ws.chain, &ws.sm);
     let c00k = sm.c[0] * sm.prior.k;
+    // T_a kept per row for (C) (NaN: not formed here)
+    sc.t_row.clear();
+    sc.t_row.resize(ch.rows.len(), Vecd::<D>::from_element(f64::NAN));
     // (B) each measurement's own derivative along T_a = (C'_aa - F_{a<-0} C'_{0a}) h_a
     for (s, site) in ws.sites.iter().enumerate() {
         let (ra, rb) = ch.site_rows[s];
@@ -454,6 +459,7 @@ fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
         let nr = ((rb - ra) as usize).min(2);
         for (ri, a) in (ra as usize..rb as usize).enumerate().take(2) {
             tt[ri] = own_direction(ws, sc, s, a, straight, &c00k);
+            sc.t_row[a] = tt[ri];
         }
         let ok = if nr == 1 {
             own_terms::<D, 1>(ws, spec, pl, site, s, al, &tt, sink)
@@ -485,7 +491,7 @@ fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
 /// measurement term with r - E[r]. C' (H^T V^-1 y + w) at every site is one backward and
 /// one forward pass over the smoother gains. The curvature of the transport in a field
 /// is left out. False if a measurement cannot be formed.
-fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight: bool, sc: &mut Scratch<D>) -> bool {
+fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight: bool, near_normal: bool, sc: &mut Scratch<D>) -> bool {
     let (n, ch, sm) = (ws.sites.len(), &ws.chain, &ws.sm);
     let k = &sm.prior.k;
     let nr = ch.rows.len();
@@ -500,6 +506,12 @@ fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, st
         let Some(kind) = pl.kind else { continue };
         if ra == rb || !curved(pl, kind) || (rb - ra) as usize != kind.dim() {
             continue;
+        }
+        if near_normal {
+            if let Some(done) = curvature_near_normal(pl, kind, ws, sc, s, straight, &c00k, &mut us[s]) {
+                any |= done;
+                continue;
+            }
         }
         let (cp, fc) = kink_part_cov(ws, sc, s, straight, &c00k);
         let x_k = cp - fc;
@@ -558,6 +570,95 @@ fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, st
         }
     }
     true
+}
+
+/// (C) at an R or phi sensor within 1 mrad of normal to z (most of them), by products
+/// with two directions instead of the 4 x 4 covariances and a dual-number pass: with the
+/// crossing's first derivatives J = d(u, v)/dx and the measurement's 2 x 2 curvature
+/// H_uv in (u, v) (R: t t^T / r, t the tangential unit; phi: [[2uv, v^2 - u^2],
+/// [v^2 - u^2, -2uv]] / r^4), h'' = J^T H_uv J; the crossing's own second derivatives,
+/// of the order of the tilt, are left out (below 1e-3 of the term at 1 mrad). Writes
+/// `sc.curv` (y) and adds h_a y / v_a + h'' T_a / v_a to `u`. None where the plane is
+/// not such a sensor (the general path then runs); Some(whether a term is not zero).
+#[allow(clippy::too_many_arguments)]
+fn curvature_near_normal<const D: usize>(pl: &Plane, kind: crate::geometry::MeasKind, ws: &Workspace<D>, sc: &mut Scratch<D>, s: usize, straight: bool, c00k: &Matd<D>, u: &mut Vecd<D>) -> Option<bool> {
+    use crate::geometry::MeasKind;
+    if !matches!(kind, MeasKind::Radial | MeasKind::Azimuthal) {
+        return None;
+    }
+    let nrm = pl.normal();
+    if nrm.x * nrm.x + nrm.y * nrm.y > 1e-6 {
+        return None;
+    }
+    let (ch, sm) = (&ws.chain, &ws.sm);
+    let (ra, rb) = ch.site_rows[s];
+    if rb != ra + 1 {
+        return None;
+    }
+    let x = &sm.x[s];
+    let c = crate::geometry::cross(pl, x[0], x[1], ws.sites[s].z, x[2], x[3])?;
+    let (uu, vv) = (c.uv[0], c.uv[1]);
+    let r2 = uu * uu + vv * vv;
+    if r2 < 1e-12 {
+        return None;
+    }
+    // H_uv as the 2 x 2 [[a, b], [b, d]]
+    let (a, b, d) = if kind == MeasKind::Radial {
+        let r = r2.sqrt();
+        (vv * vv / (r2 * r), -uu * vv / (r2 * r), uu * uu / (r2 * r))
+    } else {
+        let r4 = r2 * r2;
+        (2.0 * uu * vv / r4, (vv * vv - uu * uu) / r4, -2.0 * uu * vv / r4)
+    };
+    // the rows of J as state vectors, and Z J^T = (X - C'/2) J^T column by column
+    let j: [Vecd<D>; 2] = std::array::from_fn(|k| Vecd::<D>::from_fn(|i, _| if i < 4 { c.duv[k][i] } else { 0.0 }));
+    let zj: [Vecd<D>; 2] = std::array::from_fn(|k| kink_part_times(ws, sc, s, straight, c00k, &j[k]));
+    // y = tr(h'' Z) = tr(H_uv J Z J^T); J Z J^T symmetric in the trace
+    let m00 = j[0].dot(&zj[0]);
+    let m11 = j[1].dot(&zj[1]);
+    let m01 = 0.5 * (j[0].dot(&zj[1]) + j[1].dot(&zj[0]));
+    let y = a * m00 + 2.0 * b * m01 + d * m11;
+    // h'' T_a = J^T H_uv (J T_a)
+    let row = &ch.rows[ra as usize];
+    let t = match sc.t_row.get(ra as usize) {
+        Some(t) if t[0].is_finite() => *t,
+        _ => own_direction(ws, sc, s, ra as usize, straight, c00k),
+    };
+    let (jt0, jt1) = (j[0].dot(&t), j[1].dot(&t));
+    let q = j[0] * (a * jt0 + b * jt1) + j[1] * (b * jt0 + d * jt1);
+    sc.curv[ra as usize] = y;
+    *u += (row.h * y + q) / row.v;
+    Some(y != 0.0 || q.iter().any(|&v| v != 0.0))
+}
+
+/// (X_s - C'_ss / 2) v for a state vector v, X_s the covariance of the kinks' part of the
+/// state with the state (`kink_part_cov`), by matrix-vector products.
+fn kink_part_times<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool, c00k: &Matd<D>, v: &Vecd<D>) -> Vecd<D> {
+    let (sm, k) = (&ws.sm, &ws.sm.prior.k);
+    let n = ws.sites.len();
+    let c = &sm.c[s];
+    let cv = c * v;
+    let pcv = sc.pi[s] * cv; // C_0s v
+    let cpv = cv + c * sc.pi[s].tr_mul(&(k * pcv)); // C'_ss v
+    let (crefv, zref) = if sc.top {
+        let cnn = &sm.c[n - 1];
+        // C'_Ns v = C_NN (A_s..A_{N-1})^T v + C_N0 K C_0s v, C_N0 = C_NN Pi_N^T
+        (cnn * sc.pin[s].tr_mul(v) + cnn * sc.pi[n - 1].tr_mul(&(k * pcv)), ws.sites[n - 1].z)
+    } else {
+        (pcv + c00k * pcv, ws.sites[0].z)
+    };
+    let fcv = if straight {
+        let dz = ws.sites[s].z - zref;
+        let mut o = crefv;
+        o[0] += dz * crefv[2];
+        o[1] += dz * crefv[3];
+        o
+    } else if sc.top {
+        sc.fn_[s] * crefv
+    } else {
+        sc.f0[s] * crefv
+    };
+    cpv * 0.5 - fcv
 }
 
 /// Whether a plane's measurement is curved in the track state: an R or phi sensor, or

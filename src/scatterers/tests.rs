@@ -481,6 +481,58 @@ fn marginal_gradient_takes_backward_tracks_from_their_top_plane() {
     assert!(upstream[0].abs() > 6.0, "every track taken from its lowest z is unbiased too: {upstream:?}");
 }
 
+/// (C)'s fast path for R and phi sensors near normal to z (products with the crossing's
+/// two directions) equals the general one (a dual-number pass of dh/dx with the 4 x 4
+/// covariances), forward and backward, on planes normal to z and tilted by 0.5 mrad
+/// (where the fast path leaves out the crossing's second derivatives: 3e-4 of the largest
+/// term there).
+#[test]
+fn curvature_fast_path_equals_the_general_one() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    for tilt in [0.0, 5e-4] {
+        let mut planes = Vec::new();
+        for i in 0..8 {
+            let z = 30.0 * i as f64;
+            let r = rot(tilt * (i as f64 - 3.5), -tilt * (i % 3) as f64, 0.1 * i as f64);
+            planes.push(Plane::new(Vector3::new(0.0, 0.0, z), r, Some(MeasKind::Radial), [0.01, 0.01], 0.0032, Bounds::None));
+            planes.push(Plane::new(Vector3::new(0.0, 0.0, z + 2.0), r, Some(MeasKind::Azimuthal), [4e-4, 4e-4], 0.0032, Bounds::None));
+        }
+        let det = Detector::new(planes, None);
+        let cfg = FitConfig::default();
+        let mut ws = crate::fit::Workspace::<4>::default();
+        for tr in 0..20 {
+            let (tx, ty) = (0.05 + 0.1 * rng.random::<f64>(), 0.04 + 0.1 * rng.random::<f64>());
+            let (x0, y0) = (5.0 + rng.random::<f64>(), 4.0 + rng.random::<f64>());
+            let hits: Vec<Hit> = det
+                .planes
+                .iter()
+                .enumerate()
+                .map(|(k, pl)| {
+                    let z = pl.origin.z;
+                    let c = cross(pl, x0 + tx * z, y0 + ty * z, z, tx, ty).unwrap();
+                    let mut h = [0.0; 2];
+                    let mut dh = [[0.0; 4]; 2];
+                    measure(pl.kind.unwrap(), &c, &mut h, &mut dh);
+                    Hit { plane: k, m: [h[0] + pl.sigma[0] * rng.sample::<f64, _>(StandardNormal), 0.0], sigma: pl.sigma }
+                })
+                .collect();
+            assert_eq!(fit_track(&det, &hits, 2.0, 1.0, &cfg, &mut ws).status, Status::Ok);
+            let mut sc = Scratch::<4>::default();
+            sc.top = tr % 2 == 1;
+            assert!(forward_products(&ws, true, &mut sc));
+            assert!(curvature_expectation(&det.planes, &ws, true, false, &mut sc));
+            let general = sc.eres.clone();
+            assert!(curvature_expectation(&det.planes, &ws, true, true, &mut sc));
+            let scale = general.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0);
+            for (a, (f, g)) in sc.eres.iter().zip(&general).enumerate() {
+                let tol = if tilt == 0.0 { 1e-9 } else { 1e-3 };
+                assert!((f - g).abs() <= tol * scale, "tilt {tilt}, track {tr}, row {a}: fast {f:e}, general {g:e} (largest {scale:e})");
+            }
+        }
+    }
+}
+
 /// At low momentum the residuals of curved measurements are biased at the truth (8.2,
 /// (C)): with only the R sensors' Tz free, at 2 GeV, the step from the truth was +23
 /// errors along the common Tz and -21 along the z-scale at 200k tracks with (A) and (B)
