@@ -38,13 +38,17 @@ class TrackBatch:
 
 class AlignSpec:
     """What may move: plane_alignable (P,) int32, frame_origin (A, 3), frame_axes (A, 3, 3),
-    par_index (A, NDOF) int64 (-1: not free), n_par free parameters."""
+    par_index (A, NDOF) int64 (-1: not free), n_par free parameters; the gradient
+    (marginal | profile | fixed) and where a track without a vertex begins (upstream |
+    beam_line)."""
     def __init__(self, plane_alignable: I32, frame_origin: F64, frame_axes: F64, par_index: I64, n_par: int,
-                 gradient: str = "marginal") -> None: ...
+                 gradient: str = "marginal", tracks_from: str = "upstream") -> None: ...
     @property
     def n_par(self) -> int: ...
     @property
     def gradient(self) -> str: ...
+    @property
+    def tracks_from(self) -> str: ...
 
 class VertexOptions:
     def __init__(self, max_chi2_ndf: float = ..., beamspot: Optional[Tuple[float, float, float, float]] = None,
