@@ -80,15 +80,15 @@ pub fn accumulate_track_with<const D: usize>(
     scratch: &mut RowDerivs,
     acc: &mut Accum,
     extra: Option<(&[Vecd<D>], &crate::kalman::Matd<D>)>,
-    vtx: Option<(&crate::vertex::TrackRef<D>, &Vecd<D>)>,
+    vtx: Option<(&crate::vertex::TrackRef<D>, &Vecd<D>, &crate::kalman::Matd<D>)>,
 ) -> bool {
     // in a vertex, b takes the derivatives at the vertex-updated states: the gradient of
     // the vertex-constrained chi2 is taken at its minimum (the state-dependent ones, e.g.
     // a z move's, differ there by a few percent)
     let updated = match vtx {
-        Some((r, dp)) => match crate::vertex::updated_states(ws, r, dp) {
-            Some((xs, u)) => Some((r.site, xs, u)),
-            None => return false,
+        Some((r, dp, cp)) => match (crate::vertex::updated_states(ws, r, dp), crate::vertex::state_information(r, cp)) {
+            (Some((xs, u)), Some(w)) => Some((r.site, xs, u, w)),
+            _ => return false,
         },
         None => None,
     };
@@ -105,7 +105,7 @@ pub fn accumulate_track_with<const D: usize>(
     let res: Vec<f64> = (0..nr).map(|a| ws.residual(a, scratch.site[a] as usize).0).collect();
     // the kinks that move with their sensors, and the marginal correction (section 8)
     let bacc = &mut acc.b;
-    let shifted = updated.as_ref().map(|(r, xs, u)| (*r, &xs[..], u));
+    let shifted = updated.as_ref().map(|(r, xs, u, w)| (*r, &xs[..], u, w));
     if !crate::scatterers::gradient_terms(&det.planes, det.field.as_ref(), spec, ws, &res, spec.gradient, shifted, &mut |p, extra, expect| bacc[p] += extra - expect) {
         return false;
     }

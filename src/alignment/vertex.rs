@@ -68,7 +68,8 @@ fn billoir<const D: usize>(
         let (u, p) = &ub[i];
         let delta = p - refs[i].cin;
         let dp = vf.p_new[i] - refs[i].p;
-        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp)));
+        let cp = crate::vertex::updated_cov(vf, i, i);
+        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp, &cp)));
         vertex_kinks(det, spec, &refs[i], &dp, acc);
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {
@@ -127,7 +128,8 @@ fn dense<const D: usize>(
         let ds = &all_ds[i];
         // (a track without derivatives adds its chi2 only; its hits still enter r')
         let dp = vf.p_new[i] - refs[i].p;
-        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, None, Some((&refs[i], &dp)));
+        let cp = crate::vertex::updated_cov(vf, i, i);
+        accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, None, Some((&refs[i], &dp, &cp)));
         vertex_kinks(det, spec, &refs[i], &dp, acc);
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {

@@ -111,6 +111,11 @@ pub struct Scratch<const D: usize> {
     fn_: Vec<Matd<D>>,
     /// per chain row: T_a of (B), NaN where (B) did not form it
     t_row: Vec<Vecd<D>>,
+    /// a track in a vertex: the columns L_s = C'_{s,r} of its reference site r and the
+    /// vertex's information W on x_r (the covariances after the vertex are C' - L W L^T);
+    /// empty otherwise
+    lv: Vec<Matd<D>>,
+    wv: Vec<Matd<D>>,
     /// per chain row: the expectation of its residual at the truth from the curvature
     /// of the measurement (8.6), empty when it vanishes (`Gradient::Marginal` only)
     pub eres: Vec<f64>,
@@ -144,15 +149,15 @@ fn has_kink<const D: usize>(ws: &Workspace<D>, s: usize) -> bool {
 /// of the x_s', r'_a = r_a - h_a . (x_s' - x_s)), and lambda gets u at r; the marginal
 /// correction stays the track's own.
 #[allow(clippy::too_many_arguments)]
-pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, res: &[f64], mode: Gradient, vtx: Option<(usize, &[Vecd<D>], &Vecd<D>)>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, res: &[f64], mode: Gradient, vtx: Option<(usize, &[Vecd<D>], &Vecd<D>, &Matd<D>)>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
     ws.ms.eres.clear();
     if mode == Gradient::Fixed || ws.sites.is_empty() {
         return true;
     }
     let mut sc = std::mem::take(&mut ws.ms);
     let ok = match vtx {
-        None => terms(planes, field, spec, ws, &ws.sm.x, res, None, mode, &mut sc, sink),
-        Some((r, xs, u)) => {
+        None => terms(planes, field, spec, ws, &ws.sm.x, res, None, None, mode, &mut sc, sink),
+        Some((r, xs, u, w)) => {
             let mut rs = res.to_vec();
             for (s, &(a0, a1)) in ws.chain.site_rows.iter().enumerate() {
                 let d = xs[s] - ws.sm.x[s];
@@ -161,7 +166,7 @@ pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f
                     *r -= row.dot(&d);
                 }
             }
-            terms(planes, field, spec, ws, xs, &rs, Some((r, *u)), mode, &mut sc, sink)
+            terms(planes, field, spec, ws, xs, &rs, Some((r, *u)), Some(w), mode, &mut sc, sink)
         }
     };
     ws.ms = sc;
@@ -211,7 +216,7 @@ pub fn vertex_kink_terms<const D: usize>(planes: &[Plane], field: Option<&Vector
 /// `Gradient::Marginal`, the expectation to subtract (8.2: (B) each measurement's own
 /// derivative, (A) the moving kinks).
 #[allow(clippy::too_many_arguments)]
-fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, xs: &[Vecd<D>], res: &[f64], pull: Option<(usize, Vecd<D>)>, mode: Gradient, sc: &mut Scratch<D>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
+fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, xs: &[Vecd<D>], res: &[f64], pull: Option<(usize, Vecd<D>)>, vertex_w: Option<&Matd<D>>, mode: Gradient, sc: &mut Scratch<D>, sink: &mut impl FnMut(usize, f64, f64)) -> bool {
     let straight = ws.chain.is_straight();
     let Some(any) = moving_kinks(planes, field, spec, ws, xs, straight, sc) else {
         return false;
@@ -226,6 +231,7 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
     if !forward_products(ws, straight, sc) {
         return false;
     }
+    vertex_columns(ws, pull.as_ref().map(|p| p.0), vertex_w, sc);
     if !own_derivative_terms(planes, spec, ws, straight, sc, sink) {
         return false;
     }
@@ -399,6 +405,55 @@ fn forward_products<const D: usize>(ws: &Workspace<D>, straight: bool, sc: &mut 
     true
 }
 
+/// For a track in a vertex (reference site r, the vertex's information W on x_r):
+/// L_s = C'_{s,r} for every site, by the smoother gains (C_{s,r} = A_s .. A_{r-1} C_rr
+/// below r, C_ss A_{s-1}^T .. A_r^T above), the seed prior removed (C'_{s,r} = C_{s,r} +
+/// C_s0 K C_0r). Clears them otherwise.
+fn vertex_columns<const D: usize>(ws: &Workspace<D>, r: Option<usize>, w: Option<&Matd<D>>, sc: &mut Scratch<D>) {
+    sc.lv.clear();
+    sc.wv.clear();
+    let (Some(r), Some(w)) = (r, w) else { return };
+    let (sm, n) = (&ws.sm, ws.sites.len());
+    sc.lv.resize(n, Matd::<D>::zeros());
+    sc.lv[r] = sm.c[r];
+    for s in (0..r).rev() {
+        sc.lv[s] = sm.a[s] * sc.lv[s + 1];
+    }
+    let mut mu = Matd::<D>::identity();
+    for s in r + 1..n {
+        mu = sm.a[s - 1].transpose() * mu;
+        sc.lv[s] = sm.c[s] * mu;
+    }
+    if sm.prior.removed {
+        // C_s0 K C_0r = C_ss Pi_s^T K C_0r, C_0r = Pi_r C_rr
+        let kc0r = sm.prior.k * (sc.pi[r] * sm.c[r]);
+        for s in 0..n {
+            sc.lv[s] += sm.c[s] * sc.pi[s].transpose() * kc0r;
+        }
+    }
+    sc.wv.clear();
+    sc.wv.push(*w);
+}
+
+/// The reference site's L (`vertex_columns`) transported to site s: F_{s<-ref} L_ref.
+fn vertex_ref_at<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool) -> Matd<D> {
+    let n = ws.sites.len();
+    let (lref, zref) = if sc.top { (sc.lv[n - 1], ws.sites[n - 1].z) } else { (sc.lv[0], ws.sites[0].z) };
+    if straight {
+        let dz = ws.sites[s].z - zref;
+        let mut m = lref;
+        for j in 0..D {
+            m[(0, j)] += dz * lref[(2, j)];
+            m[(1, j)] += dz * lref[(3, j)];
+        }
+        m
+    } else if sc.top {
+        sc.fn_[s] * lref
+    } else {
+        sc.f0[s] * lref
+    }
+}
+
 /// At site s: C'_ss and F_{s<-ref} C'_{ref,s}, the reference the site where the track
 /// begins (0, or the last site N with `sc.top`); their difference X_s is the covariance
 /// of the kinks' part of the state, x_s - F_{s<-ref} x_ref, with the state (the prior
@@ -430,7 +485,12 @@ fn kink_part_cov<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, s
     } else {
         sc.f0[s] * cref
     };
-    (cp, fc)
+    if sc.lv.is_empty() {
+        return (cp, fc);
+    }
+    // after the vertex: C' - L W L^T in both
+    let wl = sc.wv[0] * sc.lv[s].transpose();
+    (cp - sc.lv[s] * wl, fc - vertex_ref_at(ws, sc, s, straight) * wl)
 }
 
 /// (B) of 8.2: each measurement's own derivative along T_a, for the sites whose
@@ -560,10 +620,15 @@ fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, st
     }
     // the prior removed: C'_sb = C_sb + C_s0 K C_0b, so dx'_s = dx_s + C_ss Pi_s^T K dx_0
     let kd0 = k * dx[0];
+    // after the vertex: less L_s W sum_b L_b^T u_b
+    let wlu = if sc.lv.is_empty() { Vecd::<D>::zeros() } else { sc.wv[0] * (0..n).fold(Vecd::<D>::zeros(), |acc, b| acc + sc.lv[b].tr_mul(&us[b])) };
     sc.eres.clear();
     sc.eres.resize(nr, 0.0);
     for s in 0..n {
-        let dxp = dx[s] + sm.c[s] * sc.pi[s].tr_mul(&kd0);
+        let mut dxp = dx[s] + sm.c[s] * sc.pi[s].tr_mul(&kd0);
+        if !sc.lv.is_empty() {
+            dxp -= sc.lv[s] * wlu;
+        }
         let (ra, rb) = ch.site_rows[s];
         for a in ra as usize..rb as usize {
             sc.eres[a] = sc.curv[a] - ch.rows[a].dot(&dxp);
@@ -658,7 +723,12 @@ fn kink_part_times<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize,
     } else {
         sc.f0[s] * crefv
     };
-    cpv * 0.5 - fcv
+    if sc.lv.is_empty() {
+        return cpv * 0.5 - fcv;
+    }
+    // after the vertex: C' - L W L^T
+    let wlv = sc.wv[0] * sc.lv[s].tr_mul(v);
+    (cpv - sc.lv[s] * wlv) * 0.5 - (fcv - vertex_ref_at(ws, sc, s, straight) * wlv)
 }
 
 /// Whether a plane's measurement is curved in the track state: an R or phi sensor, or
@@ -686,6 +756,10 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
     let first = sc.dz.iter().position(|d| d.is_some()).unwrap_or(n);
     let mut yy = Matd::<D>::zeros();
     let mut yp = Matd::<D>::zeros();
+    // in a vertex: Z_s = sum_{a >= s} F_{a<-s}^T h_a h_a^T L_a / v_a, and cov(lambda_{s+1},
+    // theta_s) less Z_{s+1} W [L_{s+1}^T F_s^-T - L_s^T] G
+    let vtx = !sc.lv.is_empty();
+    let mut zz = Matd::<D>::zeros();
     // kink_columns(Pi_s, C_s) of the site after, when it was formed there (going down in s,
     // it is the next site's C_{0,s+1} columns of a straight track)
     let mut next_c0: Option<Matd<D>> = None;
@@ -722,6 +796,22 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
                         ci[j] = v;
                     }
                 }
+                if vtx {
+                    let l1 = if straight {
+                        sc.lv[s + 1]
+                    } else {
+                        let Some((_, finv)) = transport_pair(ws, s) else {
+                            return false;
+                        };
+                        finv * sc.lv[s + 1]
+                    };
+                    let dv = zz * sc.wv[0] * (l1 - sc.lv[s]).transpose();
+                    for (i, ci) in cov.iter_mut().enumerate() {
+                        for (j, cij) in ci.iter_mut().enumerate() {
+                            *cij -= dv[(i, 2 + j)];
+                        }
+                    }
+                }
                 // tr(N^T F_s^T cov) = sum_ij (F_s N)_ij cov_ij; straight: F N = [I; 0]
                 let e = if straight {
                     cov[0][0] + cov[1][1]
@@ -735,6 +825,9 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
             }
             yy = transpose_times_mat(ws, s, &ya);
             yp = transpose_times_mat(ws, s, &yp);
+            if vtx {
+                zz = transpose_times_mat(ws, s, &zz);
+            }
         }
         next_c0 = this_c0;
         let (ra, rb) = ch.site_rows[s];
@@ -743,6 +836,9 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
             let wh = row.h / row.v;
             yy += wh * row.c_h(&sm.c[s]).transpose();
             yp += wh * ws.sm.prior.g[a].transpose();
+            if vtx {
+                zz += wh * sc.lv[s].tr_mul(&row.h).transpose();
+            }
         }
     }
     true
@@ -766,7 +862,7 @@ fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) 
 /// begins at its last site N, (C'_aa - F_{a<-N} C'_{Na}) h_a.
 #[inline]
 fn own_direction<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, a: usize, straight: bool, c00k: &Matd<D>) -> Vecd<D> {
-    if sc.top {
+    if sc.top || !sc.lv.is_empty() {
         let (cp, fc) = kink_part_cov(ws, sc, s, straight, c00k);
         return (cp - fc) * ws.chain.rows[a].h;
     }

@@ -533,6 +533,67 @@ fn curvature_fast_path_equals_the_general_one() {
     }
 }
 
+/// In a vertex the marginal correction takes the track's covariances after the vertex,
+/// C' - L W L^T (`vertex_columns`, `vertex::state_information`): projected on the
+/// measurements they equal the vertex-constrained H C H^T of `vertex::constrained`,
+/// forward and backward tracks, with material.
+#[test]
+fn vertex_updated_covariance_is_the_constrained_one() {
+    use crate::vertex::{constrained, fit_group, state_information, VertexConfig};
+    let det = detector(0.0);
+    let cfg = FitConfig::default();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    for backward in [false, true] {
+        let v = if backward { Vector3::new(0.4, -0.3, 200.0) } else { Vector3::new(0.4, -0.3, -40.0) };
+        let mut wss = Vec::new();
+        for _ in 0..3 {
+            let (tx, ty) = (0.05 + 0.05 * rng.random::<f64>(), 0.06 + 0.05 * rng.random::<f64>());
+            let hits: Vec<Hit> = det
+                .planes
+                .iter()
+                .enumerate()
+                .map(|(k, pl)| {
+                    let z = pl.origin.z;
+                    let (x, y) = (v.x + tx * (z - v.z), v.y + ty * (z - v.z));
+                    let c = cross(pl, x, y, z, tx, ty).unwrap();
+                    let mut h = [0.0; 2];
+                    let mut dh = [[0.0; 4]; 2];
+                    let nr = measure(pl.kind.unwrap(), &c, &mut h, &mut dh);
+                    let mut m = [0.0; 2];
+                    for j in 0..nr {
+                        m[j] = h[j] + pl.sigma[j] * rng.sample::<f64, _>(StandardNormal);
+                    }
+                    Hit { plane: k, m, sigma: pl.sigma }
+                })
+                .collect();
+            let mut ws = crate::fit::Workspace::<4>::default();
+            assert_eq!(fit_track(&det, &hits, 2.0, 1.0, &cfg, &mut ws).status, Status::Ok);
+            wss.push(ws);
+        }
+        let (vf, refs) = fit_group(&det, &wss, &[2.0; 3], &cfg, &VertexConfig::default()).unwrap();
+        assert!(refs.iter().all(|r| r.site == if backward { wss[0].sites.len() - 1 } else { 0 }));
+        let (_, hch, offs) = constrained(&mut wss, &refs, &vf).unwrap();
+        for (i, ws) in wss.iter_mut().enumerate() {
+            let w = state_information(&refs[i], &crate::vertex::updated_cov(&vf, i, i)).unwrap();
+            let mut sc = Scratch::<4>::default();
+            assert!(forward_products(ws, ws.chain.is_straight(), &mut sc));
+            vertex_columns(ws, Some(refs[i].site), Some(&w), &mut sc);
+            ws.compute_hch();
+            let sites = ws.row_sites();
+            let m = ws.chain.rows.len();
+            let scale = (0..m).fold(0.0f64, |acc, a| acc.max(ws.hch[a * m + a].abs()));
+            for a in 0..m {
+                for b in 0..m {
+                    let (ha, hb) = (&ws.chain.rows[a].h, &ws.chain.rows[b].h);
+                    let mine = ws.hch[a * m + b] - ha.dot(&(sc.lv[sites[a]] * w * sc.lv[sites[b]].transpose() * hb));
+                    let theirs = hch[(offs[i] + a, offs[i] + b)];
+                    assert!((mine - theirs).abs() < 1e-9 * scale, "backward {backward}, track {i}, rows {a} {b}: {mine:e} against {theirs:e}");
+                }
+            }
+        }
+    }
+}
+
 /// At low momentum the residuals of curved measurements are biased at the truth (8.2,
 /// (C)): with only the R sensors' Tz free, at 2 GeV, the step from the truth was +23
 /// errors along the common Tz and -21 along the z-scale at 200k tracks with (A) and (B)

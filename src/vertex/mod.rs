@@ -301,6 +301,15 @@ pub fn updated_states<const D: usize>(ws: &Workspace<D>, r: &TrackRef<D>, dp: &V
     Some((xs, u))
 }
 
+/// What the vertex adds to the information on a track's reference state x_r: the
+/// track's states after the vertex have the covariance C'_st - C'_sr W C'_rt, with
+/// W = F^T C_in^-1 (C_in - C_p') C_in^-1 F (C_p' the covariance of the track's p in the
+/// vertex fit, `updated_cov`; F = dp/dx_r). None if C_in is singular.
+pub fn state_information<const D: usize>(r: &TrackRef<D>, c_p: &Matd<D>) -> Option<Matd<D>> {
+    let g = spd_solve(&r.cin, &r.f_tot)?; // C_in^-1 F
+    Some(g.transpose() * (r.cin - c_p) * g)
+}
+
 /// dr_a/dp_i = -y_a^T C_in^-1 for every row of a track.
 pub fn residual_derivs<const D: usize>(r: &TrackRef<D>) -> Option<Vec<Vecd<D>>> {
     let ginv = spd_solve(&r.cin, &Matd::<D>::identity())?;
