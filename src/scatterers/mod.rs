@@ -361,7 +361,7 @@ fn begins_at_last_site<const D: usize>(spec: &AlignSpec, ws: &Workspace<D>, vert
     }
     let x = &ws.sm.x[0];
     let t2 = x[2] * x[2] + x[3] * x[3];
-    if !(t2 > 1e-12) {
+    if t2.is_nan() || t2 <= 1e-12 {
         return false;
     }
     let z_poca = ws.sites[0].z - (x[0] * x[2] + x[1] * x[3]) / t2;
