@@ -120,7 +120,7 @@ pub fn accumulate_track_with<const D: usize>(
     }
 
     // E = V^-1 D (row a scaled by 1/v_a); b += E_a r_a, with the marginal gradient
-    // b += E_a (r_a - E[r_a]), E[r_a] the curvature's expectation (scatterers, 8.6)
+    // b += E_a (r_a - E[r_a]), E[r_a] the residual's mean on a curved measurement ((C) of theory 8.2)
     scratch.eval.clear();
     let eres = &ws.ms.eres;
     for a in 0..nr {

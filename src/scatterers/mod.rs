@@ -18,7 +18,12 @@
 //! measurement's own derivative D_a(x) (B), with T_a = cov(x_a - F_{a<-0} x_0, h_a):
 //!
 //!   E_A = dz_s/dalpha tr(N_s^T F_s^T cov(lambda_{s+1}, theta_s)),  N_s = dg/dx G,
-//!   E_B = sum_a (dD_a/dx . T_a) / v_a.
+//!   E_B = sum_a (dD_a/dx . T_a) / v_a,
+//!
+//! and (C) the residuals' own mean on curved measurements (R, phi), which the
+//! measurement term takes as r - E[r] (`curvature_expectation`). The kinks' part of a
+//! state is relative to where the track begins (`TracksFrom`; in a vertex, its site),
+//! and in a vertex the covariances are those after the vertex.
 //!
 //! Every covariance is the global one of the hits and kinks alone (the seed prior
 //! removed): C'_ij = C_ij + C_i0 K C_0j.
@@ -117,9 +122,9 @@ pub struct Scratch<const D: usize> {
     lv: Vec<Matd<D>>,
     wv: Vec<Matd<D>>,
     /// per chain row: the expectation of its residual at the truth from the curvature
-    /// of the measurement (8.6), empty when it vanishes (`Gradient::Marginal` only)
+    /// of the measurement ((C) of theory 8.2), empty when it vanishes (`Gradient::Marginal` only)
     pub eres: Vec<f64>,
-    /// per chain row: tr(d2h/dx2 C'_ss)
+    /// per chain row: y_a = tr(h_a'' (X_a - C'_aa / 2)) of (C)
     curv: Vec<f64>,
 }
 
@@ -533,7 +538,7 @@ fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
     true
 }
 
-/// (C) of 8.6: the residuals of a curved measurement (an R or phi sensor's r = |(u, v)|
+/// (C) of theory 8.2: the residuals of a curved measurement (an R or phi sensor's r = |(u, v)|
 /// or atan2, a tilted plane whose crossing depends on position times slope) have a
 /// non-zero mean at the truth, to second order in the track's errors
 ///
