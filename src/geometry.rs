@@ -207,12 +207,31 @@ pub fn measure(kind: MeasKind, c: &Crossing, h: &mut [f64; 2], dh: &mut [[f64; 4
     k
 }
 
-/// dh/d(x, y, tx, ty) of the measurement of a state given at z, as `cross` and
-/// `measure` form it, in any scalar type: on dual numbers it gives the curvature of
-/// the measurement (the second derivatives of h, for the marginal gradient's
-/// curvature term). (rows, gradient), None if the line runs parallel to the plane.
-#[inline]
-pub fn measure_gradient<T: crate::dual::Sc>(plane: &Plane, kind: MeasKind, s: [T; 4], z: f64) -> Option<(usize, [[T; 4]; 2])> {
+/// The crossing of the line (x, y, tx, ty at z) with a plane in any scalar type (on dual
+/// numbers: its derivatives along the dual directions): `q` the crossing point relative
+/// to the plane's origin, `sp` = z_cross - z, `inv_nd` = 1 / n.d (d = (tx, ty, 1)), `jp`
+/// the rows u, v of R^T P, P = I - d n^T / n.d (d(u, v)/d(x, y, z) of a point moved with
+/// the line; d/d(tx, ty) is sp times the first two columns).
+pub struct CrossingG<T> {
+    pub q: [T; 3],
+    pub sp: T,
+    pub inv_nd: T,
+    pub jp: [[T; 3]; 2],
+}
+
+impl<T: crate::dual::Sc> CrossingG<T> {
+    /// The local (u, v) of the crossing.
+    #[inline(always)]
+    pub fn uv(&self, plane: &Plane) -> (T, T) {
+        let (r, q) = (&plane.rot, &self.q);
+        (q[0] * r[(0, 0)] + q[1] * r[(1, 0)] + q[2] * r[(2, 0)], q[0] * r[(0, 1)] + q[1] * r[(1, 1)] + q[2] * r[(2, 1)])
+    }
+}
+
+/// `CrossingG` of the line (x, y, tx, ty) = s at z, None if it runs (almost) parallel
+/// to the plane (|n.d| < 1e-9 |d|, as `cross`).
+#[inline(always)]
+pub fn crossing_g<T: crate::dual::Sc>(plane: &Plane, s: [T; 4], z: f64) -> Option<CrossingG<T>> {
     let r = &plane.rot;
     let n = [r[(0, 2)], r[(1, 2)], r[(2, 2)]];
     let (tx, ty) = (s[2], s[3]);
@@ -222,22 +241,31 @@ pub fn measure_gradient<T: crate::dual::Sc>(plane: &Plane, kind: MeasKind, s: [T
         return None;
     }
     let inv_nd = T::c(1.0) / nd;
+    // q = rel + d sp, sp = -n.rel / n.d
     let rel = [s[0] + (-plane.origin.x), s[1] + (-plane.origin.y), T::c(z - plane.origin.z)];
     let sp = -(rel[0] * n[0] + rel[1] * n[1] + rel[2] * n[2]) * inv_nd;
     let q = [rel[0] + tx * sp, rel[1] + ty * sp, rel[2] + sp];
-    let u = q[0] * r[(0, 0)] + q[1] * r[(1, 0)] + q[2] * r[(2, 0)];
-    let v = q[0] * r[(0, 1)] + q[1] * r[(1, 1)] + q[2] * r[(2, 1)];
-    // d(u, v)/d(x, y) = rows of R^T P e_{x,y}, P = I - d n^T / (n.d); d/d(tx, ty) = s times
-    let zero = T::c(0.0);
-    let mut duv = [[zero; 4]; 2];
-    for row in 0..2 {
+    let mut jp = [[T::c(0.0); 3]; 2];
+    for (row, jr) in jp.iter_mut().enumerate() {
         let rd = tx * r[(0, row)] + ty * r[(1, row)] + r[(2, row)];
-        for c in 0..2 {
-            let val = -(rd * inv_nd * n[c]) + r[(c, row)];
-            duv[row][c] = val;
-            duv[row][c + 2] = sp * val;
+        for k in 0..3 {
+            jr[k] = -(rd * inv_nd * n[k]) + r[(k, row)];
         }
     }
+    Some(CrossingG { q, sp, inv_nd, jp })
+}
+
+/// dh/d(x, y, tx, ty) of the measurement of a state given at z, as `cross` and
+/// `measure` form it, in any scalar type: on dual numbers it gives the curvature of
+/// the measurement (the second derivatives of h, for the marginal gradient's
+/// curvature term). (rows, gradient), None if the line runs parallel to the plane.
+#[inline]
+pub fn measure_gradient<T: crate::dual::Sc>(plane: &Plane, kind: MeasKind, s: [T; 4], z: f64) -> Option<(usize, [[T; 4]; 2])> {
+    let c = crossing_g(plane, s, z)?;
+    let (u, v) = c.uv(plane);
+    let zero = T::c(0.0);
+    // d(u, v)/d(x, y) from R^T P; d/d(tx, ty) is sp times it
+    let duv: [[T; 4]; 2] = std::array::from_fn(|row| std::array::from_fn(|i| if i < 2 { c.jp[row][i] } else { c.sp * c.jp[row][i - 2] }));
     let (k, _, g) = kind.measure(u, v);
     let mut out = [[zero; 4]; 2];
     for row in 0..k {

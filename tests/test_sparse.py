@@ -192,9 +192,11 @@ def test_a_backend_without_the_sparse_mode_is_reported(tiled):
     class DenseOnly(LocalBackend):
         supports_sparse = False  # the Backend protocol's declaration
 
-        def accumulate(self, geometry, spec, n_par, max_chi2_ndf, local, sparse=False, gradient="marginal"):
+        def accumulate(self, geometry, spec, n_par, max_chi2_ndf, local, sparse=False, gradient="marginal",
+                       tracks_from="upstream"):
             assert not sparse
-            return super().accumulate(geometry, spec, n_par, max_chi2_ndf, local, gradient=gradient)
+            return super().accumulate(geometry, spec, n_par, max_chi2_ndf, local, gradient=gradient,
+                                      tracks_from=tracks_from)
 
     with pytest.raises(InputError, match="DenseOnly does not support the sparse normal equations"):
         align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True), backend=DenseOnly(geo, hits, FitOptions()))

@@ -622,7 +622,7 @@ def fix_low_hits(alignables, names, hits, params, fixed, fixed_low_hits, min_hit
 
 def _accumulate(backend: Backend, geometry, spec, n_par, cut, local, sparse, gradient="marginal",
                 tracks_from="upstream") -> dict:
-    kw = {"gradient": gradient} if tracks_from == "upstream" else {"gradient": gradient, "tracks_from": tracks_from}
+    kw = {"gradient": gradient, "tracks_from": tracks_from}
     if not sparse:
         return backend.accumulate(geometry, spec, n_par, cut, local, **kw)
     if not getattr(backend, "supports_sparse", False):

@@ -32,27 +32,9 @@ pub const NDOF: usize = DOF_NAMES.len();
 pub fn derivative_g<T: Sc>(plane: &Plane, kind: Option<MeasKind>, s: [T; 4], z: f64, o: &Vector3<f64>, q_axes: &Matrix3<f64>, out: &mut [[T; NDOF]; 2], dz: Option<&mut [T; NDOF]>) -> Option<usize> {
     let r = &plane.rot;
     let n = [r[(0, 2)], r[(1, 2)], r[(2, 2)]];
-    let (tx, ty) = (s[2], s[3]);
-    let nd = tx * n[0] + ty * n[1] + n[2];
-    // |n.d| < 1e-9 |d| without the square root (as `geometry::cross`)
-    let ndv = nd.val();
-    if ndv * ndv < 1e-18 * (1.0 + tx.val() * tx.val() + ty.val() * ty.val()) {
-        return None;
-    }
-    let inv_nd = T::c(1.0) / nd;
-    let d = [tx, ty, T::c(1.0)];
-    // crossing point relative to the plane's origin: q = rel + d s, s = -n.rel / n.d
-    let rel = [s[0] + (-plane.origin.x), s[1] + (-plane.origin.y), T::c(z - plane.origin.z)];
-    let sp = -(rel[0] * n[0] + rel[1] * n[1] + rel[2] * n[2]) * inv_nd;
-    let q = [rel[0] + d[0] * sp, rel[1] + d[1] * sp, rel[2] + sp];
-    // rows u, v of R^T P (2 x 3)
-    let mut jp = [[T::c(0.0); 3]; 2];
-    for (row, jr) in jp.iter_mut().enumerate() {
-        let rd = d[0] * r[(0, row)] + d[1] * r[(1, row)] + r[(2, row)];
-        for k in 0..3 {
-            jr[k] = -(rd * inv_nd * n[k]) + r[(k, row)];
-        }
-    }
+    // the crossing point q relative to the plane's origin and the rows u, v of R^T P
+    let cr = crate::geometry::crossing_g(plane, s, z)?;
+    let (q, inv_nd, jp) = (cr.q, cr.inv_nd, cr.jp);
     // dDelta/d(t, w) = Q [I | -[l]x], l = Q^T (q + origin - o)
     let po = plane.origin - o;
     let qa = [q[0] + po.x, q[1] + po.y, q[2] + po.z];
@@ -91,8 +73,7 @@ pub fn derivative_g<T: Sc>(plane: &Plane, kind: Option<MeasKind>, s: [T; 4], z: 
         out[..nrow].copy_from_slice(&duv[..nrow]);
         return Some(nrow);
     }
-    let u = q[0] * r[(0, 0)] + q[1] * r[(1, 0)] + q[2] * r[(2, 0)];
-    let v = q[0] * r[(0, 1)] + q[1] * r[(1, 1)] + q[2] * r[(2, 1)];
+    let (u, v) = cr.uv(plane);
     // the chain rule through the measurement model: dh/dalpha = dh/d(u, v) d(u, v)/dalpha
     let (nrow, _, g) = kind.measure(u, v);
     for (row, o) in out.iter_mut().enumerate().take(nrow) {

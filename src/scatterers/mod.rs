@@ -120,7 +120,10 @@ pub struct Scratch<const D: usize> {
     /// vertex's information W on x_r (the covariances after the vertex are C' - L W L^T);
     /// empty otherwise
     lv: Vec<Matd<D>>,
-    wv: Vec<Matd<D>>,
+    wv: Option<Matd<D>>,
+    /// per site: u_s and dx_s of (C) (`curvature_terms`)
+    us: Vec<Vecd<D>>,
+    dx: Vec<Vecd<D>>,
     /// per chain row: the expectation of its residual at the truth from the curvature
     /// of the measurement ((C) of theory 8.2), empty when it vanishes (`Gradient::Marginal` only)
     pub eres: Vec<f64>,
@@ -416,7 +419,7 @@ fn forward_products<const D: usize>(ws: &Workspace<D>, straight: bool, sc: &mut 
 /// C_s0 K C_0r). Clears them otherwise.
 fn vertex_columns<const D: usize>(ws: &Workspace<D>, r: Option<usize>, w: Option<&Matd<D>>, sc: &mut Scratch<D>) {
     sc.lv.clear();
-    sc.wv.clear();
+    sc.wv = None;
     let (Some(r), Some(w)) = (r, w) else { return };
     let (sm, n) = (&ws.sm, ws.sites.len());
     sc.lv.resize(n, Matd::<D>::zeros());
@@ -436,27 +439,34 @@ fn vertex_columns<const D: usize>(ws: &Workspace<D>, r: Option<usize>, w: Option
             sc.lv[s] += sm.c[s] * sc.pi[s].transpose() * kc0r;
         }
     }
-    sc.wv.clear();
-    sc.wv.push(*w);
+    sc.wv = Some(*w);
+}
+
+/// F_{s<-ref} m: columns of states at the site where the track begins (0, or the last
+/// site with `sc.top`) transported to site s (straight: the positions move by dz times
+/// the slopes).
+fn from_ref<const D: usize, const C: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool, m: &nalgebra::SMatrix<f64, D, C>) -> nalgebra::SMatrix<f64, D, C> {
+    let n = ws.sites.len();
+    if straight {
+        let zref = if sc.top { ws.sites[n - 1].z } else { ws.sites[0].z };
+        let dz = ws.sites[s].z - zref;
+        let mut o = *m;
+        for j in 0..C {
+            o[(0, j)] += dz * m[(2, j)];
+            o[(1, j)] += dz * m[(3, j)];
+        }
+        o
+    } else if sc.top {
+        sc.fn_[s] * m
+    } else {
+        sc.f0[s] * m
+    }
 }
 
 /// The reference site's L (`vertex_columns`) transported to site s: F_{s<-ref} L_ref.
 fn vertex_ref_at<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool) -> Matd<D> {
-    let n = ws.sites.len();
-    let (lref, zref) = if sc.top { (sc.lv[n - 1], ws.sites[n - 1].z) } else { (sc.lv[0], ws.sites[0].z) };
-    if straight {
-        let dz = ws.sites[s].z - zref;
-        let mut m = lref;
-        for j in 0..D {
-            m[(0, j)] += dz * lref[(2, j)];
-            m[(1, j)] += dz * lref[(3, j)];
-        }
-        m
-    } else if sc.top {
-        sc.fn_[s] * lref
-    } else {
-        sc.f0[s] * lref
-    }
+    let lref = if sc.top { &sc.lv[ws.sites.len() - 1] } else { &sc.lv[0] };
+    from_ref(ws, sc, s, straight, lref)
 }
 
 /// At site s: C'_ss and F_{s<-ref} C'_{ref,s}, the reference the site where the track
@@ -469,32 +479,20 @@ fn kink_part_cov<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, s
     let c = &sm.c[s];
     let pc = sc.pi[s] * c; // C_0s
     let cp = c + pc.transpose() * k * pc;
-    let (cref, zref) = if sc.top {
+    let cref = if sc.top {
         // C'_Ns = C_NN (A_s..A_{N-1})^T + C_N0 K C_0s, C_N0 = (Pi_N C_NN)^T
         let cnn = &sm.c[n - 1];
         let cn0 = (sc.pi[n - 1] * cnn).transpose();
-        (cnn * sc.pin[s].transpose() + cn0 * k * pc, ws.sites[n - 1].z)
+        cnn * sc.pin[s].transpose() + cn0 * k * pc
     } else {
-        (pc + c00k * pc, ws.sites[0].z)
+        pc + c00k * pc
     };
-    let fc = if straight {
-        let dz = ws.sites[s].z - zref;
-        let mut m = cref;
-        for j in 0..D {
-            m[(0, j)] += dz * cref[(2, j)];
-            m[(1, j)] += dz * cref[(3, j)];
-        }
-        m
-    } else if sc.top {
-        sc.fn_[s] * cref
-    } else {
-        sc.f0[s] * cref
-    };
-    if sc.lv.is_empty() {
+    let fc = from_ref(ws, sc, s, straight, &cref);
+    let Some(w) = sc.wv else {
         return (cp, fc);
-    }
+    };
     // after the vertex: C' - L W L^T in both
-    let wl = sc.wv[0] * sc.lv[s].transpose();
+    let wl = w * sc.lv[s].transpose();
     (cp - sc.lv[s] * wl, fc - vertex_ref_at(ws, sc, s, straight) * wl)
 }
 
@@ -557,12 +555,23 @@ fn own_derivative_terms<const D: usize>(planes: &[Plane], spec: &AlignSpec, ws: 
 /// one forward pass over the smoother gains. The curvature of the transport in a field
 /// is left out. False if a measurement cannot be formed.
 fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight: bool, near_normal: bool, sc: &mut Scratch<D>) -> bool {
+    // the per-site buffers stay in the scratch across tracks
+    let (mut us, mut dx) = (std::mem::take(&mut sc.us), std::mem::take(&mut sc.dx));
+    let ok = curvature_terms(planes, ws, straight, near_normal, sc, &mut us, &mut dx);
+    (sc.us, sc.dx) = (us, dx);
+    ok
+}
+
+/// `curvature_expectation` with its buffers: u_s (sum over the site's rows of
+/// (h_a y_a + h_a'' T_a) / v_a) and dx_s = sum_b C'_sb u_b.
+fn curvature_terms<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight: bool, near_normal: bool, sc: &mut Scratch<D>, us: &mut Vec<Vecd<D>>, dx: &mut Vec<Vecd<D>>) -> bool {
     let (n, ch, sm) = (ws.sites.len(), &ws.chain, &ws.sm);
     let k = &sm.prior.k;
     let nr = ch.rows.len();
     sc.curv.clear();
     sc.curv.resize(nr, 0.0);
-    let mut us = vec![Vecd::<D>::zeros(); n];
+    us.clear();
+    us.resize(n, Vecd::<D>::zeros());
     let mut any = false;
     let c00k = sm.c[0] * *k;
     for (s, site) in ws.sites.iter().enumerate() {
@@ -608,7 +617,8 @@ fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, st
     // dx_s = sum_b C_sb u_b, C_sb = A_s..A_{b-1} C_bb (b > s), C_ss A_{s-1}^T..A_b^T
     // (b < s): backward w_s = A_s (C_{s+1} u_{s+1} + w_{s+1}), forward
     // y_s = A_{s-1}^T (u_{s-1} + y_{s-1}), dx_s = C_ss (u_s + y_s) + w_s
-    let mut dx = vec![Vecd::<D>::zeros(); n];
+    dx.clear();
+    dx.resize(n, Vecd::<D>::zeros());
     let mut w = Vecd::<D>::zeros();
     for s in (0..n).rev() {
         dx[s] = w;
@@ -626,12 +636,12 @@ fn curvature_expectation<const D: usize>(planes: &[Plane], ws: &Workspace<D>, st
     // the prior removed: C'_sb = C_sb + C_s0 K C_0b, so dx'_s = dx_s + C_ss Pi_s^T K dx_0
     let kd0 = k * dx[0];
     // after the vertex: less L_s W sum_b L_b^T u_b
-    let wlu = if sc.lv.is_empty() { Vecd::<D>::zeros() } else { sc.wv[0] * (0..n).fold(Vecd::<D>::zeros(), |acc, b| acc + sc.lv[b].tr_mul(&us[b])) };
+    let wlu = sc.wv.map(|w| w * (0..n).fold(Vecd::<D>::zeros(), |acc, b| acc + sc.lv[b].tr_mul(&us[b])));
     sc.eres.clear();
     sc.eres.resize(nr, 0.0);
     for s in 0..n {
         let mut dxp = dx[s] + sm.c[s] * sc.pi[s].tr_mul(&kd0);
-        if !sc.lv.is_empty() {
+        if let Some(wlu) = &wlu {
             dxp -= sc.lv[s] * wlu;
         }
         let (ra, rb) = ch.site_rows[s];
@@ -710,29 +720,19 @@ fn kink_part_times<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize,
     let cv = c * v;
     let pcv = sc.pi[s] * cv; // C_0s v
     let cpv = cv + c * sc.pi[s].tr_mul(&(k * pcv)); // C'_ss v
-    let (crefv, zref) = if sc.top {
+    let crefv = if sc.top {
         let cnn = &sm.c[n - 1];
         // C'_Ns v = C_NN (A_s..A_{N-1})^T v + C_N0 K C_0s v, C_N0 = C_NN Pi_N^T
-        (cnn * sc.pin[s].tr_mul(v) + cnn * sc.pi[n - 1].tr_mul(&(k * pcv)), ws.sites[n - 1].z)
+        cnn * sc.pin[s].tr_mul(v) + cnn * sc.pi[n - 1].tr_mul(&(k * pcv))
     } else {
-        (pcv + c00k * pcv, ws.sites[0].z)
+        pcv + c00k * pcv
     };
-    let fcv = if straight {
-        let dz = ws.sites[s].z - zref;
-        let mut o = crefv;
-        o[0] += dz * crefv[2];
-        o[1] += dz * crefv[3];
-        o
-    } else if sc.top {
-        sc.fn_[s] * crefv
-    } else {
-        sc.f0[s] * crefv
-    };
-    if sc.lv.is_empty() {
+    let fcv = from_ref(ws, sc, s, straight, &crefv);
+    let Some(w) = sc.wv else {
         return cpv * 0.5 - fcv;
-    }
+    };
     // after the vertex: C' - L W L^T
-    let wlv = sc.wv[0] * sc.lv[s].tr_mul(v);
+    let wlv = w * sc.lv[s].tr_mul(v);
     (cpv - sc.lv[s] * wlv) * 0.5 - (fcv - vertex_ref_at(ws, sc, s, straight) * wlv)
 }
 
@@ -763,7 +763,7 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
     let mut yp = Matd::<D>::zeros();
     // in a vertex: Z_s = sum_{a >= s} F_{a<-s}^T h_a h_a^T L_a / v_a, and cov(lambda_{s+1},
     // theta_s) less Z_{s+1} W [L_{s+1}^T F_s^-T - L_s^T] G
-    let vtx = !sc.lv.is_empty();
+    let vtx = sc.wv;
     let mut zz = Matd::<D>::zeros();
     // kink_columns(Pi_s, C_s) of the site after, when it was formed there (going down in s,
     // it is the next site's C_{0,s+1} columns of a straight track)
@@ -801,7 +801,7 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
                         ci[j] = v;
                     }
                 }
-                if vtx {
+                if let Some(w) = vtx {
                     let l1 = if straight {
                         sc.lv[s + 1]
                     } else {
@@ -810,7 +810,7 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
                         };
                         finv * sc.lv[s + 1]
                     };
-                    let dv = zz * sc.wv[0] * (l1 - sc.lv[s]).transpose();
+                    let dv = zz * w * (l1 - sc.lv[s]).transpose();
                     for (i, ci) in cov.iter_mut().enumerate() {
                         for (j, cij) in ci.iter_mut().enumerate() {
                             *cij -= dv[(i, 2 + j)];
@@ -830,7 +830,7 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
             }
             yy = transpose_times_mat(ws, s, &ya);
             yp = transpose_times_mat(ws, s, &yp);
-            if vtx {
+            if vtx.is_some() {
                 zz = transpose_times_mat(ws, s, &zz);
             }
         }
@@ -841,7 +841,7 @@ fn moving_kink_expectation<const D: usize>(field: Option<&Vector3<f64>>, spec: &
             let wh = row.h / row.v;
             yy += wh * row.c_h(&sm.c[s]).transpose();
             yp += wh * ws.sm.prior.g[a].transpose();
-            if vtx {
+            if vtx.is_some() {
                 zz += wh * sc.lv[s].tr_mul(&row.h).transpose();
             }
         }
@@ -867,7 +867,7 @@ fn moves_crossing(plane: &Plane, q: &nalgebra::Matrix3<f64>, par: &[i32; NDOF]) 
 /// begins at its last site N, (C'_aa - F_{a<-N} C'_{Na}) h_a.
 #[inline]
 fn own_direction<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, a: usize, straight: bool, c00k: &Matd<D>) -> Vecd<D> {
-    if sc.top || !sc.lv.is_empty() {
+    if sc.top || sc.wv.is_some() {
         let (cp, fc) = kink_part_cov(ws, sc, s, straight, c00k);
         return (cp - fc) * ws.chain.rows[a].h;
     }

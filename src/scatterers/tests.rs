@@ -481,6 +481,26 @@ fn marginal_gradient_takes_backward_tracks_from_their_top_plane() {
     assert!(upstream[0].abs() > 6.0, "every track taken from its lowest z is unbiased too: {upstream:?}");
 }
 
+/// The hits of a straight line (x, y, tx, ty at z = 0) on every plane of `det`, each
+/// coordinate with Gaussian noise of its plane's resolution.
+fn measured_line(det: &Detector, rng: &mut rand::rngs::StdRng, line: [f64; 4]) -> Vec<Hit> {
+    let mut p = line.to_vec();
+    p.resize(4 + 2 * (det.planes.len() - 1), 0.0);
+    let truth = predict(&det.planes, 0.0, &p).unwrap();
+    let mut rows = truth.iter();
+    det.planes
+        .iter()
+        .enumerate()
+        .map(|(k, pl)| {
+            let mut m = [0.0; 2];
+            for (j, mj) in m.iter_mut().enumerate().take(pl.kind.unwrap().dim()) {
+                *mj = rows.next().unwrap() + pl.sigma[j] * rng.sample::<f64, _>(StandardNormal);
+            }
+            Hit { plane: k, m, sigma: pl.sigma }
+        })
+        .collect()
+}
+
 /// (C)'s fast path for R and phi sensors near normal to z (products with the crossing's
 /// two directions) equals the general one (a dual-number pass of dh/dx with the 4 x 4
 /// covariances), forward and backward, on planes normal to z and tilted by 0.5 mrad
@@ -503,19 +523,7 @@ fn curvature_fast_path_equals_the_general_one() {
         for tr in 0..20 {
             let (tx, ty) = (0.05 + 0.1 * rng.random::<f64>(), 0.04 + 0.1 * rng.random::<f64>());
             let (x0, y0) = (5.0 + rng.random::<f64>(), 4.0 + rng.random::<f64>());
-            let hits: Vec<Hit> = det
-                .planes
-                .iter()
-                .enumerate()
-                .map(|(k, pl)| {
-                    let z = pl.origin.z;
-                    let c = cross(pl, x0 + tx * z, y0 + ty * z, z, tx, ty).unwrap();
-                    let mut h = [0.0; 2];
-                    let mut dh = [[0.0; 4]; 2];
-                    measure(pl.kind.unwrap(), &c, &mut h, &mut dh);
-                    Hit { plane: k, m: [h[0] + pl.sigma[0] * rng.sample::<f64, _>(StandardNormal), 0.0], sigma: pl.sigma }
-                })
-                .collect();
+            let hits = measured_line(&det, &mut rng, [x0, y0, tx, ty]);
             assert_eq!(fit_track(&det, &hits, 2.0, 1.0, &cfg, &mut ws).status, Status::Ok);
             let mut sc = Scratch::<4>::default();
             sc.top = tr % 2 == 1;
@@ -548,24 +556,7 @@ fn vertex_updated_covariance_is_the_constrained_one() {
         let mut wss = Vec::new();
         for _ in 0..3 {
             let (tx, ty) = (0.05 + 0.05 * rng.random::<f64>(), 0.06 + 0.05 * rng.random::<f64>());
-            let hits: Vec<Hit> = det
-                .planes
-                .iter()
-                .enumerate()
-                .map(|(k, pl)| {
-                    let z = pl.origin.z;
-                    let (x, y) = (v.x + tx * (z - v.z), v.y + ty * (z - v.z));
-                    let c = cross(pl, x, y, z, tx, ty).unwrap();
-                    let mut h = [0.0; 2];
-                    let mut dh = [[0.0; 4]; 2];
-                    let nr = measure(pl.kind.unwrap(), &c, &mut h, &mut dh);
-                    let mut m = [0.0; 2];
-                    for j in 0..nr {
-                        m[j] = h[j] + pl.sigma[j] * rng.sample::<f64, _>(StandardNormal);
-                    }
-                    Hit { plane: k, m, sigma: pl.sigma }
-                })
-                .collect();
+            let hits = measured_line(&det, &mut rng, [v.x - tx * v.z, v.y - ty * v.z, tx, ty]);
             let mut ws = crate::fit::Workspace::<4>::default();
             assert_eq!(fit_track(&det, &hits, 2.0, 1.0, &cfg, &mut ws).status, Status::Ok);
             wss.push(ws);
