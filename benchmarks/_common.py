@@ -38,5 +38,11 @@ def core_accumulate(det, batch, spec, n_par, gradient="marginal", **kw):
     from kfalign import _core
 
     if isinstance(batch, tuple):
-        return det.accumulate(*batch, *spec, n_par, gradient=gradient, **kw)
+        try:
+            return det.accumulate(*batch, *spec, n_par, gradient=gradient, **kw)
+        except TypeError as e:
+            if "gradient" not in str(e):
+                raise
+            # a build from before issue 11 has no gradient option: its one gradient is `fixed`
+            return det.accumulate(*batch, *spec, n_par, **kw)
     return det.accumulate(batch, _core.AlignSpec(*spec, n_par, gradient=gradient), **kw)

@@ -134,6 +134,14 @@ pub fn accumulate_track_with<const D: usize>(
         }
     }
     add_blocks(ws, scratch, local, acc);
+    // the kinks that move with their sensors in M too (profile and marginal), at the
+    // track's own states (gradient_terms took the vertex-updated ones in a vertex)
+    if spec.gradient != crate::scatterers::Gradient::Fixed && !local {
+        let (site, span, idx, eval) = (&scratch.site[..], &scratch.span[..], &scratch.idx[..], &scratch.eval[..]);
+        if !crate::scatterers::kink_hessian(&det.planes, det.field.as_ref(), spec, ws, updated.is_none(), site, span, idx, eval, &mut |p, q, blk, diag| acc.add_block(p, q, blk, diag)) {
+            return false;
+        }
+    }
     true
 }
 

@@ -181,6 +181,131 @@ pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f
     ok
 }
 
+/// The moving kinks' part of the Gauss-Newton M (theory 8.1): the refitted residuals
+/// respond to a kink moved by dz with K_{a,s} dz, K_{a,s} = -h_a . F_{j<-s+1} shift_s for
+/// the rows a at the sites j after s (shift_s as in `moving_kinks`), so the profile
+/// gradient is (D + K)^T V^-1 r and its M is (D + K)^T V^-1 R V^-1 (D + K). This adds
+/// E^T R V^-1 K + its transpose + K^T V^-1 R V^-1 K to what `add_blocks` formed (E =
+/// V^-1 D, R = V - H C H^T from `ws.hch`), through `add(params_1, params_2, block,
+/// diagonal)`. Taken at the track's own fitted states and kinks (`own`: whether
+/// `gradient_terms` took them there; in a vertex it took the updated ones): a rigid
+/// move of the whole detector along z then stays exactly in M's null space (D + K of
+/// a common Tz is the track's first slope at every row). `span`, `idx`, `eval`: per row
+/// its parameters and E, rows of one site sharing one list. False if a crossing
+/// cannot be formed.
+#[allow(clippy::too_many_arguments)]
+pub fn kink_hessian<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, own: bool, site: &[u32], span: &[(u32, u32)], idx: &[u32], eval: &[f64], add: &mut impl FnMut(&[u32], &[u32], &[[f64; NDOF]; NDOF], bool)) -> bool {
+    let mut sc = std::mem::take(&mut ws.ms);
+    let ok = kink_hessian_with(planes, field, spec, ws, own, site, span, idx, eval, &mut sc, add);
+    ws.ms = sc;
+    ok
+}
+
+#[allow(clippy::too_many_arguments)]
+fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, own: bool, site: &[u32], span: &[(u32, u32)], idx: &[u32], eval: &[f64], sc: &mut Scratch<D>, add: &mut impl FnMut(&[u32], &[u32], &[[f64; NDOF]; NDOF], bool)) -> bool {
+    let (n, ch) = (ws.sites.len(), &ws.chain);
+    let nr = ch.rows.len();
+    if n < 2 || nr == 0 {
+        return true;
+    }
+    let straight = ch.is_straight();
+    if !own || sc.dz.len() != n {
+        match moving_kinks(planes, field, spec, ws, &ws.sm.x, straight, sc) {
+            None => return false,
+            Some(false) => return true,
+            Some(true) => {}
+        }
+    }
+    // per moving site: its free parameters with dz/dalpha, kappa = K's column per unit dz
+    // (zero on the rows up to s), V^-1 kappa and R V^-1 kappa
+    let mut mv: Vec<(usize, [u32; NDOF], [f64; NDOF], usize)> = Vec::new();
+    for s in 0..n {
+        let Some(dz) = &sc.dz[s] else { continue };
+        let al = spec.plane_alignable[ws.sites[s].plane] as usize;
+        let (mut pi, mut dv, mut l) = ([0u32; NDOF], [0.0; NDOF], 0);
+        for k in 0..NDOF {
+            let p = spec.par_index[al][k];
+            if p >= 0 && dz[k] != 0.0 {
+                (pi[l], dv[l]) = (p as u32, dz[k]);
+                l += 1;
+            }
+        }
+        if l > 0 {
+            mv.push((s, pi, dv, l));
+        }
+    }
+    if mv.is_empty() {
+        return true;
+    }
+    let nm = mv.len();
+    let mut wk = vec![0.0; nm * nr];
+    let mut rwk = vec![0.0; nm * nr];
+    for (m, &(s, ..)) in mv.iter().enumerate() {
+        let (wk, rwk) = (&mut wk[m * nr..(m + 1) * nr], &mut rwk[m * nr..(m + 1) * nr]);
+        let first = ch.site_rows[s + 1].0 as usize;
+        let mut v = sc.shift[s];
+        for j in s + 1..n {
+            let (a0, a1) = ch.site_rows[j];
+            for a in a0 as usize..a1 as usize {
+                wk[a] = -ch.rows[a].dot(&v) / ch.rows[a].v;
+            }
+            if j + 1 < n {
+                v = transport_times(ws, j, &v);
+            }
+        }
+        for a in 0..nr {
+            let hrow = &ws.hch[a * nr..(a + 1) * nr];
+            let hw: f64 = (first..nr).map(|b| hrow[b] * wk[b]).sum();
+            rwk[a] = if a >= first { ch.rows[a].v * wk[a] } else { 0.0 } - hw;
+        }
+    }
+    // E^T R V^-1 K: per measured site's parameter list and moving site
+    let mut a = 0;
+    while a < nr {
+        let mut b = a + 1;
+        while b < nr && site[b] == site[a] {
+            b += 1;
+        }
+        let (st, l1) = (span[a].0 as usize, span[a].1 as usize);
+        if l1 > 0 {
+            for (m, &(_, pi, dv, l2)) in mv.iter().enumerate() {
+                let rw = &rwk[m * nr..(m + 1) * nr];
+                let mut x = [0.0; NDOF];
+                for r in a..b {
+                    let (sr, lr) = (span[r].0 as usize, span[r].1 as usize);
+                    for i in 0..lr.min(l1) {
+                        x[i] += eval[sr + i] * rw[r];
+                    }
+                }
+                let mut blk = [[0.0; NDOF]; NDOF];
+                for i in 0..l1 {
+                    for j in 0..l2 {
+                        blk[i][j] = x[i] * dv[j];
+                    }
+                }
+                add(&idx[st..st + l1], &pi[..l2], &blk, false);
+            }
+        }
+        a = b;
+    }
+    // K^T V^-1 R V^-1 K
+    for m1 in 0..nm {
+        let (_, p1, d1, l1) = mv[m1];
+        for m2 in m1..nm {
+            let (_, p2, d2, l2) = mv[m2];
+            let g: f64 = (0..nr).map(|a| wk[m1 * nr + a] * rwk[m2 * nr + a]).sum();
+            let mut blk = [[0.0; NDOF]; NDOF];
+            for i in 0..l1 {
+                for j in 0..l2 {
+                    blk[i][j] = g * d1[i] * d2[j];
+                }
+            }
+            add(&p1[..l1], &p2[..l2], &blk, m1 == m2);
+        }
+    }
+    true
+}
+
 /// The moving-scatterer term of the material between a track's reference site and its
 /// vertex (`TrackRef::ext`, e.g. a backward track's last plane): moving kink m by dz
 /// moves the track's state at the vertex by G_m (g(x_m) - g(x_m + w_m)) dz, with the
@@ -953,6 +1078,19 @@ fn transpose_times<const D: usize>(ws: &Workspace<D>, s: usize, v: &Vecd<D>) -> 
         return o;
     }
     ws.chain.transport(s).0.tr_mul(v)
+}
+
+/// F_s v.
+#[inline]
+fn transport_times<const D: usize>(ws: &Workspace<D>, s: usize, v: &Vecd<D>) -> Vecd<D> {
+    let dz = ws.chain.straight_dz.get(s).copied().unwrap_or(f64::NAN);
+    if dz.is_finite() {
+        let mut o = *v;
+        o[0] += dz * v[2];
+        o[1] += dz * v[3];
+        return o;
+    }
+    ws.chain.transport(s).0 * v
 }
 
 /// F_s^T M.
