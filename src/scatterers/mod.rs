@@ -223,10 +223,9 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
         let Some(dz) = &sc.dz[s] else { continue };
         let al = spec.plane_alignable[ws.sites[s].plane] as usize;
         let (mut pi, mut dv, mut l) = ([0u32; NDOF], [0.0; NDOF], 0);
-        for k in 0..NDOF {
-            let p = spec.par_index[al][k];
-            if p >= 0 && dz[k] != 0.0 {
-                (pi[l], dv[l]) = (p as u32, dz[k]);
+        for (&p, &d) in spec.par_index[al].iter().zip(dz) {
+            if p >= 0 && d != 0.0 {
+                (pi[l], dv[l]) = (p as u32, d);
                 l += 1;
             }
         }
@@ -246,8 +245,9 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
         let mut v = sc.shift[s];
         for j in s + 1..n {
             let (a0, a1) = ch.site_rows[j];
-            for a in a0 as usize..a1 as usize {
-                wk[a] = -ch.rows[a].dot(&v) / ch.rows[a].v;
+            let (a0, a1) = (a0 as usize, a1 as usize);
+            for (w, row) in wk[a0..a1].iter_mut().zip(&ch.rows[a0..a1]) {
+                *w = -row.dot(&v) / row.v;
             }
             if j + 1 < n {
                 v = transport_times(ws, j, &v);
