@@ -133,15 +133,16 @@ pub fn accumulate_track_with<const D: usize>(
             acc.b[scratch.idx[i as usize] as usize] += scratch.for_b(i as usize) * inv_v * ra;
         }
     }
-    add_blocks(ws, scratch, local, acc);
     // the kinks that move with their sensors in M too (profile and marginal), at the
     // track's own states (gradient_terms took the vertex-updated ones in a vertex)
+    ws.ms.kh.moving.clear();
     if spec.gradient != crate::scatterers::Gradient::Fixed && !local {
-        let (site, span, idx, eval) = (&scratch.site[..], &scratch.span[..], &scratch.idx[..], &scratch.eval[..]);
-        if !crate::scatterers::kink_hessian(&det.planes, det.field.as_ref(), spec, ws, updated.is_none(), site, span, idx, eval, &mut |p, q, blk, diag| acc.add_block(p, q, blk, diag)) {
+        let (site, span, eval) = (&scratch.site[..], &scratch.span[..], &scratch.eval[..]);
+        if !crate::scatterers::kink_hessian(&det.planes, det.field.as_ref(), spec, ws, updated.is_none(), site, span, eval) {
             return false;
         }
     }
+    add_blocks(ws, scratch, local, acc);
     true
 }
 
@@ -197,7 +198,24 @@ fn row_derivatives<const D: usize>(det: &crate::geometry::Detector, spec: &Align
     Some(any)
 }
 
-/// M += D^T V^-1 R V^-1 D = E^T R E from the rows' E (`scratch.eval`) and ws.hch.
+#[cfg(test)]
+thread_local! {
+    /// Tests: every moving kink's blocks on their own (the path of a site whose list
+    /// lacks a kink's parameter, rare in real tracks).
+    pub(crate) static SEPARATE_KINKS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[inline(always)]
+fn separate_kinks() -> bool {
+    #[cfg(test)]
+    return SEPARATE_KINKS.with(|c| c.get());
+    #[cfg(not(test))]
+    false
+}
+
+/// M += D^T V^-1 R V^-1 D = E^T R E from the rows' E (`scratch.eval`) and ws.hch,
+/// with the moving kinks' part (`scatterers::kink_hessian`, in ws.ms.kh) in the same
+/// site-pair blocks.
 fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: bool, acc: &mut Accum) {
     let nr = ws.chain.rows.len();
     // M += D^T V^-1 R V^-1 D = E^T R E, R = V - H C H^T, one 6x6 (at most) block per
@@ -217,10 +235,26 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
     let (hch, rows) = (&ws.hch, &ws.chain.rows);
     let r = |ra: usize, rb: usize| if ra == rb { rows[ra].v } else { 0.0 } - hch[ra * nr + rb];
     let (span, e) = (&scratch.span[..], &scratch.eval[..]);
+    // the moving kinks (`scatterers::kink_hessian`): each goes into the blocks of the
+    // group of its own site, its parameters at their places in that group's list
+    let kh = &ws.ms.kh;
+    let nm = kh.moving.len();
+    let mut at: Vec<Option<(usize, [usize; NDOF])>> = vec![None; nm];
+    let mut kink_of = vec![usize::MAX; groups.len()];
+    for (m, &(s, pi, _, l)) in kh.moving.iter().enumerate() {
+        let Some(g) = groups.iter().position(|&(a0, _)| scratch.site[a0] as usize == s) else { continue };
+        let (st, lg) = scratch.span[groups[g].0];
+        let list = &scratch.idx[st as usize..(st + lg) as usize];
+        let mut pos = [0usize; NDOF];
+        if !separate_kinks() && pi[..l].iter().zip(pos.iter_mut()).all(|(p, o)| list.iter().position(|q| q == p).map(|k| *o = k).is_some()) {
+            at[m] = Some((g, pos));
+            kink_of[g] = m;
+        }
+    }
     for (g1, &(a0, a1)) in groups.iter().enumerate() {
         let (s1, l1) = scratch.span[a0];
         let (s1, l1) = (s1 as usize, l1 as usize);
-        for &(b0, b1) in &groups[g1..] {
+        for (g2, &(b0, b1)) in groups.iter().enumerate().skip(g1) {
             if local && scratch.site[b0] != scratch.site[a0] {
                 continue;
             }
@@ -239,7 +273,70 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
                 };
             }
             sizes!((1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2), (3, 3), (NDOF, NDOF));
+            if nm > 0 {
+                let (k1, k2) = (kink_of[g1], kink_of[g2]);
+                let (st1, st2) = (scratch.site[a0] as usize, scratch.site[b0] as usize);
+                // E_1^T R V^-1 K_2 and (E_2^T R V^-1 K_1)^T; on one site both (the block is
+                // symmetric), and K_1^T V^-1 R V^-1 K_2
+                if k2 != usize::MAX {
+                    let ((_, _, dv, l), pos) = (kh.moving[k2], at[k2].unwrap().1);
+                    let x = &kh.x[st1 * nm + k2];
+                    for i in 0..l1 {
+                        for j in 0..l {
+                            blk[i][pos[j]] += x[i] * dv[j];
+                        }
+                    }
+                }
+                if k1 != usize::MAX {
+                    let ((_, _, dv, l), pos) = (kh.moving[k1], at[k1].unwrap().1);
+                    let x = &kh.x[st2 * nm + k1];
+                    for i in 0..l {
+                        for j in 0..l2 {
+                            blk[pos[i]][j] += dv[i] * x[j];
+                        }
+                    }
+                    if k2 != usize::MAX {
+                        let ((_, _, dv2, l2k), pos2) = (kh.moving[k2], at[k2].unwrap().1);
+                        let gk = kh.g[k1 * nm + k2];
+                        for i in 0..l {
+                            for j in 0..l2k {
+                                blk[pos[i]][pos2[j]] += gk * dv[i] * dv2[j];
+                            }
+                        }
+                    }
+                }
+            }
             acc.add_block(&scratch.idx[s1..s1 + l1], &scratch.idx[s2..s2 + l2], &blk, a0 == b0);
+        }
+    }
+    // a moving kink whose site has no parameter list, or not all of its parameters in
+    // it: its blocks on their own
+    for m in (0..nm).filter(|&m| at[m].is_none()) {
+        let (_, pi, dv, l) = kh.moving[m];
+        for &(a0, _) in &groups {
+            let (st, lg) = (scratch.span[a0].0 as usize, scratch.span[a0].1 as usize);
+            let x = &kh.x[scratch.site[a0] as usize * nm + m];
+            let mut blk = [[0.0; NDOF]; NDOF];
+            for i in 0..lg {
+                for j in 0..l {
+                    blk[i][j] = x[i] * dv[j];
+                }
+            }
+            acc.add_block(&scratch.idx[st..st + lg], &pi[..l], &blk, false);
+        }
+        for (m2, (&(_, p2, d2, l2), placed)) in kh.moving.iter().zip(&at).enumerate() {
+            // each pair once: with a kink at its place only from here, two apart from the lower
+            if placed.is_none() && m2 < m {
+                continue;
+            }
+            let gk = kh.g[m.min(m2) * nm + m.max(m2)];
+            let mut blk = [[0.0; NDOF]; NDOF];
+            for i in 0..l {
+                for j in 0..l2 {
+                    blk[i][j] = gk * dv[i] * d2[j];
+                }
+            }
+            acc.add_block(&pi[..l], &p2[..l2], &blk, m == m2);
         }
     }
 }

@@ -129,6 +129,8 @@ pub struct Scratch<const D: usize> {
     pub eres: Vec<f64>,
     /// per chain row: y_a = tr(h_a'' (X_a - C'_aa / 2)) of (C)
     curv: Vec<f64>,
+    /// the moving kinks' part of M (`kink_hessian`)
+    pub kh: KinkHessian,
 }
 
 /// The transport s -> s+1 as (F, F^-1), None if F is singular.
@@ -181,30 +183,46 @@ pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f
     ok
 }
 
+/// The moving kinks' part of the Gauss-Newton M for one track (`kink_hessian`), which
+/// `alignment::track` adds into the site-pair blocks of M. `nm` moving kinks.
+#[derive(Clone, Debug, Default)]
+pub struct KinkHessian {
+    /// per moving kink: its site, its free parameters and their dz/dalpha (the first l)
+    pub moving: Vec<(usize, [u32; NDOF], [f64; NDOF], usize)>,
+    /// per site s and moving kink m, at s * nm + m: E_s^T R V^-1 kappa_m over the site's
+    /// parameter list (zero for a site without one)
+    pub x: Vec<[f64; NDOF]>,
+    /// per pair of moving kinks, at m1 * nm + m2: kappa_m1^T V^-1 R V^-1 kappa_m2
+    pub g: Vec<f64>,
+    /// per row a and moving kink m, at a * nm + m: V^-1 kappa_m and R V^-1 kappa_m
+    wk: Vec<f64>,
+    rwk: Vec<f64>,
+}
+
 /// The moving kinks' part of the Gauss-Newton M (theory 8.1): the refitted residuals
 /// respond to a kink moved by dz with K_{a,s} dz, K_{a,s} = -h_a . F_{j<-s+1} shift_s for
 /// the rows a at the sites j after s (shift_s as in `moving_kinks`), so the profile
-/// gradient is (D + K)^T V^-1 r and its M is (D + K)^T V^-1 R V^-1 (D + K). This adds
-/// E^T R V^-1 K + its transpose + K^T V^-1 R V^-1 K to what `add_blocks` formed (E =
-/// V^-1 D, R = V - H C H^T from `ws.hch`), through `add(params_1, params_2, block,
-/// diagonal)`. Taken at the track's own fitted states and kinks (`own`: whether
-/// `gradient_terms` took them there; in a vertex it took the updated ones): a rigid
-/// move of the whole detector along z then stays exactly in M's null space (D + K of
-/// a common Tz is the track's first slope at every row). `span`, `idx`, `eval`: per row
-/// its parameters and E, rows of one site sharing one list. False if a crossing
-/// cannot be formed.
+/// gradient is (D + K)^T V^-1 r and its M is (D + K)^T V^-1 R V^-1 (D + K). Forms, into
+/// `ws.ms.kh`, what E^T R V^-1 K + its transpose + K^T V^-1 R V^-1 K adds to the M of
+/// `add_blocks` (E = V^-1 D, R = V - H C H^T from `ws.hch`). Taken at the track's own
+/// fitted states and kinks (`own`: whether `gradient_terms` took them there; in a vertex
+/// it took the updated ones): a rigid move of the whole detector along z then stays
+/// exactly in M's null space (D + K of a common Tz is the track's first slope at every
+/// row). `site`, `span`, `eval`: per row its site, parameters and E, rows of one site
+/// sharing one list. False if a crossing cannot be formed.
 #[allow(clippy::too_many_arguments)]
-pub fn kink_hessian<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, own: bool, site: &[u32], span: &[(u32, u32)], idx: &[u32], eval: &[f64], add: &mut impl FnMut(&[u32], &[u32], &[[f64; NDOF]; NDOF], bool)) -> bool {
+pub fn kink_hessian<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &mut Workspace<D>, own: bool, site: &[u32], span: &[(u32, u32)], eval: &[f64]) -> bool {
     let mut sc = std::mem::take(&mut ws.ms);
-    let ok = kink_hessian_with(planes, field, spec, ws, own, site, span, idx, eval, &mut sc, add);
+    let ok = kink_hessian_with(planes, field, spec, ws, own, site, span, eval, &mut sc);
     ws.ms = sc;
     ok
 }
 
 #[allow(clippy::too_many_arguments)]
-fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, own: bool, site: &[u32], span: &[(u32, u32)], idx: &[u32], eval: &[f64], sc: &mut Scratch<D>, add: &mut impl FnMut(&[u32], &[u32], &[[f64; NDOF]; NDOF], bool)) -> bool {
+fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>, own: bool, site: &[u32], span: &[(u32, u32)], eval: &[f64], sc: &mut Scratch<D>) -> bool {
     let (n, ch) = (ws.sites.len(), &ws.chain);
     let nr = ch.rows.len();
+    sc.kh.moving.clear();
     if n < 2 || nr == 0 {
         return true;
     }
@@ -216,9 +234,7 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
             Some(true) => {}
         }
     }
-    // per moving site: its free parameters with dz/dalpha, kappa = K's column per unit dz
-    // (zero on the rows up to s), V^-1 kappa and R V^-1 kappa
-    let mut mv: Vec<(usize, [u32; NDOF], [f64; NDOF], usize)> = Vec::new();
+    let kh = &mut sc.kh;
     for s in 0..n {
         let Some(dz) = &sc.dz[s] else { continue };
         let al = spec.plane_alignable[ws.sites[s].plane] as usize;
@@ -230,77 +246,69 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
             }
         }
         if l > 0 {
-            mv.push((s, pi, dv, l));
+            kh.moving.push((s, pi, dv, l));
         }
     }
-    if mv.is_empty() {
+    let nm = kh.moving.len();
+    if nm == 0 {
         return true;
     }
-    let nm = mv.len();
-    let mut wk = vec![0.0; nm * nr];
-    let mut rwk = vec![0.0; nm * nr];
-    for (m, &(s, ..)) in mv.iter().enumerate() {
-        let (wk, rwk) = (&mut wk[m * nr..(m + 1) * nr], &mut rwk[m * nr..(m + 1) * nr]);
-        let first = ch.site_rows[s + 1].0 as usize;
+    // V^-1 kappa_m: kappa_m is zero on the rows up to its site, then -h_a . (shift
+    // carried on by the transports)
+    kh.wk.clear();
+    kh.wk.resize(nr * nm, 0.0);
+    for (m, &(s, ..)) in kh.moving.iter().enumerate() {
         let mut v = sc.shift[s];
         for j in s + 1..n {
             let (a0, a1) = ch.site_rows[j];
-            let (a0, a1) = (a0 as usize, a1 as usize);
-            for (w, row) in wk[a0..a1].iter_mut().zip(&ch.rows[a0..a1]) {
-                *w = -row.dot(&v) / row.v;
+            for a in a0 as usize..a1 as usize {
+                kh.wk[a * nm + m] = -ch.rows[a].dot(&v) / ch.rows[a].v;
             }
             if j + 1 < n {
                 v = transport_times(ws, j, &v);
             }
         }
-        for a in 0..nr {
-            let hrow = &ws.hch[a * nr..(a + 1) * nr];
-            let hw: f64 = (first..nr).map(|b| hrow[b] * wk[b]).sum();
-            rwk[a] = if a >= first { ch.rows[a].v * wk[a] } else { 0.0 } - hw;
-        }
     }
-    // E^T R V^-1 K: per measured site's parameter list and moving site
-    let mut a = 0;
-    while a < nr {
-        let mut b = a + 1;
-        while b < nr && site[b] == site[a] {
-            b += 1;
+    // R V^-1 kappa = kappa - H C H^T V^-1 kappa, all kinks at once (rows below the first
+    // kink's next site carry no V^-1 kappa)
+    let first = ch.site_rows[kh.moving[0].0 + 1].0 as usize;
+    kh.rwk.clear();
+    kh.rwk.resize(nr * nm, 0.0);
+    for a in 0..nr {
+        let (hrow, out) = (&ws.hch[a * nr..(a + 1) * nr], &mut kh.rwk[a * nm..(a + 1) * nm]);
+        let va = ch.rows[a].v;
+        for (o, &w) in out.iter_mut().zip(&kh.wk[a * nm..(a + 1) * nm]) {
+            *o = va * w;
         }
-        let (st, l1) = (span[a].0 as usize, span[a].1 as usize);
-        if l1 > 0 {
-            for (m, &(_, pi, dv, l2)) in mv.iter().enumerate() {
-                let rw = &rwk[m * nr..(m + 1) * nr];
-                let mut x = [0.0; NDOF];
-                for r in a..b {
-                    let (sr, lr) = (span[r].0 as usize, span[r].1 as usize);
-                    for i in 0..lr.min(l1) {
-                        x[i] += eval[sr + i] * rw[r];
-                    }
-                }
-                let mut blk = [[0.0; NDOF]; NDOF];
-                for i in 0..l1 {
-                    for j in 0..l2 {
-                        blk[i][j] = x[i] * dv[j];
-                    }
-                }
-                add(&idx[st..st + l1], &pi[..l2], &blk, false);
+        for (b, &h) in hrow.iter().enumerate().skip(first) {
+            for (o, &w) in out.iter_mut().zip(&kh.wk[b * nm..(b + 1) * nm]) {
+                *o -= h * w;
             }
         }
-        a = b;
     }
-    // K^T V^-1 R V^-1 K
-    for m1 in 0..nm {
-        let (_, p1, d1, l1) = mv[m1];
-        for m2 in m1..nm {
-            let (_, p2, d2, l2) = mv[m2];
-            let g: f64 = (0..nr).map(|a| wk[m1 * nr + a] * rwk[m2 * nr + a]).sum();
-            let mut blk = [[0.0; NDOF]; NDOF];
-            for i in 0..l1 {
-                for j in 0..l2 {
-                    blk[i][j] = g * d1[i] * d2[j];
-                }
+    // E_s^T R V^-1 kappa_m per site with a parameter list
+    kh.x.clear();
+    kh.x.resize(n * nm, [0.0; NDOF]);
+    for a in 0..nr {
+        let (sr, lr) = (span[a].0 as usize, span[a].1 as usize);
+        let s = site[a] as usize;
+        for m in 0..nm {
+            let r = kh.rwk[a * nm + m];
+            let x = &mut kh.x[s * nm + m];
+            for (xi, &e) in x.iter_mut().zip(&eval[sr..sr + lr]) {
+                *xi += e * r;
             }
-            add(&p1[..l1], &p2[..l2], &blk, m1 == m2);
+        }
+    }
+    // kappa^T V^-1 R V^-1 kappa
+    kh.g.clear();
+    kh.g.resize(nm * nm, 0.0);
+    for a in first..nr {
+        let (w, r) = (&kh.wk[a * nm..(a + 1) * nm], &kh.rwk[a * nm..(a + 1) * nm]);
+        for (m1, &wm) in w.iter().enumerate() {
+            for (gm, &rm) in kh.g[m1 * nm + m1..(m1 + 1) * nm].iter_mut().zip(&r[m1..]) {
+                *gm += wm * rm;
+            }
         }
     }
     true

@@ -624,3 +624,72 @@ fn marginal_gradient_has_zero_mean_at_low_momentum_on_rphi_sensors() {
         assert!(marginal[k].abs() < 4.0, "{name}: the marginal gradient is biased at the truth by {:.2} errors ({tracks} tracks)", marginal[k]);
     }
 }
+
+/// With the kinks moving with their sensors, M is the Gauss-Newton matrix of the
+/// profile chi2 (8.1): for the dense broken line, J_a^T W J_a - J_a^T W J_p (J_p^T W J_p
+/// + P)^-1 J_p^T W J_a, with J_a = d(predictions)/d(alpha) by central differences of the
+/// moved planes, the track's parameters held (its kinks then act at the moved
+/// crossings), J_p its Jacobian and P the kinks' prior. Summed over tracks, every dof
+/// of planes of every measurement kind, in a rotated frame each (normal planes: the
+/// Kalman fit's fixed point is the dense minimum). The fixed gradient's M misses it.
+#[test]
+fn profile_m_is_the_dense_gauss_newton_matrix() {
+    let det = detector(0.0);
+    let n = det.planes.len();
+    let npar = NDOF * n;
+    let cfg = tight();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let tracks: Vec<_> = (0..200).filter_map(|_| simulate(&det, &mut rng, &cfg, 1.0)).collect();
+    assert!(tracks.len() > 190);
+    let spec = spec_for(&det, Gradient::Profile);
+    let mut ms = Vec::new();
+    // the kinks' blocks merged into the site pairs', each on its own, and none (fixed)
+    for (g, separate) in [(Gradient::Profile, false), (Gradient::Profile, true), (Gradient::Fixed, false)] {
+        crate::alignment::track::SEPARATE_KINKS.with(|c| c.set(separate));
+        let spec = spec_for(&det, g);
+        let mut acc = Accum::new(npar, n);
+        let mut scratch = RowDerivs::default();
+        for (_, ws) in &tracks {
+            assert!(accumulate_track(&det, &spec, &mut ws.clone(), false, &mut scratch, &mut acc));
+        }
+        crate::alignment::track::SEPARATE_KINKS.with(|c| c.set(false));
+        acc.finish();
+        ms.push(DMatrix::from_row_slice(npar, npar, &acc.m));
+    }
+    let mut dense = DMatrix::<f64>::zeros(npar, npar);
+    for (t, _) in &tracks {
+        let p = &t.p_hat;
+        let nr = t.dense.m.len();
+        let jp = t.dense.jac(&det.planes, p);
+        let mut ja = DMatrix::<f64>::zeros(nr, npar);
+        for al in 0..n {
+            for k in 0..NDOF {
+                let eps = 1e-6;
+                let mut col = [vec![], vec![]];
+                for (si, sgn) in [1.0, -1.0].into_iter().enumerate() {
+                    let mut d = [0.0; 6];
+                    d[k] = sgn * eps;
+                    let mut planes = det.planes.clone();
+                    planes[al] = moved(&det.planes[al], &spec.frame_origin[al], &spec.frame_axes[al], &d);
+                    col[si] = predict(&planes, t.dense.z0, p).unwrap();
+                }
+                for r in 0..nr {
+                    ja[(r, NDOF * al + k)] = (col[0][r] - col[1][r]) / (2.0 * eps);
+                }
+            }
+        }
+        let w = DMatrix::from_diagonal(&DVector::from_iterator(nr, t.dense.v.iter().map(|v| 1.0 / v)));
+        let a = jp.transpose() * &w * &jp + t.dense.prior(p.len());
+        let wja = &w * &ja;
+        let x = a.cholesky().unwrap().solve(&(jp.transpose() * &wja));
+        dense += ja.transpose() * &wja - (jp.transpose() * &wja).transpose() * x;
+    }
+    let scale = dense.amax();
+    let err = (&ms[0] - &dense).amax() / scale;
+    let err_separate = (&ms[1] - &dense).amax() / scale;
+    let err_fixed = (&ms[2] - &dense).amax() / scale;
+    println!("profile M - dense: {err:.1e} (kinks' blocks on their own {err_separate:.1e}), fixed M - dense: {err_fixed:.1e} of the largest entry");
+    assert!(err < 1e-6, "{err}");
+    assert!(err_separate < 1e-6, "{err_separate}");
+    assert!(err_fixed > 1e-5, "{err_fixed}");
+}
