@@ -17,7 +17,7 @@ pub mod derivative;
 pub mod group;
 mod many;
 mod normal;
-pub(crate) mod track;
+mod track;
 mod vertex;
 
 pub use derivative::{derivative, NDOF};

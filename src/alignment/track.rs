@@ -198,19 +198,9 @@ fn row_derivatives<const D: usize>(det: &crate::geometry::Detector, spec: &Align
     Some(any)
 }
 
-#[cfg(test)]
-thread_local! {
-    /// Tests: every moving kink's blocks on their own (the path of a site whose list
-    /// lacks a kink's parameter, rare in real tracks).
-    pub(crate) static SEPARATE_KINKS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
-}
-
 #[inline(always)]
 fn separate_kinks() -> bool {
-    #[cfg(test)]
-    return SEPARATE_KINKS.with(|c| c.get());
-    #[cfg(not(test))]
-    false
+    crate::scatterers::reference_paths()
 }
 
 /// M += D^T V^-1 R V^-1 D = E^T R E from the rows' E (`scratch.eval`) and ws.hch,

@@ -183,6 +183,22 @@ pub fn gradient_terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f
     ok
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Tests: `kink_hessian` and its blocks by their reference paths (the general
+    /// products of a track in a field, each kink's blocks on their own as for a site whose
+    /// list lacks a kink's parameter), to compare with the fast ones.
+    pub(crate) static REFERENCE_PATHS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+#[inline(always)]
+pub(crate) fn reference_paths() -> bool {
+    #[cfg(test)]
+    return REFERENCE_PATHS.with(|c| c.get());
+    #[cfg(not(test))]
+    false
+}
+
 /// The moving kinks' part of the Gauss-Newton M for one track (`kink_hessian`), which
 /// `alignment::track` adds into the site-pair blocks of M. `nm` moving kinks.
 #[derive(Clone, Debug, Default)]
@@ -274,6 +290,10 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
     let first = ch.site_rows[kh.moving[0].0 + 1].0 as usize;
     kh.rwk.clear();
     kh.rwk.resize(nr * nm, 0.0);
+    if straight && !reference_paths() {
+        rwk_straight(ws, sc, nm, first);
+        return kink_products(site, span, eval, n, nr, nm, first, &mut sc.kh);
+    }
     for a in 0..nr {
         let (hrow, out) = (&ws.hch[a * nr..(a + 1) * nr], &mut kh.rwk[a * nm..(a + 1) * nm]);
         let va = ch.rows[a].v;
@@ -286,6 +306,42 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
             }
         }
     }
+    kink_products(site, span, eval, n, nr, nm, first, kh)
+}
+
+/// `kink_hessian` on a straight track: kappa_m is -h_a,pos . shift_m,pos on every row
+/// after its site (the shift is in the positions, which the transports keep), so H C H^T
+/// V^-1 kappa_m at row a is shift_m . sum_{b >= f_m} (H C H^T)_ab c_b, c_b = -h_b,pos /
+/// v_b: one suffix sum per row for all kinks instead of a product per kink.
+fn rwk_straight<const D: usize>(ws: &Workspace<D>, sc: &mut Scratch<D>, nm: usize, first: usize) {
+    let (ch, nr) = (&ws.chain, ws.chain.rows.len());
+    let kh = &mut sc.kh;
+    let start = |m: usize| ch.site_rows[kh.moving[m].0 + 1].0 as usize;
+    for a in 0..nr {
+        let hrow = &ws.hch[a * nr..(a + 1) * nr];
+        let va = ch.rows[a].v;
+        let mut acc = [0.0f64; 2];
+        let mut m = nm;
+        while m > 0 && start(m - 1) >= nr {
+            kh.rwk[a * nm + m - 1] = va * kh.wk[a * nm + m - 1];
+            m -= 1;
+        }
+        for b in (first..nr).rev() {
+            let (h, vb) = (&ch.rows[b].h, ch.rows[b].v);
+            acc[0] -= hrow[b] * h[0] / vb;
+            acc[1] -= hrow[b] * h[1] / vb;
+            while m > 0 && start(m - 1) == b {
+                let sh = &sc.shift[kh.moving[m - 1].0];
+                kh.rwk[a * nm + m - 1] = va * kh.wk[a * nm + m - 1] - (sh[0] * acc[0] + sh[1] * acc[1]);
+                m -= 1;
+            }
+        }
+    }
+}
+
+/// The rest of `kink_hessian` from V^-1 kappa and R V^-1 kappa.
+#[allow(clippy::too_many_arguments)]
+fn kink_products(site: &[u32], span: &[(u32, u32)], eval: &[f64], n: usize, nr: usize, nm: usize, first: usize, kh: &mut KinkHessian) -> bool {
     // E_s^T R V^-1 kappa_m per site with a parameter list
     kh.x.clear();
     kh.x.resize(n * nm, [0.0; NDOF]);

@@ -643,16 +643,17 @@ fn profile_m_is_the_dense_gauss_newton_matrix() {
     assert!(tracks.len() > 190);
     let spec = spec_for(&det, Gradient::Profile);
     let mut ms = Vec::new();
-    // the kinks' blocks merged into the site pairs', each on its own, and none (fixed)
+    // the fast paths, the reference ones (general products, each kink's blocks on its
+    // own), and no moving kinks (fixed)
     for (g, separate) in [(Gradient::Profile, false), (Gradient::Profile, true), (Gradient::Fixed, false)] {
-        crate::alignment::track::SEPARATE_KINKS.with(|c| c.set(separate));
+        REFERENCE_PATHS.with(|c| c.set(separate));
         let spec = spec_for(&det, g);
         let mut acc = Accum::new(npar, n);
         let mut scratch = RowDerivs::default();
         for (_, ws) in &tracks {
             assert!(accumulate_track(&det, &spec, &mut ws.clone(), false, &mut scratch, &mut acc));
         }
-        crate::alignment::track::SEPARATE_KINKS.with(|c| c.set(false));
+        REFERENCE_PATHS.with(|c| c.set(false));
         acc.finish();
         ms.push(DMatrix::from_row_slice(npar, npar, &acc.m));
     }
@@ -688,7 +689,7 @@ fn profile_m_is_the_dense_gauss_newton_matrix() {
     let err = (&ms[0] - &dense).amax() / scale;
     let err_separate = (&ms[1] - &dense).amax() / scale;
     let err_fixed = (&ms[2] - &dense).amax() / scale;
-    println!("profile M - dense: {err:.1e} (kinks' blocks on their own {err_separate:.1e}), fixed M - dense: {err_fixed:.1e} of the largest entry");
+    println!("profile M - dense: {err:.1e} (reference paths {err_separate:.1e}), fixed M - dense: {err_fixed:.1e} of the largest entry");
     assert!(err < 1e-6, "{err}");
     assert!(err_separate < 1e-6, "{err_separate}");
     assert!(err_fixed > 1e-5, "{err_fixed}");
