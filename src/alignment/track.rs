@@ -270,19 +270,19 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
                 // symmetric), and K_1^T V^-1 R V^-1 K_2
                 if k2 != usize::MAX {
                     let ((_, _, dv, l), pos) = (kh.moving[k2], at[k2].unwrap().1);
-                    let x = &kh.x[st1 * nm + k2];
-                    for i in 0..l1 {
+                    for (i, bi) in blk.iter_mut().enumerate().take(l1) {
+                        let x = kh.x(st1, i, k2);
                         for j in 0..l {
-                            blk[i][pos[j]] += x[i] * dv[j];
+                            bi[pos[j]] += x * dv[j];
                         }
                     }
                 }
                 if k1 != usize::MAX {
                     let ((_, _, dv, l), pos) = (kh.moving[k1], at[k1].unwrap().1);
-                    let x = &kh.x[st2 * nm + k1];
                     for i in 0..l {
-                        for j in 0..l2 {
-                            blk[pos[i]][j] += dv[i] * x[j];
+                        let bi = &mut blk[pos[i]];
+                        for (j, b) in bi.iter_mut().enumerate().take(l2) {
+                            *b += dv[i] * kh.x(st2, j, k1);
                         }
                     }
                     if k2 != usize::MAX {
@@ -305,11 +305,12 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
         let (_, pi, dv, l) = kh.moving[m];
         for &(a0, _) in &groups {
             let (st, lg) = (scratch.span[a0].0 as usize, scratch.span[a0].1 as usize);
-            let x = &kh.x[scratch.site[a0] as usize * nm + m];
+            let sa = scratch.site[a0] as usize;
             let mut blk = [[0.0; NDOF]; NDOF];
-            for i in 0..lg {
+            for (i, bi) in blk.iter_mut().enumerate().take(lg) {
+                let x = kh.x(sa, i, m);
                 for j in 0..l {
-                    blk[i][j] = x[i] * dv[j];
+                    bi[j] = x * dv[j];
                 }
             }
             acc.add_block(&scratch.idx[st..st + lg], &pi[..l], &blk, false);

@@ -205,14 +205,25 @@ pub(crate) fn reference_paths() -> bool {
 pub struct KinkHessian {
     /// per moving kink: its site, its free parameters and their dz/dalpha (the first l)
     pub moving: Vec<(usize, [u32; NDOF], [f64; NDOF], usize)>,
-    /// per site s and moving kink m, at s * nm + m: E_s^T R V^-1 kappa_m over the site's
+    /// per site s and moving kink m, at s nm + m: E_s^T R V^-1 kappa_m over the site's
     /// parameter list (zero for a site without one)
-    pub x: Vec<[f64; NDOF]>,
+    x: Vec<[f64; NDOF]>,
     /// per pair of moving kinks, at m1 * nm + m2: kappa_m1^T V^-1 R V^-1 kappa_m2
     pub g: Vec<f64>,
     /// per row a and moving kink m, at a * nm + m: V^-1 kappa_m and R V^-1 kappa_m
     wk: Vec<f64>,
     rwk: Vec<f64>,
+    /// straight tracks: per row -h_pos / v, per moving kink the first row after its site
+    c: Vec<[f64; 2]>,
+    start: Vec<usize>,
+}
+
+impl KinkHessian {
+    /// E_s^T R V^-1 kappa_m, entry i of site s's parameter list.
+    #[inline(always)]
+    pub fn x(&self, s: usize, i: usize, m: usize) -> f64 {
+        self.x[s * self.moving.len() + m][i]
+    }
 }
 
 /// The moving kinks' part of the Gauss-Newton M (theory 8.1): the refitted residuals
@@ -316,23 +327,27 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
 fn rwk_straight<const D: usize>(ws: &Workspace<D>, sc: &mut Scratch<D>, nm: usize, first: usize) {
     let (ch, nr) = (&ws.chain, ws.chain.rows.len());
     let kh = &mut sc.kh;
-    let start = |m: usize| ch.site_rows[kh.moving[m].0 + 1].0 as usize;
+    kh.c.clear();
+    kh.c.extend(ch.rows.iter().map(|r| [-r.h[0] / r.v, -r.h[1] / r.v]));
+    kh.start.clear();
+    kh.start.extend(kh.moving.iter().map(|&(s, ..)| ch.site_rows[s + 1].0 as usize));
     for a in 0..nr {
         let hrow = &ws.hch[a * nr..(a + 1) * nr];
         let va = ch.rows[a].v;
+        let (wk, rwk) = (&kh.wk[a * nm..(a + 1) * nm], &mut kh.rwk[a * nm..(a + 1) * nm]);
         let mut acc = [0.0f64; 2];
         let mut m = nm;
-        while m > 0 && start(m - 1) >= nr {
-            kh.rwk[a * nm + m - 1] = va * kh.wk[a * nm + m - 1];
+        while m > 0 && kh.start[m - 1] >= nr {
+            rwk[m - 1] = va * wk[m - 1];
             m -= 1;
         }
         for b in (first..nr).rev() {
-            let (h, vb) = (&ch.rows[b].h, ch.rows[b].v);
-            acc[0] -= hrow[b] * h[0] / vb;
-            acc[1] -= hrow[b] * h[1] / vb;
-            while m > 0 && start(m - 1) == b {
+            let (h, c) = (hrow[b], kh.c[b]);
+            acc[0] += h * c[0];
+            acc[1] += h * c[1];
+            while m > 0 && kh.start[m - 1] == b {
                 let sh = &sc.shift[kh.moving[m - 1].0];
-                kh.rwk[a * nm + m - 1] = va * kh.wk[a * nm + m - 1] - (sh[0] * acc[0] + sh[1] * acc[1]);
+                rwk[m - 1] = va * wk[m - 1] - (sh[0] * acc[0] + sh[1] * acc[1]);
                 m -= 1;
             }
         }
@@ -348,11 +363,10 @@ fn kink_products(site: &[u32], span: &[(u32, u32)], eval: &[f64], n: usize, nr: 
     for a in 0..nr {
         let (sr, lr) = (span[a].0 as usize, span[a].1 as usize);
         let s = site[a] as usize;
-        for m in 0..nm {
-            let r = kh.rwk[a * nm + m];
-            let x = &mut kh.x[s * nm + m];
-            for (xi, &e) in x.iter_mut().zip(&eval[sr..sr + lr]) {
-                *xi += e * r;
+        let e = &eval[sr..sr + lr];
+        for (x, &r) in kh.x[s * nm..(s + 1) * nm].iter_mut().zip(&kh.rwk[a * nm..(a + 1) * nm]) {
+            for (xi, &ei) in x.iter_mut().zip(e) {
+                *xi += ei * r;
             }
         }
     }
