@@ -341,8 +341,7 @@ fn rwk_straight<const D: usize>(ws: &Workspace<D>, sc: &mut Scratch<D>, nm: usiz
             rwk[m - 1] = va * wk[m - 1];
             m -= 1;
         }
-        for b in (first..nr).rev() {
-            let (h, c) = (hrow[b], kh.c[b]);
+        for (b, (&h, c)) in hrow.iter().zip(&kh.c).enumerate().skip(first).rev() {
             acc[0] += h * c[0];
             acc[1] += h * c[1];
             while m > 0 && kh.start[m - 1] == b {
@@ -363,9 +362,11 @@ fn kink_products(site: &[u32], span: &[(u32, u32)], eval: &[f64], n: usize, nr: 
     for a in 0..nr {
         let (sr, lr) = (span[a].0 as usize, span[a].1 as usize);
         let s = site[a] as usize;
-        let e = &eval[sr..sr + lr];
+        // E padded to NDOF: fixed-size inner loops
+        let mut e = [0.0; NDOF];
+        e[..lr].copy_from_slice(&eval[sr..sr + lr]);
         for (x, &r) in kh.x[s * nm..(s + 1) * nm].iter_mut().zip(&kh.rwk[a * nm..(a + 1) * nm]) {
-            for (xi, &ei) in x.iter_mut().zip(e) {
+            for (xi, &ei) in x.iter_mut().zip(&e) {
                 *xi += ei * r;
             }
         }
