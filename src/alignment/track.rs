@@ -230,7 +230,7 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
     let kh = &ws.ms.kh;
     let nm = kh.moving.len();
     let mut at: Vec<Option<(usize, [usize; NDOF])>> = vec![None; nm];
-    let mut kink_of = vec![usize::MAX; groups.len()];
+    let mut kink_of = if nm > 0 { vec![usize::MAX; groups.len()] } else { Vec::new() };
     for (m, &(s, pi, _, l)) in kh.moving.iter().enumerate() {
         let Some(g) = groups.iter().position(|&(a0, _)| scratch.site[a0] as usize == s) else { continue };
         let (st, lg) = scratch.span[groups[g].0];
