@@ -321,6 +321,43 @@ impl Accum {
         let Some(sp) = &mut self.sparse else {
             // upper triangle: (p, q) and (q, p) are one entry (twice on the diagonal)
             let m = &mut self.m[..];
+            let (la, lb) = (pa.len(), pb.len());
+            if la == 0 || lb == 0 {
+                return;
+            }
+            // an alignable's free dofs have consecutive indices: then the block is a dense
+            // rectangle of the triangle (two different alignables) or its own triangle
+            let run = |v: &[u32]| v.windows(2).all(|w| w[1] == w[0] + 1);
+            if run(pa) && run(pb) {
+                let (a0, b0) = (pa[0] as usize, pb[0] as usize);
+                if diag && a0 == b0 {
+                    for (i, bi) in blk.iter().enumerate().take(la) {
+                        let row = &mut m[(a0 + i) * n + a0 + i..][..la - i];
+                        for (x, &v) in row.iter_mut().zip(&bi[i..la]) {
+                            *x += v;
+                        }
+                    }
+                    return;
+                }
+                if !diag && a0 + la <= b0 {
+                    for (i, bi) in blk.iter().enumerate().take(la) {
+                        let row = &mut m[(a0 + i) * n + b0..][..lb];
+                        for (x, &v) in row.iter_mut().zip(&bi[..lb]) {
+                            *x += v;
+                        }
+                    }
+                    return;
+                }
+                if !diag && b0 + lb <= a0 {
+                    for j in 0..lb {
+                        let row = &mut m[(b0 + j) * n + a0..][..la];
+                        for (x, bi) in row.iter_mut().zip(blk) {
+                            *x += bi[j];
+                        }
+                    }
+                    return;
+                }
+            }
             for (i, &p) in pa.iter().enumerate() {
                 let p = p as usize;
                 for (j, &q) in pb.iter().enumerate() {

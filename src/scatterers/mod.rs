@@ -302,7 +302,7 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
     kh.rwk.clear();
     kh.rwk.resize(nr * nm, 0.0);
     if straight && !reference_paths() {
-        rwk_straight(ws, sc, nm, first);
+        rwk_straight(ws, sc, nm);
         return kink_products(site, span, eval, n, nr, nm, first, &mut sc.kh);
     }
     for a in 0..nr {
@@ -324,31 +324,32 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
 /// after its site (the shift is in the positions, which the transports keep), so H C H^T
 /// V^-1 kappa_m at row a is shift_m . sum_{b >= f_m} (H C H^T)_ab c_b, c_b = -h_b,pos /
 /// v_b: one suffix sum per row for all kinks instead of a product per kink.
-fn rwk_straight<const D: usize>(ws: &Workspace<D>, sc: &mut Scratch<D>, nm: usize, first: usize) {
+fn rwk_straight<const D: usize>(ws: &Workspace<D>, sc: &mut Scratch<D>, nm: usize) {
     let (ch, nr) = (&ws.chain, ws.chain.rows.len());
     let kh = &mut sc.kh;
     kh.c.clear();
     kh.c.extend(ch.rows.iter().map(|r| [-r.h[0] / r.v, -r.h[1] / r.v]));
     kh.start.clear();
     kh.start.extend(kh.moving.iter().map(|&(s, ..)| ch.site_rows[s + 1].0 as usize));
+    let (c, start) = (&kh.c[..], &kh.start[..]);
     for a in 0..nr {
         let hrow = &ws.hch[a * nr..(a + 1) * nr];
         let va = ch.rows[a].v;
         let (wk, rwk) = (&kh.wk[a * nm..(a + 1) * nm], &mut kh.rwk[a * nm..(a + 1) * nm]);
-        let mut acc = [0.0f64; 2];
-        let mut m = nm;
-        while m > 0 && kh.start[m - 1] >= nr {
-            rwk[m - 1] = va * wk[m - 1];
-            m -= 1;
-        }
-        for (b, (&h, c)) in hrow.iter().zip(&kh.c).enumerate().skip(first).rev() {
-            acc[0] += h * c[0];
-            acc[1] += h * c[1];
-            while m > 0 && kh.start[m - 1] == b {
-                let sh = &sc.shift[kh.moving[m - 1].0];
-                rwk[m - 1] = va * wk[m - 1] - (sh[0] * acc[0] + sh[1] * acc[1]);
-                m -= 1;
+        // the suffix sum from the last row down, read off at each kink's first row (the
+        // kinks in site order; one whose site is the last has no rows after it: sum 0)
+        let (mut s0, mut s1, mut b) = (0.0f64, 0.0f64, nr);
+        for m in (0..nm).rev() {
+            let st = start[m];
+            if st < b {
+                for (&h, cb) in hrow[st..b].iter().zip(&c[st..b]) {
+                    s0 += h * cb[0];
+                    s1 += h * cb[1];
+                }
+                b = st;
             }
+            let sh = &sc.shift[kh.moving[m].0];
+            rwk[m] = va * wk[m] - (sh[0] * s0 + sh[1] * s1);
         }
     }
 }
