@@ -171,6 +171,13 @@ pub struct TrackModel {
     pub row_coord: Vec<i64>,
     pub dalpha: Vec<f64>,
     pub dalpha_index: Vec<i64>,
+    /// with the kinks moving with their sensors (gradient profile or marginal), per
+    /// moving kink (`scatterers::moving_kink_rows`): its site, the parameter indices that
+    /// move it and their dz/dalpha (NDOF each, -1 / 0 padded) and per row its kappa
+    pub kink_site: Vec<i64>,
+    pub kink_index: Vec<i64>,
+    pub kink_dz: Vec<f64>,
+    pub kink_kappa: Vec<f64>,
 }
 
 /// Fit one track and export its model; Err if an alignment derivative cannot be
@@ -222,6 +229,17 @@ fn export_fitted<const D: usize>(det: &Detector, ws: &Workspace<D>, spec: &Align
                 m.dalpha.push(if al >= 0 { dd[c][k] } else { 0.0 });
                 m.dalpha_index.push(if al >= 0 { spec.par_index[al as usize][k] as i64 } else { -1 });
             }
+        }
+    }
+    if spec.gradient != crate::scatterers::Gradient::Fixed {
+        let Some(kinks) = crate::scatterers::moving_kink_rows(&det.planes, det.field.as_ref(), spec, ws) else {
+            return false;
+        };
+        for k in kinks {
+            m.kink_site.push(k.site as i64);
+            m.kink_index.extend((0..NDOF).map(|i| if i < k.l { k.par[i] as i64 } else { -1 }));
+            m.kink_dz.extend((0..NDOF).map(|i| if i < k.l { k.dz[i] } else { 0.0 }));
+            m.kink_kappa.extend(k.kappa);
         }
     }
     true

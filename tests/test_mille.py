@@ -1,8 +1,9 @@
 """Millepede-II records: the binary layout, round trips, and pede's normal equations
 rebuilt from the records read back against kfalign's accumulated b and M.
 
-The records carry the measurement derivatives (the kinks held where the fit put
-them), so pede's system is kfalign's with `gradient: fixed` (theory section 8.4)."""
+Track records carry the measurement derivatives and, unless the gradient is fixed,
+the kinks that move with their sensors (theory 8.1): pede's system is then kfalign's
+with `gradient: profile`; vertex records carry the measurement derivatives only."""
 import argparse
 import json
 import struct
@@ -12,7 +13,7 @@ import pytest
 
 from kfalign import mille, moves, scenarios
 from kfalign import simulate as S
-from kfalign.align import AlignConfig, LocalBackend, spec_arrays, align
+from kfalign.align import AlignConfig, LocalBackend, VertexOptions, spec_arrays, align
 from kfalign.errors import InputError
 from kfalign import _core
 from kfalign.fit import FitOptions, build_detector, prepare, track_batch
@@ -201,12 +202,32 @@ def _cases(name):
         hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 1500, seed=6, kind="vertex", momentum=(0.5, 5.0))
         cfg = AlignConfig(gradient="fixed", dofs=["Tx", "Ty", "Rz"],
                           lagrange=[{"alignables": "all", "modes": ["Tx", "Ty", "Rz", "Szx", "Szy"]}])
+    elif name == "velo_six":
+        # modules of an R and a phi sensor, all six dofs: a module's own rows and the kink
+        # of its other sensor share its labels (one entry per label in a row)
+        geo = scenarios.with_alignables(S.velo(n_stations=5), "modules")
+        names = [a.name for a in geo.alignables]
+        truth = moves.random_misalignment(geo, {"Tx": 0.01, "Ty": 0.01, "Tz": 0.05}, seed=5, exclude=(names[0], names[-1]))
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 1500, seed=6, kind="vertex")
+        cfg = AlignConfig(gradient="fixed", fix=[names[0], names[-1]],
+                          lagrange=[{"alignables": "all", "modes": ["Rz", "Szz"]}])
+    elif name == "field_six":
+        # a field and all six dofs: the moved kink's shift through curved transports
+        geo = S.telescope(n_planes=8, field=(0.0, 1.0, 0.0))
+        truth = moves.random_misalignment(geo, {"Tx": 0.03, "Ty": 0.03, "Tz": 0.1}, seed=5, exclude=("mod00", "mod07"))
+        hits, _ = S.simulate_tracks(moves.apply_deltas(geo, truth), 300, seed=6, momentum=2.0, divergence=0.05)
+        cfg = AlignConfig(gradient="fixed", fix=["mod00", "mod03", "mod07"])
     return geo, hits, cfg
 
 
-@pytest.mark.parametrize("case", ["telescope", "tilted", "velo", "field", "velo_field"])
-def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
+@pytest.mark.parametrize("case,gradient", [(c, "fixed") for c in ("telescope", "tilted", "velo", "field", "velo_field")]
+                         + [(c, "profile") for c in ("tilted", "velo_six", "field_six")])
+def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case, gradient):
+    """pede's system from the records equals kfalign's, and its solution kfalign's step
+    to 1e-6 of an error; with gradient profile the hit rows carry the kinks that move with
+    their sensors (theory 8.1), so pede solves the profile gradient with its M."""
     geo, hits, cfg = _cases(case)
+    cfg.gradient = gradient
     # tilted: records written at start deltas (constraint and survey values shift to the corrections)
     start = {"mod02": [0.004, -0.003, 0.01, 2e-4, -1e-4, 3e-4], "mod04": [-0.002, 0.0, 0.0, 0.0, 0.0, 1e-4]} \
         if case == "tilted" else None
@@ -219,8 +240,9 @@ def test_pede_normal_equations_equal_kfalign_accumulation(tmp_path, case):
     frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
     cur = moves.apply_deltas(geo, start or {}, frames=frames)
     acc = LocalBackend(geo, hits, cfg.fit).accumulate(cur, spec_arrays(cur, geo.alignables, frames, params), n,
-                                                       res.chi2_ndf_cut, False, gradient="fixed")
+                                                       res.chi2_ndf_cut, False, gradient=gradient)
     assert acc["tracks"] == res.tracks_used
+    assert not any("pede solves" in nt for nt in res.notes)
     C, g, chi2, corr = _pede_system(path, n)
     # the local fit of every record at the written (fitted) track: no correction (in a
     # field too: the record is the last linearisation, whose minimum the fit's states are)
@@ -671,15 +693,22 @@ def test_beamspot_whitening():
 
 
 def test_records_say_which_gradient_pede_solves(tmp_path):
-    """The records hold the measurement derivatives: with the default marginal gradient
-    the result says that pede solves the fixed one (theory section 8)."""
+    """Track records carry the moving kinks: pede solves profile (the default marginal
+    gradient's correction has no place in a record: a note says so); vertex records carry
+    the measurement derivatives (pede solves fixed); gradient fixed or profile: no note."""
     geo = S.telescope(n_planes=6)
     hits, _ = S.simulate_tracks(geo, 200, seed=4)
-    res = mille.write_mille(geo, hits, tmp_path / "m.bin", config=AlignConfig(dofs=["Tx", "Ty"], fix=["mod00", "mod05"]))
-    assert any("pede solves solver.gradient fixed" in n for n in res.notes)
-    res = mille.write_mille(geo, hits, tmp_path / "f.bin", config=AlignConfig(gradient="fixed", dofs=["Tx", "Ty"],
-                                                                             fix=["mod00", "mod05"]))
-    assert not any("pede solves" in n for n in res.notes)
+    kw = dict(dofs=["Tx", "Ty", "Tz"], fix=["mod00", "mod05"])
+    res = mille.write_mille(geo, hits, tmp_path / "m.bin", config=AlignConfig(**kw))
+    assert any("pede solves solver.gradient profile, not 'marginal'" in n for n in res.notes)
+    for g in ("fixed", "profile"):
+        res = mille.write_mille(geo, hits, tmp_path / f"{g}.bin", config=AlignConfig(gradient=g, **kw))
+        assert not any("pede solves" in n for n in res.notes)
+    geo = S.velo(n_stations=4)
+    hits, _ = S.simulate_tracks(geo, 600, seed=4, kind="vertex")
+    res = mille.write_mille(geo, hits, tmp_path / "v.bin", config=AlignConfig(gradient="profile", vertex=VertexOptions(),
+                                                                             dofs=["Tx", "Ty"]))
+    assert any("vertex records carry the measurement derivatives: pede solves solver.gradient fixed" in n for n in res.notes)
 
 
 @pytest.mark.parametrize("case", ["velo_beamspot", "velo_field", "telescope_field_backward", "decay_mass_low_ndf"])

@@ -43,6 +43,13 @@ multiple scattering), z_s ~ N(0, 1). So x_k = Phi_k x_0 + sum_{s<k} Phi_{k,s+1} 
     sigma  = sqrt(V_a)
     df/dp  = -dr_a/dalpha                  (labels: the alignment parameters)
 
+With the kinks that move with their sensors (solver.gradient profile or marginal,
+docs/theory.md 8.1), a hit row after a site s whose sensor a free parameter moves
+along the track also has df/dp += -kappa_a dz_s/dalpha on those parameters:
+kappa_a = -h_a . F_{k<-s+1} shift_s, the refitted residual's response to the kink
+of s moved by dz (straight: shift_s = -theta_s, the fitted kink). pede then solves
+profile: C_gg - C_gl C_ll^-1 C_lg = (D + K)^T V^-1 R V^-1 (D + K), kfalign's M.
+The marginal correction (8.2) has no place in a record; vertex records carry D.
 and every kink component is a pseudo-measurement y = 0 of its own local
 parameter: rMeas = -z_s,i (z_s = L_s^+ (x_{s+1} - F_s x_s - b_s) at the fitted
 states), df/dz_s,i = 1, sigma = 1, no globals. The records are written at the
@@ -462,8 +469,8 @@ class TrackRecord:
     residual: np.ndarray  # (m,)
     sigma: np.ndarray  # (m,)
     local: np.ndarray  # (m, n_local) dense df/dq
-    global_labels: np.ndarray  # (m, 6) int, 0: none
-    global_derivatives: np.ndarray  # (m, 6) df/dp
+    global_labels: np.ndarray  # (m, G >= 6) int, 0: none
+    global_derivatives: np.ndarray  # (m, G) df/dp
     is_hit: np.ndarray  # (m,) bool
     n_kinks: int
     chi2: float  # sum (residual / sigma)^2: the track's chi2 at the fitted states
@@ -561,10 +568,7 @@ def _track_linear(model: dict):
     if nr:
         loc[:nr] = np.einsum("ad,adl->al", h, J[site])
     loc[nr + np.arange(nk), D + np.arange(nk)] = 1.0
-    glab = np.zeros((m, NDOF), np.int64)
-    gder = np.zeros((m, NDOF))
-    glab[:nr] = np.where(dix >= 0, dix + 1, 0)
-    gder[:nr] = np.where(dix >= 0, -dal, 0.0)
+    glab, gder = _global_columns(model, nr, m, dix, dal)
     # order: per site, its hit rows, then the kink of the transport after it
     order = np.argsort(np.concatenate([2 * site, 2 * ks + 1]), kind="stable")
     is_hit = np.arange(m) < nr
@@ -572,6 +576,43 @@ def _track_linear(model: dict):
                       global_derivatives=gder[order], is_hit=is_hit[order], n_kinks=int(len(np.unique(ks))),
                       chi2=float(np.sum((res / sig) ** 2)))
     return rec, J
+
+
+def _global_columns(model: dict, nr: int, m: int, dix: np.ndarray, dal: np.ndarray):
+    """(labels, derivatives), (m, G) each, of the record's rows (the hit rows first; the
+    kink rows have none): d(model)/dalpha = -dalpha, and with the kinks that move with
+    their sensors (a model built with gradient profile or marginal, theory 8.1) every row
+    after a moving kink's site also -kappa_a dz/dalpha along the parameters that move it,
+    so that the record gives pede (D + K)^T V^-1 r and (D + K)^T V^-1 R V^-1 (D + K).
+    A label that comes twice in a row (a row's own alignable moving an earlier kink, as
+    the two sensors of one module) is one entry."""
+    kk = np.asarray(model.get("kink_kappa", np.zeros((0, nr))), float).reshape(-1, nr)
+    if not len(kk):
+        glab = np.zeros((m, NDOF), np.int64)
+        gder = np.zeros((m, NDOF))
+        glab[:nr] = np.where(dix >= 0, dix + 1, 0)
+        gder[:nr] = np.where(dix >= 0, -dal, 0.0)
+        return glab, gder
+    kix = np.asarray(model["kink_index"], np.int64).reshape(len(kk), NDOF)
+    kdz = np.asarray(model["kink_dz"], float).reshape(len(kk), NDOF)
+    # (row, label, value) of every entry, summed per (row, label)
+    own = dix >= 0
+    ka, kr, ki = np.nonzero((kk.T != 0)[:, :, None] & (kix >= 0)[None])
+    rows = np.concatenate([np.nonzero(own)[0], ka])
+    labs = np.concatenate([dix[own], kix[kr, ki]]) + 1
+    vals = np.concatenate([-dal[own], -kk[kr, ka] * kdz[kr, ki]])
+    key, inv = np.unique(rows * (int(labs.max(initial=0)) + 1) + labs, return_inverse=True)
+    summed = np.zeros(len(key))
+    np.add.at(summed, inv, vals)
+    urow, ulab = np.divmod(key, int(labs.max(initial=0)) + 1)
+    # per row, its entries side by side (np.unique sorts by row, then label)
+    pos = np.arange(len(key)) - np.searchsorted(urow, urow)
+    width = max(int(pos.max(initial=-1)) + 1, NDOF)
+    glab = np.zeros((m, width), np.int64)
+    gder = np.zeros((m, width))
+    glab[urow, pos] = ulab
+    gder[urow, pos] = summed
+    return glab, gder
 
 
 def _kink_factor(Q: np.ndarray) -> np.ndarray:
@@ -638,8 +679,9 @@ def vertex_record(vmodel: dict, beamspot=None) -> VertexRecord:
     loc = np.zeros((m, ncol))
     res = np.zeros(m)
     sig = np.ones(m)
-    glab = np.zeros((m, NDOF), np.int64)
-    gder = np.zeros((m, NDOF))
+    width = max([NDOF] + [p[0].global_labels.shape[1] for p in parts])
+    glab = np.zeros((m, width), np.int64)
+    gder = np.zeros((m, width))
     is_hit = np.zeros(m, bool)
     row_track = np.full(m, -1, np.int64)
     row = 0
@@ -665,7 +707,8 @@ def vertex_record(vmodel: dict, beamspot=None) -> VertexRecord:
         loc[sl, cm:cm + rec.n_local - D] = rec.local[:, D:] + A0 @ Tz
         res[sl] = rec.residual - X @ dp[i]
         sig[sl] = rec.sigma
-        glab[sl], gder[sl] = rec.global_labels, rec.global_derivatives
+        gw = rec.global_labels.shape[1]
+        glab[sl, :gw], gder[sl, :gw] = rec.global_labels, rec.global_derivatives
         is_hit[sl] = rec.is_hit
         row_track[sl] = i
         row += nm
@@ -802,9 +845,16 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
         vkw = vo.core_kwargs(geometry)  # names a mass constraint without a field
     if config.local:
         notes.append("solver.local has no meaning for Millepede records (ignored)")
-    if config.gradient != "fixed":
-        notes.append(f"the records carry the measurement derivatives: pede solves solver.gradient fixed, not "
-                     f"{config.gradient!r} (the kinks moving with their sensors, docs/theory.md section 8)")
+    # the gradient the records give pede: track records carry the kinks that move with
+    # their sensors (K of theory 8.1) unless the gradient is fixed; vertex records carry
+    # the measurement derivatives only
+    rec_gradient = "fixed" if config.gradient == "fixed" or vo is not None else "profile"
+    if config.gradient != rec_gradient:
+        why = ("the vertex records carry the measurement derivatives" if rec_gradient == "fixed" else
+               "the records carry the kinks that move with their sensors; the marginal correction (8.2) has no "
+               "place in a record")
+        notes.append(f"{why}: pede solves solver.gradient {rec_gradient}, not {config.gradient!r} "
+                     f"(docs/theory.md section 8)")
     alignables, geo_al, names, fix, frames, deltas = A.setup_run(geometry, config, start)
     cur = moves.apply_deltas(geo_al, deltas, frames=frames)
     backend = A.LocalBackend(geometry, hits, config.fit, threads, vertex=vo)
@@ -824,8 +874,7 @@ def write_mille(geometry: Geometry, hits, path, dofs=None, config=None, start: O
     def one_pass(params):
         spec = A.spec_arrays(cur, alignables, frames, params)
         plane_al = spec[0]
-        # the records carry the measurement derivatives (gradient fixed, see the note above)
-        spec_core = core.AlignSpec(*spec, max(int(np.max(spec[3], initial=-1)) + 1, 0), gradient="fixed")
+        spec_core = core.AlignSpec(*spec, max(int(np.max(spec[3], initial=-1)) + 1, 0), gradient=rec_gradient)
         batch = track_batch(plane, mm, sg, off, pp, qq)
         vertex_core = core.VertexOptions(**vkw) if vo is not None else None
         bs_rust = None

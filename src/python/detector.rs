@@ -252,7 +252,11 @@ impl PyDetector {
     /// (x_{s+1} = F_s x_s + b_s + w_s), process noise Q_s = cov(w_s), the measurement
     /// rows (h, variance, linearised measurement, residual at the fitted states, site,
     /// hit, coordinate) and the alignment derivatives of every row (dr/dalpha for the
-    /// NDOF dofs) and their parameter indices. ValueError: no alignment derivative.
+    /// NDOF dofs) and their parameter indices; unless the spec's gradient is fixed, per
+    /// kink that moves with its sensor (theory 8.1) kink_site, kink_index and kink_dz
+    /// (the parameters that move it and dz/dalpha, -1 / 0 padded to NDOF) and kink_kappa
+    /// (per row, the refitted residual's response per unit dz). ValueError: no alignment
+    /// derivative.
     #[pyo3(signature = (batch, spec, track=0, fit=None))]
     fn track_model<'py>(&self, py: Python<'py>, batch: PyRef<'_, PyTrackBatch>, spec: PyRef<'_, PyAlignSpec>, track: usize, fit: Option<PyRef<'_, PyFitConfig>>) -> PyResult<Bound<'py, PyDict>> {
         let cfg = cfg_of(fit);
@@ -444,6 +448,11 @@ fn model_into(py: Python<'_>, m: TrackModel, dict: &Bound<'_, PyDict>) -> PyResu
     dict.set_item("row_coord", a1(py, m.row_coord))?;
     dict.set_item("dalpha", a2(py, m.dalpha, nr, NDOF)?)?;
     dict.set_item("dalpha_index", a2(py, m.dalpha_index, nr, NDOF)?)?;
+    let nk = m.kink_site.len();
+    dict.set_item("kink_site", a1(py, m.kink_site))?;
+    dict.set_item("kink_index", a2(py, m.kink_index, nk, NDOF)?)?;
+    dict.set_item("kink_dz", a2(py, m.kink_dz, nk, NDOF)?)?;
+    dict.set_item("kink_kappa", a2(py, m.kink_kappa, nk, nr)?)?;
     Ok(())
 }
 

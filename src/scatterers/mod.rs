@@ -262,39 +262,16 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
         }
     }
     let kh = &mut sc.kh;
-    for s in 0..n {
-        let Some(dz) = &sc.dz[s] else { continue };
-        let al = spec.plane_alignable[ws.sites[s].plane] as usize;
-        let (mut pi, mut dv, mut l) = ([0u32; NDOF], [0.0; NDOF], 0);
-        for (&p, &d) in spec.par_index[al].iter().zip(dz) {
-            if p >= 0 && d != 0.0 {
-                (pi[l], dv[l]) = (p as u32, d);
-                l += 1;
-            }
-        }
-        if l > 0 {
-            kh.moving.push((s, pi, dv, l));
-        }
-    }
+    moving_list(spec, ws, &sc.dz, &mut kh.moving);
     let nm = kh.moving.len();
     if nm == 0 {
         return true;
     }
-    // V^-1 kappa_m: kappa_m is zero on the rows up to its site, then -h_a . (shift
-    // carried on by the transports)
+    // V^-1 kappa_m
     kh.wk.clear();
     kh.wk.resize(nr * nm, 0.0);
     for (m, &(s, ..)) in kh.moving.iter().enumerate() {
-        let mut v = sc.shift[s];
-        for j in s + 1..n {
-            let (a0, a1) = ch.site_rows[j];
-            for a in a0 as usize..a1 as usize {
-                kh.wk[a * nm + m] = -ch.rows[a].dot(&v) / ch.rows[a].v;
-            }
-            if j + 1 < n {
-                v = transport_times(ws, j, &v);
-            }
-        }
+        kappa(ws, s, &sc.shift[s], |a, k| kh.wk[a * nm + m] = k / ch.rows[a].v);
     }
     // R V^-1 kappa = kappa - H C H^T V^-1 kappa, all kinks at once (rows below the first
     // kink's next site carry no V^-1 kappa)
@@ -318,6 +295,76 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
         }
     }
     kink_products(site, span, eval, n, nr, nm, first, kh)
+}
+
+/// The moving kinks with a free parameter that moves them, in site order: per kink its
+/// site, those parameters and their dz/dalpha (the first l), from `moving_kinks`' dz.
+fn moving_list<const D: usize>(spec: &AlignSpec, ws: &Workspace<D>, dz: &[Option<[f64; NDOF]>], out: &mut Vec<(usize, [u32; NDOF], [f64; NDOF], usize)>) {
+    out.clear();
+    for (s, dz) in dz.iter().enumerate() {
+        let Some(dz) = dz else { continue };
+        let al = spec.plane_alignable[ws.sites[s].plane] as usize;
+        let (mut pi, mut dv, mut l) = ([0u32; NDOF], [0.0; NDOF], 0);
+        for (&p, &d) in spec.par_index[al].iter().zip(dz) {
+            if p >= 0 && d != 0.0 {
+                (pi[l], dv[l]) = (p as u32, d);
+                l += 1;
+            }
+        }
+        if l > 0 {
+            out.push((s, pi, dv, l));
+        }
+    }
+}
+
+/// kappa of the kink at site s, the refitted residuals' response per unit dz of it:
+/// zero on the rows up to its site, then -h_a . (its state shift carried on by the
+/// transports); `put(a, kappa_a)` for each row after the site.
+fn kappa<const D: usize>(ws: &Workspace<D>, s: usize, shift: &Vecd<D>, mut put: impl FnMut(usize, f64)) {
+    let (n, ch) = (ws.sites.len(), &ws.chain);
+    let mut v = *shift;
+    for j in s + 1..n {
+        let (a0, a1) = ch.site_rows[j];
+        for a in a0 as usize..a1 as usize {
+            put(a, -ch.rows[a].dot(&v));
+        }
+        if j + 1 < n {
+            v = transport_times(ws, j, &v);
+        }
+    }
+}
+
+/// One moving kink's columns of a track's rows (`moving_kink_rows`).
+#[derive(Clone, Debug)]
+pub struct KinkRows {
+    pub site: usize,
+    /// the free parameters that move it and their dz/dalpha (the first `l`)
+    pub par: [u32; NDOF],
+    pub dz: [f64; NDOF],
+    pub l: usize,
+    /// per chain row, the refitted residual's response per unit dz (K_{a,s} of 8.1)
+    pub kappa: Vec<f64>,
+}
+
+/// The moving kinks of the fitted track in `ws` at its fitted states and kinks, for a
+/// Millepede-II record whose rows carry D + K (theory 8.1): row a's derivative along
+/// parameter `par[i]` gains kappa_a dz[i]. None if a crossing cannot be formed.
+pub fn moving_kink_rows<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &AlignSpec, ws: &Workspace<D>) -> Option<Vec<KinkRows>> {
+    let (n, nr) = (ws.sites.len(), ws.chain.rows.len());
+    if n < 2 || nr == 0 {
+        return Some(Vec::new());
+    }
+    let mut sc = Scratch::<D>::default();
+    if !moving_kinks(planes, field, spec, ws, &ws.sm.x, ws.chain.is_straight(), &mut sc)? {
+        return Some(Vec::new());
+    }
+    let mut list = Vec::new();
+    moving_list(spec, ws, &sc.dz, &mut list);
+    Some(list.into_iter().map(|(site, par, dz, l)| {
+        let mut k = vec![0.0; nr];
+        kappa(ws, site, &sc.shift[site], |a, v| k[a] = v);
+        KinkRows { site, par, dz, l, kappa: k }
+    }).collect())
 }
 
 /// `kink_hessian` on a straight track: kappa_m is -h_a,pos . shift_m,pos on every row
