@@ -302,6 +302,28 @@ fn split_lengths<T>(mut s: &mut [T], lens: impl Iterator<Item = usize>) -> Vec<&
     out
 }
 
+/// m[r0 + i][c0 + j] += blk[i][j] for i < nrow, j < L (L <= NDOF).
+#[inline(always)]
+fn add_rect<const L: usize>(m: &mut [f64], n: usize, r0: usize, nrow: usize, c0: usize, blk: &[[f64; NDOF]; NDOF]) {
+    for (i, bi) in blk.iter().enumerate().take(nrow) {
+        let row: &mut [f64; L] = (&mut m[(r0 + i) * n + c0..][..L]).try_into().unwrap();
+        for j in 0..L {
+            row[j] += bi[j];
+        }
+    }
+}
+
+/// m[r0 + j][c0 + i] += blk[i][j] for j < nrow, i < L: the block of the lower triangle.
+#[inline(always)]
+fn add_rect_t<const L: usize>(m: &mut [f64], n: usize, r0: usize, nrow: usize, c0: usize, blk: &[[f64; NDOF]; NDOF]) {
+    for j in 0..nrow {
+        let row: &mut [f64; L] = (&mut m[(r0 + j) * n + c0..][..L]).try_into().unwrap();
+        for i in 0..L {
+            row[i] += blk[i][j];
+        }
+    }
+}
+
 impl Accum {
     pub fn new(n: usize, n_alignables: usize) -> Accum {
         Accum { n, b: vec![0.0; n], m: vec![0.0; n * n], sparse: None, chi2: 0.0, ndf: 0, tracks: 0, hits: vec![0; n_alignables] }
@@ -339,22 +361,25 @@ impl Accum {
                     }
                     return;
                 }
-                if !diag && a0 + la <= b0 {
-                    for (i, bi) in blk.iter().enumerate().take(la) {
-                        let row = &mut m[(a0 + i) * n + b0..][..lb];
-                        for (x, &v) in row.iter_mut().zip(&bi[..lb]) {
-                            *x += v;
+                // rows of a literal length (an alignable's free dofs), so the adds unroll
+                macro_rules! rect {
+                    ($f:ident, $r0:expr, $c0:expr, $nrow:expr, $ncol:expr) => {
+                        match $ncol {
+                            1 => $f::<1>(m, n, $r0, $nrow, $c0, blk),
+                            2 => $f::<2>(m, n, $r0, $nrow, $c0, blk),
+                            3 => $f::<3>(m, n, $r0, $nrow, $c0, blk),
+                            4 => $f::<4>(m, n, $r0, $nrow, $c0, blk),
+                            5 => $f::<5>(m, n, $r0, $nrow, $c0, blk),
+                            _ => $f::<NDOF>(m, n, $r0, $nrow, $c0, blk),
                         }
-                    }
+                    };
+                }
+                if !diag && a0 + la <= b0 {
+                    rect!(add_rect, a0, b0, la, lb);
                     return;
                 }
                 if !diag && b0 + lb <= a0 {
-                    for j in 0..lb {
-                        let row = &mut m[(b0 + j) * n + a0..][..la];
-                        for (x, bi) in row.iter_mut().zip(blk) {
-                            *x += bi[j];
-                        }
-                    }
+                    rect!(add_rect_t, b0, a0, lb, la);
                     return;
                 }
             }

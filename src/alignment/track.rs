@@ -231,7 +231,9 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
     let nm = kh.moving.len();
     let mut at: Vec<Option<(usize, [usize; NDOF])>> = vec![None; nm];
     let mut kink_of = if nm > 0 { vec![usize::MAX; groups.len()] } else { Vec::new() };
-    for (m, &(s, pi, _, l)) in kh.moving.iter().enumerate() {
+    // per placed kink, its dz/dalpha at its places in its group's list (zero elsewhere)
+    let mut dvp = vec![[0.0f64; NDOF]; nm];
+    for (m, &(s, pi, dv, l)) in kh.moving.iter().enumerate() {
         let Some(g) = groups.iter().position(|&(a0, _)| scratch.site[a0] as usize == s) else { continue };
         let (st, lg) = scratch.span[groups[g].0];
         let list = &scratch.idx[st as usize..(st + lg) as usize];
@@ -239,6 +241,9 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
         if !separate_kinks() && pi[..l].iter().zip(pos.iter_mut()).all(|(p, o)| list.iter().position(|q| q == p).map(|k| *o = k).is_some()) {
             at[m] = Some((g, pos));
             kink_of[g] = m;
+            for j in 0..l {
+                dvp[m][pos[j]] = dv[j];
+            }
         }
     }
     for (g1, &(a0, a1)) in groups.iter().enumerate() {
@@ -264,34 +269,29 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
             }
             sizes!((1, 1), (1, 2), (1, 3), (2, 1), (2, 2), (2, 3), (3, 1), (3, 2), (3, 3), (NDOF, NDOF));
             if nm > 0 {
+                // E_1^T R V^-1 K_2 + (E_2^T R V^-1 K_1)^T + K_1^T V^-1 R V^-1 K_2 as two
+                // rank-one updates over the padded lists (on one site the block is symmetric)
                 let (k1, k2) = (kink_of[g1], kink_of[g2]);
                 let (st1, st2) = (scratch.site[a0] as usize, scratch.site[b0] as usize);
-                // E_1^T R V^-1 K_2 and (E_2^T R V^-1 K_1)^T; on one site both (the block is
-                // symmetric), and K_1^T V^-1 R V^-1 K_2
                 if k2 != usize::MAX {
-                    let ((_, _, dv, l), pos) = (kh.moving[k2], at[k2].unwrap().1);
-                    for (i, bi) in blk.iter_mut().enumerate().take(l1) {
-                        let x = kh.x(st1, i, k2);
-                        for j in 0..l {
-                            bi[pos[j]] += x * dv[j];
+                    let (x, d) = (kh.x_row(st1, k2), &dvp[k2]);
+                    for (bi, &xi) in blk.iter_mut().zip(x) {
+                        for (b, &dj) in bi.iter_mut().zip(d) {
+                            *b += xi * dj;
                         }
                     }
                 }
                 if k1 != usize::MAX {
-                    let ((_, _, dv, l), pos) = (kh.moving[k1], at[k1].unwrap().1);
-                    for i in 0..l {
-                        let bi = &mut blk[pos[i]];
-                        for (j, b) in bi.iter_mut().enumerate().take(l2) {
-                            *b += dv[i] * kh.x(st2, j, k1);
+                    let mut y = *kh.x_row(st2, k1);
+                    if k2 != usize::MAX {
+                        let gk = kh.g[k1 * nm + k2];
+                        for (yj, &dj) in y.iter_mut().zip(&dvp[k2]) {
+                            *yj += gk * dj;
                         }
                     }
-                    if k2 != usize::MAX {
-                        let ((_, _, dv2, l2k), pos2) = (kh.moving[k2], at[k2].unwrap().1);
-                        let gk = kh.g[k1 * nm + k2];
-                        for i in 0..l {
-                            for j in 0..l2k {
-                                blk[pos[i]][pos2[j]] += gk * dv[i] * dv2[j];
-                            }
+                    for (bi, &di) in blk.iter_mut().zip(&dvp[k1]) {
+                        for (b, &yj) in bi.iter_mut().zip(&y) {
+                            *b += di * yj;
                         }
                     }
                 }

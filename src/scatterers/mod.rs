@@ -213,7 +213,7 @@ pub struct KinkHessian {
     /// per row a and moving kink m, at a * nm + m: V^-1 kappa_m and R V^-1 kappa_m
     wk: Vec<f64>,
     rwk: Vec<f64>,
-    /// straight tracks: per row -h_pos / v, per moving kink the first row after its site
+    /// per moving kink the first row after its site; straight tracks: per row -h_pos / v
     c: Vec<[f64; 2]>,
     start: Vec<usize>,
 }
@@ -223,6 +223,12 @@ impl KinkHessian {
     #[inline(always)]
     pub fn x(&self, s: usize, i: usize, m: usize) -> f64 {
         self.x[s * self.moving.len() + m][i]
+    }
+
+    /// E_s^T R V^-1 kappa_m over site s's list, zero-padded to NDOF.
+    #[inline(always)]
+    pub fn x_row(&self, s: usize, m: usize) -> &[f64; NDOF] {
+        &self.x[s * self.moving.len() + m]
     }
 }
 
@@ -273,9 +279,11 @@ fn kink_hessian_with<const D: usize>(planes: &[Plane], field: Option<&Vector3<f6
     for (m, &(s, ..)) in kh.moving.iter().enumerate() {
         kappa(ws, s, &sc.shift[s], |a, k| kh.wk[a * nm + m] = k / ch.rows[a].v);
     }
-    // R V^-1 kappa = kappa - H C H^T V^-1 kappa, all kinks at once (rows below the first
-    // kink's next site carry no V^-1 kappa)
-    let first = ch.site_rows[kh.moving[0].0 + 1].0 as usize;
+    // R V^-1 kappa = kappa - H C H^T V^-1 kappa, all kinks at once (the rows before a
+    // kink's next site, from `start`, carry no V^-1 kappa)
+    kh.start.clear();
+    kh.start.extend(kh.moving.iter().map(|&(s, ..)| ch.site_rows[s + 1].0 as usize));
+    let first = kh.start[0];
     kh.rwk.clear();
     kh.rwk.resize(nr * nm, 0.0);
     if straight && !reference_paths() {
@@ -376,8 +384,6 @@ fn rwk_straight<const D: usize>(ws: &Workspace<D>, sc: &mut Scratch<D>, nm: usiz
     let kh = &mut sc.kh;
     kh.c.clear();
     kh.c.extend(ch.rows.iter().map(|r| [-r.h[0] / r.v, -r.h[1] / r.v]));
-    kh.start.clear();
-    kh.start.extend(kh.moving.iter().map(|&(s, ..)| ch.site_rows[s + 1].0 as usize));
     let (c, start) = (&kh.c[..], &kh.start[..]);
     for a in 0..nr {
         let hrow = &ws.hch[a * nr..(a + 1) * nr];
@@ -413,18 +419,25 @@ fn kink_products(site: &[u32], span: &[(u32, u32)], eval: &[f64], n: usize, nr: 
         // E padded to NDOF: fixed-size inner loops
         let mut e = [0.0; NDOF];
         e[..lr].copy_from_slice(&eval[sr..sr + lr]);
-        for (x, &r) in kh.x[s * nm..(s + 1) * nm].iter_mut().zip(&kh.rwk[a * nm..(a + 1) * nm]) {
-            for (xi, &ei) in x.iter_mut().zip(&e) {
-                *xi += ei * r;
+        let (xs, rs) = (&mut kh.x[s * nm..(s + 1) * nm], &kh.rwk[a * nm..(a + 1) * nm]);
+        for m in 0..nm.min(xs.len()).min(rs.len()) {
+            let (x, r) = (&mut xs[m], rs[m]);
+            for i in 0..NDOF {
+                x[i] += e[i] * r;
             }
         }
     }
-    // kappa^T V^-1 R V^-1 kappa
+    // kappa^T V^-1 R V^-1 kappa: V^-1 kappa_m1 is zero above its first row, so row a
+    // takes the kinks that begin at or before it
     kh.g.clear();
     kh.g.resize(nm * nm, 0.0);
+    let mut cnt = 0;
     for a in first..nr {
+        while cnt < nm && kh.start[cnt] <= a {
+            cnt += 1;
+        }
         let (w, r) = (&kh.wk[a * nm..(a + 1) * nm], &kh.rwk[a * nm..(a + 1) * nm]);
-        for (m1, &wm) in w.iter().enumerate() {
+        for (m1, &wm) in w.iter().enumerate().take(cnt) {
             for (gm, &rm) in kh.g[m1 * nm + m1..(m1 + 1) * nm].iter_mut().zip(&r[m1..]) {
                 *gm += wm * rm;
             }
