@@ -12,13 +12,14 @@ from the convergence and the non-linearity that ms_bias.py also sees, and it rea
 
     python benchmarks/gradient_at_truth.py [--detector velo|velo-sensors|velo-left|velo-left-modules|telescope]
         [--chunks 20] [--tracks 40000] [--gradients fixed,profile,marginal] [--sim JSON]
-        [--tracks-from upstream|beam_line] [--per-alignable]
+        [--tracks-from upstream|beam_line] [--per-alignable] [--vertex]
 
 --sim: extra keywords of simulate_tracks, e.g. '{"backward_fraction": 0.0}'.
 --tracks-from: the marginal gradient's reference end (solver.tracks_from); default
 beam_line on the VELOs, upstream on the telescope.
 --per-alignable: b_alpha / sqrt(M_alpha,alpha) of every free Tz (where along z a bias
 sits).
+--vertex: the VELOs' tracks with the primary-vertex constraint (theory section 6).
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ import numpy as np
 
 import ms_bias as MB
 from kfalign import simulate as S
-from kfalign.align import AlignConfig, LocalBackend, setup_run, spec_arrays
+from kfalign.align import AlignConfig, LocalBackend, VertexOptions, setup_run, spec_arrays
 from kfalign.fit import FitOptions
 from kfalign.geometry import DOFS, Geometry
 
@@ -64,6 +65,7 @@ def main():
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--tracks-from", choices=["upstream", "beam_line"], default=None)
     ap.add_argument("--per-alignable", action="store_true")
+    ap.add_argument("--vertex", action="store_true", help="with the primary-vertex constraint (VELOs)")
     a = ap.parse_args()
     grads = a.gradients.split(",")
     tracks_from = a.tracks_from or ("upstream" if a.detector == "telescope" else "beam_line")
@@ -84,7 +86,7 @@ def main():
     for c in range(a.chunks):
         hits, _ = S.simulate_tracks(geo, a.tracks, seed=100 + c, **sim)
         generated += a.tracks
-        backend = LocalBackend(geo, hits, FitOptions(), threads=a.threads)
+        backend = LocalBackend(geo, hits, FitOptions(), threads=a.threads, vertex=VertexOptions() if a.vertex else None)
         for k, g in enumerate(grads):
             # track cut chi2/ndf 10: align's adaptive cut, max(10, 5 x median), at a median near 1
             acc = backend.accumulate(geo_al, spec, n, 10.0, False, gradient=g, tracks_from=tracks_from)
@@ -95,7 +97,7 @@ def main():
     free = [nm for nm in names if nm not in fixed]
     modes = MB.collective_modes(geo_al, free, params)
     print(f"{a.detector}: {generated} tracks generated in {a.chunks} chunks ({time.time() - t0:.0f} s), sim {sim}, "
-          f"tracks_from {tracks_from}")
+          f"tracks_from {tracks_from}{', vertex constraint' if a.vertex else ''}")
     print("pull of the Newton step from the truth along each mode (unit variance when unbiased)")
     print(f"{'gradient':>9s} " + " ".join(f"{mo:>9s}" for mo in modes))
     for g in grads:

@@ -25,6 +25,8 @@ pub use group::{TrackInfo, TrackOutcome, VertexInfo, VertexOutcome};
 pub use many::accumulate_many;
 pub use normal::{Accum, BlockLayout, FastHash, FastHasher, SparseM};
 pub use track::{accumulate_track, accumulate_track_with, RowDerivs};
+#[cfg(test)]
+pub(crate) use vertex::accumulate_vertex;
 
 use nalgebra::{Matrix3, Vector3};
 

@@ -20,7 +20,7 @@ fn vertex_kinks<const D: usize>(det: &crate::geometry::Detector, spec: &AlignSpe
 ///   b += E (p' - p),   M -= E (C' - blockdiag C_in) E^T,   chi2 += chi2_vtx.
 /// C' = J C_theta J^T is never formed: E C' E^T = (E J) C_theta (E J)^T.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn accumulate_vertex<const D: usize>(
+pub(crate) fn accumulate_vertex<const D: usize>(
     det: &crate::geometry::Detector,
     spec: &AlignSpec,
     wss: &mut [Workspace<D>],

@@ -191,6 +191,24 @@ thread_local! {
     pub(crate) static REFERENCE_PATHS: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Tests: which expectations the marginal gradient subtracts (bit 0: (A), 1: (B), 2: (C)),
+    /// to compare each with the bias it removes.
+    pub(crate) static TERMS: std::cell::Cell<u8> = const { std::cell::Cell::new(7) };
+}
+
+#[inline(always)]
+fn term_on(bit: u8) -> bool {
+    #[cfg(test)]
+    return TERMS.with(|c| c.get()) & (1 << bit) != 0;
+    #[cfg(not(test))]
+    {
+        let _ = bit;
+        true
+    }
+}
+
 #[inline(always)]
 pub(crate) fn reference_paths() -> bool {
     #[cfg(test)]
@@ -505,13 +523,12 @@ fn terms<const D: usize>(planes: &[Plane], field: Option<&Vector3<f64>>, spec: &
         return false;
     }
     vertex_columns(ws, pull.as_ref().map(|p| p.0), vertex_w, sc);
-    if !own_derivative_terms(planes, spec, ws, straight, sc, sink) {
+    // (B) also forms T_a for (C); a test that leaves (B) out discards its terms
+    let ok_b = if term_on(1) { own_derivative_terms(planes, spec, ws, straight, sc, sink) } else { own_derivative_terms(planes, spec, ws, straight, sc, &mut |_, _, _| {}) };
+    if !ok_b || (term_on(2) && !curvature_expectation(planes, ws, straight, true, sc)) {
         return false;
     }
-    if !curvature_expectation(planes, ws, straight, true, sc) {
-        return false;
-    }
-    !any || moving_kink_expectation(field, spec, ws, straight, sc, sink)
+    !any || !term_on(0) || moving_kink_expectation(field, spec, ws, straight, sc, sink)
 }
 
 /// (extra, expect) times dz/dalpha into the sink, for the free dofs of site s's alignable.

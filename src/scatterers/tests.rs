@@ -340,13 +340,7 @@ fn marginal_correction_is_the_kink_log_det_derivative() {
 /// gradient, and the number of tracks. For an unbiased gradient each pull is one draw
 /// of unit variance.
 fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: u64, only_r_tz: bool, physical_backward: bool) -> ([[f64; 5]; 3], usize) {
-    let zs: Vec<f64> = (0..16).map(|i| -175.0 + 30.0 * i as f64).chain([435.0, 585.0, 635.0, 685.0, 735.0]).collect();
-    let mut planes = Vec::new();
-    for &z in &zs {
-        planes.push(Plane::new(Vector3::new(0.0, 0.0, z), nalgebra::Matrix3::identity(), Some(MeasKind::Radial), [0.01, 0.01], 0.0032, Bounds::None));
-        planes.push(Plane::new(Vector3::new(0.0, 0.0, z + 2.0), nalgebra::Matrix3::identity(), Some(MeasKind::Azimuthal), [4e-4, 4e-4], 0.0032, Bounds::None));
-    }
-    let det = Detector::new(planes, None);
+    let det = rphi_half(false, false);
     let n = det.planes.len();
     let npar = NDOF * n;
     let cfg = FitConfig::default();
@@ -359,70 +353,10 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
     let mut ws = crate::fit::Workspace::<4>::default();
     let mut tracks = 0;
     for _ in 0..n_generated {
-        let phi = rng.random::<f64>() * std::f64::consts::TAU;
-        let eta = 2.0 + 3.0 * rng.random::<f64>();
-        let t = (2.0 * (-eta).exp().atan()).tan();
         let zv = 50.0 * rng.sample::<f64, _>(StandardNormal);
-        let bwd = rng.random::<f64>() < backward;
-        let mom = p.unwrap_or_else(|| 2.0 * 50f64.powf(rng.random::<f64>()));
         let (xv, yv) = (0.05 * rng.sample::<f64, _>(StandardNormal), 0.05 * rng.sample::<f64, _>(StandardNormal));
-        // the planes ahead of the vertex that the line crosses at r in [8, 42] mm
-        let sel: Vec<usize> = (0..n)
-            .filter(|&k| {
-                let dz = det.planes[k].origin.z - zv;
-                (if bwd { dz < 0.0 } else { dz > 0.0 }) && (8.0..42.0).contains(&(t * dz.abs()))
-            })
-            .collect();
-        if sel.len() < 6 {
-            continue;
-        }
-        let sub: Vec<Plane> = sel.iter().map(|&k| det.planes[k].clone()).collect();
-        // the broken line in z order from z0 below its planes (for a backward track the
-        // same line, flown the other way): x, y, tx, ty at z0, one kink per plane but the last
-        let (tx, ty) = (t * phi.cos(), t * phi.sin());
-        let sgn = if bwd { -1.0 } else { 1.0 };
-        let z0 = sub[0].origin.z - 1.0;
-        let mut par = vec![xv + sgn * tx * (z0 - zv), yv + sgn * ty * (z0 - zv), sgn * tx, sgn * ty];
-        par.extend(std::iter::repeat_n(0.0, 2 * (sub.len() - 1)));
-        let hits_of = |truth: &[f64], rng: &mut rand::rngs::StdRng, noise: f64| -> Vec<Hit> {
-            sel.iter()
-                .zip(truth)
-                .map(|(&k, &m)| Hit { plane: k, m: [m + noise * det.planes[k].sigma[0] * rng.sample::<f64, _>(StandardNormal), 0.0], sigma: det.planes[k].sigma })
-                .collect()
-        };
-        // the fit's own kink covariances, from a fit of the line measured exactly
-        let exact = hits_of(&predict(&sub, z0, &par).unwrap(), &mut rng, 0.0);
-        if fit_track(&det, &exact, mom, 1.0, &cfg, &mut ws).status != Status::Ok {
-            continue;
-        }
-        for k in 0..sub.len() - 1 {
-            let q = ws.chain.qt[k];
-            let a = q[0].sqrt();
-            let (b, c) = (q[1] / a, (q[2] - q[1] * q[1] / q[0]).max(0.0).sqrt());
-            let (g1, g2): (f64, f64) = (rng.sample(StandardNormal), rng.sample(StandardNormal));
-            par[4 + 2 * k] = a * g1;
-            par[5 + 2 * k] = b * g1 + c * g2;
-        }
-        if bwd && physical_backward {
-            // a backward track begins at its top plane: there it is the nominal line,
-            // and the kinks act below (at the planes in flight order)
-            let ztop = sub[sub.len() - 1].origin.z;
-            let (mut dpx, mut dpy, mut dtx, mut dty) = (0.0, 0.0, 0.0, 0.0);
-            for k in 0..sub.len() - 1 {
-                let lever = ztop - sub[k].origin.z;
-                dpx += par[4 + 2 * k] * lever;
-                dpy += par[5 + 2 * k] * lever;
-                dtx += par[4 + 2 * k];
-                dty += par[5 + 2 * k];
-            }
-            par[0] += -dpx + dtx * (ztop - z0);
-            par[1] += -dpy + dty * (ztop - z0);
-            par[2] -= dtx;
-            par[3] -= dty;
-        }
-        let hits = hits_of(&predict(&sub, z0, &par).unwrap(), &mut rng, 1.0);
-        let st = fit_track(&det, &hits, mom, 1.0, &cfg, &mut ws).status;
-        if st != Status::Ok && st != Status::NotConverged {
+        let bwd = rng.random::<f64>() < backward;
+        if !own_model_track(&det, &mut rng, &cfg, [xv, yv, zv], bwd, p, physical_backward, &mut ws) {
             continue;
         }
         for (acc, spec) in accs.iter_mut().zip(&specs) {
@@ -431,22 +365,347 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
         }
         tracks += 1;
     }
-    accs[0].finish();
-    // free: all but the first and the last two stations; an R sensor has no Rz
-    // (only_r_tz: the R sensors' Tz alone)
-    let radial = |i: usize| det.planes[i / NDOF].kind == Some(MeasKind::Radial);
-    let free: Vec<usize> = (0..npar).filter(|&i| (4..n - 4).contains(&(i / NDOF)) && if only_r_tz { radial(i) && i % NDOF == 2 } else { !(radial(i) && i % NDOF == 5) }).collect();
+    let pulls = rphi_pulls(&det, &accs, only_r_tz, false);
+    ([pulls[0], pulls[1], pulls[2]], tracks)
+}
+
+/// A VELO-like half of R and phi sensors (R at z, phi 2 mm behind, at the VELO's 21
+/// station z, each sensor its own alignable); `bounded`: each sensor's material only
+/// at r in [8, 42] mm, where the tracks of `own_model_track` have their hits (a vertex
+/// fit extrapolates through the material it crosses); `strips`: an x strip and a y strip
+/// in place of R and phi (linear measurements: no curvature, (C) = 0).
+fn rphi_half(bounded: bool, strips: bool) -> Detector {
+    let b = if bounded { Bounds::Polar { r: [8.0, 42.0], phi: [-std::f64::consts::PI, std::f64::consts::PI] } } else { Bounds::None };
+    let zs: Vec<f64> = (0..16).map(|i| -175.0 + 30.0 * i as f64).chain([435.0, 585.0, 635.0, 685.0, 735.0]).collect();
+    let mut planes = Vec::new();
+    for &z in &zs {
+        if strips {
+            // the study's linear variant: an x strip and a y strip (no curvature, (C) = 0)
+            planes.push(Plane::new(Vector3::new(0.0, 0.0, z), nalgebra::Matrix3::identity(), Some(MeasKind::Strip), [0.01, 0.01], 0.0032, b));
+            planes.push(Plane::new(Vector3::new(0.0, 0.0, z + 2.0), rot(0.0, 0.0, std::f64::consts::FRAC_PI_2), Some(MeasKind::Strip), [0.01, 0.01], 0.0032, b));
+            continue;
+        }
+        planes.push(Plane::new(Vector3::new(0.0, 0.0, z), nalgebra::Matrix3::identity(), Some(MeasKind::Radial), [0.01, 0.01], 0.0032, b));
+        planes.push(Plane::new(Vector3::new(0.0, 0.0, z + 2.0), nalgebra::Matrix3::identity(), Some(MeasKind::Azimuthal), [4e-4, 4e-4], 0.0032, b));
+    }
+    Detector::new(planes, None)
+}
+
+/// One track of the fit's own model from the vertex v (eta in [2, 5], uniform azimuth,
+/// to -z if `bwd`, momentum `p` or log-uniform in 2-100 GeV): the planes ahead of the
+/// vertex that its line crosses at r in [8, 42] mm (at least 6), true kinks drawn from
+/// the fit's Highland covariances, Gaussian hit noise; fitted into `ws`. False if the
+/// track has too few planes or its fit fails.
+#[allow(clippy::too_many_arguments)]
+fn own_model_track(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig, v: [f64; 3], bwd: bool, p: Option<f64>, physical_backward: bool, ws: &mut crate::fit::Workspace<4>) -> bool {
+    let n = det.planes.len();
+    let [xv, yv, zv] = v;
+    let phi = rng.random::<f64>() * std::f64::consts::TAU;
+    let eta = 2.0 + 3.0 * rng.random::<f64>();
+    let t = (2.0 * (-eta).exp().atan()).tan();
+    let mom = p.unwrap_or_else(|| 2.0 * 50f64.powf(rng.random::<f64>()));
+    let sel: Vec<usize> = (0..n)
+        .filter(|&k| {
+            let dz = det.planes[k].origin.z - zv;
+            (if bwd { dz < 0.0 } else { dz > 0.0 }) && (8.0..42.0).contains(&(t * dz.abs()))
+        })
+        .collect();
+    if sel.len() < 6 {
+        return false;
+    }
+    let sub: Vec<Plane> = sel.iter().map(|&k| det.planes[k].clone()).collect();
+    // the broken line in z order from z0 below its planes (for a backward track the
+    // same line, flown the other way): x, y, tx, ty at z0, one kink per plane but the last
+    let (tx, ty) = (t * phi.cos(), t * phi.sin());
+    let sgn = if bwd { -1.0 } else { 1.0 };
+    let z0 = sub[0].origin.z - 1.0;
+    let mut par = vec![xv + sgn * tx * (z0 - zv), yv + sgn * ty * (z0 - zv), sgn * tx, sgn * ty];
+    par.extend(std::iter::repeat_n(0.0, 2 * (sub.len() - 1)));
+    let hits_of = |truth: &[f64], rng: &mut rand::rngs::StdRng, noise: f64| -> Vec<Hit> {
+        sel.iter()
+            .zip(truth)
+            .map(|(&k, &m)| Hit { plane: k, m: [m + noise * det.planes[k].sigma[0] * rng.sample::<f64, _>(StandardNormal), 0.0], sigma: det.planes[k].sigma })
+            .collect()
+    };
+    // the fit's own kink covariances, from a fit of the line measured exactly
+    let exact = hits_of(&predict(&sub, z0, &par).unwrap(), rng, 0.0);
+    if fit_track(det, &exact, mom, 1.0, cfg, ws).status != Status::Ok {
+        return false;
+    }
+    for k in 0..sub.len() - 1 {
+        let q = ws.chain.qt[k];
+        let a = q[0].sqrt();
+        let (b, c) = (q[1] / a, (q[2] - q[1] * q[1] / q[0]).max(0.0).sqrt());
+        let (g1, g2): (f64, f64) = (rng.sample(StandardNormal), rng.sample(StandardNormal));
+        par[4 + 2 * k] = a * g1;
+        par[5 + 2 * k] = b * g1 + c * g2;
+    }
+    if bwd && physical_backward {
+        // a backward track begins at its top plane: there it is the nominal line,
+        // and the kinks act below (at the planes in flight order)
+        let ztop = sub[sub.len() - 1].origin.z;
+        let (mut dpx, mut dpy, mut dtx, mut dty) = (0.0, 0.0, 0.0, 0.0);
+        for k in 0..sub.len() - 1 {
+            let lever = ztop - sub[k].origin.z;
+            dpx += par[4 + 2 * k] * lever;
+            dpy += par[5 + 2 * k] * lever;
+            dtx += par[4 + 2 * k];
+            dty += par[5 + 2 * k];
+        }
+        par[0] += -dpx + dtx * (ztop - z0);
+        par[1] += -dpy + dty * (ztop - z0);
+        par[2] -= dtx;
+        par[3] -= dty;
+    }
+    let hits = hits_of(&predict(&sub, z0, &par).unwrap(), rng, 1.0);
+    let st = fit_track(det, &hits, mom, 1.0, cfg, ws).status;
+    // the true states at the sites (planes normal to z), and the line of the first without kinks
+    let (mut xt, mut z) = ([par[0], par[1], par[2], par[3]], z0);
+    let mut states = Vec::new();
+    for (k, pl) in sub.iter().enumerate() {
+        let dz = pl.origin.z - z;
+        xt = [xt[0] + xt[2] * dz, xt[1] + xt[3] * dz, xt[2], xt[3]];
+        z = pl.origin.z;
+        states.push(xt);
+        if k + 1 < sub.len() {
+            xt[2] += par[4 + 2 * k];
+            xt[3] += par[5 + 2 * k];
+        }
+    }
+    let s0 = states[0];
+    let nominal: Vec<[f64; 4]> = sub.iter().map(|pl| {
+        let dz = pl.origin.z - sub[0].origin.z;
+        [s0[0] + s0[2] * dz, s0[1] + s0[3] * dz, s0[2], s0[3]]
+    }).collect();
+    let kinks = (0..sub.len() - 1).map(|k| [par[4 + 2 * k], par[5 + 2 * k]]).collect();
+    TRUTH.with(|t| *t.borrow_mut() = (states, nominal, kinks));
+    st == Status::Ok || st == Status::NotConverged
+}
+
+thread_local! {
+    /// the last `own_model_track`'s true states and nominal (kink-free) states per site
+    /// and true kinks (a forward track's, in z order)
+    static TRUTH: std::cell::RefCell<(Vec<[f64; 4]>, Vec<[f64; 4]>, Vec<[f64; 2]>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
+}
+
+/// The pulls of the Newton step from the truth, -M^-1 b (M of the first), along the
+/// modes `RPHI_MODES`, per accumulation: free all but the first and the last two
+/// stations of `rphi_half` and those with fewer than 50 hits; an R sensor has no Rz
+/// (only_r_tz: the R sensors' Tz alone). `modules`: each station's R and phi sensor one
+/// alignable (`module_spec`).
+fn rphi_pulls(det: &Detector, accs: &[Accum], only_r_tz: bool, modules: bool) -> Vec<[f64; 5]> {
+    let n = det.planes.len();
+    let nal = if modules { n / 2 } else { n };
+    let npar = NDOF * nal;
+    let mut m0 = accs[0].clone();
+    m0.finish();
+    // per alignable: its z (a module's: the mean of its sensors') and whether it is an R sensor alone
+    let al_z = |a: usize| if modules { 0.5 * (det.planes[2 * a].origin.z + det.planes[2 * a + 1].origin.z) } else { det.planes[a].origin.z };
+    let radial = |i: usize| !modules && det.planes[i / NDOF].kind == Some(MeasKind::Radial);
+    let ends = if modules { 2 } else { 4 };
+    // (and alignables with 50 hits at least, as kfalign's min_hits)
+    let free: Vec<usize> = (0..npar).filter(|&i| (ends..nal - ends).contains(&(i / NDOF)) && m0.hits[i / NDOF] >= 50 && if only_r_tz { radial(i) && i % NDOF == 2 } else { !(radial(i) && i % NDOF == 5) }).collect();
     let nf = free.len();
-    let cov = DMatrix::from_fn(nf, nf, |i, j| accs[0].m[free[i] * npar + free[j]]).try_inverse().unwrap();
-    let z: Vec<f64> = free.iter().map(|&i| det.planes[i / NDOF].origin.z).collect();
+    let cov = DMatrix::from_fn(nf, nf, |i, j| m0.m[free[i] * npar + free[j]]).try_inverse().unwrap();
+    let z: Vec<f64> = free.iter().map(|&i| al_z(i / NDOF)).collect();
     let zm = z.iter().sum::<f64>() / nf as f64;
     let mode = |dof: usize, scale: bool| DVector::from_fn(nf, |i, _| if free[i] % NDOF == dof { if scale { z[i] - zm } else { 1.0 } } else { 0.0 });
     let modes = [mode(2, false), mode(2, true), mode(0, false), mode(0, true), mode(3, false)];
-    let pulls = |acc: &Accum| -> [f64; 5] {
-        let step = -(&cov * DVector::from_fn(nf, |i, _| acc.b[free[i]]));
-        std::array::from_fn(|k| if modes[k].norm() == 0.0 { 0.0 } else { modes[k].dot(&step) / modes[k].dot(&(&cov * &modes[k])).sqrt() })
+    accs.iter()
+        .map(|acc| {
+            let step = -(&cov * DVector::from_fn(nf, |i, _| acc.b[free[i]]));
+            std::array::from_fn(|k| if modes[k].norm() == 0.0 { 0.0 } else { modes[k].dot(&step) / modes[k].dot(&(&cov * &modes[k])).sqrt() })
+        })
+        .collect()
+}
+
+/// `spec_for` with each pair of planes (2k, 2k + 1) one alignable, its frame at their
+/// mid-point (a VELO module of an R and a phi sensor).
+fn module_spec(det: &Detector, gradient: Gradient) -> AlignSpec {
+    let n = det.planes.len() / 2;
+    AlignSpec {
+        plane_alignable: (0..2 * n as i32).map(|k| k / 2).collect(),
+        frame_origin: (0..n).map(|a| 0.5 * (det.planes[2 * a].origin + det.planes[2 * a + 1].origin)).collect(),
+        frame_axes: (0..n).map(|a| det.planes[2 * a].rot).collect(),
+        par_index: (0..n).map(|a| std::array::from_fn(|k| (NDOF * a + k) as i32)).collect(),
+        n_par: NDOF * n,
+        gradient,
+        tracks_from: Default::default(),
+    }
+}
+
+/// What `vertex_pulls_at_truth` measures: per mode of `RPHI_MODES`, the pulls of the
+/// Newton step from the truth (-M^-1 b, M of the fixed gradient) of each b.
+struct VertexPulls {
+    tracks: usize,
+    fixed: [f64; 5],
+    profile: [f64; 5],
+    marginal: [f64; 5],
+    /// each expectation of the marginal gradient (profile minus the marginal with it
+    /// alone subtracted, `TERMS`)
+    e_a: [f64; 5],
+    e_b: [f64; 5],
+    e_c: [f64; 5],
+    /// the biases they remove, from the true states: the moving kinks' term at the true
+    /// kinks; the measurement term r' D split at the true and the nominal (kink-free)
+    /// states into r' (D(x) - D(x_nominal)) (what (B) predicts), r' D(x_nominal) ((C)) and
+    /// r' (D(x^') - D(x)) (zero mean); and of r' D(x_nominal) the track's own r D(x_nominal)
+    k_true: [f64; 5],
+    d_b: [f64; 5],
+    d_c: [f64; 5],
+    d_rest: [f64; 5],
+    d_c_own: [f64; 5],
+}
+
+/// `rphi_pulls_at_truth` with primary vertices: events of `per_vertex` forward tracks
+/// from one vertex, accumulated with the vertex constraint as kfalign accumulates an
+/// accepted vertex (`vertex`: false, the same tracks alone), the sensors bounded to the
+/// r range of the hits (the vertex fit extrapolates through what it crosses). `modules`:
+/// each station's two sensors one alignable (`module_spec`); `strips`: an x and a y strip
+/// instead of R and phi (no curvature).
+fn vertex_pulls_at_truth(n_events: usize, per_vertex: usize, seed: u64, modules: bool, strips: bool, vertex: bool) -> VertexPulls {
+    use crate::alignment::group::{choose_vertex, VertexChoice};
+    let det = rphi_half(true, strips);
+    let n = det.planes.len();
+    let nal = if modules { n / 2 } else { n };
+    let npar = NDOF * nal;
+    let cfg = FitConfig::default();
+    let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    // fixed, profile, marginal, and the marginal with only (A), (B) or (C) subtracted
+    let masks = [7u8, 7, 7, 1, 2, 4];
+    let specs = [Gradient::Fixed, Gradient::Profile, Gradient::Marginal, Gradient::Marginal, Gradient::Marginal, Gradient::Marginal].map(|g| {
+        let mut s = if modules { module_spec(&det, g) } else { spec_for(&det, g) };
+        s.tracks_from = TracksFrom::BeamLine;
+        s
+    });
+    let mut accs: Vec<Accum> = (0..masks.len()).map(|_| Accum::new(npar, nal)).collect();
+    // b of the moving kinks' term at the true kinks, and of the split measurement term
+    let mut split = vec![vec![0.0; npar]; 5];
+    let mut scratch = RowDerivs::default();
+    let mut slot = vec![-1i32; npar];
+    let mut tracks = 0;
+    let mut add = |accs: &mut [Accum], wss: &mut [crate::fit::Workspace<4>], choice: Option<(&crate::vertex::VertexFit<4>, &[crate::vertex::TrackRef<4>])>| {
+        for ((acc, spec), &mask) in accs.iter_mut().zip(&specs).zip(&masks) {
+            TERMS.with(|c| c.set(mask));
+            let mut w = wss.to_vec();
+            match choice {
+                Some((vf, refs)) => assert!(crate::alignment::accumulate_vertex(&det, spec, &mut w, refs, vf, false, &mut scratch, &mut slot, acc)),
+                None => w.iter_mut().for_each(|w| assert!(accumulate_track(&det, spec, w, false, &mut scratch, acc))),
+            }
+        }
+        TERMS.with(|c| c.set(7));
     };
-    ([pulls(&accs[0]), pulls(&accs[1]), pulls(&accs[2])], tracks)
+    for _ in 0..n_events {
+        let v = [0.05 * rng.sample::<f64, _>(StandardNormal), 0.05 * rng.sample::<f64, _>(StandardNormal), 50.0 * rng.sample::<f64, _>(StandardNormal)];
+        let mut wss = Vec::new();
+        let mut truth = Vec::new();
+        for _ in 0..per_vertex {
+            let mut ws = crate::fit::Workspace::<4>::default();
+            if own_model_track(&det, &mut rng, &cfg, v, false, None, true, &mut ws) {
+                wss.push(ws);
+                truth.push(TRUTH.with(|t| t.borrow().clone()));
+            }
+        }
+        let good: Vec<usize> = (0..wss.len()).collect();
+        // (the momenta only seed the vertex fit's z; each track's own is in its fit)
+        let pg = vec![10.0; wss.len()];
+        let (vf, refs) = if vertex {
+            match choose_vertex(&det, &mut wss, &good, &pg, &cfg, &vo) {
+                VertexChoice::Accepted(vf, refs) => (Some(vf), refs),
+                VertexChoice::Rejected(_) => continue,
+            }
+        } else {
+            (None, Vec::new())
+        };
+        add(&mut accs, &mut wss, vf.as_ref().map(|vf| (vf, &refs[..])));
+        tracks += wss.len();
+        for (i, ws) in wss.iter().enumerate() {
+            // the states and residuals b takes: after the vertex update, r' = r - h (x' - x)
+            let xs = match &vf {
+                Some(vf) => crate::vertex::updated_states(ws, &refs[i], &(vf.p_new[i] - refs[i].p)).unwrap().0,
+                None => ws.sm.x.clone(),
+            };
+            let sites = ws.row_sites();
+            let own: Vec<f64> = (0..ws.chain.rows.len()).map(|a| ws.residual(a, sites[a]).0).collect();
+            let res: Vec<f64> = own.iter().enumerate().map(|(a, r)| r - ws.chain.rows[a].dot(&(xs[sites[a]] - ws.sm.x[sites[a]]))).collect();
+            let (states, nominal, kinks) = &truth[i];
+            let mut sc = Scratch::<4>::default();
+            assert!(moving_kinks(&det.planes, None, &specs[1], ws, &xs, true, &mut sc).is_some());
+            for (sh, k) in sc.shift.iter_mut().zip(kinks) {
+                *sh = Vecd::<4>::new(-k[0], -k[1], 0.0, 0.0);
+            }
+            profile_term(&specs[1], ws, &res, None, &sc, &mut |q, e, _| split[0][q] += e);
+            let dd = |s: usize, x: &[f64; 4]| specs[0].site_derivative(&det, ws.sites[s].plane, ws.sites[s].z, &Vecd::<4>::new(x[0], x[1], x[2], x[3])).unwrap().map(|d| d.1);
+            for (s, site) in ws.sites.iter().enumerate() {
+                let (ra, rb) = ws.chain.site_rows[s];
+                let xh = [xs[s][0], xs[s][1], xs[s][2], xs[s][3]];
+                let (Some(dh), Some(dt), Some(dn)) = (dd(s, &xh), dd(s, &states[s]), dd(s, &nominal[s])) else { continue };
+                let al = specs[0].plane_alignable[site.plane] as usize;
+                for (c, a) in (ra as usize..rb as usize).enumerate() {
+                    let (w, wo) = (res[a] / ws.chain.rows[a].v, own[a] / ws.chain.rows[a].v);
+                    for k in (0..NDOF).filter(|&k| specs[0].par_index[al][k] >= 0) {
+                        let q = specs[0].par_index[al][k] as usize;
+                        split[1][q] += (dt[c][k] - dn[c][k]) * w;
+                        split[2][q] += dn[c][k] * w;
+                        split[3][q] += (dh[c][k] - dt[c][k]) * w;
+                        split[4][q] += dn[c][k] * wo;
+                    }
+                }
+            }
+        }
+    }
+    for b in split {
+        let mut e = Accum::new(npar, nal);
+        e.b = b;
+        accs.push(e);
+    }
+    let p = rphi_pulls(&det, &accs, false, modules);
+    let diff = |j: usize| std::array::from_fn(|k| p[1][k] - p[j][k]);
+    VertexPulls { tracks, fixed: p[0], profile: p[1], marginal: p[2], e_a: diff(3), e_b: diff(4), e_c: diff(5), k_true: p[6], d_b: p[7], d_c: p[8], d_rest: p[9], d_c_own: p[10] }
+}
+
+fn print_vertex_pulls(what: &str, r: &VertexPulls) {
+    eprintln!("{what}, {} tracks:", r.tracks);
+    for (k, name) in RPHI_MODES.iter().enumerate() {
+        eprintln!("  {name:8}: fixed {:+7.2} profile {:+7.2} marginal {:+7.2} | (A) {:+7.2} vs {:+7.2} at the true kinks | (B) {:+7.2} vs {:+7.2} | (C) {:+7.2} vs {:+7.2} (own r: {:+7.2}) | rest {:+6.2}",
+            r.fixed[k], r.profile[k], r.marginal[k], r.e_a[k], r.k_true[k], r.e_b[k], r.d_b[k], r.e_c[k], r.d_c[k], r.d_c_own[k], r.d_rest[k]);
+    }
+}
+
+/// In vertices of 20 tracks of the fit's own model, each expectation of the marginal
+/// gradient against the bias it removes: (A) and (B) equal theirs with the vertex
+/// constraint, module alignables included, and on linear strips (where (C) vanishes)
+/// the marginal gradient is unbiased at the truth.
+#[test]
+fn vertex_marginal_terms_remove_their_biases_in_the_fit_model() {
+    for strips in [true, false] {
+        let r = vertex_pulls_at_truth(3500, 20, 3, true, strips, true);
+        print_vertex_pulls(if strips { "strips" } else { "R and phi" }, &r);
+        assert!(r.tracks > 20_000, "{} tracks", r.tracks);
+        for k in 0..2 {
+            let name = RPHI_MODES[k];
+            assert!((r.e_a[k] - r.k_true[k]).abs() < 0.05 * r.k_true[k].abs() + 0.3, "{name}: (A) {} against {}", r.e_a[k], r.k_true[k]);
+            assert!((r.e_b[k] - r.d_b[k]).abs() < 0.1 * r.d_b[k].abs() + 0.5, "{name}: (B) {} against {}", r.e_b[k], r.d_b[k]);
+            assert!(r.d_rest[k].abs() < 0.5, "{name}: r' (D(x^') - D(x)) {}", r.d_rest[k]);
+            assert!(r.k_true[k].abs() > 3.0, "{name}: the moving kinks' term is unbiased: {}", r.k_true[k]);
+        }
+        if strips {
+            assert!(r.marginal.iter().all(|m| m.abs() < 4.0), "strips: the marginal gradient is biased at the truth: {:?}", r.marginal);
+        }
+    }
+}
+
+/// The study (cargo test --profile rtest vertex_pulls_study -- --ignored --nocapture):
+/// R and phi sensors in modules, vertices of 20 tracks, 320k tracks, with and without
+/// the vertex; see theory 8.2 on the vertex's (C).
+#[test]
+#[ignore]
+fn vertex_pulls_study() {
+    for vertex in [true, false] {
+        let r = vertex_pulls_at_truth(16_000, 20, 3, true, false, vertex);
+        print_vertex_pulls(if vertex { "R and phi modules, vertices of 20" } else { "the same tracks alone" }, &r);
+    }
 }
 
 const RPHI_MODES: [&str; 5] = ["Tz", "z-scale", "Tx", "Szx", "Rx"];
