@@ -186,15 +186,16 @@ pub fn track_model<const D: usize>(det: &Detector, tr: &Tracks, t: usize, cfg: &
     let mut ws = Workspace::<D>::default();
     let r = fit_track::<D>(det, tr.hits_of(t), tr.p[t], tr.q[t], cfg, &mut ws);
     let mut m = TrackModel { d: D, status: r.status as i32, chi2: r.chi2, ndf: r.ndf, ..Default::default() };
-    if r.status == Status::Ok && !export_fitted(det, &ws, spec, &mut m) {
+    if r.status == Status::Ok && !export_fitted(det, &ws, spec, true, &mut m) {
         return Err("track parallel to a plane".into());
     }
     Ok(m)
 }
 
 /// The model of the fitted track in `ws` into `m`; false (m partly filled) when an
-/// alignment derivative cannot be formed.
-fn export_fitted<const D: usize>(det: &Detector, ws: &Workspace<D>, spec: &AlignSpec, m: &mut TrackModel) -> bool {
+/// alignment derivative cannot be formed. `kinks`: with the moving kinks' rows (a track
+/// record's; a vertex record carries the measurement derivatives only).
+fn export_fitted<const D: usize>(det: &Detector, ws: &Workspace<D>, spec: &AlignSpec, kinks: bool, m: &mut TrackModel) -> bool {
     let n = ws.sites.len();
     m.site_z = ws.sites.iter().map(|s| s.z).collect();
     m.site_plane = ws.sites.iter().map(|s| s.plane as i64).collect();
@@ -231,7 +232,7 @@ fn export_fitted<const D: usize>(det: &Detector, ws: &Workspace<D>, spec: &Align
             }
         }
     }
-    if spec.gradient != crate::scatterers::Gradient::Fixed {
+    if kinks && spec.gradient != crate::scatterers::Gradient::Fixed {
         let Some(kinks) = crate::scatterers::moving_kink_rows(&det.planes, det.field.as_ref(), spec, ws) else {
             return false;
         };
@@ -314,7 +315,7 @@ pub fn vertex_model<const D: usize>(det: &Detector, tr: &Tracks, t0: usize, t1: 
         let mut inf = inf;
         if good.contains(&j) {
             let mut m = TrackModel { d: D, status: 0, chi2: inf.1, ndf: inf.2, ..Default::default() };
-            if !export_fitted(det, &wss[j], spec, &mut m) {
+            if !export_fitted(det, &wss[j], spec, false, &mut m) {
                 inf.0 = TrackOutcome::NoDerivative; // still in the vertex fit, as in the accumulation
             }
             tm = Some(m);

@@ -43,13 +43,6 @@ multiple scattering), z_s ~ N(0, 1). So x_k = Phi_k x_0 + sum_{s<k} Phi_{k,s+1} 
     sigma  = sqrt(V_a)
     df/dp  = -dr_a/dalpha                  (labels: the alignment parameters)
 
-With the kinks that move with their sensors (solver.gradient profile or marginal,
-docs/theory.md 8.1), a hit row after a site s whose sensor a free parameter moves
-along the track also has df/dp += -kappa_a dz_s/dalpha on those parameters:
-kappa_a = -h_a . F_{k<-s+1} shift_s, the refitted residual's response to the kink
-of s moved by dz (straight: shift_s = -theta_s, the fitted kink). pede then solves
-profile: C_gg - C_gl C_ll^-1 C_lg = (D + K)^T V^-1 R V^-1 (D + K), kfalign's M.
-The marginal correction (8.2) has no place in a record; vertex records carry D.
 and every kink component is a pseudo-measurement y = 0 of its own local
 parameter: rMeas = -z_s,i (z_s = L_s^+ (x_{s+1} - F_s x_s - b_s) at the fitted
 states), df/dz_s,i = 1, sigma = 1, no globals. The records are written at the
@@ -58,6 +51,14 @@ chi2 is the track's chi2 (hits and kinks); then pede's reduced matrix
 C_gg - C_gl C_ll^-1 C_lg is M = sum D^T V^-1 (V - H C H^T) V^-1 D and its
 vector -b (the sign of pede's equations C p = g). Measurements come in the
 order of the track's sites: the site's hit rows, then the kink after it.
+
+With the kinks that move with their sensors (solver.gradient profile or marginal,
+docs/theory.md 8.1), a hit row after a site s whose sensor a free parameter moves
+along the track also has df/dp += -kappa_a dz_s/dalpha on those parameters:
+kappa_a = -h_a . F_{k<-s+1} shift_s, the refitted residual's response to the kink
+of s moved by dz (straight: shift_s = -theta_s, the fitted kink). pede then solves
+profile: C_gg - C_gl C_ll^-1 C_lg = (D + K)^T V^-1 R V^-1 (D + K), kfalign's M.
+The marginal correction (8.2) has no place in a record; vertex records carry D.
 
 Global labels: the 1-based index of the free parameter in the order
 kfalign.align uses (for each alignable not fixed, for each of its dofs; the
@@ -601,10 +602,11 @@ def _global_columns(model: dict, nr: int, m: int, dix: np.ndarray, dal: np.ndarr
     rows = np.concatenate([np.nonzero(own)[0], ka])
     labs = np.concatenate([dix[own], kix[kr, ki]]) + 1
     vals = np.concatenate([-dal[own], -kk[kr, ka] * kdz[kr, ki]])
-    key, inv = np.unique(rows * (int(labs.max(initial=0)) + 1) + labs, return_inverse=True)
+    base = int(labs.max(initial=0)) + 1
+    key, inv = np.unique(rows * base + labs, return_inverse=True)
     summed = np.zeros(len(key))
     np.add.at(summed, inv, vals)
-    urow, ulab = np.divmod(key, int(labs.max(initial=0)) + 1)
+    urow, ulab = np.divmod(key, base)
     # per row, its entries side by side (np.unique sorts by row, then label)
     pos = np.arange(len(key)) - np.searchsorted(urow, urow)
     width = max(int(pos.max(initial=-1)) + 1, NDOF)

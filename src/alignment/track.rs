@@ -229,7 +229,7 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
     // group of its own site, its parameters at their places in that group's list
     let kh = &ws.ms.kh;
     let nm = kh.moving.len();
-    let mut at: Vec<Option<(usize, [usize; NDOF])>> = vec![None; nm];
+    let mut placed = vec![false; nm];
     let mut kink_of = if nm > 0 { vec![usize::MAX; groups.len()] } else { Vec::new() };
     // per placed kink, its dz/dalpha at its places in its group's list (zero elsewhere)
     let mut dvp = vec![[0.0f64; NDOF]; nm];
@@ -239,7 +239,7 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
         let list = &scratch.idx[st as usize..(st + lg) as usize];
         let mut pos = [0usize; NDOF];
         if !separate_kinks() && pi[..l].iter().zip(pos.iter_mut()).all(|(p, o)| list.iter().position(|q| q == p).map(|k| *o = k).is_some()) {
-            at[m] = Some((g, pos));
+            placed[m] = true;
             kink_of[g] = m;
             for j in 0..l {
                 dvp[m][pos[j]] = dv[j];
@@ -301,7 +301,7 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
     }
     // a moving kink whose site has no parameter list, or not all of its parameters in
     // it: its blocks on their own
-    for m in (0..nm).filter(|&m| at[m].is_none()) {
+    for m in (0..nm).filter(|&m| !placed[m]) {
         let (_, pi, dv, l) = kh.moving[m];
         for &(a0, _) in &groups {
             let (st, lg) = (scratch.span[a0].0 as usize, scratch.span[a0].1 as usize);
@@ -315,9 +315,9 @@ fn add_blocks<const D: usize>(ws: &Workspace<D>, scratch: &RowDerivs, local: boo
             }
             acc.add_block(&scratch.idx[st..st + lg], &pi[..l], &blk, false);
         }
-        for (m2, (&(_, p2, d2, l2), placed)) in kh.moving.iter().zip(&at).enumerate() {
+        for (m2, (&(_, p2, d2, l2), &placed2)) in kh.moving.iter().zip(&placed).enumerate() {
             // each pair once: with a kink at its place only from here, two apart from the lower
-            if placed.is_none() && m2 < m {
+            if !placed2 && m2 < m {
                 continue;
             }
             let gk = kh.g[m.min(m2) * nm + m.max(m2)];

@@ -231,8 +231,9 @@ pub struct KinkHessian {
     /// per row a and moving kink m, at a * nm + m: V^-1 kappa_m and R V^-1 kappa_m
     wk: Vec<f64>,
     rwk: Vec<f64>,
-    /// per moving kink the first row after its site; straight tracks: per row -h_pos / v
+    /// straight tracks: per row -h_pos / v
     c: Vec<[f64; 2]>,
+    /// per moving kink the first row after its site
     start: Vec<usize>,
 }
 

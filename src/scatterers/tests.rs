@@ -356,7 +356,7 @@ fn rphi_pulls_at_truth(n_generated: usize, backward: f64, p: Option<f64>, seed: 
         let zv = 50.0 * rng.sample::<f64, _>(StandardNormal);
         let (xv, yv) = (0.05 * rng.sample::<f64, _>(StandardNormal), 0.05 * rng.sample::<f64, _>(StandardNormal));
         let bwd = rng.random::<f64>() < backward;
-        if !own_model_track(&det, &mut rng, &cfg, [xv, yv, zv], bwd, p, physical_backward, &mut ws) {
+        if own_model_track(&det, &mut rng, &cfg, [xv, yv, zv], bwd, p, physical_backward, &mut ws).is_none() {
             continue;
         }
         for (acc, spec) in accs.iter_mut().zip(&specs) {
@@ -394,10 +394,11 @@ fn rphi_half(bounded: bool, strips: bool) -> Detector {
 /// One track of the fit's own model from the vertex v (eta in [2, 5], uniform azimuth,
 /// to -z if `bwd`, momentum `p` or log-uniform in 2-100 GeV): the planes ahead of the
 /// vertex that its line crosses at r in [8, 42] mm (at least 6), true kinks drawn from
-/// the fit's Highland covariances, Gaussian hit noise; fitted into `ws`. False if the
-/// track has too few planes or its fit fails.
+/// the fit's Highland covariances, Gaussian hit noise; fitted into `ws`. Returns its
+/// truth (a forward track's: per site in z order the true and the nominal, kink-free,
+/// states and the true kinks), None if the track has too few planes or its fit fails.
 #[allow(clippy::too_many_arguments)]
-fn own_model_track(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig, v: [f64; 3], bwd: bool, p: Option<f64>, physical_backward: bool, ws: &mut crate::fit::Workspace<4>) -> bool {
+fn own_model_track(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig, v: [f64; 3], bwd: bool, p: Option<f64>, physical_backward: bool, ws: &mut crate::fit::Workspace<4>) -> Option<TrackTruth> {
     let n = det.planes.len();
     let [xv, yv, zv] = v;
     let phi = rng.random::<f64>() * std::f64::consts::TAU;
@@ -411,7 +412,7 @@ fn own_model_track(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig
         })
         .collect();
     if sel.len() < 6 {
-        return false;
+        return None;
     }
     let sub: Vec<Plane> = sel.iter().map(|&k| det.planes[k].clone()).collect();
     // the broken line in z order from z0 below its planes (for a backward track the
@@ -430,7 +431,7 @@ fn own_model_track(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig
     // the fit's own kink covariances, from a fit of the line measured exactly
     let exact = hits_of(&predict(&sub, z0, &par).unwrap(), rng, 0.0);
     if fit_track(det, &exact, mom, 1.0, cfg, ws).status != Status::Ok {
-        return false;
+        return None;
     }
     for k in 0..sub.len() - 1 {
         let q = ws.chain.qt[k];
@@ -478,15 +479,11 @@ fn own_model_track(det: &Detector, rng: &mut rand::rngs::StdRng, cfg: &FitConfig
         [s0[0] + s0[2] * dz, s0[1] + s0[3] * dz, s0[2], s0[3]]
     }).collect();
     let kinks = (0..sub.len() - 1).map(|k| [par[4 + 2 * k], par[5 + 2 * k]]).collect();
-    TRUTH.with(|t| *t.borrow_mut() = (states, nominal, kinks));
-    st == Status::Ok || st == Status::NotConverged
+    (st == Status::Ok || st == Status::NotConverged).then_some((states, nominal, kinks))
 }
 
-thread_local! {
-    /// the last `own_model_track`'s true states and nominal (kink-free) states per site
-    /// and true kinks (a forward track's, in z order)
-    static TRUTH: std::cell::RefCell<(Vec<[f64; 4]>, Vec<[f64; 4]>, Vec<[f64; 2]>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new(), Vec::new())) };
-}
+/// `own_model_track`'s truth: per site the true and the nominal states, the true kinks.
+type TrackTruth = (Vec<[f64; 4]>, Vec<[f64; 4]>, Vec<[f64; 2]>);
 
 /// The pulls of the Newton step from the truth, -M^-1 b (M of the first), along the
 /// modes `RPHI_MODES`, per accumulation: free all but the first and the last two
@@ -602,9 +599,9 @@ fn vertex_pulls_at_truth(n_events: usize, per_vertex: usize, seed: u64, modules:
         let mut truth = Vec::new();
         for _ in 0..per_vertex {
             let mut ws = crate::fit::Workspace::<4>::default();
-            if own_model_track(&det, &mut rng, &cfg, v, false, None, true, &mut ws) {
+            if let Some(t) = own_model_track(&det, &mut rng, &cfg, v, false, None, true, &mut ws) {
                 wss.push(ws);
-                truth.push(TRUTH.with(|t| t.borrow().clone()));
+                truth.push(t);
             }
         }
         let good: Vec<usize> = (0..wss.len()).collect();
