@@ -140,12 +140,55 @@ def test_block_sparse_m_equals_dense(name, numbering, local):
     np.testing.assert_allclose(s["b"], d["b"], rtol=0, atol=1e-13 * np.abs(d["b"]).max())
     assert s["chi2"] == pytest.approx(d["chi2"], rel=1e-13) and s["ndf"] == d["ndf"] and s["tracks"] == d["tracks"]
     np.testing.assert_array_equal(s["hits"], d["hits"])
-    # what the dense M couples is stored; the off-diagonal blocks are exact transposes
+    # what the dense M couples is stored, but for rounding noise (NOISE sqrt(M_ii M_jj)); the
+    # off-diagonal blocks are exact transposes
     stored = M.toarray() != 0
-    assert not np.any((d["M"] != 0) & ~sps_pattern(M))
+    _assert_only_noise_dropped(d["M"], M)
     assert np.array_equal(stored, stored.T)
     upper = sps_offdiag_blocks(M, params)
     assert np.array_equal(upper, upper.T)
+
+
+def _assert_only_noise_dropped(dense, M):
+    dg = np.sqrt(np.abs(np.diag(dense)))
+    missing = (dense != 0) & ~sps_pattern(M)
+    assert np.all(np.abs(dense[missing]) <= 1e-14 * np.outer(dg, dg)[missing])
+
+
+def test_sparse_m_leaves_out_what_rounding_alone_couples():
+    """Pixel planes normal to z without material: x and y decouple, and the Tx-Ty entries
+    of M are rounding noise (the split fit works in axes along and across each track's slope);
+    the sparse M leaves them out, so its solves see two systems, and keeps every real
+    coupling: the same step and errors as the dense solve."""
+    from kfalign import moves
+    from kfalign.align import LocalBackend, spec_arrays, sparse_normal_matrix
+    from kfalign.fit import FitOptions
+    nl, nx, ny, tile, dz = 5, 3, 3, (10.0, 10.0), 40.0
+    geo = S.tiled_tracker(nl, nx, ny, tile, dz)
+    fixed = [m.name for m in geo.modules if m.position[2] in (0.0, (nl - 1) * dz)]
+    rng = np.random.default_rng(5)
+    truth = {m.name: np.r_[rng.normal(0, 0.02, 2), np.zeros(4)] for m in geo.modules if m.name not in fixed}
+    hits, _ = S.simulate_tiled(geo, nl, nx, ny, tile, dz, 5000, seed=3, divergence=0.05, deltas=truth)
+    frames = {a.name: moves.alignable_frame(geo, a) for a in geo.alignables}
+    params = [(a.name, d) for a in geo.alignables if a.name not in fixed for d in ("Tx", "Ty")]
+    be = LocalBackend(geo, hits, FitOptions())
+    spec = spec_arrays(geo, geo.alignables, frames, params)
+    d = be.accumulate(geo, spec, len(params), np.inf, False)["M"]
+    M = sparse_normal_matrix(be.accumulate(geo, spec, len(params), np.inf, False, sparse=True), len(params))
+    tx = np.array([dof == "Tx" for _, dof in params])
+    cross = tx[:, None] != tx[None, :]
+    dg = np.sqrt(np.diag(d))
+    assert np.abs(d[cross]).max() > 0 and np.all(np.abs(d[cross]) < 1e-16 * np.outer(dg, dg)[cross])
+    assert not np.any(M.toarray()[cross])
+    _assert_only_noise_dropped(d, M)
+    np.testing.assert_allclose(M.toarray(), d, rtol=0, atol=1e-13 * np.abs(d).max())
+    geo.constraints = {"fix": fixed}
+    dense = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=False), iterations=1)
+    sparse = align(geo, hits, dofs=["Tx", "Ty"], config=AlignConfig(sparse=True, errors="all"), iterations=1)
+    e_d = np.array([dense.deltas[n][DOFS.index(x)] for n, x in dense.parameters])
+    e_s = np.array([sparse.deltas[n][DOFS.index(x)] for n, x in sparse.parameters])
+    np.testing.assert_allclose(e_s, e_d, rtol=0, atol=1e-10 * np.abs(e_d).max())
+    np.testing.assert_allclose(sparse.errors, dense.errors, rtol=1e-9)
 
 
 def sps_pattern(M):

@@ -233,3 +233,53 @@ def test_a_given_ordering_gives_the_same_step_and_errors():
     assert amd < rnd and 0 < amd_flops < rnd_flops
     with pytest.raises(InputError, match="perm must be a permutation"):
         solve_sparse(sp.csr_matrix(M), b, params, perm=np.zeros(n, int))
+
+
+def _decoupled(nm=30, tracks=400):
+    """M of two dofs per module whose x and y chains nothing couples (Tx against Ty is zero,
+    as on pixel planes without material): two independent 1-dof chains interleaved."""
+    Mx, bx, _ = _chain(nm=nm, ndof=1, tracks=tracks, seed=1)
+    My, by, _ = _chain(nm=nm, ndof=1, tracks=tracks, seed=2)
+    n = 2 * nm
+    M = np.zeros((n, n))
+    M[0::2, 0::2], M[1::2, 1::2] = Mx + 0.01 * np.eye(nm), My + 0.01 * np.eye(nm)
+    b = np.zeros(n)
+    b[0::2], b[1::2] = bx, by
+    return M, b, [(f"m{i:02d}", d) for i in range(nm) for d in ("Tx", "Ty")]
+
+
+@pytest.mark.parametrize("method", ["ldlt", "minres"])
+@pytest.mark.parametrize("joined", [False, True])
+def test_errors_of_parts_that_nothing_couples(method, joined):
+    """Tx and Ty of one alignable in parts of the system that M does not couple: their
+    covariance is zero, the factorisations stay apart (no explicit zero joins them), and the
+    errors equal the dense inverse; a constraint over both parts joins them (and then the
+    Tx-Ty entries come from the factor)."""
+    M, b, params = _decoupled()
+    n = len(params)
+    cons = []
+    if joined:
+        row = np.zeros(n)
+        row[0::2], row[1::2] = 1.0, np.linspace(-1, 1, n // 2)
+        cons = [Constraint(name="an x-y combination", row=row, value=0.0)]
+    sol = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, method=method, errors="all")
+    Z = _dense_cov(M, cons)
+    np.testing.assert_allclose(sol.errors, np.sqrt(np.diag(Z)), rtol=1e-10)
+    _check_blocks(sol, Z, params, 1e-10)
+    off = np.array([blk[0, 1] for _, blk in sol.error_blocks.values()])
+    if joined:
+        assert np.abs(off).max() > 1e-6 * np.abs(Z).max()
+    else:
+        assert np.all(off == 0.0)
+    if method == "ldlt" and not joined:
+        # two chains of 30 apart: the factor of one tridiagonal-band chain each, not of the
+        # interleaved 60 (which the per-alignable zeros would make)
+        Mc = sp.csc_matrix(M)
+        apart, _ = _core_values(Mc)
+        assert f"{apart} factor values" in sol.notes[0]
+
+
+def _core_values(Mc):
+    from kfalign import _core
+
+    return _core.sparse_ldlt_factor_values(Mc.shape[0], Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64))

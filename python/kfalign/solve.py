@@ -991,6 +991,12 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                 "naming them")
     groups = _error_groups(params, sel)
     er, ec = _block_pairs(groups)
+    coupled = np.ones(len(er), bool)
+    if len(er):
+        from scipy.sparse.csgraph import connected_components
+
+        _, part = connected_components(Ks, directed=False)
+        coupled = part[er] == part[ec]
     ent = None  # the covariance entries (er, ec)
 
     def factorise(delta=1e-8, quiet=False):
@@ -1007,8 +1013,10 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         Kc = Ks
         if len(er):
             # the per-alignable blocks' entries that K lacks, as explicit zeros: then they are on the
-            # factor's pattern (selected inversion gives K^-1 on that pattern)
-            miss = np.asarray(Ks[er, ec]).ravel() == 0
+            # factor's pattern (selected inversion gives K^-1 on that pattern). Not between parts of
+            # K that nothing couples (e.g. Tx and Ty when x and y decouple): K^-1 is zero there, and
+            # such a zero would join the parts' factorisations into one
+            miss = (np.asarray(Ks[er, ec]).ravel() == 0) & coupled
             if miss.any():
                 Kq = Ks.tocoo()
                 Kc = sp.coo_matrix((np.concatenate([Kq.data, np.zeros(miss.sum())]),
@@ -1074,6 +1082,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         if corr is not None:
             X, B = corr
             z = z + np.einsum("ij,ij->i", X[er], B[ec])
+        z[~coupled] = 0.0   # off the pattern: K^-1 is zero between uncoupled parts
         if not np.all(np.isfinite(z)):
             raise InputError("selected inversion: a covariance entry is off the factor's pattern (an alignable "
                              "whose dofs M does not couple)")

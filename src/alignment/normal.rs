@@ -85,6 +85,11 @@ impl BlockLayout {
 /// thread and is small enough to stay in cache. (The results do not depend on it: see `SparseM`.)
 const PARTS: usize = 256;
 
+/// Off-diagonal entries of the sparse M below NOISE sqrt(M_ii M_jj) are dropped (`SparseM::to_csr`):
+/// about 45 rounding errors of a unit-diagonal matrix, far above the 1e-18 that vanishing
+/// couplings leave and far below any coupling that moves a result.
+pub const NOISE: f64 = 1e-14;
+
 #[inline]
 fn block_key(a: u32, b: u32) -> u64 {
     ((a as u64) << 32) | b as u64
@@ -177,19 +182,58 @@ impl SparseM {
     }
 
     /// The full symmetric M (both triangles) as CSR: (indptr, column indices, values),
-    /// columns increasing within a row; the entries are those of the blocks coupled by
-    /// some track (explicit zeros included).
+    /// columns increasing within a row; the entries of the blocks coupled by some track,
+    /// except those below `NOISE` sqrt(M_ii M_jj) (off the diagonal): the rounding noise of
+    /// couplings that vanish, e.g. Tx against Ty when x and y decouple, which a split-path
+    /// fit's rotation into the kink axes leaves at 1e-18 of the diagonal. Without them a
+    /// factorisation sees the decoupled systems apart (a quarter of the work).
     pub fn to_csr(&self) -> (Vec<i64>, Vec<i32>, Vec<f64>) {
         use rayon::prelude::*;
         let l = &*self.layout;
         let nal = l.dofs.len();
         let first: Vec<u32> = l.dofs.iter().map(|d| d.first().copied().unwrap_or(0)).collect();
         let (cnt, rows) = self.block_rows(&first);
+        // the diagonal, from the diagonal blocks
+        let mut diag = vec![0.0f64; l.n_par];
+        for a in 0..nal {
+            let na = l.dim(a as u32);
+            for e in rows[cnt[a]..cnt[a + 1]].iter().filter(|e| e[1] as usize == a) {
+                let blk = &self.store[(e[2] >> 1) as usize].arena[e[3] as usize..][..na * na];
+                for (i, &p) in l.dofs[a].iter().enumerate() {
+                    diag[p as usize] = blk[i * na + i].abs().sqrt();
+                }
+            }
+        }
+        // each kept entry of block row a in order: put(row i of a, column, value)
+        let walk = |a: usize, put: &mut dyn FnMut(usize, u32, f64)| {
+            let na = l.dim(a as u32);
+            for e in &rows[cnt[a]..cnt[a + 1]] {
+                let (b, part, tr, off) = (e[1], (e[2] >> 1) as usize, e[2] & 1 == 1, e[3] as usize);
+                let qs = &l.dofs[b as usize];
+                let nb = qs.len();
+                let blk = &self.store[part].arena[off..off + na * nb];
+                for (i, &p) in l.dofs[a].iter().enumerate() {
+                    let dp = diag[p as usize] * NOISE;
+                    for (j, &q) in qs.iter().enumerate() {
+                        // stored (a, b) is row-major na x nb; transposed: stored (b, a) is nb x na
+                        let v = if tr { blk[j * na + i] } else { blk[i * nb + j] };
+                        if p == q || v.abs() > dp * diag[q as usize] {
+                            put(i, q, v);
+                        }
+                    }
+                }
+            }
+        };
+        // the rows' lengths, then the rows
+        let lens: Vec<[u32; NDOF]> = (0..nal).into_par_iter().map(|a| {
+            let mut c = [0u32; NDOF];
+            walk(a, &mut |i, _, _| c[i] += 1);
+            c
+        }).collect();
         let mut indptr = vec![0i64; l.n_par + 1];
         for a in 0..nal {
-            let w: usize = rows[cnt[a]..cnt[a + 1]].iter().map(|e| l.dim(e[1])).sum();
-            for &p in &l.dofs[a] {
-                indptr[p as usize + 1] = w as i64;
+            for (i, &p) in l.dofs[a].iter().enumerate() {
+                indptr[p as usize + 1] = lens[a][i] as i64;
             }
         }
         for p in 0..l.n_par {
@@ -198,37 +242,28 @@ impl SparseM {
         let nnz = indptr[l.n_par] as usize;
         let mut idx = vec![0i32; nnz];
         let mut val = vec![0.0f64; nnz];
-        // the rows of alignable a, each its block row's columns in order
+        // the rows of alignable a into idx/val, row i starting at row_start(i)
         let fill = |a: usize, idx: &mut [i32], val: &mut [f64], row_start: &dyn Fn(usize) -> usize| {
-            let na = l.dim(a as u32);
-            let mut o: [usize; NDOF] = std::array::from_fn(|i| if i < na { row_start(i) } else { 0 });
-            for e in &rows[cnt[a]..cnt[a + 1]] {
-                let (b, part, tr, off) = (e[1], (e[2] >> 1) as usize, e[2] & 1 == 1, e[3] as usize);
-                let qs = &l.dofs[b as usize];
-                let nb = qs.len();
-                let blk = &self.store[part].arena[off..off + na * nb];
-                for (i, oi) in o.iter_mut().enumerate().take(na) {
-                    for (j, &q) in qs.iter().enumerate() {
-                        idx[*oi + j] = q as i32;
-                        // stored (a, b) is row-major na x nb; transposed: stored (b, a) is nb x na
-                        val[*oi + j] = if tr { blk[j * na + i] } else { blk[i * nb + j] };
-                    }
-                    *oi += nb;
-                }
-            }
+            let mut o: [usize; NDOF] = std::array::from_fn(|i| if i < l.dim(a as u32) { row_start(i) } else { 0 });
+            walk(a, &mut |i, q, v| {
+                idx[o[i]] = q as i32;
+                val[o[i]] = v;
+                o[i] += 1;
+            });
         };
         if l.dofs.iter().all(|d| d.windows(2).all(|w| w[1] == w[0] + 1)) {
             // each alignable's parameters are a contiguous range (the usual numbering): its rows
             // are one contiguous piece of the output, filled in parallel, columns increasing
             let mut order: Vec<usize> = (0..nal).filter(|&a| !l.dofs[a].is_empty()).collect();
             order.sort_unstable_by_key(|&a| first[a]);
-            let len = |a: usize| (indptr[first[a] as usize + l.dofs[a].len()] - indptr[first[a] as usize]) as usize;
+            let base = |a: usize| indptr[first[a] as usize] as usize;
+            let len = |a: usize| indptr[first[a] as usize + l.dofs[a].len()] as usize - base(a);
             let lens: Vec<usize> = order.iter().map(|&a| len(a)).collect();
             let ip = split_lengths(&mut idx, lens.iter().copied());
             let vp = split_lengths(&mut val, lens.iter().copied());
             order.into_par_iter().zip(ip).zip(vp).for_each(|((a, ix), vx)| {
-                let w = if l.dofs[a].is_empty() { 0 } else { ix.len() / l.dofs[a].len() };
-                fill(a, ix, vx, &|i| i * w);
+                let (f, b0) = (first[a] as usize, base(a));
+                fill(a, ix, vx, &|i| indptr[f + i] as usize - b0);
             });
         } else {
             // otherwise fill row by row and sort each row by column

@@ -103,3 +103,31 @@ fn block_layout_rejects_shared_parameters() {
     spec.par_index[1][1] = -1;
     assert!(BlockLayout::new(&spec).is_ok());
 }
+
+#[test]
+fn sparse_m_drops_only_the_rounding_noise() {
+    // two alignables of two dofs (diagonals 4, 9 and 4, 0): an entry below NOISE sqrt(M_ii M_jj)
+    // off the diagonal is dropped, and an exact zero; a small real coupling (1e-12 of the
+    // diagonal) and a zero diagonal entry are kept
+    for interleaved in [false, true] {
+        let l = std::sync::Arc::new(layout(&[2, 2], interleaved));
+        let mut s = SparseM::new(l.clone());
+        let (x, y) = (6.0 * super::normal::NOISE, 6.0e-12);
+        SparseM::emit(&mut s.recs, 0, 0, &[4.0, 0.1 * x, 0.1 * x, 9.0]);
+        SparseM::emit(&mut s.recs, 1, 1, &[4.0, 3.0, 3.0, 0.0]);
+        SparseM::emit(&mut s.recs, 0, 1, &[y, 0.0, 0.5 * x, 2.0]);
+        let mut total = SparseM::new(l.clone());
+        total.merge(&[&s]);
+        let (ip, ix, vx) = total.to_csr();
+        let (p0, p1) = (&l.dofs[0], &l.dofs[1]);
+        let mut want: Vec<(u32, u32, f64)> = vec![(p0[0], p0[0], 4.0), (p0[1], p0[1], 9.0), (p1[0], p1[0], 4.0), (p1[0], p1[1], 3.0), (p1[1], p1[0], 3.0), (p1[1], p1[1], 0.0), (p0[0], p1[0], y), (p1[0], p0[0], y), (p0[1], p1[1], 2.0), (p1[1], p0[1], 2.0)];
+        want.sort_by_key(|e| (e.0, e.1));
+        let mut got = Vec::new();
+        for r in 0..4 {
+            for k in ip[r] as usize..ip[r + 1] as usize {
+                got.push((r as u32, ix[k] as u32, vx[k]));
+            }
+        }
+        assert_eq!(got, want, "interleaved {interleaved}");
+    }
+}

@@ -155,7 +155,8 @@ impl PyDetector {
     /// are not accumulated. groups (offsets into the tracks) with `vertex`: groups of
     /// two or more tracks are vertices. Deterministic for any number of threads. sparse:
     /// M block-sparse, returned as the CSR arrays M_indptr, M_indices, M_data of the
-    /// full symmetric M (each parameter must then belong to one alignable dof).
+    /// full symmetric M (each parameter must then belong to one alignable dof), without the
+    /// off-diagonal entries below 1e-14 sqrt(M_ii M_jj), which are rounding noise.
     #[pyo3(signature = (batch, spec, max_chi2_ndf=f64::INFINITY, local=false, fit=None, threads=0, groups=None, vertex=None, sparse=false))]
     #[allow(clippy::too_many_arguments)]
     fn accumulate<'py>(
@@ -177,8 +178,9 @@ impl PyDetector {
         let vtx = vertex.as_ref().map(|v| &v.0);
         let det = &self.det;
         let (mut acc, info, vinfo, csr) = run(py, threads, || {
-            let (acc, info, vinfo) = by_state_dim!(det, accumulate_many(det, tr, &groups, &cfg, spec, max_chi2_ndf, local, vtx, sparse))?;
-            let csr = acc.sparse.as_ref().map(|s| s.to_csr());
+            let (mut acc, info, vinfo) = by_state_dim!(det, accumulate_many(det, tr, &groups, &cfg, spec, max_chi2_ndf, local, vtx, sparse))?;
+            // the block store freed once the CSR arrays are written (a lower peak)
+            let csr = acc.sparse.take().map(|s| s.to_csr());
             Ok::<_, String>((acc, info, vinfo, csr))
         })?
         .map_err(PyValueError::new_err)?;
