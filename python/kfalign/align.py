@@ -295,6 +295,10 @@ class AlignResult:
     vertices: dict = field(default_factory=dict, repr=False)  # per-vertex arrays of the last iteration
     gauge: Optional[dict] = field(default=None, repr=False)  # the constraints it was solved in (kfalign.compare)
     last_step: Optional[tuple] = field(default=None, repr=False)  # (params, Newton step, applied step): --resume
+    #: the path `align` wrote this result to (its checkpoint after the last iteration), if any
+    written_to: Optional[str] = field(default=None, repr=False)
+    #: {name, digest} of `geometry` (kfalign.digests.geometry_ref), formed once per run
+    geometry_ref: Optional[dict] = field(default=None, repr=False)
 
     @property
     def errors(self) -> np.ndarray:
@@ -321,7 +325,7 @@ class AlignResult:
         from .digests import geometry_ref
 
         write_constants(path, self.constants(), [f"{a}.{d}" for a, d in self.parameters], self.covariance,
-                        geometry=geometry_ref(self.geometry), gauge=self.gauge,
+                        geometry=self.geometry_ref or geometry_ref(self.geometry), gauge=self.gauge,
                         errors=getattr(self.solution, "errors_computed", "all"))
         sol = self.solution
         eigen = {"eigenvalues": [float(w) for w in sol.eigenvalues], "mode_chi2": [float(c) for c in sol.mode_chi2],
@@ -869,6 +873,9 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
 
     fixed = set(fix)
     fixed_low_hits: list = []
+    from .digests import geometry_ref
+
+    geo_ref = geometry_ref(geo_al)  # what the constants belong to: the same for every iteration
     median_chi2_ndf = None
     sol = None
     converged = False
@@ -940,9 +947,10 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         step = {n: np.zeros(NDOF) for n in names}
         for (n, d), dv in zip(params, applied if Jinv is None else Jinv @ applied):
             step[n][DOFS.index(d)] = dv
-        for n in names:
-            if np.any(step[n]):
-                deltas[n] = moves.compose(deltas[n], step[n])
+        moved = [n for n in names if np.any(step[n])]
+        if moved:
+            for n, v in zip(moved, moves.compose_many([deltas[n] for n in moved], [step[n] for n in moved])):
+                deltas[n] = v
         st = acc["track_status"]
         okt = ((st == 0) | (st == TRACK_STATUS.index("outlier"))) & (acc["track_ndf"] > 0)
         if okt.any():
@@ -1000,9 +1008,11 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                              gauge=_gauge(alignables, frames, params, fixed, geometry, config, cons, surv),
                              last_step=prev_step,
                              vertices={k: acc[k] for k in ("vertex_status", "vertex_chi2", "vertex_ndf",
-                                                           "vertex_ntracks", "vertex_position") if k in acc})
+                                                           "vertex_ntracks", "vertex_position") if k in acc},
+                             geometry_ref=geo_ref)
         if out:
             result.write(out)
+            result.written_to = out
         if converged:
             break
     if sol is None:

@@ -120,7 +120,8 @@ def cmd_align(a) -> int:
             bar.close()
         if backend is not None:
             backend.close()
-    res.write(a.out)
+    if res.written_to != a.out:  # align wrote it after its last iteration
+        res.write(a.out)
     if a.aligned_geometry:
         res.write_geometry(a.aligned_geometry)
     print(res.summary_table())

@@ -71,9 +71,10 @@ def gauge_record(alignables, frames: dict, params, fixed, lagrange_specs, constr
         rows.append({"name": str(c.name), "mode": getattr(c, "mode", "") or "",
                      "set": list(getattr(c, "members", ()) or ()), "value": float(c.value),
                      "row": {pnames[j]: float(r[j]) for j in np.flatnonzero(r)}})
+    fixed = set(fixed)
     return {
         "format": GAUGE_FORMAT,
-        "fixed": [a.name for a in alignables if a.name in set(fixed)],
+        "fixed": [a.name for a in alignables if a.name in fixed],
         "lagrange": json.loads(json.dumps(list(lagrange_specs or []), default=str)),
         "constraints": rows,
         "survey_penalties": len(list(survey)),

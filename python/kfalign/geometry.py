@@ -6,6 +6,7 @@ w = 0); orientation [a, b, c] means R = Rz(c) @ Ry(b) @ Rx(a).
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from typing import Optional
@@ -59,6 +60,11 @@ class Module:
     bounds: Optional[dict] = None  # {"u": (lo, hi), "v": (lo, hi)} or {"r": (lo, hi), "phi": (lo, hi)}
     name: Optional[str] = None
 
+    def __deepcopy__(self, memo):
+        # field by field: the generic deepcopy took ~100 us a module (2 s for 20 000)
+        return Module(self.id, _copied(self.position, memo), _copied(self.rotation, memo), self.measurement,
+                      _copied(self.resolution, memo), self.x_over_x0, _copied(self.bounds, memo), self.name)
+
     @property
     def normal(self) -> np.ndarray:
         return self.rotation[:, 2]
@@ -86,6 +92,22 @@ class Alignable:
     modules: list
     dofs: list = field(default_factory=lambda: list(DOFS))
     frame: str = "local"  # local: frame of its first module; global: mean position, global axes
+
+    def __deepcopy__(self, memo):
+        return Alignable(self.name, _copied(self.modules, memo), _copied(self.dofs, memo), self.frame)
+
+
+def _copied(x, memo):
+    """A deep copy of a field: arrays, and lists or dicts of scalars and tuples of scalars (the
+    usual contents) without the generic machinery; anything else by copy.deepcopy."""
+    if isinstance(x, np.ndarray):
+        return x.copy()
+    if isinstance(x, list) and all(isinstance(v, (int, float, str, np.integer, np.floating)) for v in x):
+        return list(x)
+    if isinstance(x, dict) and all(isinstance(k, str) and isinstance(v, tuple)
+                                   and all(isinstance(e, (int, float)) for e in v) for k, v in x.items()):
+        return dict(x)
+    return copy.deepcopy(x, memo)
 
 
 @dataclass

@@ -200,6 +200,8 @@ def apply_deltas(geometry: Geometry, deltas: Mapping, frames: Optional[Mapping] 
     out = copy.deepcopy(geometry)
     by_id = {m.id: m for m in out.modules}
     nominal_by_id = {m.id: m for m in geometry.modules}
+    if frames is not None and len(deltas) > 64 and _apply_many(deltas, known, frames, by_id):
+        return out
     for name, value in deltas.items():
         d = _delta_vector(name, value)
         a = known[name]
@@ -218,6 +220,62 @@ def apply_deltas(geometry: Geometry, deltas: Mapping, frames: Optional[Mapping] 
             m.position = o + Q @ (dR @ (Q.T @ (p - o)) + t)
             m.rotation = A @ np.asarray(m.rotation, dtype=float).reshape(3, 3)
     return out
+
+
+def _apply_many(deltas: Mapping, known: dict, frames: Mapping, by_id: dict) -> bool:
+    """`apply_deltas`' moves of many alignables at once, vectorised; False (nothing done) when
+    a module is in two moved alignables (their order matters: the loop does them in turn).
+    A zero delta leaves its modules as they are."""
+    names = list(deltas)
+    d = np.array([_delta_vector(n, deltas[n]) for n in names]).reshape(len(names), NDOF)
+    moved = np.flatnonzero(np.any(d != 0.0, axis=1))
+    mods = [known[names[k]].modules for k in moved]
+    ids = [mid for ms in mods for mid in ms]
+    if len(set(ids)) != len(ids):
+        return False
+    o = np.array([np.asarray(frames[names[k]][0], dtype=float).reshape(3) for k in moved]).reshape(-1, 3)
+    Q = np.array([np.asarray(frames[names[k]][1], dtype=float).reshape(3, 3) for k in moved]).reshape(-1, 3, 3)
+    dR = delta_rotations(d[moved, 3:])
+    t = d[moved, :3]
+    owner = np.repeat(np.arange(len(moved)), [len(ms) for ms in mods])
+    ms = [by_id[mid] for mid in ids]
+    p = np.array([np.asarray(m.position, dtype=float).reshape(3) for m in ms]).reshape(-1, 3)
+    R = np.array([np.asarray(m.rotation, dtype=float).reshape(3, 3) for m in ms]).reshape(-1, 3, 3)
+    Qo, oo = Q[owner], o[owner]
+    # p' = o + Q (dR Q^T (p - o) + t),  R' = Q dR Q^T R
+    u = np.einsum("nji,nj->ni", Qo, p - oo)
+    u = np.einsum("nij,nj->ni", dR[owner], u) + t[owner]
+    p_new = oo + np.einsum("nij,nj->ni", Qo, u)
+    A = np.einsum("kij,kjl,kml->kim", Q, dR, Q)
+    R_new = np.einsum("nij,njk->nik", A[owner], R)
+    for m, pn, rn in zip(ms, p_new, R_new):
+        m.position, m.rotation = pn, rn
+    return True
+
+
+def delta_rotations(angles) -> np.ndarray:
+    """`delta_rotation` of many (rx, ry, rz) rows at once: (n, 3, 3)."""
+    a = np.asarray(angles, dtype=float).reshape(-1, 3)
+    ca, sa = np.cos(a[:, 0]), np.sin(a[:, 0])
+    cb, sb = np.cos(a[:, 1]), np.sin(a[:, 1])
+    cc, sc = np.cos(a[:, 2]), np.sin(a[:, 2])
+    # Rz(c) Ry(b) Rx(a)
+    return np.stack([np.stack([cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa], axis=-1),
+                     np.stack([sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa], axis=-1),
+                     np.stack([-sb, cb * sa, cb * ca], axis=-1)], axis=1)
+
+
+def compose_many(alpha, delta) -> np.ndarray:
+    """`compose` of many rows at once: alpha, delta (n, 6) -> (n, 6)."""
+    a = np.asarray(alpha, dtype=float).reshape(-1, NDOF)
+    d = np.asarray(delta, dtype=float).reshape(-1, NDOF)
+    dRa, dRd = delta_rotations(a[:, 3:]), delta_rotations(d[:, 3:])
+    t = np.einsum("nij,nj->ni", dRd, a[:, :3]) + d[:, :3]
+    R = np.einsum("nij,njk->nik", dRd, dRa)
+    ry = np.arctan2(-R[:, 2, 0], np.hypot(R[:, 2, 1], R[:, 2, 2]))
+    rx = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+    rz = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    return np.column_stack([t, rx, ry, rz])
 
 
 def compose(alpha, delta) -> np.ndarray:
