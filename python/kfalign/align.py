@@ -495,6 +495,14 @@ class LocalBackend:  # implements kfalign.backend.Backend
 
     def __init__(self, geometry: Geometry, hits: Hits, options: FitOptions, threads: Optional[int] = None,
                  vertex: Optional[VertexOptions] = None):
+        from .outputs import check_threads
+
+        threads = check_threads(threads, "threads")
+        if vertex is not None:
+            vertex.validate()
+            if hits is not None and len(hits) and not np.any(hits.vertex >= 0):
+                raise InputError(f"{hits.source or 'hits'}: a vertex constraint needs the hits' vertex column, and "
+                                 "no hit has a vertex id (the column is absent or all -1)")
         self.prep = prepare(geometry, hits, options, on_bad="fail")
         prep = self.prep
         good = np.array([b is None for b in prep.bad], bool)
@@ -507,10 +515,8 @@ class LocalBackend:  # implements kfalign.backend.Backend
         lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
         from .fit import hit_ranges
 
-        rows = hit_ranges(prep.offsets[gidx], lens)
-        off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-        self.hit_args = (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
-        # the batch is built once and fitted in every iteration
+        self._good = (gidx, hit_ranges(prep.offsets[gidx], lens), np.concatenate([[0], np.cumsum(lens)]).astype(np.int64))
+        # the batch is built once and fitted in every iteration (the core keeps its own copy)
         self.batch = track_batch(*self.hit_args)
         self.n_bad_input = int((~good).sum())
         self.first_bad = next((b for b in prep.bad if b is not None), None)
@@ -518,6 +524,17 @@ class LocalBackend:  # implements kfalign.backend.Backend
         self.core_kw = options.core_kwargs()
         self.vertex_kw = {} if vertex is None else {"groups": self.groups,
                                                     "vertex": _core.VertexOptions(**vertex.core_kwargs(geometry))}
+
+    def close(self) -> None:
+        """Nothing to release (the interface of kfalign.distributed's backend)."""
+
+    @property
+    def hit_args(self) -> tuple:
+        """(plane, m, sigma, offsets, p, q) of the good tracks in the batch's order (formed on
+        request: the batch holds them for the fits)."""
+        gidx, rows, off = self._good
+        prep = self.prep
+        return (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
 
     def median_chi2_ndf(self, geometry: Geometry) -> float:
         f = build_detector(geometry).fit(self.batch, threads=self.threads, **self.core_kw)
@@ -862,9 +879,6 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
         config.vertex = VertexOptions()
     if config.vertex is not None:
         config.vertex.validate()
-        if hits is not None and len(hits) and not np.any(hits.vertex >= 0):
-            raise InputError(f"{hits.source or 'hits'}: a vertex constraint needs the hits' vertex column, and no "
-                             "hit has a vertex id (the column is absent or all -1)")
     backend = backend or LocalBackend(geometry, hits, config.fit, threads, vertex=config.vertex)
     if not isinstance(backend, Backend):
         raise InputError(f"backend {type(backend).__name__}: not a kfalign.backend.Backend (needs n_bad_input, "

@@ -81,8 +81,13 @@ def cmd_align(a) -> int:
 
         backend = backend_from_arg(a.dask, geo, a.hits, cfg.fit, a.threads, vertex=cfg.vertex)
     else:
+        from .align import LocalBackend
+
         parts = [read_hits(h, geometry=geo) for h in a.hits]
         hits = parts[0] if len(parts) == 1 else concat_hits(parts)
+        # the tracks prepared once, and the hits let go (align needs only the backend's batch)
+        backend = LocalBackend(geo, hits, cfg.fit, a.threads, vertex=cfg.vertex)
+        parts = hits = None
     start = None
     if a.start:
         from .geometry import DOFS
