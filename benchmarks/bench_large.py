@@ -210,7 +210,7 @@ def main():
         counts = np.bincount(hits.module, minlength=len(geo.modules))
         fixed_all = fixed | {m.name for m in geo.modules if counts[m.id] < 10}
         params = [(al.name, d) for al in geo.alignables if al.name not in fixed_all for d in ("Tx", "Ty")]
-        frames = {al.name: moves.alignable_frame(geo, al) for al in geo.alignables}
+        frames = moves.frames_of(geo, geo.alignables)
         spec = spec_arrays(geo, geo.alignables, frames, params)
         be = LocalBackend(geo, hits, FitOptions(), threads=threads)
         c0, t0 = cpu_s(), time.perf_counter()

@@ -88,6 +88,9 @@ def cmd_align(a) -> int:
         # the tracks prepared once, and the hits let go (align needs only the backend's batch)
         backend = LocalBackend(geo, hits, cfg.fit, a.threads, vertex=cfg.vertex)
         parts = hits = None
+        import pyarrow as pa
+
+        pa.default_memory_pool().release_unused()  # the Parquet columns' pages back to the system
     start = None
     if a.start:
         from .geometry import DOFS

@@ -841,14 +841,15 @@ def _blocks_from_entries(groups: dict, params, vals: np.ndarray):
     return out
 
 
-def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
-    """SPD preconditioner of the scaled bordered matrix (CSR): the inverse of each alignable's
-    diagonal block of M + S (eigenvalues clipped from below; the blocks of one size inverted
-    together), and for the constraint rows the inverse of their Schur complement G P^-1 G^T
-    (dense, k x k)."""
+def _block_jacobi(Ms, scn, Gs, groups_all: dict):
+    """SPD preconditioner of the scaled bordered matrix: the inverse of each alignable's
+    diagonal block of the scaled M + S (Ms canonical CSR, scaled by scn on both sides here;
+    eigenvalues clipped from below; the blocks of one size inverted together), and for the
+    constraint rows (Gs, scaled) the inverse of their Schur complement G P^-1 G^T (dense, k x k)."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
+    n, k = Ms.shape[0], Gs.shape[0]
     idx_list = [np.asarray(v) for v in groups_all.values()]
     sizes = np.array([len(v) for v in idx_list])
     bid = np.full(n, -1)
@@ -858,16 +859,16 @@ def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
         pos[ii] = np.arange(len(ii))
     # the entries of the diagonal blocks, by chunks of rows
     eb, er_, ec_, ev = [], [], [], []
-    ip, ind, dat = Ks.indptr, Ks.indices, Ks.data
+    ip, ind, dat = Ms.indptr, Ms.indices, Ms.data
     for r0 in range(0, n, 4096):
         r1 = min(n, r0 + 4096)
         rr = np.repeat(np.arange(r0, r1), np.diff(ip[r0:r1 + 1]))
         cc = ind[ip[r0]:ip[r1]]
-        m = (cc < n) & (bid[np.minimum(cc, n - 1)] == bid[rr])
+        m = bid[cc] == bid[rr]
         eb.append(bid[rr[m]])
         er_.append(pos[rr[m]])
         ec_.append(pos[cc[m]])
-        ev.append(dat[ip[r0]:ip[r1]][m])
+        ev.append(dat[ip[r0]:ip[r1]][m] * scn[rr[m]] * scn[cc[m]])
     eb, er_, ec_, ev = (np.concatenate(x) for x in (eb, er_, ec_, ev))
     prow, pcol, pval = [], [], []
     for sz in np.unique(sizes):
@@ -886,7 +887,6 @@ def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
         pval.append(Binv.reshape(len(blocks), -1).ravel())
     Pinv = sp.csr_matrix((np.concatenate(pval), (np.concatenate(prow), np.concatenate(pcol))), shape=(n, n))
     if k:
-        Gs = Ks[n:, :n]
         C = Gs @ (Pinv @ Gs.T.toarray())
         w, V = np.linalg.eigh(0.5 * (C + C.T))
         w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
@@ -898,7 +898,7 @@ def _block_jacobi(Ks, n: int, k: int, groups_all: dict):
         x = np.asarray(x).ravel()
         return np.concatenate([Pinv @ x[:n], Cinv @ x[n:]])
 
-    return spla.LinearOperator(Ks.shape, matvec=apply, dtype=np.float64)
+    return spla.LinearOperator((n + k, n + k), matvec=apply, dtype=np.float64)
 
 
 def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
@@ -976,13 +976,25 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         gs = G.multiply(sc[None, :]).tocsr()
         cs = 1.0 / np.maximum(np.sqrt(np.asarray(gs.multiply(gs).sum(axis=1)).ravel()), 1e-300)
         sc = np.concatenate([sc, cs])
-    # the scaled bordered matrix S K S in one copy (CSR; K is symmetric, so that its CSR arrays
-    # are also its CSC arrays); K itself is not kept: K x = S^-1 Ks S^-1 x
-    Ks = sp.bmat([[Ms, G.T], [G, None]], format="csr") if k else Ms.copy()
-    del Ms
-    Ks.sum_duplicates()
-    Ks.data *= sc[Ks.indices]
-    Ks.data *= np.repeat(sc, np.diff(Ks.indptr))
+    if not Ms.has_canonical_format:
+        Ms = Ms.copy()
+        Ms.sum_duplicates()
+    scn = sc[:n]
+    Gs = (sp.diags(sc[n:]) @ gs).tocsr() if k else sp.csr_matrix((0, n))  # the scaled constraint rows
+
+    def bordered():
+        # the scaled bordered matrix S K S in one copy (CSR; K is symmetric, so that its CSR arrays
+        # are also its CSC arrays), for the factorisations; MINRES multiplies by M itself
+        Kb = sp.bmat([[Ms, G.T], [G, None]], format="csr") if k else Ms.copy()
+        Kb.sum_duplicates()
+        Kb.data *= sc[Kb.indices]
+        Kb.data *= np.repeat(sc, np.diff(Kb.indptr))
+        return Kb
+
+    def k_times(x):
+        """K x of the unscaled bordered matrix."""
+        return np.concatenate([Ms @ x[:n] + G.T @ x[n:], G @ x[:n]])
+
     full_rhs = np.concatenate([rhs, g])
     fnorm = max(np.linalg.norm(full_rhs), 1e-300)
     notes = []
@@ -992,6 +1004,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     groups = _error_groups(params, sel)
     er, ec = _block_pairs(groups)
     coupled = np.ones(len(er), bool)
+    Ks = bordered() if method != "minres" or len(er) else None
     if len(er):
         from scipy.sparse.csgraph import connected_components
 
@@ -1125,11 +1138,13 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     elif method == "minres":
         t0 = time.perf_counter()
         all_groups = _error_groups(params, np.ones(n, bool))
-        P = _block_jacobi(Ks, n, k, all_groups)
-        Ksr = Ks
+        P = _block_jacobi(Ms, scn, Gs, all_groups)
+        # the scaled system S K S without a copy of M
+        Ksr = spla.LinearOperator((n + k, n + k), dtype=np.float64,
+                                  matvec=lambda y: sc * k_times(sc * np.asarray(y).ravel()))
         fs = full_rhs * sc
         fsn = max(np.linalg.norm(fs), 1e-300)
-        y = np.zeros(Ks.shape[0])
+        y = np.zeros(n + k)
         its = [0]
 
         def count(_):
@@ -1142,7 +1157,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
             if res <= tol:
                 break
             dy, info = spla.minres(Ksr, r, M=P, rtol=max(tol * fsn / max(np.linalg.norm(r), 1e-300), 1e-15) / 10,
-                                   maxiter=10 * Ks.shape[0], callback=count)
+                                   maxiter=10 * (n + k), callback=count)
             if not np.all(np.isfinite(dy)):
                 break
             y = y + dy
@@ -1161,7 +1176,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         raise InputError(f"solve_sparse: unknown method {method!r} (direct, ldlt, minres)")
     delta = sol[:n]
     # the residual tells a (near-)singular system from a good solve
-    res = (Ks @ (sol / sc)) / sc - full_rhs
+    res = k_times(sol) - full_rhs
     if not np.all(np.isfinite(sol)) or np.linalg.norm(res) > 1e-6 * fnorm:
         raise InputError("the alignment system is (nearly) singular: unconstrained modes; add constraints "
                          "(fix, lagrange, survey), or run the dense solver (config: solver: {sparse: false}) "

@@ -187,12 +187,22 @@ impl SparseM {
     /// couplings that vanish, e.g. Tx against Ty when x and y decouple, which a split-path
     /// fit's rotation into the kink axes leaves at 1e-18 of the diagonal. Without them a
     /// factorisation sees the decoupled systems apart (a quarter of the work).
-    pub fn to_csr(&self) -> (Vec<i64>, Vec<i32>, Vec<f64>) {
+    /// Consumes the store: its hash maps are freed once the block rows are listed and its
+    /// arenas trimmed to their contents, so that the peak is the arenas, the block list and
+    /// the CSR arrays.
+    pub fn to_csr(mut self) -> (Vec<i64>, Vec<i32>, Vec<f64>) {
         use rayon::prelude::*;
+        for st in &mut self.store {
+            st.arena.shrink_to_fit();
+        }
+        self.recs = Vec::new();
+        let first: Vec<u32> = self.layout.dofs.iter().map(|d| d.first().copied().unwrap_or(0)).collect();
+        let (cnt, rows) = self.block_rows(&first);
+        for st in &mut self.store {
+            st.map = Default::default();
+        }
         let l = &*self.layout;
         let nal = l.dofs.len();
-        let first: Vec<u32> = l.dofs.iter().map(|d| d.first().copied().unwrap_or(0)).collect();
-        let (cnt, rows) = self.block_rows(&first);
         // the diagonal, from the diagonal blocks
         let mut diag = vec![0.0f64; l.n_par];
         for a in 0..nal {
