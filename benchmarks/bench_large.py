@@ -7,7 +7,8 @@ order (fill-reducing ordering + symbolic analysis), factor (sparse LDL^T), solve
 (selected inversion of the factor: every error).
 
     python benchmarks/bench_large.py [--size 34k|100k] [--tracks N] [--layers L --nx X --ny Y]
-        [--method ldlt|minres|direct|all] [--errors all|none] [--e2e] [--no-solve]
+        [--method ldlt|minres|direct|all] [--errors all|none] [--ordering amd|nested_dissection]
+        [--e2e] [--no-solve]
 
 --size 100k: 24 layers of 50 x 50 tiles (60 000 modules, about 10^5 parameters) and
 300 000 tracks. --method all runs ldlt (with the chosen errors) then minres (no errors)
@@ -58,7 +59,8 @@ class RssTimeline:
         self._th.join()
 
     def peak(self, t0, t1):
-        t, r = np.asarray(self.t), np.asarray(self.rss)
+        k = min(len(self.t), len(self.rss))  # the sampler may be between its two appends
+        t, r = np.asarray(self.t[:k]), np.asarray(self.rss[:k])
         m = (t >= t0) & (t <= t1)
         # the sample before the window too: a short step may fall between samples
         i0 = max(int(np.searchsorted(t, t0)) - 1, 0)
@@ -75,66 +77,33 @@ def line(step, dt, cpu, peak, extra=""):
     print(f"  {step:22s} {dt:8.2f} s  CPU {cpu_txt} s  peak {peak / 1024:6.2f} GB  {extra}", flush=True)
 
 
-def nd_perm(M, params):
-    """Nested dissection (METIS, through pymetis) of the alignables' graph (one vertex per
-    alignable, an edge where M couples two), expanded to the parameters."""
-    import pymetis
-    import scipy.sparse as sp
-
-    names = list(dict.fromkeys(a for a, _ in params))
-    index = {a: i for i, a in enumerate(names)}
-    bid = np.array([index[a] for a, _ in params])
-    n, nb = len(params), len(names)
-    P = sp.csr_matrix((np.ones(n), (np.arange(n), bid)), shape=(n, nb))
-    Mb = sp.csr_matrix((np.ones(M.nnz, np.float32), M.indices, M.indptr), shape=M.shape)
-    B = (P.T @ Mb @ P).tocsr()
-    B.setdiag(0)
-    B.eliminate_zeros()
-    perm, _ = pymetis.nested_dissection(pymetis.CSRAdjacency(B.indptr, B.indices))
-    members = [[] for _ in range(nb)]
-    for i, b_ in enumerate(bid):
-        members[b_].append(i)
-    return np.concatenate([members[b_] for b_ in perm]).astype(np.int64)
-
-
 def compare_orderings(tl, M, params):
-    """The factor's size and flops (symbolic analysis only) with AMD and, where pymetis is
-    installed, with METIS nested dissection of the alignables' graph."""
+    """The factor's size and flops (symbolic analysis only) with AMD (faer) and with nested
+    dissection (METIS_NodeND, kfalign's vendored METIS), and each ordering's time."""
     from kfalign import _core
 
     ip, ind = M.indptr.astype(np.int64), M.indices.astype(np.int64)
     n = M.shape[0]
     out = {}
-    t0 = time.perf_counter()
-    out["AMD (faer)"] = _core.sparse_ldlt_factor_values(n, ip, ind) + (time.perf_counter() - t0,)
-    try:
-        import pymetis  # noqa: F401
-    except ImportError:
-        print("  (pymetis not installed: no nested-dissection comparison)")
-    else:
+    for key, nd in (("amd", False), ("nested_dissection", True)):
         t0 = time.perf_counter()
-        perm = nd_perm(M, params)
-        out["nested dissection (METIS)"] = (_core.sparse_ldlt_factor_values(n, ip, ind, perm=perm)
-                                            + (time.perf_counter() - t0,))
+        out[key] = _core.sparse_ldlt_factor_values(n, ip, ind, nd=nd) + (time.perf_counter() - t0,)
     for k, (v, fl, dt) in out.items():
-        print(f"  ordering {k:26s}: factor {v / 1e6:7.1f}M values ({v * 8 / 2**30:5.2f} GB), "
+        print(f"  ordering {LABEL[k]:26s}: factor {v / 1e6:7.1f}M values ({v * 8 / 2**30:5.2f} GB), "
               f"{fl / 1e12:5.2f} Tflop; ordering + symbolic {dt:.1f} s", flush=True)
     return out
 
 
+LABEL = {"amd": "AMD (faer)", "nested_dissection": "nested dissection (METIS)"}
+
+
 def run_solve(tl, M, b, params, method, errors, ordering="amd"):
-    perm = None
-    if ordering == "metis":
-        t0 = time.perf_counter()
-        perm = nd_perm(M, params)
-        print(f"nested dissection (METIS via pymetis) of the alignables' graph: {time.perf_counter() - t0:.2f} s",
-              flush=True)
     c0, t0 = cpu_s(), time.perf_counter()
-    sol = solve_sparse(M, b, params, errors=errors, method=method, perm=perm)
+    sol = solve_sparse(M, b, params, errors=errors, method=method, ordering=ordering)
     t1 = time.perf_counter()
     label = {"ldlt": "sparse LDL^T (faer)", "minres": "MINRES, block-Jacobi", "direct": "sparse LU (SuperLU)"}[method]
     if method == "ldlt":
-        label += f", ordering {'AMD' if ordering == 'amd' else 'nested dissection (METIS)'}"
+        label += f", ordering {LABEL[ordering]}"
     print(f"{label}, errors: {errors}: {t1 - t0:.2f} s (CPU {cpu_s() - c0:.1f} s), peak {tl.peak(t0, t1) / 1024:.2f} GB"
           + "".join(f"; {x}" for x in sol.notes), flush=True)
     for st in ("assemble", "order", "factor", "solve", "errors"):
@@ -144,7 +113,7 @@ def run_solve(tl, M, b, params, method, errors, ordering="amd"):
     return sol, t1 - t0
 
 
-def e2e(geo, hits, fixed, method, errors, threads):
+def e2e(geo, hits, fixed, method, errors, threads, ordering="amd"):
     """`kfalign align --iterations 1` in a fresh process: (wall s, peak RSS GB, its output)."""
     from kfalign.io import write_geometry, write_hits
 
@@ -156,7 +125,8 @@ def e2e(geo, hits, fixed, method, errors, threads):
         write_hits(hits, hp)
         with open(cp, "w") as f:
             yaml.safe_dump({"dofs": ["Tx", "Ty"], "constraints": {"fix": sorted(fixed)},
-                            "solver": {"sparse": True, "method": method, "errors": errors}}, f)
+                            "solver": {"sparse": True, "method": method, "errors": errors,
+                                       "ordering": ordering}}, f)
         cmd = ["/usr/bin/time", "-f", "MAXRSS_KB %M", sys.executable, "-m", "kfalign", "align", "--geometry", gp,
                "--hits", hp, "--out", op, "--config", cp, "--iterations", "1", "--no-progress",
                "--threads", str(threads)]
@@ -182,8 +152,8 @@ def main():
     ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
     ap.add_argument("--method", choices=["ldlt", "minres", "direct", "all"], default="all",
                     help="ldlt (faer LDL^T), minres (iterative, no errors), direct (SuperLU), all: ldlt then minres")
-    ap.add_argument("--ordering", choices=["amd", "metis"], default="amd",
-                    help="the LDL^T's ordering: AMD (faer) or nested dissection (METIS, needs pymetis)")
+    ap.add_argument("--ordering", choices=["amd", "nested_dissection"], default="amd",
+                    help="the LDL^T's ordering: AMD (faer) or nested dissection (METIS)")
     ap.add_argument("--max-factor-gb", type=float, default=10.0,
                     help="skip the LDL^T when the symbolic analysis predicts a larger factor (default 10)")
     ap.add_argument("--e2e", action="store_true", help="also `kfalign align --iterations 1` end to end, twice")
@@ -225,7 +195,7 @@ def main():
         print("fill-reducing orderings, symbolic analysis only:")
         orders = compare_orderings(tl, M, params)
         ld = [("ldlt", a.errors, a.ordering)]
-        fv = orders["AMD (faer)" if a.ordering == "amd" else "nested dissection (METIS)"][0]
+        fv = orders[a.ordering][0]
         if fv * 8 / 2**30 > a.max_factor_gb:
             print(f"  LDL^T skipped: the factor alone would take {fv * 8 / 2**30:.1f} GB (> --max-factor-gb "
                   f"{a.max_factor_gb:g})")
@@ -254,7 +224,7 @@ def main():
               "modules with fewer than 10 hits fixed in the config, so that the tracks are accumulated once):")
         runs = ([("ldlt", "all")] if ld else []) + [("minres", "none")]
         for meth, err in runs:
-            wall, rss, info = e2e(geo, hits, fixed_all, meth, err, threads)
+            wall, rss, info = e2e(geo, hits, fixed_all, meth, err, threads, a.ordering)
             print(f"  method {meth}, errors {err}: {wall:.1f} s, peak {rss:.2f} GB")
             for x in info:
                 print(f"    {x}")

@@ -67,6 +67,69 @@ pub enum Ordering {
     AmdLastDense(usize, f64),
     /// a given permutation: perm[k] = the original index of the factor's row k
     Custom(Vec<usize>),
+    /// nested dissection (METIS_NodeND) of the leading n - k rows' graph, the last k rows
+    /// (the constraints) eliminated last, as in AmdLast
+    NdLast(usize),
+}
+
+/// Nested dissection (METIS, vendored by metis-sys) of the graph of the leading `m` rows of
+/// the lower triangle (lcp, lri), the rest appended in order: (forward, inverse).
+fn nd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<usize>, Vec<usize>), String> {
+    use metis_sys as ms;
+    if m > i32::MAX as usize {
+        return Err(format!("nested dissection: {m} rows is more than METIS takes"));
+    }
+    // the symmetric adjacency without self loops, CSR with i32 indices (METIS's idx_t)
+    let mut deg = vec![0usize; m + 1];
+    for j in 0..m {
+        for &r in &lri[lcp[j]..lcp[j + 1]] {
+            if r < m && r != j {
+                deg[j + 1] += 1;
+                deg[r + 1] += 1;
+            }
+        }
+    }
+    for j in 0..m {
+        deg[j + 1] += deg[j];
+    }
+    if deg[m] > i32::MAX as usize {
+        return Err(format!("nested dissection: {} adjacencies is more than METIS takes", deg[m]));
+    }
+    let mut pos: Vec<usize> = deg[..m].to_vec();
+    let mut adj = vec![0 as ms::idx_t; deg[m]];
+    for j in 0..m {
+        for &r in &lri[lcp[j]..lcp[j + 1]] {
+            if r < m && r != j {
+                adj[pos[j]] = r as ms::idx_t;
+                pos[j] += 1;
+                adj[pos[r]] = j as ms::idx_t;
+                pos[r] += 1;
+            }
+        }
+    }
+    drop(pos);
+    let mut xadj: Vec<ms::idx_t> = deg.iter().map(|&d| d as ms::idx_t).collect();
+    drop(deg);
+    let (mut fwd, mut inv) = (vec![0 as ms::idx_t; m], vec![0 as ms::idx_t; m]);
+    if m > 0 {
+        let mut opts = [0 as ms::idx_t; ms::METIS_NOPTIONS as usize];
+        let mut nv = m as ms::idx_t;
+        // SAFETY: the arrays have the lengths METIS_NodeND reads and writes (xadj m + 1,
+        // adjncy xadj[m], perm and iperm m, options METIS_NOPTIONS); vwgt may be null.
+        let rc = unsafe {
+            ms::METIS_SetDefaultOptions(opts.as_mut_ptr());
+            opts[ms::moptions_et_METIS_OPTION_NUMBERING as usize] = 0;
+            ms::METIS_NodeND(&mut nv, xadj.as_mut_ptr(), adj.as_mut_ptr(), std::ptr::null_mut(), opts.as_mut_ptr(), fwd.as_mut_ptr(), inv.as_mut_ptr())
+        };
+        if rc != ms::rstatus_et_METIS_OK {
+            return Err(format!("nested dissection: METIS_NodeND failed (status {rc})"));
+        }
+    }
+    let mut f: Vec<usize> = fwd.iter().map(|&x| x as usize).collect();
+    let mut i: Vec<usize> = inv.iter().map(|&x| x as usize).collect();
+    f.extend(m..n);
+    i.extend(m..n);
+    Ok((f, i))
 }
 
 /// AMD of the leading `m` rows of the lower triangle (lcp, lri), the rest appended in order.
@@ -116,6 +179,12 @@ fn symbolic_of(n: usize, lcp: &[usize], lri: &[usize], ordering: Ordering) -> Re
                 return Err(format!("ordering: {k} last rows of {n}"));
             }
             Some(amd_leading(n, n - k, lcp, lri, dense)?)
+        }
+        Ordering::NdLast(k) => {
+            if k > n {
+                return Err(format!("ordering: {k} last rows of {n}"));
+            }
+            Some(nd_leading(n, n - k, lcp, lri)?)
         }
         Ordering::Custom(fwd) => {
             let mut inv = vec![usize::MAX; n];

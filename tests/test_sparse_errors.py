@@ -283,3 +283,28 @@ def _core_values(Mc):
     from kfalign import _core
 
     return _core.sparse_ldlt_factor_values(Mc.shape[0], Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64))
+
+
+def test_nested_dissection_gives_the_same_step_and_errors():
+    """solver.ordering: nested_dissection (METIS) against AMD and the dense inverse, with a
+    constraint (ordered last) and a regularised pivot."""
+    M, b, params = _chain(nm=40, null_tx=True)
+    n = len(params)
+    cons = [Constraint(name="Tx sum", row=np.tile([1.0, 0.0], n // 2), value=0.0)]
+    amd = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, errors="all")
+    nd = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, errors="all", ordering="nested_dissection")
+    assert "(nested dissection)" in nd.notes[0] and "(AMD)" in amd.notes[0]
+    np.testing.assert_allclose(nd.delta, amd.delta, rtol=0, atol=1e-10 * np.abs(amd.delta).max())
+    Z = _dense_cov(M, cons)
+    np.testing.assert_allclose(nd.errors, np.sqrt(np.diag(Z)), rtol=1e-9)
+    _check_blocks(nd, Z, params, 1e-9)
+    with pytest.raises(InputError, match="ordering must be amd or nested_dissection"):
+        solve_sparse(sp.csr_matrix(M), b, params, ordering="metis")
+
+
+def test_ordering_is_a_config_key(tiled_files, capsys):
+    d, geo, hits, fixed = tiled_files
+    rc, out = _run(d, fixed, {"sparse": True, "ordering": "nested_dissection"}, "nd")
+    assert rc == 0 and "ordering nested_dissection" in capsys.readouterr().out
+    rc, _ = _run(d, fixed, {"sparse": True, "ordering": "metis"}, "nd_bad")
+    assert rc != 0 and "ordering" in capsys.readouterr().err

@@ -122,6 +122,7 @@ class AlignConfig:
     # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
     sparse: Optional[bool] = None
     sparse_method: str = "ldlt"  # ldlt (sparse LDL^T, faer) | direct (sparse LU, SuperLU) | minres
+    sparse_ordering: str = "amd"  # the LDL^T's ordering: amd (faer) | nested_dissection (METIS)
     errors: Optional[str] = None  # sparse solver: all | selected | none (None: see SPARSE_ERRORS)
     error_alignables: object = None  # errors: selected: the alignables (a selection, as in constraints)
     # the gradient's treatment of the scattering (theory section 8): marginal (unbiased: the
@@ -177,7 +178,7 @@ class AlignConfig:
         if s.solver is not None:
             for k, attr in (("eigenvalue_cut", "eigenvalue_cut"), ("precondition", "precondition"),
                             ("local", "local"), ("sparse", "sparse"), ("method", "sparse_method"),
-                            ("gradient", "gradient"), ("tracks_from", "tracks_from"), ("errors", "errors"), ("error_alignables", "error_alignables")):
+                            ("ordering", "sparse_ordering"), ("gradient", "gradient"), ("tracks_from", "tracks_from"), ("errors", "errors"), ("error_alignables", "error_alignables")):
                 setattr(c, attr, getattr(s.solver, k))
         if s.vertex is not None:
             v = s.vertex
@@ -207,7 +208,8 @@ class AlignConfig:
         d["convergence"] = {k: getattr(self, k) for k in ("max_iterations", "delta_chi2_per_dof", "max_mode_chi2",
                                                           "max_step_sigma", "accelerate")}
         d["solver"] = {"eigenvalue_cut": self.eigenvalue_cut, "precondition": self.precondition, "local": self.local,
-                       "sparse": self.sparse, "method": self.sparse_method, "gradient": self.gradient,
+                       "sparse": self.sparse, "method": self.sparse_method, "ordering": self.sparse_ordering,
+                       "gradient": self.gradient,
                        "tracks_from": self.tracks_from, "errors": self.errors, "error_alignables": self.error_alignables}
         if isinstance(self.fit, FitOptions):
             f = dataclasses.asdict(self.fit)
@@ -944,9 +946,11 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                     raise InputError(f"solver.error_alignables: {e}") from None
                 err_sel = np.array([n in chosen for n, _ in params], bool)
             if it == start_it:
-                log(f"solver: sparse {config.sparse_method}, errors: {err_mode} ({why})")
+                order = f", ordering {config.sparse_ordering}" if config.sparse_method == "ldlt" or err_mode != "none" else ""
+                log(f"solver: sparse {config.sparse_method}{order}, errors: {err_mode} ({why})")
             sol = solver.solve_sparse(M, b_tot, params, constraints=cons, survey=surv, alpha0=alpha0,
-                                      method=config.sparse_method, errors=err_mode, error_params=err_sel)
+                                      method=config.sparse_method, errors=err_mode, error_params=err_sel,
+                                      ordering=config.sparse_ordering)
         else:
             modev = moves.mode_vectors(geo_al, [n for n in names if n not in fixed], params)
             M = acc["M"]

@@ -902,7 +902,8 @@ def _block_jacobi(Ms, scn, Gs, groups_all: dict):
 
 
 def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
-                 errors: str = "all", error_params=None, tol: float = 1e-12, perm=None) -> Solution:
+                 errors: str = "all", error_params=None, tol: float = 1e-12, perm=None,
+                 ordering: str = "amd") -> Solution:
     """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
     (scipy.sparse), constraints and survey terms included: the bordered system
     [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
@@ -917,8 +918,9 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     factorisation's flops, no more memory; with "minres" the one factorisation is made for them), "selected" (those
     of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
     "none" (errors NaN). `perm`: the LDL^T's elimination order of the parameters (a
-    permutation of 0..n-1, e.g. a nested dissection; the constraint rows follow); default
-    AMD on M's rows. A singular system (unconstrained modes) is an InputError."""
+    permutation of 0..n-1; the constraint rows follow); otherwise `ordering` on M's rows:
+    "amd" (faer's AMD) or "nested_dissection" (METIS_NodeND). A singular system
+    (unconstrained modes) is an InputError."""
     import time
 
     import scipy.sparse as sp
@@ -933,6 +935,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         raise InputError(f"solve_sparse: M {M.shape}, b {b.shape} and {len(params)} params do not match")
     if not (np.all(np.isfinite(M.data)) and np.all(np.isfinite(b))):
         raise InputError("solve_sparse: M or b is not finite")
+    if ordering not in ("amd", "nested_dissection"):
+        raise InputError(f"solve_sparse: ordering must be amd or nested_dissection, got {ordering!r}")
     if errors not in SPARSE_ERRORS:
         raise InputError(f"solve_sparse: errors must be one of {', '.join(SPARSE_ERRORS)}, got {errors!r}")
     sel = np.zeros(n, bool)
@@ -1039,7 +1043,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                 Kc.sum_duplicates()
         signs = np.concatenate([np.ones(n), -np.ones(k)]).astype(np.int8)
         t0 = time.perf_counter()
-        order = {"n_last": k}
+        order = {"n_last": k, "nd": ordering == "nested_dissection"}
         if perm is not None:
             pv = np.asarray(perm)
             if pv.shape != (n,) or not np.array_equal(np.sort(pv), np.arange(n)):
@@ -1064,7 +1068,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                 raise InputError(f"{singular} ({fac.n_regularized} regularised pivot"
                                  f"{'s' if fac.n_regularized != 1 else ''}; a generic right-hand side "
                                  f"leaves a relative residual {pres:.1e})")
-        notes.append(f"sparse LDL^T: {fac.factor_nnz} factor values, {fac.n_regularized} regularised pivots")
+        how = "the given order" if perm is not None else {"amd": "AMD", "nested_dissection": "nested dissection"}[ordering]
+        notes.append(f"sparse LDL^T ({how}): {fac.factor_nnz} factor values, {fac.n_regularized} regularised pivots")
         return fac, refine
 
     def selected_inverse(fac, refine):

@@ -241,9 +241,9 @@ impl SparseM {
             c
         }).collect();
         let mut indptr = vec![0i64; l.n_par + 1];
-        for a in 0..nal {
-            for (i, &p) in l.dofs[a].iter().enumerate() {
-                indptr[p as usize + 1] = lens[a][i] as i64;
+        for (dofs, len) in l.dofs.iter().zip(&lens) {
+            for (&p, &c) in dofs.iter().zip(len) {
+                indptr[p as usize + 1] = c as i64;
             }
         }
         for p in 0..l.n_par {

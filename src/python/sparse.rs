@@ -31,9 +31,10 @@ impl PySparseLdlt {
     /// or below eps in magnitude is replaced by +-delta. threads <= 1: sequential.
     /// Ordering: AMD (faer) by default; n_last > 0: AMD on the leading n - n_last rows and
     /// the last n_last (the constraints) eliminated last; perm: a given permutation
-    /// (perm[k] = the original index of the factor's row k).
+    /// (perm[k] = the original index of the factor's row k); nd: nested dissection (METIS)
+    /// instead of AMD, the last n_last rows last.
     #[new]
-    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1, n_last = 0, perm = None, amd_dense = None))]
+    #[pyo3(signature = (n, indptr, indices, data, signs, eps, delta, threads = 1, n_last = 0, perm = None, amd_dense = None, nd = false))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -48,12 +49,13 @@ impl PySparseLdlt {
         n_last: usize,
         perm: Option<PyReadonlyArray1<i64>>,
         amd_dense: Option<f64>,
+        nd: bool,
     ) -> PyResult<Self> {
         // the lower triangle straight from the arrays: no copy of the full matrix
         let (cp, ri, v) = SparseLdlt::lower_from_full_i64(n, indptr.as_slice()?, indices.as_slice()?, data.as_slice()?)
             .map_err(PyValueError::new_err)?;
         let sg = signs.as_slice()?.to_vec();
-        let ord = ordering_arg(perm, n_last, amd_dense)?;
+        let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
         let pool = threads.max(1);
         let inner = run(py, pool, move || SparseLdlt::factorize_lower(n, cp, ri, v, &sg, eps, delta, threads, ord))?.map_err(PyValueError::new_err)?;
         Ok(Self { inner, threads: pool })
@@ -151,8 +153,14 @@ impl PySparseLdlt {
 /// The ordering of SparseLdlt: perm given, or AMD (amd_dense: its dense-row threshold, rows
 /// of degree above amd_dense * sqrt(n) ordered last; faer's default 10) with the last n_last
 /// rows after the others.
-fn ordering_arg(perm: Option<PyReadonlyArray1<i64>>, n_last: usize, amd_dense: Option<f64>) -> PyResult<crate::sparse_solve::Ordering> {
+fn ordering_arg(perm: Option<PyReadonlyArray1<i64>>, n_last: usize, amd_dense: Option<f64>, nd: bool) -> PyResult<crate::sparse_solve::Ordering> {
     use crate::sparse_solve::Ordering;
+    if nd {
+        if perm.is_some() || amd_dense.is_some() {
+            return Err(PyValueError::new_err("nested dissection takes neither perm nor amd_dense"));
+        }
+        return Ok(Ordering::NdLast(n_last));
+    }
     Ok(match (perm, n_last, amd_dense) {
         (Some(_), _, Some(_)) => return Err(PyValueError::new_err("give perm or amd_dense, not both")),
         (Some(p), 0, None) => Ordering::Custom(usize_vec(p.as_slice()?, "perm")?),
@@ -168,7 +176,7 @@ fn ordering_arg(perm: Option<PyReadonlyArray1<i64>>, n_last: usize, amd_dense: O
 /// there): the ordering and symbolic analysis alone, a memory estimate before factorising.
 /// Returns (factor values, flops of the supernodal factorisation).
 #[pyfunction]
-#[pyo3(signature = (n, indptr, indices, n_last = 0, perm = None, amd_dense = None))]
+#[pyo3(signature = (n, indptr, indices, n_last = 0, perm = None, amd_dense = None, nd = false))]
 pub(crate) fn sparse_ldlt_factor_values(
     py: Python<'_>,
     n: usize,
@@ -177,13 +185,14 @@ pub(crate) fn sparse_ldlt_factor_values(
     n_last: usize,
     perm: Option<PyReadonlyArray1<i64>>,
     amd_dense: Option<f64>,
+    nd: bool,
 ) -> PyResult<(usize, f64)> {
     let ip = indptr.as_slice()?;
     let ind = indices.as_slice()?;
     let zeros = vec![0.0; ind.len()];
     let (cp, ri, _) = SparseLdlt::lower_from_full_i64(n, ip, ind, &zeros).map_err(PyValueError::new_err)?;
     drop(zeros);
-    let ord = ordering_arg(perm, n_last, amd_dense)?;
+    let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
     run(py, 1, move || crate::sparse_solve::factor_values(n, &cp, &ri, ord))?.map_err(PyValueError::new_err)
 }
 
