@@ -403,3 +403,28 @@ def test_a_shuffled_table_is_fitted_as_the_sorted_one():
     (i, j), = [(int(np.flatnonzero(perm2 == 0)[0]), int(np.flatnonzero(perm2 == len(hits))[0]))]
     later, earlier = max(i, j), min(i, j)
     assert list(np.flatnonzero(mask2)) == [later] and first2[later] == earlier
+
+
+def test_local_backend_keeps_the_tracks_in_its_batch_only():
+    """LocalBackend lets the prepared per-hit columns go once the batch holds them; hit_args
+    gives them back from the batch, equal to the prepared arrays of the good tracks."""
+    from kfalign.align import LocalBackend
+    from kfalign.fit import hit_ranges, prepare
+
+    geo = S.telescope(n_planes=6)
+    hits, _ = S.simulate_tracks(geo, 300, seed=4)
+    hits.u[5] = np.nan  # one track with bad input: not in the batch
+    prep = prepare(geo, hits, FitOptions(), on_bad="fail")
+    good = np.flatnonzero([b is None for b in prep.bad])
+    lens = prep.offsets[good + 1] - prep.offsets[good]
+    rows = hit_ranges(prep.offsets[good], lens)
+    be = LocalBackend(geo, hits, FitOptions())
+    assert be.prep.m is None and be.prep.plane is None and be.n_bad_input == 1
+    plane, m, sigma, off, p, q = be.hit_args
+    np.testing.assert_array_equal(plane, prep.plane[rows])
+    np.testing.assert_array_equal(m, prep.m[rows])
+    np.testing.assert_array_equal(sigma, prep.sigma[rows])
+    np.testing.assert_array_equal(off, np.concatenate([[0], np.cumsum(lens)]))
+    np.testing.assert_array_equal(p, prep.p[good])
+    np.testing.assert_array_equal(q, prep.q[good])
+    assert m.shape == (len(plane), 2) and len(be.batch) == len(good)

@@ -35,6 +35,8 @@ class TrackBatch:
     @property
     def n_hits(self) -> int: ...
     def __len__(self) -> int: ...
+    def arrays(self) -> Tuple[I64, F64, F64, I64, F64, F64]:
+        """The columns back as new arrays: (plane, m, sigma, offsets, p, q)."""
 
 class AlignSpec:
     """What may move: plane_alignable (P,) int32, frame_origin (A, 3), frame_axes (A, 3, 3),
@@ -85,9 +87,9 @@ class Detector:
     def track_covariance(self, batch: TrackBatch, track: int = 0, fit: Optional[FitConfig] = None) -> dict: ...
 
 def sparse_ldlt_factor_values(n: int, indptr: I64, indices: I64, n_last: int = 0, perm: Optional[I64] = None,
-                              amd_dense: Optional[float] = None) -> Tuple[int, float]:
-    """(values of the LDL^T factor, flops of the factorisation) from the ordering and the
-    symbolic analysis alone."""
+                              amd_dense: Optional[float] = None, nd: bool = False) -> Tuple[int, float]:
+    """(values of the LDL^T factor, flops of the factorisation) from the ordering (AMD, or
+    nested dissection with nd) and the symbolic analysis alone."""
 
 def group_hits(event: np.ndarray, track: np.ndarray, module: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A hits table grouped by track (int64 columns): (order, starts, duplicate_first), the
@@ -106,7 +108,7 @@ class SparseLdlt:
     """Sparse LDL^T of a symmetric (indefinite) matrix given in full as CSC."""
     def __init__(self, n: int, indptr: I64, indices: I64, data: F64, signs: npt.NDArray[np.int8], eps: float,
                  delta: float, threads: int = 1, n_last: int = 0, perm: Optional[I64] = None,
-                 amd_dense: Optional[float] = None) -> None: ...
+                 amd_dense: Optional[float] = None, nd: bool = False) -> None: ...
     def inverse_entries(self, rows: I64, cols: I64) -> F64:
         """Entries of K^-1 by selected inversion (replaces the factor: no solve afterwards)."""
     @property

@@ -517,9 +517,13 @@ class LocalBackend:  # implements kfalign.backend.Backend
         lens = prep.offsets[gidx + 1] - prep.offsets[gidx]
         from .fit import hit_ranges
 
-        self._good = (gidx, hit_ranges(prep.offsets[gidx], lens), np.concatenate([[0], np.cumsum(lens)]).astype(np.int64))
-        # the batch is built once and fitted in every iteration (the core keeps its own copy)
-        self.batch = track_batch(*self.hit_args)
+        rows = hit_ranges(prep.offsets[gidx], lens)
+        off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+        # the batch is built once and fitted in every iteration; it holds the hits, so the
+        # prepared per-hit columns are let go
+        self.batch = track_batch(prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
+        del rows
+        prep.plane = prep.m = prep.sigma = prep.order = None
         self.n_bad_input = int((~good).sum())
         self.first_bad = next((b for b in prep.bad if b is not None), None)
         self.threads = int(threads or 0)
@@ -532,11 +536,9 @@ class LocalBackend:  # implements kfalign.backend.Backend
 
     @property
     def hit_args(self) -> tuple:
-        """(plane, m, sigma, offsets, p, q) of the good tracks in the batch's order (formed on
-        request: the batch holds them for the fits)."""
-        gidx, rows, off = self._good
-        prep = self.prep
-        return (prep.plane[rows], prep.m[rows], prep.sigma[rows], off, prep.p[gidx], prep.q[gidx])
+        """(plane, m, sigma, offsets, p, q) of the good tracks in the batch's order (new arrays
+        from the batch, which holds them for the fits)."""
+        return tuple(self.batch.arrays())
 
     def median_chi2_ndf(self, geometry: Geometry) -> float:
         f = build_detector(geometry).fit(self.batch, threads=self.threads, **self.core_kw)

@@ -4,7 +4,9 @@
 use nalgebra::{Matrix3, Vector3};
 use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3};
 use pyo3::exceptions::PyValueError;
+use numpy::PyArrayMethods;
 use pyo3::prelude::*;
+use pyo3::types::PyTuple;
 
 use crate::alignment::{AlignSpec, VertexOptions, NDOF};
 use crate::fit::{FitConfig, Tracks};
@@ -65,6 +67,20 @@ impl PyTrackBatch {
     }
     fn __len__(&self) -> usize {
         self.0.len()
+    }
+    /// The batch's columns back as new arrays: (plane, m, sigma, offsets, p, q), as given to
+    /// the constructor.
+    fn arrays<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
+        let t = &self.0;
+        let n = t.hits.len();
+        let plane: Vec<i64> = t.hits.iter().map(|h| h.plane as i64).collect();
+        let m: Vec<f64> = t.hits.iter().flat_map(|h| h.m).collect();
+        let sigma: Vec<f64> = t.hits.iter().flat_map(|h| h.sigma).collect();
+        let off: Vec<i64> = t.off.iter().map(|&o| o as i64).collect();
+        let two = |v: Vec<f64>| numpy::PyArray1::from_vec(py, v).reshape([n, 2]);
+        PyTuple::new(py, [numpy::PyArray1::from_vec(py, plane).into_any(), two(m)?.into_any(), two(sigma)?.into_any(),
+                          numpy::PyArray1::from_vec(py, off).into_any(), numpy::PyArray1::from_vec(py, t.p.clone()).into_any(),
+                          numpy::PyArray1::from_vec(py, t.q.clone()).into_any()])
     }
 }
 
