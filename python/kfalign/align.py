@@ -254,7 +254,7 @@ class AlignConfig:
         if self.errors is not None:
             return self.errors, "solver: errors"
         if self.sparse_method == "ldlt":
-            return "all", "the default with ldlt: selected inversion of the factor: about twice the factorisation's flops, no more memory"
+            return "all", "the default with ldlt: selected inversion of the factor: about twice the factorisation's flops (2-3x its time), in place in the factor"
         return "none", (f"the default with method {self.sparse_method} (no factor to invert; "
                         f"solver: errors: all factorises once for them)")
 

@@ -915,7 +915,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
 
     `errors`: "all" (the diagonal blocks of the constrained covariance M^-1, one per
     alignable, by selected inversion of the sparse LDL^T factor: about twice the
-    factorisation's flops, no more memory; with "minres" the one factorisation is made for them), "selected" (those
+    factorisation's flops, in place in the factor (beside it only the largest supernode's dense blocks); with "minres" the one factorisation is made for them), "selected" (those
     of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
     "none" (errors NaN). `perm`: the LDL^T's elimination order of the parameters (a
     permutation of 0..n-1; the constraint rows follow); otherwise `ordering` on M's rows:
