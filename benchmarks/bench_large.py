@@ -7,7 +7,7 @@ order (fill-reducing ordering + symbolic analysis), factor (sparse LDL^T), solve
 (selected inversion of the factor: every error).
 
     python benchmarks/bench_large.py [--size 34k|100k] [--tracks N] [--layers L --nx X --ny Y]
-        [--method ldlt|minres|direct|all] [--errors all|none] [--ordering amd|nested_dissection]
+        [--method ldlt|minres|direct|all] [--errors all|none] [--ordering auto|amd|nested_dissection]
         [--e2e] [--no-solve]
 
 --size 100k: 24 layers of 50 x 50 tiles (60 000 modules, about 10^5 parameters) and
@@ -32,7 +32,7 @@ from kfalign import moves
 from kfalign import simulate as S
 from kfalign.align import LocalBackend, spec_arrays, sparse_normal_matrix
 from kfalign.fit import FitOptions
-from kfalign.solve import solve_sparse
+from kfalign.solve import resolved_ordering, solve_sparse
 
 
 class RssTimeline:
@@ -152,8 +152,9 @@ def main():
     ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
     ap.add_argument("--method", choices=["ldlt", "minres", "direct", "all"], default="all",
                     help="ldlt (faer LDL^T), minres (iterative, no errors), direct (SuperLU), all: ldlt then minres")
-    ap.add_argument("--ordering", choices=["amd", "nested_dissection"], default="amd",
-                    help="the LDL^T's ordering: AMD (faer) or nested dissection (METIS)")
+    ap.add_argument("--ordering", choices=["auto", "amd", "nested_dissection"], default="auto",
+                    help="the LDL^T's ordering: auto (the library's default: nested dissection from 50 000 "
+                         "parameters on), AMD (faer) or nested dissection (METIS)")
     ap.add_argument("--max-factor-gb", type=float, default=10.0,
                     help="skip the LDL^T when the symbolic analysis predicts a larger factor (default 10)")
     ap.add_argument("--e2e", action="store_true", help="also `kfalign align --iterations 1` end to end, twice")
@@ -194,8 +195,9 @@ def main():
             return
         print("fill-reducing orderings, symbolic analysis only:")
         orders = compare_orderings(tl, M, params)
-        ld = [("ldlt", a.errors, a.ordering)]
-        fv = orders[a.ordering][0]
+        ordering = resolved_ordering(a.ordering, n)
+        ld = [("ldlt", a.errors, ordering)]
+        fv = orders[ordering][0]
         if fv * 8 / 2**30 > a.max_factor_gb:
             print(f"  LDL^T skipped: the factor alone would take {fv * 8 / 2**30:.1f} GB (> --max-factor-gb "
                   f"{a.max_factor_gb:g})")
@@ -224,7 +226,7 @@ def main():
               "modules with fewer than 10 hits fixed in the config, so that the tracks are accumulated once):")
         runs = ([("ldlt", "all")] if ld else []) + [("minres", "none")]
         for meth, err in runs:
-            wall, rss, info = e2e(geo, hits, fixed_all, meth, err, threads, a.ordering)
+            wall, rss, info = e2e(geo, hits, fixed_all, meth, err, threads, ordering)
             print(f"  method {meth}, errors {err}: {wall:.1f} s, peak {rss:.2f} GB")
             for x in info:
                 print(f"    {x}")

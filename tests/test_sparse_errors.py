@@ -298,8 +298,17 @@ def test_nested_dissection_gives_the_same_step_and_errors():
     Z = _dense_cov(M, cons)
     np.testing.assert_allclose(nd.errors, np.sqrt(np.diag(Z)), rtol=1e-9)
     _check_blocks(nd, Z, params, 1e-9)
-    with pytest.raises(InputError, match="ordering must be amd or nested_dissection"):
+    with pytest.raises(InputError, match="ordering must be auto, amd or nested_dissection"):
         solve_sparse(sp.csr_matrix(M), b, params, ordering="metis")
+    # auto: AMD for a small system, nested dissection from ND_FROM parameters on
+    from kfalign.schema import ND_FROM
+    from kfalign.solve import resolved_ordering
+
+    auto = solve_sparse(sp.csr_matrix(M), b, params, constraints=cons, errors="none")
+    assert "(AMD)" in auto.notes[0]
+    assert resolved_ordering("auto", ND_FROM - 1) == "amd"
+    assert resolved_ordering("auto", ND_FROM) == "nested_dissection"
+    assert resolved_ordering("amd", 10 * ND_FROM) == "amd"
 
 
 def test_ordering_is_a_config_key(tiled_files, capsys):

@@ -122,7 +122,9 @@ class AlignConfig:
     # more than SPARSE_ABOVE free parameters. No eigen-analysis, no full covariance then.
     sparse: Optional[bool] = None
     sparse_method: str = "ldlt"  # ldlt (sparse LDL^T, faer) | direct (sparse LU, SuperLU) | minres
-    sparse_ordering: str = "amd"  # the LDL^T's ordering: amd (faer) | nested_dissection (METIS)
+    # the LDL^T's ordering: auto (nested dissection from schema.ND_FROM free parameters on, AMD
+    # below) | amd (faer) | nested_dissection (METIS)
+    sparse_ordering: str = "auto"
     errors: Optional[str] = None  # sparse solver: all | selected | none (None: see SPARSE_ERRORS)
     error_alignables: object = None  # errors: selected: the alignables (a selection, as in constraints)
     # the gradient's treatment of the scattering (theory section 8): marginal (unbiased: the
@@ -948,7 +950,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                     raise InputError(f"solver.error_alignables: {e}") from None
                 err_sel = np.array([n in chosen for n, _ in params], bool)
             if it == start_it:
-                order = f", ordering {config.sparse_ordering}" if config.sparse_method == "ldlt" or err_mode != "none" else ""
+                order = (f", ordering {solver.resolved_ordering(config.sparse_ordering, len(params))}"
+                         if config.sparse_method == "ldlt" or err_mode != "none" else "")
                 log(f"solver: sparse {config.sparse_method}{order}, errors: {err_mode} ({why})")
             sol = solver.solve_sparse(M, b_tot, params, constraints=cons, survey=surv, alpha0=alpha0,
                                       method=config.sparse_method, errors=err_mode, error_params=err_sel,

@@ -43,7 +43,9 @@ TRACKS_FROM = ("upstream", "beam_line")
 SPARSE_ERRORS = ("all", "selected", "none")
 SPARSE_METHODS = ("ldlt", "direct", "minres")
 #: the sparse LDL^T's fill-reducing orderings: AMD (faer) or nested dissection (METIS)
-SPARSE_ORDERINGS = ("amd", "nested_dissection")
+SPARSE_ORDERINGS = ("auto", "amd", "nested_dissection")
+#: auto: nested dissection from this many free parameters on (35% fewer flops at 10^5 on a tracker, as fast at 34k)
+ND_FROM = 50_000
 MODES = ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz", "Szx", "Szy", "Szz")
 _INT32_MAX = 2**31 - 1
 
@@ -150,7 +152,7 @@ class SolverSchema(_Model):
     local: StrictBool = False
     sparse: Optional[StrictBool] = None
     method: Literal[SPARSE_METHODS] = "ldlt"  # type: ignore[valid-type]
-    ordering: Literal[SPARSE_ORDERINGS] = "amd"  # type: ignore[valid-type]
+    ordering: Literal[SPARSE_ORDERINGS] = "auto"  # type: ignore[valid-type]
     gradient: Literal[GRADIENTS] = "marginal"  # type: ignore[valid-type]
     tracks_from: Literal[TRACKS_FROM] = "upstream"  # type: ignore[valid-type]
     # which errors the sparse solver computes (None: the method's default, AlignConfig.sparse_errors)

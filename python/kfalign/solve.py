@@ -901,9 +901,20 @@ def _block_jacobi(Ms, scn, Gs, groups_all: dict):
     return spla.LinearOperator((n + k, n + k), matvec=apply, dtype=np.float64)
 
 
+def resolved_ordering(ordering: str, n: int) -> str:
+    """The sparse LDL^T's ordering for n parameters: "auto" is nested dissection from
+    schema.ND_FROM on (at 10^5 parameters of a tracker 35% fewer flops and 24% less memory
+    than AMD; at 34k the same time, its ordering twice as slow), AMD below."""
+    from .schema import ND_FROM
+
+    if ordering == "auto":
+        return "nested_dissection" if n >= ND_FROM else "amd"
+    return ordering
+
+
 def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method: str = "ldlt",
                  errors: str = "all", error_params=None, tol: float = 1e-12, perm=None,
-                 ordering: str = "amd") -> Solution:
+                 ordering: str = "auto") -> Solution:
     """The Newton step for large systems (10^4-10^5 parameters) with a sparse M
     (scipy.sparse), constraints and survey terms included: the bordered system
     [[M + S, G^T], [G, 0]] [delta; lambda] = [-b - S (alpha0 - value); g - G alpha0]
@@ -919,7 +930,8 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
     "none" (errors NaN). `perm`: the LDL^T's elimination order of the parameters (a
     permutation of 0..n-1; the constraint rows follow); otherwise `ordering` on M's rows:
-    "amd" (faer's AMD) or "nested_dissection" (METIS_NodeND). A singular system
+    "amd" (faer's AMD), "nested_dissection" (METIS_NodeND) or "auto" (nested dissection
+    from schema.ND_FROM parameters on, AMD below). A singular system
     (unconstrained modes) is an InputError."""
     import time
 
@@ -935,8 +947,9 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         raise InputError(f"solve_sparse: M {M.shape}, b {b.shape} and {len(params)} params do not match")
     if not (np.all(np.isfinite(M.data)) and np.all(np.isfinite(b))):
         raise InputError("solve_sparse: M or b is not finite")
-    if ordering not in ("amd", "nested_dissection"):
-        raise InputError(f"solve_sparse: ordering must be amd or nested_dissection, got {ordering!r}")
+    if ordering not in ("auto", "amd", "nested_dissection"):
+        raise InputError(f"solve_sparse: ordering must be auto, amd or nested_dissection, got {ordering!r}")
+    ordering = resolved_ordering(ordering, n)
     if errors not in SPARSE_ERRORS:
         raise InputError(f"solve_sparse: errors must be one of {', '.join(SPARSE_ERRORS)}, got {errors!r}")
     sel = np.zeros(n, bool)
