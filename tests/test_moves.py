@@ -581,3 +581,25 @@ def test_compose_jacobian_is_the_derivative_of_compose(alpha):
     num = np.column_stack([(moves.compose(alpha, h * e) - moves.compose(alpha, -h * e)) / (2 * h) for e in np.eye(6)])
     assert np.max(np.abs(J - num)) < 1e-8
     assert np.array_equal(moves.compose_jacobian(np.zeros(6)), np.eye(6))
+
+
+def test_geometry_deep_copy_is_deep_and_keeps_shared_objects_shared():
+    """Module and Alignable copy themselves field by field (fast for 10^4+ modules): the copy
+    shares no mutable field with the original, and an object held twice is copied once."""
+    import copy
+
+    from kfalign import simulate as S
+
+    geo = S.telescope(n_planes=3)
+    geo.modules[0].bounds = {"u": (-1.0, 1.0), "v": [-2.0, 2.0]}  # a list value: the generic path
+    pair = [geo.modules[1], geo.modules[1]]
+    g2, p2 = copy.deepcopy((geo, pair))
+    for m, c in zip(geo.modules, g2.modules):
+        assert c is not m and np.array_equal(c.position, m.position) and c.name == m.name
+        assert c.position is not m.position and c.rotation is not m.rotation and c.resolution is not m.resolution
+        assert c.bounds is None or c.bounds is not m.bounds
+    assert g2.modules[0].bounds["v"] is not geo.modules[0].bounds["v"]
+    assert p2[0] is p2[1] and p2[0] is not pair[0]
+    g2.modules[2].position[0] += 1.0
+    g2.alignables[0].modules.append(99)
+    assert geo.modules[2].position[0] != g2.modules[2].position[0] and 99 not in geo.alignables[0].modules

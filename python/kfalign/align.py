@@ -951,7 +951,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
                 err_sel = np.array([n in chosen for n, _ in params], bool)
             if it == start_it:
                 order = (f", ordering {solver.resolved_ordering(config.sparse_ordering, len(params))}"
-                         if config.sparse_method == "ldlt" or err_mode != "none" else "")
+                         if config.sparse_method == "ldlt" or (config.sparse_method == "minres" and err_mode != "none")
+                         else "")
                 log(f"solver: sparse {config.sparse_method}{order}, errors: {err_mode} ({why})")
             sol = solver.solve_sparse(M, b_tot, params, constraints=cons, survey=surv, alpha0=alpha0,
                                       method=config.sparse_method, errors=err_mode, error_params=err_sel,

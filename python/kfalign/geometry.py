@@ -62,8 +62,10 @@ class Module:
 
     def __deepcopy__(self, memo):
         # field by field: the generic deepcopy took ~100 us a module (2 s for 20 000)
-        return Module(self.id, _copied(self.position, memo), _copied(self.rotation, memo), self.measurement,
-                      _copied(self.resolution, memo), self.x_over_x0, _copied(self.bounds, memo), self.name)
+        out = Module(self.id, _copied(self.position, memo), _copied(self.rotation, memo), self.measurement,
+                     _copied(self.resolution, memo), self.x_over_x0, _copied(self.bounds, memo), self.name)
+        memo[id(self)] = out  # one copy of a module that a structure holds twice
+        return out
 
     @property
     def normal(self) -> np.ndarray:
@@ -94,7 +96,9 @@ class Alignable:
     frame: str = "local"  # local: frame of its first module; global: mean position, global axes
 
     def __deepcopy__(self, memo):
-        return Alignable(self.name, _copied(self.modules, memo), _copied(self.dofs, memo), self.frame)
+        out = Alignable(self.name, _copied(self.modules, memo), _copied(self.dofs, memo), self.frame)
+        memo[id(self)] = out
+        return out
 
 
 def _copied(x, memo):
