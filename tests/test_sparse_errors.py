@@ -317,3 +317,33 @@ def test_ordering_is_a_config_key(tiled_files, capsys):
     assert rc == 0 and "ordering nested_dissection" in capsys.readouterr().out
     rc, _ = _run(d, fixed, {"sparse": True, "ordering": "metis"}, "nd_bad")
     assert rc != 0 and "ordering" in capsys.readouterr().err
+
+
+def test_the_summary_table_of_many_alignables_is_capped(tiled_files, capsys):
+    """More alignables than cli.TABLE_ROWS: the table shows the ones with the most significant
+    steps and says how many are left out; --full-table prints them all."""
+    from kfalign import cli
+
+    d, geo, hits, fixed = tiled_files
+    n_al = len(geo.alignables)
+    assert n_al > 40
+    old = cli.TABLE_ROWS
+    cli.TABLE_ROWS = 40
+    try:
+        rc, out = _run(d, fixed, {"sparse": True}, "table")
+        text = capsys.readouterr().out
+        rows = [ln for ln in text.splitlines() if ln.split(" ")[0] in {a.name for a in geo.alignables}]
+        assert rc == 0 and len(rows) == 40
+        assert f"... and {n_al - 40} more alignables" in text
+        # the rows shown are the largest steps in error units
+        c = read_constants(out)
+        sig = {n: max(abs(v["delta"][x]) / v["error"][x] for x in ("Tx", "Ty")) for n, v in c["alignables"].items()
+               if n not in fixed}
+        shown = {ln.split(" ")[0] for ln in rows}
+        assert min(sig[n] for n in shown if n in sig) >= max(sig[n] for n in sig if n not in shown)
+        rc, _ = _run(d, fixed, {"sparse": True}, "table_full", extra=("--full-table",))
+        text = capsys.readouterr().out
+        assert rc == 0 and "more alignables" not in text
+        assert len([ln for ln in text.splitlines() if ln.split(" ")[0] in {a.name for a in geo.alignables}]) == n_al
+    finally:
+        cli.TABLE_ROWS = old

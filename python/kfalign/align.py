@@ -355,11 +355,25 @@ class AlignResult:
     def write_geometry(self, path) -> None:
         write_geometry(self.aligned_geometry(), path)
 
-    def summary_table(self) -> str:
-        """Per alignable: the free dofs' delta +- error."""
+    def summary_table(self, max_rows: Optional[int] = None) -> str:
+        """Per alignable: the free dofs' delta +- error. max_rows: with more alignables, only
+        those whose largest free dof is the most significant (|delta| / error; |delta| without
+        errors), in their order, and a last line saying how many are left out."""
         lines = [f"{'alignable':12s} " + " ".join(f"{d:>20s}" for d in DOFS)]
         err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
-        for al in self.geometry.alignables:
+        als = list(self.geometry.alignables)
+        if max_rows is not None and len(als) > max_rows:
+            def size(al):
+                dv = self.deltas.get(al.name, np.zeros(NDOF))
+                v = [abs(dv[i]) / e if np.isfinite(e := err[(al.name, d)]) and e > 0 else abs(dv[i])
+                     for i, d in enumerate(DOFS) if (al.name, d) in err]
+                return max(v, default=-1.0)
+            keep = set(sorted(range(len(als)), key=lambda k: -size(als[k]))[:max_rows])
+            left = len(als) - len(keep)
+            als = [a for k, a in enumerate(als) if k in keep]
+        else:
+            left = 0
+        for al in als:
             dv = self.deltas.get(al.name, np.zeros(NDOF))
             cells = []
             for i, d in enumerate(DOFS):
@@ -369,6 +383,8 @@ class AlignResult:
                 else:
                     cells.append(f"{'-':>20s}")
             lines.append(f"{al.name:12s} " + " ".join(cells))
+        if left:
+            lines.append(f"... and {left} more alignables (the largest steps shown; all in the constants file)")
         return "\n".join(lines)
 
 

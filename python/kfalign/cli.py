@@ -46,6 +46,10 @@ def cmd_fit(a) -> int:
     return 0
 
 
+#: alignables in `align`'s summary table (--full-table: all; the constants file has them all)
+TABLE_ROWS = 50
+
+
 def cmd_align(a) -> int:
     from .align import AlignConfig, align
     from .io import concat_hits, read_constants, read_geometry, read_hits
@@ -132,7 +136,7 @@ def cmd_align(a) -> int:
         res.write(a.out)
     if a.aligned_geometry:
         res.write_geometry(a.aligned_geometry)
-    print(res.summary_table())
+    print(res.summary_table(max_rows=None if a.full_table else TABLE_ROWS))
     sol = res.solution
     print(f"{'converged' if res.converged else 'NOT converged'} after {len(res.history)} iteration(s), "
           f"{len(res.parameters)} free parameters, {time.perf_counter() - t0:.1f} s")
@@ -210,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--dask", default=None, metavar="ADDRESS",
                     help="fit and accumulate on a Dask cluster: a scheduler address, or local[:N]")
     al.add_argument("--no-progress", action="store_true", help="no progress bar (the iteration lines are printed)")
+    al.add_argument("--full-table", action="store_true",
+                    help=f"print every alignable (default: at most {TABLE_ROWS}, those with the largest steps)")
     from . import conditions_cli
 
     conditions_cli.add_align_arguments(al)
