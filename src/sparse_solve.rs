@@ -398,6 +398,23 @@ impl SparseLdlt {
         self.l_values.len()
     }
 
+    /// The values the selected inversion holds beside the factor at its largest supernode
+    /// (p columns, r pattern rows): Z_RR (r x r), Y^T and Z_RJ (p x r each), W and Z_JJ
+    /// (p x p each), the dense blocks of `selinv::invert_supernode`.
+    pub fn selinv_workspace(&self) -> usize {
+        match self.symbolic.raw() {
+            SymbolicCholeskyRaw::Supernodal(s) => (0..s.n_supernodes())
+                .map(|k| {
+                    let p = s.supernode_end()[k] - s.supernode_begin()[k];
+                    let r = s.supernode(k).pattern().len();
+                    r * r + 2 * r * p + 2 * p * p
+                })
+                .max()
+                .unwrap_or(0),
+            SymbolicCholeskyRaw::Simplicial(_) => 0,
+        }
+    }
+
     pub fn pivots(&self) -> &[f64] {
         &self.pivots
     }

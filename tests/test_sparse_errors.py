@@ -191,8 +191,35 @@ def test_errors_selected_and_default_end_to_end(tiled_files, capsys):
     capsys.readouterr()
     rc, out = _run(d, fixed, {"sparse": True}, "default")
     assert rc == 0
-    assert "errors: all (the default with ldlt" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "errors: auto (the default with ldlt" in text and "solver: errors: all (the selected inversion holds" in text
     assert json.loads(out.read_text())["errors"] == "all"
+
+
+def test_default_errors_only_where_they_fit(tiled_files, capsys, monkeypatch):
+    """The default with ldlt takes every error when the selected inversion's workspace fits
+    in the memory available, and none (saying why) when it does not; an explicit
+    errors: all insists."""
+    import kfalign.solve as solve_mod
+
+    d, geo, hits, fixed = tiled_files
+    monkeypatch.setattr(solve_mod, "available_memory", lambda: 1000.0)
+    rc, out = _run(d, fixed, {"sparse": True}, "tight")
+    text = capsys.readouterr().out
+    assert rc == 0 and "errors: none: the selected inversion would hold" in text and "errors: all to insist" in text
+    doc = json.loads(out.read_text())
+    assert doc["errors"] == "none" and all("error" not in doc["alignables"][p.rsplit(".", 1)[0]]
+                                           for p in doc["parameters"])
+    rc, out = _run(d, fixed, {"sparse": True, "errors": "all"}, "insist")
+    assert rc == 0 and json.loads(out.read_text())["errors"] == "all"
+    # the workspace is the largest supernode's dense blocks, from the factor's structure
+    M, b, params = _chain(nm=40)
+    M += 0.01 * np.eye(len(M))
+    monkeypatch.setattr(solve_mod, "available_memory", lambda: None)
+    sol = solve_sparse(sp.csr_matrix(M), b, params, errors="auto")
+    assert sol.errors_computed == "all" and any(x.startswith("errors: all (the selected inversion holds")
+                                                for x in sol.notes)
+    np.testing.assert_allclose(sol.errors, np.sqrt(np.diag(_dense_cov(M, []))), rtol=1e-10)
 
 
 @pytest.mark.parametrize("solver, msg", [

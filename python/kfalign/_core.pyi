@@ -114,6 +114,9 @@ class SparseLdlt:
     @property
     def perm(self) -> I64: ...
     @property
+    def selinv_workspace(self) -> int:
+        """Values the selected inversion holds beside the factor (its largest supernode's blocks)."""
+    @property
     def timings(self) -> Tuple[float, float]: ...
     @property
     def inverted(self) -> bool: ...

@@ -256,7 +256,9 @@ class AlignConfig:
         if self.errors is not None:
             return self.errors, "solver: errors"
         if self.sparse_method == "ldlt":
-            return "all", "the default with ldlt: selected inversion of the factor: about twice the factorisation's flops (2-3x its time), in place in the factor"
+            return "auto", ("the default with ldlt: every error by selected inversion of the factor (about twice "
+                            "the factorisation's flops, 2-3x its time, in place) where its workspace fits in the "
+                            "memory available, else none")
         return "none", (f"the default with method {self.sparse_method} (no factor to invert; "
                         f"solver: errors: all factorises once for them)")
 
@@ -973,6 +975,8 @@ def align(geometry: Geometry, hits: Hits, dofs=None, config: Optional[AlignConfi
             sol = solver.solve_sparse(M, b_tot, params, constraints=cons, survey=surv, alpha0=alpha0,
                                       method=config.sparse_method, errors=err_mode, error_params=err_sel,
                                       ordering=config.sparse_ordering)
+            if err_mode == "auto" and (it == start_it or sol.errors_computed == "none"):
+                log("solver: " + next((x for x in sol.notes if x.startswith("errors:")), f"errors: {sol.errors_computed}"))
         else:
             modev = moves.mode_vectors(geo_al, [n for n in names if n not in fixed], params)
             M = acc["M"]

@@ -205,8 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="replace an existing --out / --aligned-geometry that is not a kfalign file of that kind")
     al.add_argument("--local", action="store_true", help="block-diagonal second derivatives (for comparison)")
     al.add_argument("--errors", choices=["all", "selected", "none"], default=None,
-                    help="which errors the sparse solver computes (config solver: errors:); default: all with "
-                         "method ldlt (selected inversion, about twice the factorisation's flops), none with minres/direct")
+                    help="which errors the sparse solver computes (config solver: errors:); default: with method "
+                         "ldlt all where the selected inversion (about twice the factorisation's flops) fits in the "
+                         "memory available, else none (the log says which); none with minres/direct")
     al.add_argument("--error-alignables", default=None, metavar="SPEC",
                     help="--errors selected: the alignables, comma-separated names or patterns (e.g. 'm1*,m20')")
     al.add_argument("--vertex-constraint", action="store_true",

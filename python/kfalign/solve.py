@@ -901,6 +901,18 @@ def _block_jacobi(Ms, scn, Gs, groups_all: dict):
     return spla.LinearOperator((n + k, n + k), matvec=apply, dtype=np.float64)
 
 
+def available_memory():
+    """Bytes of memory available to a new allocation now (Linux: MemAvailable), or None."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024.0
+    except OSError:
+        pass
+    return None
+
+
 def resolved_ordering(ordering: str, n: int) -> str:
     """The sparse LDL^T's ordering for n parameters: "auto" is nested dissection from
     schema.ND_FROM on (at 10^5 parameters of a tracker 35% fewer flops and 24% less memory
@@ -927,8 +939,9 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     `errors`: "all" (the diagonal blocks of the constrained covariance M^-1, one per
     alignable, by selected inversion of the sparse LDL^T factor: about twice the
     factorisation's flops, in place in the factor (beside it only the largest supernode's dense blocks); with "minres" the one factorisation is made for them), "selected" (those
-    of the parameters in `error_params`, indices or a boolean mask; the others NaN) or
-    "none" (errors NaN). `perm`: the LDL^T's elimination order of the parameters (a
+    of the parameters in `error_params`, indices or a boolean mask; the others NaN),
+    "none" (errors NaN) or "auto" ("all" where the selected inversion's workspace fits in
+    the memory available after the factorisation, else "none"; a note says which). `perm`: the LDL^T's elimination order of the parameters (a
     permutation of 0..n-1; the constraint rows follow); otherwise `ordering` on M's rows:
     "amd" (faer's AMD), "nested_dissection" (METIS_NodeND) or "auto" (nested dissection
     from schema.ND_FROM parameters on, AMD below). A singular system
@@ -950,10 +963,10 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     if ordering not in ("auto", "amd", "nested_dissection"):
         raise InputError(f"solve_sparse: ordering must be auto, amd or nested_dissection, got {ordering!r}")
     ordering = resolved_ordering(ordering, n)
-    if errors not in SPARSE_ERRORS:
-        raise InputError(f"solve_sparse: errors must be one of {', '.join(SPARSE_ERRORS)}, got {errors!r}")
+    if errors not in SPARSE_ERRORS + ("auto",):
+        raise InputError(f"solve_sparse: errors must be one of {', '.join(SPARSE_ERRORS + ('auto',))}, got {errors!r}")
     sel = np.zeros(n, bool)
-    if errors == "all":
+    if errors in ("all", "auto"):
         sel[:] = True
     elif errors == "selected":
         if error_params is None:
@@ -1120,8 +1133,23 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         steps["errors"] = (t0, time.perf_counter())
         return z * sc[er] * sc[ec]
 
+    def affordable(fac):
+        """errors "auto": every error when the selected inversion's workspace beside the factor
+        (its largest supernode's dense blocks) fits in 80% of the memory available now, else
+        none; a note says which and why."""
+        need = 8.0 * fac.selinv_workspace
+        avail = available_memory()
+        if avail is not None and need > 0.8 * avail:
+            notes.append(f"errors: none: the selected inversion would hold {need / 2**30:.1f} GB beside the factor "
+                         f"and {avail / 2**30:.1f} GB are available (solver: errors: all to insist)")
+            return "none"
+        notes.append(f"errors: all (the selected inversion holds {need / 2**30:.2f} GB beside the factor"
+                     + (f", {avail / 2**30:.1f} GB available)" if avail is not None else ")"))
+        return "all"
+
     steps["assemble"] = (t_start, time.perf_counter())
     if method == "direct":
+        errors = "all" if errors == "auto" else errors  # SuperLU's errors are solves: no factor to invert
         try:
             lu = spla.splu(Ks.tocsc())
         except RuntimeError as e:
@@ -1150,7 +1178,9 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         x, _ = fac.solve(full_rhs * sc, refine=refine, tol=1e-14)
         sol = x * sc
         steps["solve"] = (t0, time.perf_counter())
-        if len(er):
+        if errors == "auto":
+            errors = affordable(fac)
+        if len(er) and errors != "none":
             ent = selected_inverse(fac, refine)
         del fac
     elif method == "minres":
@@ -1188,7 +1218,10 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                      f"relative residual {res:.1e}")
         if len(er):
             fac, refine = factorise()
-            ent = selected_inverse(fac, refine)
+            if errors == "auto":
+                errors = affordable(fac)
+            if errors != "none":
+                ent = selected_inverse(fac, refine)
             del fac
     else:
         raise InputError(f"solve_sparse: unknown method {method!r} (direct, ldlt, minres)")

@@ -104,6 +104,13 @@ impl PySparseLdlt {
         self.inner.factor_nnz()
     }
 
+    /// values the selected inversion holds beside the factor (its largest supernode's dense
+    /// blocks): what `errors: all` costs in memory on top of the factorisation
+    #[getter]
+    fn selinv_workspace(&self) -> usize {
+        self.inner.selinv_workspace()
+    }
+
     /// D, in the factor's (permuted) order
     #[getter]
     fn pivots<'py>(&self, py: Python<'py>) -> Bound<'py, numpy::PyArray1<f64>> {
