@@ -143,13 +143,18 @@ def angles_from_rotation(R) -> tuple:
     R must be a rotation matrix; at |ry| = pi/2 (gimbal lock) rx and rz are not
     separately defined and the result is one of the solutions.
     """
-    R = np.asarray(R, dtype=float)
+    rx, ry, rz = _angles(np.asarray(R, dtype=float).reshape(1, 3, 3))[0]
+    return float(rx), float(ry), float(rz)
+
+
+def _angles(R: np.ndarray) -> np.ndarray:
+    """`angles_from_rotation` of a stack of rotations (n, 3, 3) -> (n, 3)."""
     # R = Rz(c) Ry(b) Rx(a): R[2,0] = -sin b, R[2,1] = cos b sin a, R[2,2] = cos b cos a,
     # R[1,0] = sin c cos b, R[0,0] = cos c cos b
-    ry = float(np.arctan2(-R[2, 0], np.hypot(R[2, 1], R[2, 2])))
-    rx = float(np.arctan2(R[2, 1], R[2, 2]))
-    rz = float(np.arctan2(R[1, 0], R[0, 0]))
-    return rx, ry, rz
+    ry = np.arctan2(-R[:, 2, 0], np.hypot(R[:, 2, 1], R[:, 2, 2]))
+    rx = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+    rz = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+    return np.column_stack([rx, ry, rz])
 
 
 def _delta_vector(name, value) -> np.ndarray:
@@ -271,11 +276,7 @@ def compose_many(alpha, delta) -> np.ndarray:
     d = np.asarray(delta, dtype=float).reshape(-1, NDOF)
     dRa, dRd = delta_rotations(a[:, 3:]), delta_rotations(d[:, 3:])
     t = np.einsum("nij,nj->ni", dRd, a[:, :3]) + d[:, :3]
-    R = np.einsum("nij,njk->nik", dRd, dRa)
-    ry = np.arctan2(-R[:, 2, 0], np.hypot(R[:, 2, 1], R[:, 2, 2]))
-    rx = np.arctan2(R[:, 2, 1], R[:, 2, 2])
-    rz = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-    return np.column_stack([t, rx, ry, rz])
+    return np.column_stack([t, _angles(np.einsum("nij,njk->nik", dRd, dRa))])
 
 
 def compose(alpha, delta) -> np.ndarray:
@@ -285,12 +286,7 @@ def compose(alpha, delta) -> np.ndarray:
     then delta gives dR_d u1 + t_d = (dR_d dR_a) u + (dR_d t_a + t_d), so
     dR_tot = dR_d dR_a and t_tot = dR_d t_a + t_d (both steps in the same frame).
     """
-    a = _delta_vector("alpha", alpha)
-    d = _delta_vector("delta", delta)
-    dRa = delta_rotation(*a[3:])
-    dRd = delta_rotation(*d[3:])
-    t = dRd @ a[:3] + d[:3]
-    return np.concatenate([t, angles_from_rotation(dRd @ dRa)])
+    return compose_many(_delta_vector("alpha", alpha)[None], _delta_vector("delta", delta)[None])[0]
 
 
 def compose_jacobian(alpha) -> np.ndarray:
