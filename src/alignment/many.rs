@@ -39,8 +39,9 @@ pub fn accumulate_many<const D: usize>(det: &Detector, tracks: &Tracks, groups: 
     let chunk = (per * ng / nt.max(1)).max(1);
     let nchunks = ng.div_ceil(chunk);
     // partial sums alive at once: bounded memory (dense ~1 GB; sparse: the chunks' block
-    // records, ~10-60 MB each). The sparse result does not depend on it (see SparseM).
-    let wave = if sparse { 4 * rayon::current_num_threads().max(1) } else { ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16) };
+    // records, ~7 MB per 1024 tracks of 20 modules; two per thread). The sparse result does
+    // not depend on it (see SparseM).
+    let wave = if sparse { 2 * rayon::current_num_threads().max(1) } else { ((1usize << 30) / (8 * n * n).max(1)).clamp(1, 16) };
     let job = Job { det, tracks, groups, cfg, spec, max_chi2_ndf, local, vtx };
     let mut total = new_acc();
     let (mut info, mut vinfo) = (Vec::with_capacity(nt), Vec::new());

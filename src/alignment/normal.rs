@@ -102,29 +102,51 @@ pub struct Records {
     vals: Vec<f64>,
 }
 
-/// The summed blocks of one partition: key -> offset of the row-major block in `arena`.
+/// Values per page of a partition's block arena: pages of fixed size, so that the arena
+/// holds at most one partly filled page beyond its blocks (a growing Vec held up to twice
+/// them: 256 MB for 152 MB of blocks on a 34k-parameter tracker).
+const PAGE: usize = 1 << 13;
+
+/// The summed blocks of one partition: key -> offset of the row-major block in the
+/// paged arena (page offset / PAGE, at offset % PAGE in it; a block never spans pages).
 #[derive(Clone, Debug, Default)]
 pub struct BlockStore {
     map: std::collections::HashMap<u64, usize, FastHash>,
-    arena: Vec<f64>,
+    pages: Vec<Vec<f64>>,
 }
 
 impl BlockStore {
     fn add_records(&mut self, r: &Records, layout: &BlockLayout) {
-        let BlockStore { map, arena } = self;
+        let BlockStore { map, pages } = self;
         let mut o = 0;
         for &k in &r.keys {
             let sz = layout.dim((k >> 32) as u32) * layout.dim(k as u32);
             let off = *map.entry(k).or_insert_with(|| {
-                let off = arena.len();
-                arena.resize(off + sz, 0.0);
+                if pages.last().is_none_or(|p| p.len() + sz > PAGE) {
+                    pages.push(Vec::with_capacity(PAGE));
+                }
+                let last = pages.len() - 1;
+                let page = &mut pages[last];
+                let off = last * PAGE + page.len();
+                page.resize(page.len() + sz, 0.0);
                 off
             });
-            for (x, v) in arena[off..off + sz].iter_mut().zip(&r.vals[o..o + sz]) {
+            for (x, v) in pages[off / PAGE][off % PAGE..][..sz].iter_mut().zip(&r.vals[o..o + sz]) {
                 *x += v;
             }
             o += sz;
         }
+    }
+
+    /// The block of `sz` values at offset `off`.
+    #[inline]
+    fn block(&self, off: usize, sz: usize) -> &[f64] {
+        &self.pages[off / PAGE][off % PAGE..][..sz]
+    }
+
+    /// The arena's extent in values (pages times PAGE).
+    fn extent(&self) -> usize {
+        self.pages.len() * PAGE
     }
 }
 
@@ -187,28 +209,33 @@ impl SparseM {
     /// couplings that vanish, e.g. Tx against Ty when x and y decouple, which a split-path
     /// fit's rotation into the kink axes leaves at 1e-18 of the diagonal. Without them a
     /// factorisation sees the decoupled systems apart (a quarter of the work).
-    /// Consumes the store: its hash maps are freed once the block rows are listed and its
-    /// arenas trimmed to their contents, so that the peak is the arenas, the block list and
-    /// the CSR arrays.
+    /// Consumes the store: its hash maps are freed once the block rows are listed, so that
+    /// the peak is the arenas, the block list and the CSR arrays.
     pub fn to_csr(mut self) -> (Vec<i64>, Vec<i32>, Vec<f64>) {
         use rayon::prelude::*;
-        for st in &mut self.store {
-            st.arena.shrink_to_fit();
-        }
         self.recs = Vec::new();
         let first: Vec<u32> = self.layout.dofs.iter().map(|d| d.first().copied().unwrap_or(0)).collect();
-        let (cnt, rows) = self.block_rows(&first);
+        // the usual numbering: each alignable's parameters a contiguous range, in alignable
+        // order. Then the upper triangle is the blocks (a, b >= a) as stored: it is built
+        // first (half the entries beside the arenas), the arenas freed, and the full
+        // matrix made from it (a lower peak: 34k parameters, 1.04 -> 0.8 GB in all)
+        let contiguous = self.layout.dofs.iter().all(|d| d.windows(2).all(|w| w[1] == w[0] + 1));
+        let upper = contiguous && {
+            let firsts: Vec<u32> = self.layout.dofs.iter().filter(|d| !d.is_empty()).map(|d| d[0]).collect();
+            firsts.windows(2).all(|w| w[1] > w[0])
+        };
+        let (cnt, rows) = self.block_rows(&first, upper);
         for st in &mut self.store {
             st.map = Default::default();
         }
         let l = &*self.layout;
-        let nal = l.dofs.len();
+        let (nal, parts) = (l.dofs.len(), self.store.len());
         // the diagonal, from the diagonal blocks
         let mut diag = vec![0.0f64; l.n_par];
         for a in 0..nal {
             let na = l.dim(a as u32);
-            for e in rows[cnt[a]..cnt[a + 1]].iter().filter(|e| e[1] as usize == a) {
-                let blk = &self.store[(e[2] >> 1) as usize].arena[e[3] as usize..][..na * na];
+            for e in rows[cnt[a]..cnt[a + 1]].iter().filter(|e| e[0] as usize == a) {
+                let blk = self.store[a % parts].block(e[1] as usize, na * na);
                 for (i, &p) in l.dofs[a].iter().enumerate() {
                     diag[p as usize] = blk[i * na + i].abs().sqrt();
                 }
@@ -218,15 +245,20 @@ impl SparseM {
         let walk = |a: usize, put: &mut dyn FnMut(usize, u32, f64)| {
             let na = l.dim(a as u32);
             for e in &rows[cnt[a]..cnt[a + 1]] {
-                let (b, part, tr, off) = (e[1], (e[2] >> 1) as usize, e[2] & 1 == 1, e[3] as usize);
+                // block (a, b) is stored as (min, max) in the partition of the smaller
+                let (b, off) = (e[0], e[1] as usize);
+                let (part, tr) = ((b as usize).min(a) % parts, (b as usize) < a);
                 let qs = &l.dofs[b as usize];
                 let nb = qs.len();
-                let blk = &self.store[part].arena[off..off + na * nb];
+                let blk = self.store[part].block(off, na * nb);
                 for (i, &p) in l.dofs[a].iter().enumerate() {
                     let dp = diag[p as usize] * NOISE;
-                    for (j, &q) in qs.iter().enumerate() {
-                        // stored (a, b) is row-major na x nb; transposed: stored (b, a) is nb x na
-                        let v = if tr { blk[j * na + i] } else { blk[i * nb + j] };
+                    // the upper triangle only: a diagonal block from its diagonal on
+                    let j0 = if upper && b as usize == a { i } else { 0 };
+                    for (j, &q) in qs.iter().enumerate().skip(j0) {
+                        // stored (a, b) is row-major na x nb; transposed: stored (b, a) is nb x na;
+                        // a diagonal block by its upper triangle (as the dense M: exactly symmetric)
+                        let v = if tr || (b as usize == a && j < i) { blk[j * na + i] } else { blk[i * nb + j] };
                         if p == q || v.abs() > dp * diag[q as usize] {
                             put(i, q, v);
                         }
@@ -261,7 +293,7 @@ impl SparseM {
                 o[i] += 1;
             });
         };
-        if l.dofs.iter().all(|d| d.windows(2).all(|w| w[1] == w[0] + 1)) {
+        if contiguous {
             // each alignable's parameters are a contiguous range (the usual numbering): its rows
             // are one contiguous piece of the output, filled in parallel, columns increasing
             let mut order: Vec<usize> = (0..nal).filter(|&a| !l.dofs[a].is_empty()).collect();
@@ -275,6 +307,11 @@ impl SparseM {
                 let (f, b0) = (first[a] as usize, base(a));
                 fill(a, ix, vx, &|i| indptr[f + i] as usize - b0);
             });
+            if upper {
+                drop(rows);
+                drop(std::mem::take(&mut self.store));
+                return full_from_upper(&indptr, &idx, &val);
+            }
         } else {
             // otherwise fill row by row and sort each row by column
             let (idx_all, val_all) = (&mut idx, &mut val);
@@ -295,21 +332,20 @@ impl SparseM {
         (indptr, idx, val)
     }
 
-    /// Per block row its blocks, sorted: (first parameter of the column alignable,
-    /// column alignable, partition << 1 | transposed, offset), block row a being
-    /// rows[cnt[a]..cnt[a + 1]].
-    fn block_rows(&self, first: &[u32]) -> (Vec<usize>, Vec<[u32; 4]>) {
+    /// Per block row its blocks in the order of their columns' first parameters: (column
+    /// alignable, offset in its partition), block row a being rows[cnt[a]..cnt[a + 1]]
+    /// (the partition and whether the stored block is the transpose follow from a and b).
+    /// `upper`: block row a only with its blocks (a, b >= a), as stored.
+    fn block_rows(&self, first: &[u32], upper: bool) -> (Vec<usize>, Vec<[u32; 2]>) {
         use rayon::prelude::*;
         let nal = self.layout.dofs.len();
-        // per block row its blocks: (first parameter of the column alignable, column
-        // alignable, partition << 1 | transposed, offset), sorted
         let mut cnt = vec![0usize; nal + 1];
         for st in &self.store {
-            assert!(st.arena.len() <= u32::MAX as usize, "sparse M: a partition of the block store exceeds 2^32 values");
+            assert!(st.extent() <= u32::MAX as usize, "sparse M: a partition of the block store exceeds 2^32 values");
             for &k in st.map.keys() {
                 let (a, b) = ((k >> 32) as usize, (k as u32) as usize);
                 cnt[a + 1] += 1;
-                if a != b {
+                if a != b && !upper {
                     cnt[b + 1] += 1;
                 }
             }
@@ -318,22 +354,61 @@ impl SparseM {
             cnt[a + 1] += cnt[a];
         }
         let mut pos = cnt.clone();
-        let mut rows: Vec<[u32; 4]> = vec![[0; 4]; cnt[nal]];
-        for (p, st) in self.store.iter().enumerate() {
+        let mut rows: Vec<[u32; 2]> = vec![[0; 2]; cnt[nal]];
+        for st in &self.store {
             for (&k, &off) in &st.map {
                 let (a, b) = ((k >> 32) as u32, k as u32);
-                rows[pos[a as usize]] = [first[b as usize], b, (p as u32) << 1, off as u32];
+                rows[pos[a as usize]] = [b, off as u32];
                 pos[a as usize] += 1;
-                if a != b {
-                    rows[pos[b as usize]] = [first[a as usize], a, (p as u32) << 1 | 1, off as u32];
+                if a != b && !upper {
+                    rows[pos[b as usize]] = [a, off as u32];
                     pos[b as usize] += 1;
                 }
             }
         }
         drop(pos);
-        split_lengths(&mut rows, (0..nal).map(|a| cnt[a + 1] - cnt[a])).into_par_iter().for_each(|r| r.sort_unstable());
+        split_lengths(&mut rows, (0..nal).map(|a| cnt[a + 1] - cnt[a])).into_par_iter().for_each(|r| r.sort_unstable_by_key(|e| first[e[0] as usize]));
         (cnt, rows)
     }
+}
+
+/// The full symmetric CSR from its upper triangle (rows with their columns >= the row,
+/// increasing): row p is the transposed entries of the rows above it, in row order, then
+/// its own; one pass in row order, since a row's lower part is complete once the rows
+/// above it are done.
+fn full_from_upper(ipu: &[i64], idu: &[i32], vau: &[f64]) -> (Vec<i64>, Vec<i32>, Vec<f64>) {
+    let n = ipu.len() - 1;
+    let mut lower = vec![0i64; n];
+    for p in 0..n {
+        for &q in &idu[ipu[p] as usize..ipu[p + 1] as usize] {
+            if q as usize > p {
+                lower[q as usize] += 1;
+            }
+        }
+    }
+    let mut indptr = vec![0i64; n + 1];
+    for p in 0..n {
+        indptr[p + 1] = indptr[p] + lower[p] + ipu[p + 1] - ipu[p];
+    }
+    let nnz = indptr[n] as usize;
+    let (mut idx, mut val) = (vec![0i32; nnz], vec![0.0f64; nnz]);
+    // pos[p]: the next free place of row p's lower part
+    let mut pos: Vec<usize> = indptr[..n].iter().map(|&x| x as usize).collect();
+    for p in 0..n {
+        let (s, e) = (ipu[p] as usize, ipu[p + 1] as usize);
+        let o = pos[p];
+        idx[o..o + e - s].copy_from_slice(&idu[s..e]);
+        val[o..o + e - s].copy_from_slice(&vau[s..e]);
+        for (&q, &v) in idu[s..e].iter().zip(&vau[s..e]) {
+            let q = q as usize;
+            if q > p {
+                idx[pos[q]] = p as i32;
+                val[pos[q]] = v;
+                pos[q] += 1;
+            }
+        }
+    }
+    (indptr, idx, val)
 }
 
 /// `s` cut into consecutive pieces of the given lengths (summing to at most its length).

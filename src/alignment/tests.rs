@@ -2,13 +2,23 @@
 
 use super::*;
 
-/// A layout of `dims.len()` alignables, parameters numbered by alignable (or interleaved).
-fn layout(dims: &[usize], interleaved: bool) -> BlockLayout {
+/// A layout of `dims.len()` alignables, parameters numbered by alignable (`numbering` 0),
+/// interleaved (1), or in contiguous ranges in the reverse order of the alignables (2).
+fn layout(dims: &[usize], numbering: u8) -> BlockLayout {
     let n: usize = dims.iter().sum();
     let mut perm: Vec<i32> = (0..n as i32).collect();
-    if interleaved {
+    if numbering == 1 {
         perm.reverse();
         perm.rotate_left(n / 3);
+    } else if numbering == 2 {
+        let mut k = 0;
+        for a in 0..dims.len() {
+            let start: usize = dims[a + 1..].iter().sum();
+            for j in 0..dims[a] {
+                perm[k] = (start + j) as i32;
+                k += 1;
+            }
+        }
     }
     let mut k = 0;
     let par_index = dims
@@ -31,9 +41,9 @@ fn layout(dims: &[usize], interleaved: bool) -> BlockLayout {
 
 #[test]
 fn block_sparse_sums_every_entry_in_emission_order_whatever_the_chunks() {
-    for interleaved in [false, true] {
+    for numbering in [0, 1, 2] {
         let dims = [2, 3, 1, 6, 2, 4, 1];
-        let l = std::sync::Arc::new(layout(&dims, interleaved));
+        let l = std::sync::Arc::new(layout(&dims, numbering));
         let n = l.n_par;
         // random blocks (a <= b), some repeated
         let mut seed = 12345u64;
@@ -48,14 +58,18 @@ fn block_sparse_sums_every_entry_in_emission_order_whatever_the_chunks() {
             let vals = (0..dims[a as usize] * dims[b as usize]).map(|_| rnd() - 0.5).collect();
             blocks.push((a, b, vals));
         }
-        // reference: the dense sums in emission order, both triangles
+        // reference: the dense sums in emission order, both triangles; a diagonal block by
+        // its upper triangle (i <= j), mirrored
         let mut dense = vec![0.0f64; n * n];
         for (a, b, v) in &blocks {
             let (pa, pb) = (&l.dofs[*a as usize], &l.dofs[*b as usize]);
             for (i, &p) in pa.iter().enumerate() {
                 for (j, &q) in pb.iter().enumerate() {
+                    if a == b && j < i {
+                        continue;
+                    }
                     dense[p as usize * n + q as usize] += v[i * pb.len() + j];
-                    if a != b {
+                    if a != b || i != j {
                         dense[q as usize * n + p as usize] += v[i * pb.len() + j];
                     }
                 }
@@ -109,8 +123,8 @@ fn sparse_m_drops_only_the_rounding_noise() {
     // two alignables of two dofs (diagonals 4, 9 and 4, 0): an entry below NOISE sqrt(M_ii M_jj)
     // off the diagonal is dropped, and an exact zero; a small real coupling (1e-12 of the
     // diagonal) and a zero diagonal entry are kept
-    for interleaved in [false, true] {
-        let l = std::sync::Arc::new(layout(&[2, 2], interleaved));
+    for numbering in [0, 1, 2] {
+        let l = std::sync::Arc::new(layout(&[2, 2], numbering));
         let mut s = SparseM::new(l.clone());
         let (x, y) = (6.0 * super::normal::NOISE, 6.0e-12);
         SparseM::emit(&mut s.recs, 0, 0, &[4.0, 0.1 * x, 0.1 * x, 9.0]);
@@ -128,6 +142,6 @@ fn sparse_m_drops_only_the_rounding_noise() {
                 got.push((r as u32, ix[k] as u32, vx[k]));
             }
         }
-        assert_eq!(got, want, "interleaved {interleaved}");
+        assert_eq!(got, want, "numbering {numbering}");
     }
 }
