@@ -13,7 +13,7 @@
 //! place, so the memory is that of the factor plus one supernode's dense blocks.
 
 use crate::sparse_solve::SparseLdlt;
-use faer::linalg::matmul::matmul;
+use faer::linalg::triangular_inverse::invert_unit_lower_triangular;
 use faer::linalg::triangular_solve::solve_unit_upper_triangular_in_place;
 use faer::sparse::linalg::cholesky::SymbolicCholeskyRaw;
 use faer::linalg::matmul::triangular::{self as tri, BlockStructure as BS};
@@ -171,25 +171,33 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
         tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
                     yt.transpose(), BS::Rectangular, -1.0, pr);
     }
-    // Z_JJ = L_JJ^-T D^-1 L_JJ^-1 - Y^T Z_RJ
-    let mut w = Mat::<f64>::zeros(p, p); // L_JJ^-T D^-1 (upper), then times L_JJ^-1
+    // Z_JJ = X^T D^-1 X - Y^T Z_RJ with X = L_JJ^-1 (unit lower), its lower triangle only:
+    // p^3 / 3 multiply-adds (the inverse and a triangle of X^T (D^-1 X)) instead of two
+    // solves with full right-hand sides (p^3); the root supernode of a tracker has p ~ 5000
+    let mut x = Mat::<f64>::zeros(p, p);
+    invert_unit_lower_triangular(x.as_mut(), ljj, pp);
     for j in 0..p {
-        w[(j, j)] = 1.0 / pivots[j];
+        x[(j, j)] = 1.0;
     }
-    // W = L_JJ^-T D^-1: solve L_JJ^T W = D^-1
-    solve_unit_upper_triangular_in_place(ljj.transpose(), w.as_mut(), pp);
-    // Zjj = W L_JJ^-1: Zjj^T = L_JJ^-T W^T
-    let mut zjj = w.transpose().to_owned();
-    solve_unit_upper_triangular_in_place(ljj.transpose(), zjj.as_mut(), pp);
-    let mut zjj = zjj.transpose().to_owned();
+    let mut t = x.clone();
+    for j in 0..p {
+        for i in j..p {
+            t[(i, j)] /= pivots[i];
+        }
+    }
+    let mut zjj = Mat::<f64>::zeros(p, p);
+    tri::matmul(zjj.as_mut(), BS::TriangularLower, Accum::Replace, x.transpose(), BS::TriangularUpper,
+                t.as_ref(), BS::TriangularLower, 1.0, pp);
+    drop((x, t));
     if r > 0 {
-        matmul(zjj.as_mut(), Accum::Add, yt.as_ref(), zrj.as_ref(), -1.0, pp);
+        tri::matmul(zjj.as_mut(), BS::TriangularLower, Accum::Add, yt.as_ref(), BS::Rectangular,
+                    zrj.as_ref(), BS::Rectangular, -1.0, pp);
     }
-    // overwrite the supernode with Z (lower part of Z_JJ, Z_RJ below)
+    // overwrite the supernode with Z (Z_JJ from its lower triangle, Z_RJ below)
     let mut out = MatMut::from_column_major_slice_mut(blk, ld, p);
     for j in 0..p {
         for i in 0..p {
-            out[(i, j)] = 0.5 * (zjj[(i, j)] + zjj[(j, i)]);
+            out[(i, j)] = if i >= j { zjj[(i, j)] } else { zjj[(j, i)] };
         }
         for i in 0..r {
             out[(p + i, j)] = zrj[(i, j)];
@@ -276,6 +284,39 @@ mod tests {
         let (mut rows, mut cols) = (vec![], vec![]);
         for i in 0..n {
             for j in 0..n {
+                if a[i][j] != 0.0 {
+                    rows.push(i);
+                    cols.push(j);
+                }
+            }
+        }
+        let got = f.inverse_entries(&rows, &cols).unwrap();
+        for ((&i, &j), g) in rows.iter().zip(&cols).zip(&got) {
+            assert!((g - z[i][j]).abs() < 1e-11 * scale, "({i}, {j}): {g} vs {}", z[i][j]);
+        }
+    }
+
+    #[test]
+    fn selected_inverse_with_wide_supernodes_matches_dense_inverse() {
+        // a larger grid: its separators are wide supernodes (Z_JJ by the triangular inverse
+        // of L_JJ, with and without rows below)
+        let a = grid_matrix(14, 12, 3, 11);
+        let n = a.len();
+        let (cp, ri, v) = to_csc(&a);
+        let mut f = SparseLdlt::factorize(n, cp, ri, v, &vec![1i8; n], 1e-12, 1e-8, 2).unwrap();
+        let wide = |below: bool| match f.symbolic.raw() {
+            faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(s) => (0..s.n_supernodes())
+                .filter(|&t| s.supernode_end()[t] - s.supernode_begin()[t] >= 16 && s.supernode(t).pattern().is_empty() != below)
+                .count(),
+            _ => 0,
+        };
+        assert!(wide(true) > 0 && wide(false) > 0, "expected supernodes of 16 columns or more, with and without rows below");
+        f.selected_inversion().unwrap();
+        let z = dense_inverse(&a);
+        let scale = z.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        let (mut rows, mut cols) = (vec![], vec![]);
+        for i in 0..n {
+            for j in 0..=i {
                 if a[i][j] != 0.0 {
                     rows.push(i);
                     cols.push(j);
