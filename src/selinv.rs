@@ -185,23 +185,17 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
             t[(i, j)] /= pivots[i];
         }
     }
-    let mut zjj = Mat::<f64>::zeros(p, p);
-    tri::matmul(zjj.as_mut(), BS::TriangularLower, Accum::Replace, x.transpose(), BS::TriangularUpper,
+    // into the supernode's block, L_JJ being no longer needed: Z_JJ's lower triangle (the
+    // part that is read: `gather_zrr`, `inverse_entries`), Z_RJ below it
+    let out = MatMut::from_column_major_slice_mut(blk, ld, p);
+    let (mut ojj, mut orj) = out.split_at_row_mut(p);
+    tri::matmul(ojj.as_mut(), BS::TriangularLower, Accum::Replace, x.transpose(), BS::TriangularUpper,
                 t.as_ref(), BS::TriangularLower, 1.0, pp);
     drop((x, t));
     if r > 0 {
-        tri::matmul(zjj.as_mut(), BS::TriangularLower, Accum::Add, yt.as_ref(), BS::Rectangular,
+        tri::matmul(ojj.as_mut(), BS::TriangularLower, Accum::Add, yt.as_ref(), BS::Rectangular,
                     zrj.as_ref(), BS::Rectangular, -1.0, pp);
-    }
-    // overwrite the supernode with Z (Z_JJ from its lower triangle, Z_RJ below)
-    let mut out = MatMut::from_column_major_slice_mut(blk, ld, p);
-    for j in 0..p {
-        for i in 0..p {
-            out[(i, j)] = if i >= j { zjj[(i, j)] } else { zjj[(j, i)] };
-        }
-        for i in 0..r {
-            out[(p + i, j)] = zrj[(i, j)];
-        }
+        orj.copy_from(zrj.as_ref());
     }
 }
 

@@ -276,13 +276,13 @@ impl SparseLdlt {
         Self::factorize_lower(n, lcp, lri, lv, signs, eps, delta, threads, ordering)
     }
 
-    /// The lower triangle (rows >= column) of a full symmetric CSC matrix given as the i64
-    /// index arrays of numpy / scipy, checked as `factorize` checks it, without a copy of
-    /// the full matrix.
-    pub fn lower_from_full_i64(
+    /// The lower triangle (rows >= column) of a full symmetric CSC matrix given as the
+    /// index arrays of numpy / scipy (int32 or int64), checked as `factorize` checks it,
+    /// without a copy of the full matrix.
+    pub fn lower_from_full<I: Copy + Into<i64>>(
         n: usize,
         indptr: &[i64],
-        indices: &[i64],
+        indices: &[I],
         data: &[f64],
     ) -> Result<(Vec<usize>, Vec<usize>, Vec<f64>), String> {
         if indptr.len() != n + 1 || indptr[0] != 0 {
@@ -297,7 +297,7 @@ impl SparseLdlt {
         lcp.push(0usize);
         for j in 0..n {
             for p in indptr[j] as usize..indptr[j + 1] as usize {
-                let r = indices[p];
+                let r: i64 = indices[p].into();
                 if r < 0 || r as usize >= n {
                     return Err(format!("row index {r} out of range (n = {n})"));
                 }

@@ -253,7 +253,7 @@ def test_a_given_ordering_gives_the_same_step_and_errors():
     np.testing.assert_allclose(got.errors, np.sqrt(np.diag(_dense_cov(M, []))), rtol=1e-10)
     # a random order fills in more than AMD; the symbolic count is the factor's size
     Mc = sp.csc_matrix(M)
-    amd, amd_flops = _core.sparse_ldlt_factor_values(n, Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64))
+    amd, amd_flops = _core.sparse_ldlt_factor_values(n, Mc.indptr, Mc.indices)
     rnd, rnd_flops = _core.sparse_ldlt_factor_values(n, Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64),
                                           perm=perm.astype(np.int64))
     assert f"{rnd} factor values" in got.notes[0] and f"{amd} factor values" in ref.notes[0]
@@ -309,7 +309,7 @@ def test_errors_of_parts_that_nothing_couples(method, joined):
 def _core_values(Mc):
     from kfalign import _core
 
-    return _core.sparse_ldlt_factor_values(Mc.shape[0], Mc.indptr.astype(np.int64), Mc.indices.astype(np.int64))
+    return _core.sparse_ldlt_factor_values(Mc.shape[0], Mc.indptr, Mc.indices)
 
 
 def test_nested_dissection_gives_the_same_step_and_errors():

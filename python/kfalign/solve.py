@@ -1035,11 +1035,16 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     er, ec = _block_pairs(groups)
     coupled = np.ones(len(er), bool)
     Ks = bordered() if method != "minres" or len(er) else None
+    # the factorisations' copy of Ks: dropped once the factor holds the matrix (the factor
+    # keeps its lower triangle for the refinement), rebuilt if a refactorisation needs it
+    held = {"K": Ks}
     if len(er):
         from scipy.sparse.csgraph import connected_components
 
         _, part = connected_components(Ks, directed=False)
         coupled = part[er] == part[ec]
+    if method != "direct":
+        Ks = None   # only in `held` (the direct path keeps it for SuperLU)
     ent = None  # the covariance entries (er, ec)
 
     def factorise(delta=1e-8, quiet=False):
@@ -1053,18 +1058,18 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
 
         from . import _core
 
-        Kc = Ks
+        Kc = held["K"] if held["K"] is not None else bordered()
         if len(er):
             # the per-alignable blocks' entries that K lacks, as explicit zeros: then they are on the
             # factor's pattern (selected inversion gives K^-1 on that pattern). Not between parts of
             # K that nothing couples (e.g. Tx and Ty when x and y decouple): K^-1 is zero there, and
             # such a zero would join the parts' factorisations into one
-            miss = (np.asarray(Ks[er, ec]).ravel() == 0) & coupled
+            miss = (np.asarray(Kc[er, ec]).ravel() == 0) & coupled
             if miss.any():
-                Kq = Ks.tocoo()
+                Kq = Kc.tocoo()
                 Kc = sp.coo_matrix((np.concatenate([Kq.data, np.zeros(miss.sum())]),
                                     (np.concatenate([Kq.row, er[miss]]), np.concatenate([Kq.col, ec[miss]]))),
-                                   shape=Ks.shape).tocsr()
+                                   shape=Kc.shape).tocsr()
                 del Kq
                 Kc.sum_duplicates()
         signs = np.concatenate([np.ones(n), -np.ones(k)]).astype(np.int8)
@@ -1076,11 +1081,13 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                 raise InputError(f"solve_sparse: perm must be a permutation of 0..{n - 1}")
             order = {"perm": np.concatenate([pv, np.arange(n, n + k)]).astype(np.int64)}
         try:
-            fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr.astype(np.int64), Kc.indices.astype(np.int64),  # CSC = CSR
-                                   np.ascontiguousarray(Kc.data, dtype=np.float64), signs, 1e-10, delta,
-                                   threads=min(os.cpu_count() or 1, 8), **order)
+            # CSC = CSR (K is symmetric); scipy's int32 (or int64) indices as they are
+            fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr, Kc.indices, np.ascontiguousarray(Kc.data, dtype=np.float64),
+                                   signs, 1e-10, delta, threads=min(os.cpu_count() or 1, 8), **order)
         except ValueError as e:
             raise InputError(f"{singular} ({e})") from None
+        del Kc
+        held["K"] = None
         refine = 20 if fac.n_regularized else 3
         if quiet:
             return fac, refine
@@ -1088,7 +1095,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         steps["order"] = (t0, t0 + t_order)
         steps["factor"] = (t0 + t_order, time.perf_counter())
         if fac.n_regularized:
-            probe = np.random.default_rng(0).standard_normal(Kc.shape[0])
+            probe = np.random.default_rng(0).standard_normal(n + k)
             _, pres = fac.solve(probe, refine=refine, tol=1e-12)
             if not pres <= 1e-9:
                 raise InputError(f"{singular} ({fac.n_regularized} regularised pivot"
@@ -1111,7 +1118,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
             q = np.flatnonzero(np.abs(fac.pivots) == 1e-8)
             perm = np.asarray(fac.perm, dtype=np.int64)
             qi = perm[q]
-            U = np.zeros((Ks.shape[0], len(qi)))
+            U = np.zeros((n + k, len(qi)))
             U[qi, np.arange(len(qi))] = 1.0
             A, _ = fac.solve(U, refine=refine, tol=1e-14)
             fac2, _ = factorise(delta=1e-2, quiet=True)

@@ -18,6 +18,33 @@ pub(crate) struct PySparseLdlt {
     threads: usize,
 }
 
+/// A numpy index array of int32 (scipy's default) or int64: taken without a copy.
+#[derive(FromPyObject)]
+pub(crate) enum Indices<'py> {
+    I32(PyReadonlyArray1<'py, i32>),
+    I64(PyReadonlyArray1<'py, i64>),
+}
+
+impl Indices<'_> {
+    /// The entries widened to i64 (for the short indptr).
+    fn to_i64(&self) -> PyResult<Vec<i64>> {
+        Ok(match self {
+            Indices::I32(a) => a.as_slice()?.iter().map(|&v| v as i64).collect(),
+            Indices::I64(a) => a.as_slice()?.to_vec(),
+        })
+    }
+
+    /// The lower triangle of the full symmetric CSC (this: its row indices).
+    fn lower(&self, n: usize, indptr: &Indices, data: &[f64]) -> PyResult<(Vec<usize>, Vec<usize>, Vec<f64>)> {
+        let ip = indptr.to_i64()?;
+        match self {
+            Indices::I32(a) => SparseLdlt::lower_from_full(n, &ip, a.as_slice()?, data),
+            Indices::I64(a) => SparseLdlt::lower_from_full(n, &ip, a.as_slice()?, data),
+        }
+        .map_err(PyValueError::new_err)
+    }
+}
+
 fn usize_vec(a: &[i64], what: &str) -> PyResult<Vec<usize>> {
     a.iter()
         .map(|&v| usize::try_from(v).map_err(|_| PyValueError::new_err(format!("{what}: negative entry {v}"))))
@@ -39,8 +66,8 @@ impl PySparseLdlt {
     fn new(
         py: Python<'_>,
         n: usize,
-        indptr: PyReadonlyArray1<i64>,
-        indices: PyReadonlyArray1<i64>,
+        indptr: Indices<'_>,
+        indices: Indices<'_>,
         data: PyReadonlyArray1<f64>,
         signs: PyReadonlyArray1<i8>,
         eps: f64,
@@ -52,8 +79,7 @@ impl PySparseLdlt {
         nd: bool,
     ) -> PyResult<Self> {
         // the lower triangle straight from the arrays: no copy of the full matrix
-        let (cp, ri, v) = SparseLdlt::lower_from_full_i64(n, indptr.as_slice()?, indices.as_slice()?, data.as_slice()?)
-            .map_err(PyValueError::new_err)?;
+        let (cp, ri, v) = indices.lower(n, &indptr, data.as_slice()?)?;
         let sg = signs.as_slice()?.to_vec();
         let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
         let pool = threads.max(1);
@@ -187,17 +213,19 @@ fn ordering_arg(perm: Option<PyReadonlyArray1<i64>>, n_last: usize, amd_dense: O
 pub(crate) fn sparse_ldlt_factor_values(
     py: Python<'_>,
     n: usize,
-    indptr: PyReadonlyArray1<i64>,
-    indices: PyReadonlyArray1<i64>,
+    indptr: Indices<'_>,
+    indices: Indices<'_>,
     n_last: usize,
     perm: Option<PyReadonlyArray1<i64>>,
     amd_dense: Option<f64>,
     nd: bool,
 ) -> PyResult<(usize, f64)> {
-    let ip = indptr.as_slice()?;
-    let ind = indices.as_slice()?;
-    let zeros = vec![0.0; ind.len()];
-    let (cp, ri, _) = SparseLdlt::lower_from_full_i64(n, ip, ind, &zeros).map_err(PyValueError::new_err)?;
+    let nnz = match &indices {
+        Indices::I32(a) => a.len()?,
+        Indices::I64(a) => a.len()?,
+    };
+    let zeros = vec![0.0; nnz];
+    let (cp, ri, _) = indices.lower(n, &indptr, &zeros)?;
     drop(zeros);
     let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
     run(py, 1, move || crate::sparse_solve::factor_values(n, &cp, &ri, ord))?.map_err(PyValueError::new_err)
