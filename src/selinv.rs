@@ -153,6 +153,13 @@ fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], en
     Ok(zrr)
 }
 
+/// Columns per block of Z_JJ's product (`invert_supernode`); small in the tests, so that
+/// they take several blocks.
+#[cfg(not(test))]
+const B: usize = 256;
+#[cfg(test)]
+const B: usize = 8;
+
 /// Overwrite one supernode's block of L (ld x p, columns J, pattern rows below) with
 /// Z: Z_RJ = -Z_RR Y, Z_JJ = L_JJ^-T D_J^-1 L_JJ^-1 - Y^T Z_RJ.
 fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64>, pivots: &[f64], par: Par) {
@@ -171,6 +178,7 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
         tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
                     yt.transpose(), BS::Rectangular, -1.0, pr);
     }
+    drop(zrr);
     // Z_JJ = X^T D^-1 X - Y^T Z_RJ with X = L_JJ^-1 (unit lower), its lower triangle only:
     // p^3 / 3 multiply-adds (the inverse and a triangle of X^T (D^-1 X)) instead of two
     // solves with full right-hand sides (p^3); the root supernode of a tracker has p ~ 5000
@@ -179,19 +187,25 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
     for j in 0..p {
         x[(j, j)] = 1.0;
     }
-    let mut t = x.clone();
-    for j in 0..p {
-        for i in j..p {
-            t[(i, j)] /= pivots[i];
-        }
-    }
     // into the supernode's block, L_JJ being no longer needed: Z_JJ's lower triangle (the
-    // part that is read: `gather_zrr`, `inverse_entries`), Z_RJ below it
+    // part that is read: `gather_zrr`, `inverse_entries`), Z_RJ below it. By blocks of
+    // columns J = j0..j0+b: Z[j0.., J] = X[j0.., j0..]^T (D^-1 X[j0.., J]) (X is lower, so
+    // its rows above j0 vanish there), with one p x b buffer instead of D^-1 X whole
     let out = MatMut::from_column_major_slice_mut(blk, ld, p);
     let (mut ojj, mut orj) = out.split_at_row_mut(p);
-    tri::matmul(ojj.as_mut(), BS::TriangularLower, Accum::Replace, x.transpose(), BS::TriangularUpper,
-                t.as_ref(), BS::TriangularLower, 1.0, pp);
-    drop((x, t));
+    let mut tb = Mat::<f64>::zeros(p, B.min(p));
+    for j0 in (0..p).step_by(B) {
+        let (b, m) = (B.min(p - j0), p - j0);
+        for jj in 0..b {
+            for i in 0..m {
+                tb[(i, jj)] = if i >= jj { x[(j0 + i, j0 + jj)] / pivots[j0 + i] } else { 0.0 };
+            }
+        }
+        tri::matmul(ojj.as_mut().submatrix_mut(j0, j0, m, b), BS::Rectangular, Accum::Replace,
+                    x.as_ref().submatrix(j0, j0, m, m).transpose(), BS::TriangularUpper,
+                    tb.as_ref().submatrix(0, 0, m, b), BS::Rectangular, 1.0, pp);
+    }
+    drop((x, tb));
     if r > 0 {
         tri::matmul(ojj.as_mut(), BS::TriangularLower, Accum::Add, yt.as_ref(), BS::Rectangular,
                     zrj.as_ref(), BS::Rectangular, -1.0, pp);

@@ -374,3 +374,33 @@ def test_the_summary_table_of_many_alignables_is_capped(tiled_files, capsys):
         assert len([ln for ln in text.splitlines() if ln.split(" ")[0] in {a.name for a in geo.alignables}]) == n_al
     finally:
         cli.TABLE_ROWS = old
+
+
+def test_lower_triangle_handed_over_factorises_the_same():
+    """SparseLdlt.from_lower(LowerCsc(...)): the matrix copied into the core first (so that the
+    caller's arrays can go before the factorisation), given in full or as its lower triangle,
+    int32 or int64 indices: the same solve as the full-matrix constructor; a LowerCsc serves once."""
+    from kfalign import _core
+
+    rng = np.random.default_rng(5)
+    n = 40
+    A = sp.random(n, n, density=0.1, random_state=rng)
+    K = (A @ A.T + sp.eye(n)).tocsc()
+    b = rng.standard_normal(n)
+    ref, _ = _core.SparseLdlt(n, K.indptr.astype(np.int64), K.indices.astype(np.int64), K.data,
+                              np.ones(n, np.int8), 1e-10, 1e-8).solve(b)
+    assert np.allclose(K @ ref, b, atol=1e-12)
+    L = sp.tril(K, format="csc")
+    for M, cast in [(K, np.int32), (K, np.int64), (L, np.int32), (L, np.int64)]:
+        low = _core.LowerCsc(n, M.indptr.astype(cast), M.indices.astype(cast), M.data)
+        assert low.nnz == L.nnz
+        fac = _core.SparseLdlt.from_lower(low, np.ones(n, np.int8), 1e-10, 1e-8)
+        assert low.nnz == 0
+        x, _ = fac.solve(b)
+        assert np.allclose(x, ref, rtol=0, atol=1e-12)
+        with pytest.raises(ValueError, match="already factorised"):
+            _core.SparseLdlt.from_lower(low, np.ones(n, np.int8), 1e-10, 1e-8)
+    bad = K.indices.astype(np.int32).copy()
+    bad[3] = -1
+    with pytest.raises(ValueError, match="row index -1 out of range"):
+        _core.LowerCsc(n, K.indptr, bad, K.data)

@@ -104,11 +104,21 @@ def parse_plain_yaml(text: str, resolve: Callable[[str], Any], not_plain: Callab
     duplicate, empty or complex keys, several documents, parse errors) and ValueError where
     yaml-rust2 and libyaml might read the text differently (tabs, CR, indicator characters, ...)."""
 
+class LowerCsc:
+    """The lower triangle of a symmetric CSC matrix, held in the core until SparseLdlt.from_lower."""
+    def __init__(self, n: int, indptr: npt.NDArray[Any], indices: npt.NDArray[Any], data: F64) -> None: ...
+    @property
+    def nnz(self) -> int: ...
+
 class SparseLdlt:
-    """Sparse LDL^T of a symmetric (indefinite) matrix given in full as CSC."""
-    def __init__(self, n: int, indptr: I64, indices: I64, data: F64, signs: npt.NDArray[np.int8], eps: float,
-                 delta: float, threads: int = 1, n_last: int = 0, perm: Optional[I64] = None,
-                 amd_dense: Optional[float] = None, nd: bool = False) -> None: ...
+    """Sparse LDL^T of a symmetric (indefinite) matrix given in full as CSC (int32 or int64 indices)."""
+    def __init__(self, n: int, indptr: npt.NDArray[Any], indices: npt.NDArray[Any], data: F64,
+                 signs: npt.NDArray[np.int8], eps: float, delta: float, threads: int = 1, n_last: int = 0,
+                 perm: Optional[I64] = None, amd_dense: Optional[float] = None, nd: bool = False) -> None: ...
+    @staticmethod
+    def from_lower(lower: LowerCsc, signs: npt.NDArray[np.int8], eps: float, delta: float, threads: int = 1,
+                   n_last: int = 0, perm: Optional[I64] = None, amd_dense: Optional[float] = None,
+                   nd: bool = False) -> "SparseLdlt": ...
     def inverse_entries(self, rows: I64, cols: I64) -> F64:
         """Entries of K^-1 by selected inversion (replaces the factor: no solve afterwards)."""
     @property

@@ -44,8 +44,9 @@ SPARSE_ERRORS = ("all", "selected", "none")
 SPARSE_METHODS = ("ldlt", "direct", "minres")
 #: the sparse LDL^T's fill-reducing orderings: AMD (faer) or nested dissection (METIS)
 SPARSE_ORDERINGS = ("auto", "amd", "nested_dissection")
-#: auto: nested dissection from this many free parameters on (35% fewer flops at 10^5 on a tracker, as fast at 34k)
-ND_FROM = 50_000
+#: auto: nested dissection from this many free parameters on (35% fewer flops at 10^5 on a tracker; at 34k
+#: as fast, and `kfalign align` with every error peaks at 1.98 GB against AMD's 2.11)
+ND_FROM = 30_000
 MODES = ("Tx", "Ty", "Tz", "Rx", "Ry", "Rz", "Szx", "Szy", "Szz")
 _INT32_MAX = 2**31 - 1
 

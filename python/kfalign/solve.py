@@ -916,7 +916,8 @@ def available_memory():
 def resolved_ordering(ordering: str, n: int) -> str:
     """The sparse LDL^T's ordering for n parameters: "auto" is nested dissection from
     schema.ND_FROM on (at 10^5 parameters of a tracker 35% fewer flops and 24% less memory
-    than AMD; at 34k the same time, its ordering twice as slow), AMD below."""
+    than AMD; at 34k the same time, its ordering twice as slow, and a 6% lower peak with
+    every error), AMD below."""
     from .schema import ND_FROM
 
     if ordering == "auto":
@@ -1021,6 +1022,22 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
         Kb.data *= np.repeat(sc, np.diff(Kb.indptr))
         return Kb
 
+    def bordered_upper():
+        # the upper triangle of S K S (CSR), read by the factorisation as the lower triangle in
+        # CSC: half the entries of `bordered`, and no coo copy of M on the way
+        rows = np.repeat(np.arange(n, dtype=Ms.indices.dtype), np.diff(Ms.indptr))
+        keep = Ms.indices >= rows
+        ip = np.concatenate([[0], np.cumsum(np.bincount(rows[keep], minlength=n))])
+        del rows
+        U = sp.csr_matrix((Ms.data[keep], Ms.indices[keep], ip.astype(Ms.indptr.dtype)), shape=(n, n))
+        del keep
+        if k:
+            U = sp.vstack([sp.hstack([U, sp.csr_matrix(G.T)], format="csr"), sp.csr_matrix((k, n + k))], format="csr")
+        U.sum_duplicates()
+        U.data *= sc[U.indices]
+        U.data *= np.repeat(sc, np.diff(U.indptr))
+        return U
+
     def k_times(x):
         """K x of the unscaled bordered matrix."""
         return np.concatenate([Ms @ x[:n] + G.T @ x[n:], G @ x[:n]])
@@ -1034,7 +1051,7 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
     groups = _error_groups(params, sel)
     er, ec = _block_pairs(groups)
     coupled = np.ones(len(er), bool)
-    Ks = bordered() if method != "minres" or len(er) else None
+    Ks = (bordered() if method == "direct" else bordered_upper()) if method != "minres" or len(er) else None
     # the factorisations' copy of Ks: dropped once the factor holds the matrix (the factor
     # keeps its lower triangle for the refinement), rebuilt if a refactorisation needs it
     held = {"K": Ks}
@@ -1058,17 +1075,19 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
 
         from . import _core
 
-        Kc = held["K"] if held["K"] is not None else bordered()
+        Kc = held["K"] if held["K"] is not None else bordered_upper()
         if len(er):
             # the per-alignable blocks' entries that K lacks, as explicit zeros: then they are on the
             # factor's pattern (selected inversion gives K^-1 on that pattern). Not between parts of
             # K that nothing couples (e.g. Tx and Ty when x and y decouple): K^-1 is zero there, and
             # such a zero would join the parts' factorisations into one
-            miss = (np.asarray(Kc[er, ec]).ravel() == 0) & coupled
+            # (the upper triangle: each pair as (lower index, higher index))
+            lo, hi = np.minimum(er, ec), np.maximum(er, ec)
+            miss = (np.asarray(Kc[lo, hi]).ravel() == 0) & coupled
             if miss.any():
                 Kq = Kc.tocoo()
                 Kc = sp.coo_matrix((np.concatenate([Kq.data, np.zeros(miss.sum())]),
-                                    (np.concatenate([Kq.row, er[miss]]), np.concatenate([Kq.col, ec[miss]]))),
+                                    (np.concatenate([Kq.row, lo[miss]]), np.concatenate([Kq.col, hi[miss]]))),
                                    shape=Kc.shape).tocsr()
                 del Kq
                 Kc.sum_duplicates()
@@ -1081,13 +1100,15 @@ def solve_sparse(M, b, params, *, constraints=(), survey=(), alpha0=None, method
                 raise InputError(f"solve_sparse: perm must be a permutation of 0..{n - 1}")
             order = {"perm": np.concatenate([pv, np.arange(n, n + k)]).astype(np.int64)}
         try:
-            # CSC = CSR (K is symmetric); scipy's int32 (or int64) indices as they are
-            fac = _core.SparseLdlt(Kc.shape[0], Kc.indptr, Kc.indices, np.ascontiguousarray(Kc.data, dtype=np.float64),
-                                   signs, 1e-10, delta, threads=min(os.cpu_count() or 1, 8), **order)
+            # K's upper triangle as CSR = its lower triangle as CSC (scipy's int32 or int64
+            # indices as they are), copied into the core; the copies here are let go before
+            # the factorisation
+            low = _core.LowerCsc(Kc.shape[0], Kc.indptr, Kc.indices, np.ascontiguousarray(Kc.data, dtype=np.float64))
+            del Kc
+            held["K"] = None
+            fac = _core.SparseLdlt.from_lower(low, signs, 1e-10, delta, threads=min(os.cpu_count() or 1, 8), **order)
         except ValueError as e:
             raise InputError(f"{singular} ({e})") from None
-        del Kc
-        held["K"] = None
         refine = 20 if fac.n_regularized else 3
         if quiet:
             return fac, refine

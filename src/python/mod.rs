@@ -27,7 +27,7 @@ mod sparse;
 mod yaml;
 
 use classes::{PyAlignSpec, PyFitConfig, PyTrackBatch, PyVertexOptions};
-use sparse::{sparse_ldlt_factor_values, PySparseLdlt};
+use sparse::{sparse_ldlt_factor_values, PyLowerCsc, PySparseLdlt};
 
 #[pyclass(frozen, name = "Detector", module = "kfalign._core")]
 pub struct PyDetector {
@@ -113,6 +113,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyVertexOptions>()?;
     m.add_class::<PyFitConfig>()?;
     m.add_class::<PySparseLdlt>()?;
+    m.add_class::<PyLowerCsc>()?;
     m.add_function(wrap_pyfunction!(sparse_ldlt_factor_values, m)?)?;
     m.add_function(wrap_pyfunction!(yaml::parse_plain_yaml, m)?)?;
     m.add_function(wrap_pyfunction!(group::group_hits, m)?)?;

@@ -51,6 +51,42 @@ fn usize_vec(a: &[i64], what: &str) -> PyResult<Vec<usize>> {
         .collect()
 }
 
+/// The lower triangle of a symmetric matrix (CSC), copied from numpy arrays into the
+/// core and held there until `SparseLdlt.from_lower` factorises it.
+#[pyclass(name = "LowerCsc", module = "kfalign._core")]
+pub(crate) struct PyLowerCsc {
+    n: usize,
+    inner: Option<(Vec<usize>, Vec<usize>, Vec<f64>)>,
+}
+
+#[pymethods]
+impl PyLowerCsc {
+    /// The lower triangle (rows >= column) of the n x n CSC matrix (indptr, indices, data),
+    /// given in full or as its lower triangle alone; int32 or int64 indices.
+    #[new]
+    fn new(n: usize, indptr: Indices<'_>, indices: Indices<'_>, data: PyReadonlyArray1<f64>) -> PyResult<Self> {
+        Ok(Self { n, inner: Some(indices.lower(n, &indptr, data.as_slice()?)?) })
+    }
+
+    /// The stored entries (0 once factorised).
+    #[getter]
+    fn nnz(&self) -> usize {
+        self.inner.as_ref().map_or(0, |m| m.1.len())
+    }
+}
+
+impl PySparseLdlt {
+    #[allow(clippy::too_many_arguments)]
+    fn factorised(py: Python<'_>, n: usize, lower: (Vec<usize>, Vec<usize>, Vec<f64>), signs: PyReadonlyArray1<i8>, eps: f64, delta: f64, threads: usize, n_last: usize, perm: Option<PyReadonlyArray1<i64>>, amd_dense: Option<f64>, nd: bool) -> PyResult<Self> {
+        let (cp, ri, v) = lower;
+        let sg = signs.as_slice()?.to_vec();
+        let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
+        let pool = threads.max(1);
+        let inner = run(py, pool, move || SparseLdlt::factorize_lower(n, cp, ri, v, &sg, eps, delta, threads, ord))?.map_err(PyValueError::new_err)?;
+        Ok(Self { inner, threads: pool })
+    }
+}
+
 #[pymethods]
 impl PySparseLdlt {
     /// Factorise the n x n symmetric matrix given in full as CSC (indptr, indices, data;
@@ -79,12 +115,31 @@ impl PySparseLdlt {
         nd: bool,
     ) -> PyResult<Self> {
         // the lower triangle straight from the arrays: no copy of the full matrix
-        let (cp, ri, v) = indices.lower(n, &indptr, data.as_slice()?)?;
-        let sg = signs.as_slice()?.to_vec();
-        let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
-        let pool = threads.max(1);
-        let inner = run(py, pool, move || SparseLdlt::factorize_lower(n, cp, ri, v, &sg, eps, delta, threads, ord))?.map_err(PyValueError::new_err)?;
-        Ok(Self { inner, threads: pool })
+        let lower = indices.lower(n, &indptr, data.as_slice()?)?;
+        Self::factorised(py, n, lower, signs, eps, delta, threads, n_last, perm, amd_dense, nd)
+    }
+
+    /// `SparseLdlt(...)` of the matrix held by a `LowerCsc`, which is emptied: the caller
+    /// can let its own arrays go before the factorisation (one copy of the matrix fewer
+    /// beside the factor).
+    #[staticmethod]
+    #[pyo3(signature = (lower, signs, eps, delta, threads = 1, n_last = 0, perm = None, amd_dense = None, nd = false))]
+    #[allow(clippy::too_many_arguments)]
+    fn from_lower(
+        py: Python<'_>,
+        mut lower: PyRefMut<'_, PyLowerCsc>,
+        signs: PyReadonlyArray1<i8>,
+        eps: f64,
+        delta: f64,
+        threads: usize,
+        n_last: usize,
+        perm: Option<PyReadonlyArray1<i64>>,
+        amd_dense: Option<f64>,
+        nd: bool,
+    ) -> PyResult<Self> {
+        let n = lower.n;
+        let m = lower.inner.take().ok_or_else(|| PyValueError::new_err("from_lower: this LowerCsc was already factorised"))?;
+        Self::factorised(py, n, m, signs, eps, delta, threads, n_last, perm, amd_dense, nd)
     }
 
     /// Solve K X = B for B of shape (n,) or (n, k); up to `refine` refinement steps on the
