@@ -109,27 +109,30 @@ impl SparseLdlt {
 }
 
 /// The lower triangle of Z_RR (R: the rows of a supernode's pattern) gathered from the
-/// ancestors' columns, already inverted.
+/// ancestors' columns, already inverted; the columns in parallel for a large R (a
+/// memory-bound copy: a fifth of the selected inversion's time on a 34k tracker).
 #[allow(clippy::too_many_arguments)]
 fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], end: &[usize], cpv: &[usize], patterns: &[&[usize]], rel: &mut Vec<usize>) -> Result<Mat<f64>, String> {
-    // gather the lower triangle of Z_RR from the ancestors, already inverted
+    use rayon::prelude::*;
     let r = rows.len();
     let mut zrr = Mat::<f64>::zeros(r, r);
+    // per run of rows that are columns of one ancestor t: (first row a, t's first column,
+    // its leading dimension, its values' offset, where rel starts); rel[k] is the position
+    // in t's rows of rows[a + k..] (its own columns, then its pattern, both sorted)
+    let mut runs: Vec<(usize, usize, usize, usize, usize)> = Vec::new();
+    rel.clear();
     let mut a = 0;
     while a < r {
         let t = owner[rows[a]];
         let (t0, pt) = (begin[t], end[t] - begin[t]);
         let pat_t = patterns[t];
-        let ldt = pt + pat_t.len();
-        let base = cpv[t];
-        // rows[a..b] are columns of supernode t; rows[a..] lie in t's rows (its own
-        // columns, then its pattern, both sorted): their positions there, by one merge
         let mut b = a;
         while b < r && rows[b] < end[t] {
             b += 1;
         }
-        rel.clear();
+        runs.push((a, t0, pt + pat_t.len(), cpv[t], rel.len()));
         rel.extend(rows[a..b].iter().map(|&gi| gi - t0));
+        // rows[b..] in t's pattern, by one merge
         let mut q = 0usize;
         for &gi in &rows[b..] {
             while q < pat_t.len() && pat_t[q] < gi {
@@ -140,18 +143,40 @@ fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], en
             }
             rel.push(pt + q);
         }
-        for ca in a..b {
-            let lc = rows[ca] - t0;
-            let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
-            let zc = zrr.col_mut(ca).try_as_col_major_mut().expect("contiguous").as_slice_mut();
-            for (z, &li) in zc[ca..].iter_mut().zip(&rel[ca - a..]) {
-                *z = col[li];
-            }
-        }
         a = b;
+    }
+    let rel = &rel[..];
+    // column ca of Z_RR, rows ca.. (its run k)
+    let fill = |ca: usize, zc: &mut [f64], k: usize| {
+        let (a, t0, ldt, base, r0) = runs[k];
+        let lc = rows[ca] - t0;
+        let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
+        for (z, &li) in zc[ca..].iter_mut().zip(&rel[r0 + ca - a..]) {
+            *z = col[li];
+        }
+    };
+    let run_of = |ca: usize| runs.partition_point(|x| x.0 <= ca) - 1;
+    if r >= 4 * COLS {
+        zrr.as_mut().par_col_chunks_mut(COLS).enumerate().for_each(|(c, mut chunk)| {
+            for j in 0..chunk.ncols() {
+                let ca = c * COLS + j;
+                fill(ca, chunk.as_mut().col_mut(j).try_as_col_major_mut().expect("contiguous").as_slice_mut(), run_of(ca));
+            }
+        });
+    } else {
+        for ca in 0..r {
+            fill(ca, zrr.col_mut(ca).try_as_col_major_mut().expect("contiguous").as_slice_mut(), run_of(ca));
+        }
     }
     Ok(zrr)
 }
+
+/// Columns per parallel task of `gather_zrr` (which goes parallel from 4 COLS rows on);
+/// small in the tests, so that they take that path.
+#[cfg(not(test))]
+const COLS: usize = 64;
+#[cfg(test)]
+const COLS: usize = 4;
 
 /// Columns per block of Z_JJ's product (`invert_supernode`); small in the tests, so that
 /// they take several blocks.

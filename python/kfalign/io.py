@@ -202,19 +202,24 @@ def _is_scalar(x) -> bool:
     return x is None or isinstance(x, (str, int, float, bool))
 
 
+#: one encoder for every leaf of `_json_pretty` (json.dumps with allow_nan=False builds a new
+#: one per call: most of the time of writing the constants of 20 000 alignables)
+_JSON_LEAF = json.JSONEncoder(allow_nan=False).encode
+
+
 def _json_pretty(x, indent: int = 0) -> str:
     """JSON with one entry per line, but lists of numbers and flat mappings inline (matrix: a row per line)."""
     pad, inner = " " * indent, " " * (indent + 2)
     if isinstance(x, dict):
         if not x or all(_is_scalar(v) for v in x.values()):
-            return json.dumps(x, allow_nan=False)
-        items = [f"{inner}{json.dumps(str(k))}: {_json_pretty(v, indent + 2)}" for k, v in x.items()]
+            return _JSON_LEAF(x)
+        items = [f"{inner}{_JSON_LEAF(str(k))}: {_json_pretty(v, indent + 2)}" for k, v in x.items()]
         return "{\n" + ",\n".join(items) + "\n" + pad + "}"
     if isinstance(x, (list, tuple)):
         if all(_is_scalar(v) for v in x):
-            return json.dumps(list(x), allow_nan=False)
+            return _JSON_LEAF(list(x))
         return "[\n" + ",\n".join(inner + _json_pretty(v, indent + 2) for v in x) + "\n" + pad + "]"
-    return json.dumps(x, allow_nan=False)
+    return _JSON_LEAF(x)
 
 
 def _read_text(path) -> str:
