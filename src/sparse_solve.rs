@@ -72,6 +72,9 @@ pub enum Ordering {
     NdLast(usize),
 }
 
+/// Held around each METIS call (see `nd_leading`).
+static METIS_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// Nested dissection (METIS, vendored by metis-sys) of the graph of the leading `m` rows of
 /// the lower triangle (lcp, lri), the rest appended in order: (forward, inverse).
 fn nd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<usize>, Vec<usize>), String> {
@@ -114,6 +117,9 @@ fn nd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<u
     if m > 0 {
         let mut opts = [0 as ms::idx_t; ms::METIS_NOPTIONS as usize];
         let mut nv = m as ms::idx_t;
+        // one call at a time: GKlib's random numbers are one global state (random.c), so
+        // that calls at once would race, and the order change from run to run
+        let _one = METIS_LOCK.lock().unwrap_or_else(|e| e.into_inner());
         // SAFETY: the arrays have the lengths METIS_NodeND reads and writes (xadj m + 1,
         // adjncy xadj[m], perm and iperm m, options METIS_NOPTIONS); vwgt may be null.
         let rc = unsafe {
@@ -526,6 +532,54 @@ pub(crate) mod tests {
             cp.push(ri.len());
         }
         (cp, ri, v)
+    }
+
+    #[test]
+    fn nested_dissection_of_parts_and_a_constraint() {
+        // three parts that nothing couples (two chains with cross links and an isolated row),
+        // interleaved in the numbering, bordered by a constraint on the first part only:
+        // METIS orders the leading rows (a permutation, each part contiguous), the constraint
+        // last; the same order from threads at once; the solve is exact
+        let n = 31;
+        let part = |i: usize| if i == 30 { 2 } else { i % 2 };
+        let mut a = vec![vec![0.0; n + 1]; n + 1];
+        for i in 0..n {
+            a[i][i] = 4.0;
+            for j in i + 1..n {
+                if part(i) == part(j) && part(i) < 2 && (j - i == 2 || j - i == 6) {
+                    a[i][j] = -1.0;
+                    a[j][i] = -1.0;
+                }
+            }
+        }
+        for i in (0..n).filter(|&i| part(i) == 0) {
+            a[i][n] = 1.0;
+            a[n][i] = 1.0;
+        }
+        let (cp, ri, v) = to_csc(&a);
+        let (lcp, lri, _) = SparseLdlt::lower_from_full(n + 1, &cp.iter().map(|&x| x as i64).collect::<Vec<_>>(), &ri.iter().map(|&x| x as i64).collect::<Vec<_>>(), &v).unwrap();
+        let (fwd, inv) = nd_leading(n + 1, n, &lcp, &lri).unwrap();
+        assert_eq!(fwd[n], n, "the constraint last");
+        for (k, &i) in fwd.iter().enumerate() {
+            assert_eq!(inv[i], k);
+        }
+        let parts: Vec<usize> = fwd[..n].iter().map(|&i| part(i)).collect();
+        assert_eq!(parts.windows(2).filter(|w| w[0] != w[1]).count(), 2, "each part contiguous: {parts:?}");
+        let again: Vec<Vec<usize>> = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..4).map(|_| s.spawn(|| nd_leading(n + 1, n, &lcp, &lri).unwrap().0)).collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        assert!(again.iter().all(|f| *f == fwd), "the order depends on other calls at once");
+        let mut signs = vec![1i8; n];
+        signs.push(-1);
+        let f = SparseLdlt::factorize_ordered(n + 1, cp, ri, v, &signs, 1e-10, 1e-8, 2, Ordering::NdLast(1)).unwrap();
+        let b: Vec<f64> = (0..=n).map(|i| (i as f64 * 0.37).sin()).collect();
+        let (x, res) = f.solve(&b, 1, 10, 1e-14).unwrap();
+        assert!(res < 1e-13, "residual {res}");
+        for i in 0..=n {
+            let kx: f64 = (0..=n).map(|j| a[i][j] * x[j]).sum();
+            assert!((kx - b[i]).abs() < 1e-12, "row {i}: {kx} vs {}", b[i]);
+        }
     }
 
     #[test]
