@@ -302,6 +302,20 @@ mod tests {
         a
     }
 
+    /// The inverted factor's entries on K's pattern (its lower triangle only, or both)
+    /// against the dense inverse, to 1e-11 of its largest entry.
+    fn assert_pattern_entries_are_dense_inverse(f: &SparseLdlt, a: &[Vec<f64>], lower_only: bool) {
+        let n = a.len();
+        let z = dense_inverse(a);
+        let scale = z.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+        let (rows, cols): (Vec<usize>, Vec<usize>) =
+            (0..n).flat_map(|i| (0..if lower_only { i + 1 } else { n }).map(move |j| (i, j))).filter(|&(i, j)| a[i][j] != 0.0).unzip();
+        let got = f.inverse_entries(&rows, &cols).unwrap();
+        for ((&i, &j), g) in rows.iter().zip(&cols).zip(&got) {
+            assert!((g - z[i][j]).abs() < 1e-11 * scale, "({i}, {j}): {g} vs {}", z[i][j]);
+        }
+    }
+
     #[test]
     fn selected_inverse_matches_dense_inverse() {
         let a = grid_matrix(6, 5, 2, 7);
@@ -311,22 +325,8 @@ mod tests {
         assert_eq!(f.n_regularized(), 0);
         f.selected_inversion().unwrap();
         assert!(f.solve(&vec![1.0; n], 1, 0, 0.0).is_err(), "the factor is gone after the inversion");
-        let z = dense_inverse(&a);
-        let scale = z.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
         // every entry of K's pattern (and the diagonal) is on the factor's pattern
-        let (mut rows, mut cols) = (vec![], vec![]);
-        for i in 0..n {
-            for j in 0..n {
-                if a[i][j] != 0.0 {
-                    rows.push(i);
-                    cols.push(j);
-                }
-            }
-        }
-        let got = f.inverse_entries(&rows, &cols).unwrap();
-        for ((&i, &j), g) in rows.iter().zip(&cols).zip(&got) {
-            assert!((g - z[i][j]).abs() < 1e-11 * scale, "({i}, {j}): {g} vs {}", z[i][j]);
-        }
+        assert_pattern_entries_are_dense_inverse(&f, &a, false);
     }
 
     #[test]
@@ -345,21 +345,7 @@ mod tests {
         };
         assert!(wide(true) > 0 && wide(false) > 0, "expected supernodes of 16 columns or more, with and without rows below");
         f.selected_inversion().unwrap();
-        let z = dense_inverse(&a);
-        let scale = z.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
-        let (mut rows, mut cols) = (vec![], vec![]);
-        for i in 0..n {
-            for j in 0..=i {
-                if a[i][j] != 0.0 {
-                    rows.push(i);
-                    cols.push(j);
-                }
-            }
-        }
-        let got = f.inverse_entries(&rows, &cols).unwrap();
-        for ((&i, &j), g) in rows.iter().zip(&cols).zip(&got) {
-            assert!((g - z[i][j]).abs() < 1e-11 * scale, "({i}, {j}): {g} vs {}", z[i][j]);
-        }
+        assert_pattern_entries_are_dense_inverse(&f, &a, true);
     }
 
     #[test]

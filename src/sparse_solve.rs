@@ -405,8 +405,9 @@ impl SparseLdlt {
     }
 
     /// The values the selected inversion holds beside the factor at its largest supernode
-    /// (p columns, r pattern rows): Z_RR (r x r), Y^T and Z_RJ (p x r each), W and Z_JJ
-    /// (p x p each), the dense blocks of `selinv::invert_supernode`.
+    /// (p columns, r pattern rows): Z_RR (r x r), Y^T and Z_RJ (p x r each), L_JJ^-1 and
+    /// the product's column blocks (at most p x p each), the dense blocks of
+    /// `selinv::invert_supernode` (an upper bound: Z_RR and L_JJ^-1 are not held at once).
     pub fn selinv_workspace(&self) -> usize {
         match self.symbolic.raw() {
             SymbolicCholeskyRaw::Supernodal(s) => (0..s.n_supernodes())

@@ -34,6 +34,13 @@ impl Indices<'_> {
         })
     }
 
+    fn len(&self) -> PyResult<usize> {
+        Ok(match self {
+            Indices::I32(a) => a.len()?,
+            Indices::I64(a) => a.len()?,
+        })
+    }
+
     /// The lower triangle of the full symmetric CSC (this: its row indices).
     fn lower(&self, n: usize, indptr: &Indices, data: &[f64]) -> PyResult<(Vec<usize>, Vec<usize>, Vec<f64>)> {
         let ip = indptr.to_i64()?;
@@ -275,11 +282,7 @@ pub(crate) fn sparse_ldlt_factor_values(
     amd_dense: Option<f64>,
     nd: bool,
 ) -> PyResult<(usize, f64)> {
-    let nnz = match &indices {
-        Indices::I32(a) => a.len()?,
-        Indices::I64(a) => a.len()?,
-    };
-    let zeros = vec![0.0; nnz];
+    let zeros = vec![0.0; indices.len()?];
     let (cp, ri, _) = indices.lower(n, &indptr, &zeros)?;
     drop(zeros);
     let ord = ordering_arg(perm, n_last, amd_dense, nd)?;
