@@ -9,15 +9,17 @@
 //! lower) and Y = L_RJ L_JJ^-1:
 //!     Z_RJ = -Z_RR Y,        Z_JJ = L_JJ^-T D_J^-1 L_JJ^-1 - Y^T Z_RJ.
 //! Z_RR lies on the pattern of the ancestors (R is a clique of the filled graph), which
-//! are done first (supernodes from the last to the first); Z then overwrites L in
-//! place, so the memory is that of the factor plus one supernode's dense blocks.
+//! are done first: the supernodes with the largest dense blocks (and their ancestors)
+//! one at a time from the last to the first, then the subtrees below them in parallel,
+//! a supernode once its parent is done. Z overwrites L in place, so the memory is that
+//! of the factor plus about one large supernode's dense blocks.
 
 use crate::sparse_solve::SparseLdlt;
 use faer::linalg::triangular_inverse::invert_unit_lower_triangular;
 use faer::linalg::triangular_solve::solve_unit_upper_triangular_in_place;
 use faer::sparse::linalg::cholesky::SymbolicCholeskyRaw;
 use faer::linalg::matmul::triangular::{self as tri, BlockStructure as BS};
-use faer::{Accum, Mat, MatMut, MatRef, Par};
+use faer::{Accum, Mat, MatMut, Par};
 
 impl SparseLdlt {
     /// Replace the factor by Z = K_reg^-1 on its pattern (K_reg: the matrix as
@@ -41,16 +43,40 @@ impl SparseLdlt {
             }
         }
         let patterns: Vec<&[usize]> = (0..ns).map(|t| s.supernode(t).pattern()).collect();
-        let par = self.par;
+        // the supernodal elimination tree: a supernode's parent owns its first pattern row
+        // (and comes after it in the numbering)
+        let parent: Vec<Option<usize>> = patterns.iter().map(|pat| pat.first().map(|&r| owner[r])).collect();
+        let mut children: Vec<Vec<usize>> = vec![Vec::new(); ns];
+        for (t, &q) in parent.iter().enumerate() {
+            if let Some(q) = q {
+                children[q].push(t);
+            }
+        }
+        let work: Vec<usize> = (0..ns).map(|t| supernode_workspace(end[t] - begin[t], patterns[t].len())).collect();
+        let top = one_at_a_time(&work, &parent, self.par.degree());
         let vals = &mut self.l_values;
-        let mut rel: Vec<usize> = Vec::new();
-        for sn in (0..ns).rev() {
-            let (j0, p) = (begin[sn], end[sn] - begin[sn]);
-            let rows = patterns[sn];
-            let r = rows.len();
-            let ld = p + r;
-            let zrr = gather_zrr(vals, rows, &owner, &begin, &end, &cpv, &patterns, &mut rel)?;
-            invert_supernode(&mut vals[cpv[sn]..cpv[sn] + ld * p], ld, p, r, zrr, &self.pivots[j0..j0 + p], par);
+        let ctx = Inversion {
+            blocks: Blocks { ptr: vals.as_mut_ptr(), len: vals.len(), _vals: std::marker::PhantomData },
+            owner: &owner, begin: &begin, end: &end, cpv: &cpv, patterns: &patterns, children: &children,
+            pivots: &self.pivots, par: self.par, failed: std::sync::Mutex::new(None),
+        };
+        // from the last supernode to the first: every ancestor before its descendants
+        let sequential = matches!(self.par, Par::Seq);
+        for sn in (0..ns).rev().filter(|&t| sequential || top[t]) {
+            ctx.invert(sn);
+        }
+        if !sequential {
+            // the rest once its parent is done, the subtrees as tasks (most supernodes are
+            // too small for parallel dense kernels: a third of the time on a 34k tracker)
+            rayon::scope(|sc| {
+                for t in (0..ns).filter(|&t| !top[t] && parent[t].is_none_or(|q| top[q])) {
+                    let ctx = &ctx;
+                    sc.spawn(move |sc| ctx.run(sc, t));
+                }
+            });
+        }
+        if let Some(e) = ctx.failed.into_inner().unwrap_or_else(|e| e.into_inner()) {
+            return Err(e);
         }
         self.inverted = true;
         Ok(())
@@ -112,7 +138,7 @@ impl SparseLdlt {
 /// ancestors' columns, already inverted; the columns in parallel for a large R (a
 /// memory-bound copy: a fifth of the selected inversion's time on a 34k tracker).
 #[allow(clippy::too_many_arguments)]
-fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], end: &[usize], cpv: &[usize], patterns: &[&[usize]], rel: &mut Vec<usize>) -> Result<Mat<f64>, String> {
+fn gather_zrr(vals: &Blocks, rows: &[usize], owner: &[usize], begin: &[usize], end: &[usize], cpv: &[usize], patterns: &[&[usize]], rel: &mut Vec<usize>) -> Result<Mat<f64>, String> {
     use rayon::prelude::*;
     let r = rows.len();
     let mut zrr = Mat::<f64>::zeros(r, r);
@@ -150,7 +176,9 @@ fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], en
     let fill = |ca: usize, zc: &mut [f64], k: usize| {
         let (a, t0, ldt, base, r0) = runs[k];
         let lc = rows[ca] - t0;
-        let col = &vals[base + lc * ldt..base + (lc + 1) * ldt];
+        // SAFETY: t is an ancestor of the supernode being inverted, finished before it
+        // started and not written since (`Inversion::run`)
+        let col = unsafe { vals.get(base + lc * ldt, ldt) };
         for (z, &li) in zc[ca..].iter_mut().zip(&rel[r0 + ca - a..]) {
             *z = col[li];
         }
@@ -171,6 +199,97 @@ fn gather_zrr(vals: &[f64], rows: &[usize], owner: &[usize], begin: &[usize], en
     Ok(zrr)
 }
 
+/// The supernodes inverted one at a time (their dense kernels parallel): those with a
+/// large dense workspace, and their ancestors. Below them the subtrees go at once, each of
+/// their supernodes holding less than 1 / threads of the largest workspace, so that the
+/// peak memory stays about that of the largest supernode's blocks beside the factor.
+fn one_at_a_time(work: &[usize], parent: &[Option<usize>], threads: usize) -> Vec<bool> {
+    let big = work.iter().max().copied().unwrap_or(0) / threads.max(1);
+    let mut top = vec![false; work.len()];
+    for (t, &w) in work.iter().enumerate() {
+        let mut q = Some(t);
+        if w >= big {
+            while let Some(u) = q.filter(|&u| !top[u]) {
+                top[u] = true;
+                q = parent[u];
+            }
+        }
+    }
+    top
+}
+
+/// The factor's values, shared by the tasks of the tree-parallel inversion: a task writes
+/// only its own supernode's block and reads only its ancestors' blocks, all finished
+/// before it was spawned.
+struct Blocks<'a> {
+    ptr: *mut f64,
+    len: usize,
+    _vals: std::marker::PhantomData<&'a mut [f64]>,
+}
+
+// SAFETY: access is by disjoint blocks, ordered by the tree (see `Inversion::run`)
+unsafe impl Sync for Blocks<'_> {}
+
+impl Blocks<'_> {
+    /// SAFETY: nobody writes values[off..off + len] while the slice lives
+    unsafe fn get(&self, off: usize, len: usize) -> &[f64] {
+        assert!(off + len <= self.len, "block out of the factor");
+        std::slice::from_raw_parts(self.ptr.add(off), len)
+    }
+
+    /// SAFETY: nobody else reads or writes values[off..off + len] while the slice lives
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn get_mut(&self, off: usize, len: usize) -> &mut [f64] {
+        assert!(off + len <= self.len, "block out of the factor");
+        std::slice::from_raw_parts_mut(self.ptr.add(off), len)
+    }
+}
+
+/// One selected inversion over the supernodal tree.
+struct Inversion<'a> {
+    blocks: Blocks<'a>,
+    owner: &'a [usize],
+    begin: &'a [usize],
+    end: &'a [usize],
+    cpv: &'a [usize],
+    patterns: &'a [&'a [usize]],
+    children: &'a [Vec<usize>],
+    pivots: &'a [f64],
+    par: Par,
+    /// the first error met (a row missing from an ancestor's pattern: a corrupt structure)
+    failed: std::sync::Mutex<Option<String>>,
+}
+
+impl Inversion<'_> {
+    /// Supernode `sn` into Z, its ancestors being done.
+    fn invert(&self, sn: usize) {
+        let (j0, p) = (self.begin[sn], self.end[sn] - self.begin[sn]);
+        let rows = self.patterns[sn];
+        let r = rows.len();
+        let ld = p + r;
+        let mut rel = Vec::new();
+        match gather_zrr(&self.blocks, rows, self.owner, self.begin, self.end, self.cpv, self.patterns, &mut rel) {
+            Ok(zrr) => {
+                // SAFETY: only this task touches sn's block; its descendants, the only
+                // readers, are spawned after it returns
+                let blk = unsafe { self.blocks.get_mut(self.cpv[sn], ld * p) };
+                invert_supernode(blk, ld, p, r, zrr, &self.pivots[j0..j0 + p], self.par);
+            }
+            Err(e) => {
+                self.failed.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert(e);
+            }
+        }
+    }
+
+    /// `sn`, then its children's subtrees as tasks of the scope.
+    fn run<'s>(&'s self, sc: &rayon::Scope<'s>, sn: usize) {
+        self.invert(sn);
+        for &c in &self.children[sn] {
+            sc.spawn(move |sc| self.run(sc, c));
+        }
+    }
+}
+
 /// Columns per parallel task of `gather_zrr` (which goes parallel from 4 COLS rows on);
 /// small in the tests, so that they take that path.
 #[cfg(not(test))]
@@ -188,19 +307,19 @@ const B: usize = 8;
 /// Overwrite one supernode's block of L (ld x p, columns J, pattern rows below) with
 /// Z: Z_RJ = -Z_RR Y, Z_JJ = L_JJ^-T D_J^-1 L_JJ^-1 - Y^T Z_RJ.
 fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64>, pivots: &[f64], par: Par) {
-    let ls = MatRef::from_column_major_slice(&*blk, ld, p);
-    let (ljj, lrj) = ls.split_at_row(p);
-    // Y^T = L_JJ^-T L_RJ^T  (p x r)
-    let mut yt = lrj.transpose().to_owned();
     let pp = if p * p * (r + p) > 1 << 18 { par } else { Par::Seq };
-    solve_unit_upper_triangular_in_place(ljj.transpose(), yt.as_mut(), pp);
-    // Z_RJ = -Z_RR Y  (r x p), Z_RR = its lower triangle + the transpose of its strict lower one
-    let mut zrj = Mat::<f64>::zeros(r, p);
+    let out = MatMut::from_column_major_slice_mut(blk, ld, p);
+    let (mut ojj, mut orj) = out.split_at_row_mut(p);
+    // Y^T = L_JJ^-T L_RJ^T  (p x r)
+    let mut yt = orj.as_ref().transpose().to_owned();
+    solve_unit_upper_triangular_in_place(ojj.as_ref().transpose(), yt.as_mut(), pp);
+    // Z_RJ = -Z_RR Y (r x p) in place of L_RJ (no longer needed), Z_RR = its lower triangle
+    // + the transpose of its strict lower one
     if r > 0 {
         let pr = if r * r * p > 1 << 18 { par } else { Par::Seq };
-        tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Replace, zrr.as_ref(), BS::TriangularLower,
+        tri::matmul(orj.as_mut(), BS::Rectangular, Accum::Replace, zrr.as_ref(), BS::TriangularLower,
                     yt.transpose(), BS::Rectangular, -1.0, pr);
-        tri::matmul(zrj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
+        tri::matmul(orj.as_mut(), BS::Rectangular, Accum::Add, zrr.transpose(), BS::StrictTriangularUpper,
                     yt.transpose(), BS::Rectangular, -1.0, pr);
     }
     drop(zrr);
@@ -208,16 +327,14 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
     // p^3 / 3 multiply-adds (the inverse and a triangle of X^T (D^-1 X)) instead of two
     // solves with full right-hand sides (p^3); the root supernode of a tracker has p ~ 5000
     let mut x = Mat::<f64>::zeros(p, p);
-    invert_unit_lower_triangular(x.as_mut(), ljj, pp);
+    invert_unit_lower_triangular(x.as_mut(), ojj.as_ref(), pp);
     for j in 0..p {
         x[(j, j)] = 1.0;
     }
-    // into the supernode's block, L_JJ being no longer needed: Z_JJ's lower triangle (the
-    // part that is read: `gather_zrr`, `inverse_entries`), Z_RJ below it. By blocks of
-    // columns J = j0..j0+b: Z[j0.., J] = X[j0.., j0..]^T (D^-1 X[j0.., J]) (X is lower, so
-    // its rows above j0 vanish there), with one p x b buffer instead of D^-1 X whole
-    let out = MatMut::from_column_major_slice_mut(blk, ld, p);
-    let (mut ojj, mut orj) = out.split_at_row_mut(p);
+    // into L_JJ's place (no longer needed): Z_JJ's lower triangle (the part that is read:
+    // `gather_zrr`, `inverse_entries`). By blocks of columns J = j0..j0+b:
+    // Z[j0.., J] = X[j0.., j0..]^T (D^-1 X[j0.., J]) (X is lower, so its rows above j0
+    // vanish there), with one p x b buffer instead of D^-1 X whole
     let mut tb = Mat::<f64>::zeros(p, B.min(p));
     for j0 in (0..p).step_by(B) {
         let (b, m) = (B.min(p - j0), p - j0);
@@ -233,9 +350,14 @@ fn invert_supernode(blk: &mut [f64], ld: usize, p: usize, r: usize, zrr: Mat<f64
     drop((x, tb));
     if r > 0 {
         tri::matmul(ojj.as_mut(), BS::TriangularLower, Accum::Add, yt.as_ref(), BS::Rectangular,
-                    zrj.as_ref(), BS::Rectangular, -1.0, pp);
-        orj.copy_from(zrj.as_ref());
+                    orj.as_ref(), BS::Rectangular, -1.0, pp);
     }
+}
+
+/// The dense values `invert_supernode` holds at most at once for a supernode of p
+/// columns and r pattern rows: Z_RR and Y^T, then Y^T, L_JJ^-1 and a block of columns.
+pub(crate) fn supernode_workspace(p: usize, r: usize) -> usize {
+    (r * r + p * r).max(p * r + p * p + p * B.min(p))
 }
 
 #[cfg(test)]
@@ -344,6 +466,21 @@ mod tests {
             _ => 0,
         };
         assert!(wide(true) > 0 && wide(false) > 0, "expected supernodes of 16 columns or more, with and without rows below");
+        // both ways of the inversion are taken: supernodes one at a time, and subtrees at once
+        let (work, parent) = match f.symbolic.raw() {
+            faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(s) => {
+                let owner = |r: usize| (0..s.n_supernodes()).find(|&t| s.supernode_begin()[t] <= r && r < s.supernode_end()[t]);
+                let t = 0..s.n_supernodes();
+                (t.clone().map(|t| super::supernode_workspace(s.supernode_end()[t] - s.supernode_begin()[t], s.supernode(t).pattern().len())).collect::<Vec<_>>(),
+                 t.map(|t| s.supernode(t).pattern().first().and_then(|&r| owner(r))).collect::<Vec<_>>())
+            }
+            _ => unreachable!(),
+        };
+        let top = super::one_at_a_time(&work, &parent, 2);
+        let (n_top, n_tree) = (top.iter().filter(|&&t| t).count(), top.iter().filter(|&&t| !t).count());
+        assert!(n_top >= 1 && n_tree > n_top, "one at a time {n_top}, in subtrees {n_tree}");
+        // an ancestor of a supernode done one at a time is too
+        assert!(parent.iter().enumerate().all(|(t, q)| !top[t] || q.is_none_or(|q| top[q])));
         f.selected_inversion().unwrap();
         assert_pattern_entries_are_dense_inverse(&f, &a, true);
     }

@@ -405,17 +405,12 @@ impl SparseLdlt {
     }
 
     /// The values the selected inversion holds beside the factor at its largest supernode
-    /// (p columns, r pattern rows): Z_RR (r x r), Y^T and Z_RJ (p x r each), L_JJ^-1 and
-    /// the product's column blocks (at most p x p each), the dense blocks of
-    /// `selinv::invert_supernode` (an upper bound: Z_RR and L_JJ^-1 are not held at once).
+    /// (`selinv::supernode_workspace`: Z_RR and Y^T, then Y^T, L_JJ^-1 and a block of
+    /// columns); the supernodes inverted at once (`threads` of them) hold less together.
     pub fn selinv_workspace(&self) -> usize {
         match self.symbolic.raw() {
             SymbolicCholeskyRaw::Supernodal(s) => (0..s.n_supernodes())
-                .map(|k| {
-                    let p = s.supernode_end()[k] - s.supernode_begin()[k];
-                    let r = s.supernode(k).pattern().len();
-                    r * r + 2 * r * p + 2 * p * p
-                })
+                .map(|k| crate::selinv::supernode_workspace(s.supernode_end()[k] - s.supernode_begin()[k], s.supernode(k).pattern().len()))
                 .max()
                 .unwrap_or(0),
             SymbolicCholeskyRaw::Simplicial(_) => 0,
