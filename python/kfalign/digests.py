@@ -21,20 +21,21 @@ from .errors import InputError
 __all__ = ["geometry_digest", "geometry_ref", "file_digest"]
 
 
-def _num(x: float, digits: int) -> str:
-    v = round(float(x), digits)
-    return repr(v + 0.0)  # -0.0 -> 0.0
+def _nums(values, digits: int) -> list:
+    """Each value rounded (Python's correctly rounded `round`) to `digits` decimals, as repr."""
+    return [repr(round(v, digits) + 0.0) for v in values]  # + 0.0: -0.0 -> 0.0
 
 
 def geometry_digest(geometry) -> str:
     """'sha256:<64 hex>' of the nominal geometry (modules and alignables; see the module doc)."""
-    mods = []
-    for m in sorted(geometry.modules, key=lambda m: int(m.id)):
-        pos = [_num(x, 9) for x in np.asarray(m.position, dtype=np.float64).ravel()]
-        rot = [_num(x, 12) for x in np.asarray(m.rotation, dtype=np.float64).ravel()]
-        mods.append([int(m.id), pos, rot])
+    mods = sorted(geometry.modules, key=lambda m: int(m.id))
+    # every module's numbers in one array each (one conversion, not one per module)
+    pos = _nums(np.array([np.asarray(m.position, dtype=np.float64).ravel() for m in mods]).ravel().tolist(), 9)
+    rot = _nums(np.array([np.asarray(m.rotation, dtype=np.float64).ravel() for m in mods]).ravel().tolist(), 12)
+    npos, nrot = (len(pos) // len(mods), len(rot) // len(mods)) if mods else (0, 0)
+    rows = [[int(m.id), pos[k * npos:(k + 1) * npos], rot[k * nrot:(k + 1) * nrot]] for k, m in enumerate(mods)]
     als = [[a.name, sorted(int(i) for i in a.modules), a.frame] for a in geometry.alignables]
-    text = json.dumps({"modules": mods, "alignables": als}, separators=(",", ":"))
+    text = json.dumps({"modules": rows, "alignables": als}, separators=(",", ":"))
     return "sha256:" + hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 

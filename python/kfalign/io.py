@@ -198,28 +198,60 @@ def _list_names(names, limit: int = 12) -> str:
     return s + (f", ... ({len(names)} in all)" if len(names) > limit else "")
 
 
-def _is_scalar(x) -> bool:
-    return x is None or isinstance(x, (str, int, float, bool))
+def _leaf_encoder():
+    """JSON text of a scalar or of a container of scalars, NaN and infinities refused: the C
+    encoder made once (json.dumps, and JSONEncoder.encode, build a new one per call: most
+    of the time of writing the constants of 20 000 alignables), else the library's own."""
+    make = getattr(json.encoder, "c_make_encoder", None)
+    if make is None:
+        return json.JSONEncoder(allow_nan=False).encode
+    enc = make(None, json.JSONEncoder().default, json.encoder.encode_basestring_ascii, None, ": ", ", ",
+               False, False, False)
+    string = json.encoder.encode_basestring_ascii
+
+    def leaf(x) -> str:
+        return string(x) if isinstance(x, str) else "".join(enc(x, 0))
+    return leaf
 
 
-#: one encoder for every leaf of `_json_pretty` (json.dumps with allow_nan=False builds a new
-#: one per call: most of the time of writing the constants of 20 000 alignables)
-_JSON_LEAF = json.JSONEncoder(allow_nan=False).encode
+_JSON_LEAF = _leaf_encoder()
+_NESTED = (dict, list, tuple)
 
 
 def _json_pretty(x, indent: int = 0) -> str:
     """JSON with one entry per line, but lists of numbers and flat mappings inline (matrix: a row per line)."""
-    pad, inner = " " * indent, " " * (indent + 2)
+    out: list = []
+    _json_pretty_into(x, indent, out.append)
+    return "".join(out)
+
+
+def _json_pretty_into(x, indent: int, put) -> None:
     if isinstance(x, dict):
-        if not x or all(_is_scalar(v) for v in x.values()):
-            return _JSON_LEAF(x)
-        items = [f"{inner}{_JSON_LEAF(str(k))}: {_json_pretty(v, indent + 2)}" for k, v in x.items()]
-        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
-    if isinstance(x, (list, tuple)):
-        if all(_is_scalar(v) for v in x):
-            return _JSON_LEAF(list(x))
-        return "[\n" + ",\n".join(inner + _json_pretty(v, indent + 2) for v in x) + "\n" + pad + "]"
-    return _JSON_LEAF(x)
+        if not any(isinstance(v, _NESTED) for v in x.values()):
+            put(_JSON_LEAF(x))
+            return
+        inner = "\n" + " " * (indent + 2)
+        sep = "{" + inner
+        for k, v in x.items():
+            put(sep)
+            sep = "," + inner
+            put(_JSON_LEAF(str(k)))
+            put(": ")
+            _json_pretty_into(v, indent + 2, put)
+        put("\n" + " " * indent + "}")
+    elif isinstance(x, (list, tuple)):
+        if not any(isinstance(v, _NESTED) for v in x):
+            put(_JSON_LEAF(list(x) if isinstance(x, tuple) else x))
+            return
+        inner = "\n" + " " * (indent + 2)
+        sep = "[" + inner
+        for v in x:
+            put(sep)
+            sep = "," + inner
+            _json_pretty_into(v, indent + 2, put)
+        put("\n" + " " * indent + "]")
+    else:
+        put(_JSON_LEAF(x))
 
 
 def _read_text(path) -> str:
