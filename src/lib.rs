@@ -28,6 +28,7 @@ pub mod mille;
 pub mod propagation;
 pub mod scatterers;
 pub mod selinv;
+pub mod sparse_factor;
 pub mod sparse_solve;
 pub mod vertex;
 

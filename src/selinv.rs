@@ -14,6 +14,7 @@
 //! a supernode once its parent is done. Z overwrites L in place, so the memory is that
 //! of the factor plus about one large supernode's dense blocks.
 
+use crate::sparse_factor::Blocks;
 use crate::sparse_solve::SparseLdlt;
 use faer::linalg::triangular_inverse::invert_unit_lower_triangular;
 use faer::linalg::triangular_solve::solve_unit_upper_triangular_in_place;
@@ -28,10 +29,13 @@ impl SparseLdlt {
         if self.inverted {
             return Ok(());
         }
-        let s = match self.symbolic.raw() {
-            SymbolicCholeskyRaw::Supernodal(s) => s,
-            SymbolicCholeskyRaw::Simplicial(_) => return Err("expected a supernodal factorisation".into()),
-        };
+        if !matches!(self.symbolic.raw(), SymbolicCholeskyRaw::Supernodal(_)) {
+            return Err("expected a supernodal factorisation".into());
+        }
+        // the matrix, kept for the refinement of solves, is not needed any more: the factor
+        // is about to become the inverse
+        self.release_matrix();
+        let SymbolicCholeskyRaw::Supernodal(s) = self.symbolic.raw() else { unreachable!() };
         let ns = s.n_supernodes();
         let begin: Vec<usize> = s.supernode_begin().to_vec();
         let end: Vec<usize> = s.supernode_end().to_vec();
@@ -56,7 +60,7 @@ impl SparseLdlt {
         let top = one_at_a_time(&work, &parent, self.par.degree());
         let vals = &mut self.l_values;
         let ctx = Inversion {
-            blocks: Blocks { ptr: vals.as_mut_ptr(), len: vals.len(), _vals: std::marker::PhantomData },
+            blocks: Blocks::new(vals),
             owner: &owner, begin: &begin, end: &end, cpv: &cpv, patterns: &patterns, children: &children,
             pivots: &self.pivots, par: self.par, failed: std::sync::Mutex::new(None),
         };
@@ -75,10 +79,13 @@ impl SparseLdlt {
                 }
             });
         }
-        if let Some(e) = ctx.failed.into_inner().unwrap_or_else(|e| e.into_inner()) {
+        let failed = ctx.failed.into_inner().unwrap_or_else(|e| e.into_inner());
+        // either way the factor is gone (solves refuse); after a failure no entry is read as valid
+        self.inverted = true;
+        if let Some(e) = failed {
+            self.l_values.fill(f64::NAN);
             return Err(e);
         }
-        self.inverted = true;
         Ok(())
     }
 
@@ -218,33 +225,6 @@ fn one_at_a_time(work: &[usize], parent: &[Option<usize>], threads: usize) -> Ve
     top
 }
 
-/// The factor's values, shared by the tasks of the tree-parallel inversion: a task writes
-/// only its own supernode's block and reads only its ancestors' blocks, all finished
-/// before it was spawned.
-struct Blocks<'a> {
-    ptr: *mut f64,
-    len: usize,
-    _vals: std::marker::PhantomData<&'a mut [f64]>,
-}
-
-// SAFETY: access is by disjoint blocks, ordered by the tree (see `Inversion::run`)
-unsafe impl Sync for Blocks<'_> {}
-
-impl Blocks<'_> {
-    /// SAFETY: nobody writes values[off..off + len] while the slice lives
-    unsafe fn get(&self, off: usize, len: usize) -> &[f64] {
-        assert!(off + len <= self.len, "block out of the factor");
-        std::slice::from_raw_parts(self.ptr.add(off), len)
-    }
-
-    /// SAFETY: nobody else reads or writes values[off..off + len] while the slice lives
-    #[allow(clippy::mut_from_ref)]
-    unsafe fn get_mut(&self, off: usize, len: usize) -> &mut [f64] {
-        assert!(off + len <= self.len, "block out of the factor");
-        std::slice::from_raw_parts_mut(self.ptr.add(off), len)
-    }
-}
-
 /// One selected inversion over the supernodal tree.
 struct Inversion<'a> {
     blocks: Blocks<'a>,
@@ -361,9 +341,10 @@ pub(crate) fn supernode_workspace(p: usize, r: usize) -> usize {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use crate::sparse_solve::tests::to_csc;
-    use crate::sparse_solve::SparseLdlt;
+    use crate::sparse_factor::Blocks;
+use crate::sparse_solve::SparseLdlt;
 
     /// dense inverse by Gauss-Jordan with partial pivoting (the independent truth)
     fn dense_inverse(a: &[Vec<f64>]) -> Vec<Vec<f64>> {
@@ -395,7 +376,7 @@ mod tests {
     }
 
     /// a random sparse SPD matrix: a 2-d grid of blocks of `b` parameters coupled to neighbours
-    fn grid_matrix(nx: usize, ny: usize, b: usize, seed: u64) -> Vec<Vec<f64>> {
+    pub(crate) fn grid_matrix(nx: usize, ny: usize, b: usize, seed: u64) -> Vec<Vec<f64>> {
         use rand::{Rng, SeedableRng};
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let n = nx * ny * b;

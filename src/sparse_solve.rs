@@ -6,21 +6,21 @@
 //! unregularised matrix then recovers the exact solution.
 
 use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::cholesky::ldlt::factor::LdltRegularization;
 use faer::sparse::linalg::cholesky::supernodal::SupernodalLdltRef;
 use faer::sparse::linalg::cholesky::{
     factorize_symbolic_cholesky, CholeskySymbolicParams, LdltRef, SymbolicCholesky, SymbolicCholeskyRaw,
     SymmetricOrdering,
 };
 use faer::sparse::linalg::SupernodalThreshold;
-use faer::sparse::{SparseColMatRef, SymbolicSparseColMatRef};
+use faer::sparse::SymbolicSparseColMatRef;
 use faer::{Conj, MatMut, Par, Side};
 use rayon::prelude::*;
 
 /// The factorisation together with the full matrix (for the refinement residuals).
 pub struct SparseLdlt {
     pub(crate) n: usize,
-    /// the lower triangle of the matrix (CSC), for the refinement residuals
+    /// the lower triangle of the matrix in the factor's order (CSC: P K P^T, row k being
+    /// the original row perm_fwd[k]), for the refinement residuals
     col_ptr: Vec<usize>,
     row_idx: Vec<usize>,
     vals: Vec<f64>,
@@ -111,8 +111,93 @@ fn nd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<u
         }
     }
     drop(pos);
-    let mut xadj: Vec<ms::idx_t> = deg.iter().map(|&d| d as ms::idx_t).collect();
-    drop(deg);
+    // the connected components (numbered by their first row); those that are the same graph
+    // (each numbered in increasing row order, the adjacency sorted) share one ordering: a
+    // tracker's x and y systems, which nothing couples, are usually two such copies, and
+    // METIS's time is half of it
+    let mut comp = vec![usize::MAX; m];
+    let mut members: Vec<Vec<usize>> = Vec::new();
+    let mut todo = Vec::new();
+    for v0 in 0..m {
+        if comp[v0] != usize::MAX {
+            continue;
+        }
+        let c = members.len();
+        comp[v0] = c;
+        todo.push(v0);
+        let mut mem = Vec::new();
+        while let Some(v) = todo.pop() {
+            mem.push(v);
+            for &w in &adj[deg[v]..deg[v + 1]] {
+                let w = w as usize;
+                if comp[w] == usize::MAX {
+                    comp[w] = c;
+                    todo.push(w);
+                }
+            }
+        }
+        mem.sort_unstable();
+        members.push(mem);
+    }
+    let order: Vec<usize> = if members.len() == 1 {
+        let xadj: Vec<ms::idx_t> = deg.iter().map(|&d| d as ms::idx_t).collect();
+        drop(deg);
+        metis_node_nd(xadj, adj)?
+    } else {
+        let mut local = vec![0usize; m];
+        for mem in &members {
+            for (k, &v) in mem.iter().enumerate() {
+                local[v] = k;
+            }
+        }
+        // a component's graph in its own numbering: (xadj, adjncy)
+        let graph = |mem: &[usize]| -> (Vec<ms::idx_t>, Vec<ms::idx_t>) {
+            let mut x = Vec::with_capacity(mem.len() + 1);
+            let mut a = Vec::new();
+            x.push(0 as ms::idx_t);
+            for &v in mem {
+                let at = a.len();
+                a.extend(adj[deg[v]..deg[v + 1]].iter().map(|&w| local[w as usize] as ms::idx_t));
+                a[at..].sort_unstable();
+                x.push(a.len() as ms::idx_t);
+            }
+            (x, a)
+        };
+        // components by size and edges, then the same graph: one ordering each
+        let mut orders: Vec<Option<std::rc::Rc<Vec<usize>>>> = vec![None; members.len()];
+        type Graph = (Vec<ms::idx_t>, Vec<ms::idx_t>);
+        let mut seen: std::collections::HashMap<(usize, usize), Vec<(usize, Graph)>> = Default::default();
+        for (c, mem) in members.iter().enumerate() {
+            let g = graph(mem);
+            let reps = seen.entry((mem.len(), g.1.len())).or_default();
+            if let Some((r, _)) = reps.iter().find(|(_, h)| *h == g) {
+                orders[c] = orders[*r].clone();
+            } else {
+                let o = if mem.len() < 3 { (0..mem.len()).collect() } else { metis_node_nd(g.0.clone(), g.1.clone())? };
+                orders[c] = Some(std::rc::Rc::new(o));
+                reps.push((c, g));
+            }
+        }
+        drop(seen);
+        members.iter().zip(&orders).flat_map(|(mem, o)| o.as_ref().expect("ordered").iter().map(move |&k| mem[k])).collect()
+    };
+    let mut f = order;
+    let mut i = vec![0usize; n];
+    for (k, &v) in f.iter().enumerate() {
+        i[v] = k;
+    }
+    f.extend(m..n);
+    for (k, x) in i.iter_mut().enumerate().skip(m) {
+        *x = k;
+    }
+    Ok((f, i))
+}
+
+/// METIS_NodeND of a graph (CSR, no self loops, symmetric): the fill-reducing order,
+/// order[k] = the vertex eliminated k-th.
+fn metis_node_nd(mut xadj: Vec<metis_sys::idx_t>, mut adj: Vec<metis_sys::idx_t>) -> Result<Vec<usize>, String> {
+    use metis_sys as ms;
+    let m = xadj.len() - 1;
     let (mut fwd, mut inv) = (vec![0 as ms::idx_t; m], vec![0 as ms::idx_t; m]);
     if m > 0 {
         let mut opts = [0 as ms::idx_t; ms::METIS_NOPTIONS as usize];
@@ -131,11 +216,8 @@ fn nd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<u
             return Err(format!("nested dissection: METIS_NodeND failed (status {rc})"));
         }
     }
-    let mut f: Vec<usize> = fwd.iter().map(|&x| x as usize).collect();
-    let mut i: Vec<usize> = inv.iter().map(|&x| x as usize).collect();
-    f.extend(m..n);
-    i.extend(m..n);
-    Ok((f, i))
+    drop(inv);
+    Ok(fwd.iter().map(|&x| x as usize).collect())
 }
 
 /// AMD of the leading `m` rows of the lower triangle (lcp, lri), the rest appended in order.
@@ -345,34 +427,33 @@ impl SparseLdlt {
         if !(eps >= 0.0 && delta > 0.0) {
             return Err(format!("regularisation: eps >= 0 and delta > 0 expected, got {eps}, {delta}"));
         }
-        let sym = SymbolicSparseColMatRef::new_unsorted_checked(n, n, &lcp, None, &lri);
         let symbolic = symbolic_of(n, &lcp, &lri, ordering)?;
         let t_order = t0.elapsed().as_secs_f64();
         let par = if threads > 1 { Par::rayon(threads) } else { Par::Seq };
+        let sn = match symbolic.raw() {
+            SymbolicCholeskyRaw::Supernodal(sn) => sn,
+            SymbolicCholeskyRaw::Simplicial(_) => return Err("expected a supernodal factorisation".into()),
+        };
+        // the matrix and the signs in the factor's order, then the tree-parallel
+        // factorisation (src/sparse_factor.rs)
+        // (kept in that order for the residuals: one copy of the matrix beside the factor)
+        let (lcp, lri, lv, psigns) = match symbolic.perm() {
+            Some(perm) => {
+                let (fwd, inv) = perm.arrays();
+                let (acp, ari, av) = crate::sparse_factor::permute_lower(n, &lcp, &lri, &lv, inv);
+                drop((lcp, lri, lv));
+                (acp, ari, av, fwd.iter().map(|&i| signs[i]).collect::<Vec<i8>>())
+            }
+            None => (lcp, lri, lv, signs.to_vec()),
+        };
+        // (after the permuted copy replaced the matrix: the two copies and the factor are
+        // not held at once)
         let mut l_values = Vec::new();
         l_values
             .try_reserve_exact(symbolic.len_val())
             .map_err(|_| format!("out of memory for the factor ({} values)", symbolic.len_val()))?;
         l_values.resize(symbolic.len_val(), 0.0);
-        let req = symbolic.factorize_numeric_ldlt_scratch::<f64>(par, Default::default());
-        let mut mem = MemBuffer::try_new(req).map_err(|_| "out of memory for the factorisation workspace".to_string())?;
-        let reg = LdltRegularization {
-            dynamic_regularization_signs: Some(signs),
-            dynamic_regularization_delta: delta,
-            dynamic_regularization_epsilon: eps,
-        };
-        symbolic
-            .factorize_numeric_ldlt(
-                &mut l_values,
-                SparseColMatRef::new(sym, &lv),
-                Side::Lower,
-                reg,
-                par,
-                MemStack::new(&mut mem),
-                Default::default(),
-            )
-            .map_err(|e| format!("numeric factorisation: {e:?}"))?;
-        drop(mem);
+        crate::sparse_factor::factorize(sn, &lcp, &lri, &lv, &mut l_values, &psigns, eps, delta, par)?;
         let t_factor = t0.elapsed().as_secs_f64() - t_order;
         let mut pivots = Vec::with_capacity(n);
         match symbolic.raw() {
@@ -438,6 +519,11 @@ impl SparseLdlt {
         self.inverted
     }
 
+    /// Let the matrix go (the selected inversion: no solve, hence no residual, after it).
+    pub(crate) fn release_matrix(&mut self) {
+        (self.col_ptr, self.row_idx, self.vals) = (Vec::new(), Vec::new(), Vec::new());
+    }
+
     /// x <- F^-1 x for the n x k column-major block x (the regularised factor).
     fn apply_factor(&self, x: &mut [f64], k: usize) {
         let f = LdltRef::new(&self.symbolic, &self.l_values);
@@ -447,23 +533,31 @@ impl SparseLdlt {
     }
 
     /// r <- b - K x, column by column (parallel over columns: no faer inside), from the
-    /// lower triangle: each off-diagonal entry acts twice.
+    /// lower triangle in the factor's order: each off-diagonal entry acts twice.
     fn residual(&self, b: &[f64], x: &[f64], r: &mut [f64]) {
         let n = self.n;
+        let ident: Vec<usize>;
+        let fwd = match self.symbolic.perm() {
+            Some(p) => p.arrays().0,
+            None => {
+                ident = (0..n).collect();
+                &ident
+            }
+        };
         r.par_chunks_mut(n).zip(b.par_chunks(n)).zip(x.par_chunks(n)).for_each(|((r, b), x)| {
             r.copy_from_slice(b);
-            for j in 0..n {
-                let xj = x[j];
+            for (j, &oj) in fwd.iter().enumerate() {
+                let xj = x[oj];
                 let mut acc = 0.0;
                 for p in self.col_ptr[j]..self.col_ptr[j + 1] {
-                    let i = self.row_idx[p];
-                    let v = self.vals[p];
-                    r[i] -= v * xj;
+                    let (i, v) = (self.row_idx[p], self.vals[p]);
+                    let oi = fwd[i];
+                    r[oi] -= v * xj;
                     if i != j {
-                        acc += v * x[i];
+                        acc += v * x[oi];
                     }
                 }
-                r[j] -= acc;
+                r[oj] -= acc;
             }
         });
     }
@@ -532,8 +626,8 @@ pub(crate) mod tests {
 
     #[test]
     fn nested_dissection_of_parts_and_a_constraint() {
-        // three parts that nothing couples (two chains with cross links and an isolated row),
-        // interleaved in the numbering, bordered by a constraint on the first part only:
+        // three parts that nothing couples (two chains with cross links, the same graph, and an
+        // isolated row), interleaved in the numbering, bordered by a constraint on the first part only:
         // METIS orders the leading rows (a permutation, each part contiguous), the constraint
         // last; the same order from threads at once; the solve is exact
         let n = 31;
@@ -561,6 +655,8 @@ pub(crate) mod tests {
         }
         let parts: Vec<usize> = fwd[..n].iter().map(|&i| part(i)).collect();
         assert_eq!(parts.windows(2).filter(|w| w[0] != w[1]).count(), 2, "each part contiguous: {parts:?}");
+        // parts 0 and 1 are the same graph (rows 2k and 2k + 1): one ordering for both
+        assert!(fwd[..15].iter().zip(&fwd[15..30]).all(|(a, b)| *b == a + 1), "part 1 not ordered as its copy, part 0: {fwd:?}");
         let again: Vec<Vec<usize>> = std::thread::scope(|s| {
             let hs: Vec<_> = (0..4).map(|_| s.spawn(|| nd_leading(n + 1, n, &lcp, &lri).unwrap().0)).collect();
             hs.into_iter().map(|h| h.join().unwrap()).collect()
