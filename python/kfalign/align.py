@@ -315,14 +315,26 @@ class AlignResult:
     def constants(self) -> dict:
         """{name: {delta, error}}; an alignable whose errors were not computed (solver: errors:
         selected or none) has no 'error'."""
-        err = {(a, d): e for (a, d), e in zip(self.parameters, self.errors)}
+        names = [al.name for al in self.geometry.alignables]
+        row = {n: i for i, n in enumerate(names)}
+        # every alignable's deltas and errors as two arrays (one conversion each, not one per value)
+        D = np.zeros((len(names), NDOF))
+        for n, dv in self.deltas.items():
+            if n in row:
+                D[row[n]] = np.asarray(dv, dtype=np.float64).reshape(NDOF)
+        E = np.zeros((len(names), NDOF))
+        col = {d: i for i, d in enumerate(DOFS)}
+        if len(self.parameters):
+            rows = np.array([row.get(a, -1) for a, _ in self.parameters])
+            cols = np.array([col[d] for _, d in self.parameters])
+            keep = rows >= 0
+            E[rows[keep], cols[keep]] = np.asarray(self.errors, dtype=np.float64)[keep]
+        finite = np.isfinite(E).all(axis=1)
         out = {}
-        for al in self.geometry.alignables:
-            dv = self.deltas.get(al.name, np.zeros(NDOF))
-            e = {d: float(err.get((al.name, d), 0.0)) for d in DOFS}
-            out[al.name] = {"delta": {d: float(dv[i]) for i, d in enumerate(DOFS)}}
-            if all(np.isfinite(v) for v in e.values()):
-                out[al.name]["error"] = e
+        for n, dv, ev, ok in zip(names, D.tolist(), E.tolist(), finite.tolist()):
+            out[n] = {"delta": dict(zip(DOFS, dv))}
+            if ok:
+                out[n]["error"] = dict(zip(DOFS, ev))
         return out
 
     def write(self, path) -> None:
