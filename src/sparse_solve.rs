@@ -1,5 +1,6 @@
 //! Sparse symmetric LDL^T of the bordered alignment system [[M + S, G^T], [G, 0]]
-//! (faer: AMD ordering, supernodal). The system is indefinite; pivots are
+//! (ordered by faer's AMD or METIS's nested dissection, faer's supernodal symbolic
+//! analysis, the numeric factorisation in src/sparse_factor.rs). The system is indefinite; pivots are
 //! factorised without pivoting, with dynamic regularisation (a pivot of the wrong
 //! sign or below `eps` in magnitude becomes +-`delta`, the sign given per row:
 //! + for parameters, - for constraints). Iterative refinement against the
