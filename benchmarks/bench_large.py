@@ -101,7 +101,7 @@ def run_solve(tl, M, b, params, method, errors, ordering="amd"):
     c0, t0 = cpu_s(), time.perf_counter()
     sol = solve_sparse(M, b, params, errors=errors, method=method, ordering=ordering)
     t1 = time.perf_counter()
-    label = {"ldlt": "sparse LDL^T (faer)", "minres": "MINRES, block-Jacobi", "direct": "sparse LU (SuperLU)"}[method]
+    label = {"ldlt": "sparse LDL^T (supernodal, tree-parallel)", "minres": "MINRES, block-Jacobi", "direct": "sparse LU (SuperLU)"}[method]
     if method == "ldlt":
         label += f", ordering {LABEL[ordering]}"
     print(f"{label}, errors: {errors}: {t1 - t0:.2f} s (CPU {cpu_s() - c0:.1f} s), peak {tl.peak(t0, t1) / 1024:.2f} GB"
@@ -151,7 +151,7 @@ def main():
     ap.add_argument("--errors", choices=["all", "none"], default="all", help="errors of the ldlt/direct solve")
     ap.add_argument("--no-solve", action="store_true", help="the accumulation only")
     ap.add_argument("--method", choices=["ldlt", "minres", "direct", "all"], default="all",
-                    help="ldlt (faer LDL^T), minres (iterative, no errors), direct (SuperLU), all: ldlt then minres")
+                    help="ldlt (sparse LDL^T), minres (iterative, no errors), direct (SuperLU), all: ldlt then minres")
     ap.add_argument("--ordering", choices=["auto", "amd", "nested_dissection"], default="auto",
                     help="the LDL^T's ordering: auto (the library's default: nested dissection from 50 000 "
                          "parameters on), AMD (faer) or nested dissection (METIS)")
