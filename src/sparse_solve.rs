@@ -256,7 +256,9 @@ fn symbolic_of(n: usize, lcp: &[usize], lri: &[usize], ordering: Ordering) -> Re
         ..Default::default()
     };
     let perms = match ordering {
-        Ordering::Amd => None,
+        // faer's AMD, but as a given order: faer's own path takes AMD's flop count, which is
+        // zero for a diagonal matrix, and then picks the simplicial factorisation
+        Ordering::Amd => Some(amd_leading(n, n, lcp, lri, 10.0)?),
         Ordering::AmdLast(k) => {
             if k > n {
                 return Err(format!("ordering: {k} last rows of {n}"));
@@ -623,6 +625,26 @@ pub(crate) mod tests {
             cp.push(ri.len());
         }
         (cp, ri, v)
+    }
+
+    #[test]
+    fn diagonal_matrices_factorise() {
+        // no off-diagonal entry (parameters that nothing couples): supernodal all the same,
+        // with every ordering; the solve and the inverse exact
+        for n in [1usize, 2, 5] {
+            for ordering in [Ordering::Amd, Ordering::AmdLast(0), Ordering::NdLast(0)] {
+                let d: Vec<f64> = (0..n).map(|i| 1.0 + i as f64).collect();
+                let (cp, ri) = ((0..=n).collect::<Vec<_>>(), (0..n).collect::<Vec<_>>());
+                for threads in [1, 2] {
+                    let mut f = SparseLdlt::factorize_ordered(n, cp.clone(), ri.clone(), d.clone(), &vec![1i8; n], 1e-10, 1e-8, threads, ordering.clone()).unwrap();
+                    let (x, _) = f.solve(&vec![1.0; n], 1, 2, 1e-14).unwrap();
+                    assert!(x.iter().zip(&d).all(|(x, d)| (x * d - 1.0).abs() < 1e-15), "{ordering:?}: {x:?}");
+                    f.selected_inversion().unwrap();
+                    let z = f.inverse_entries(&ri, &ri).unwrap();
+                    assert!(z.iter().zip(&d).all(|(z, d)| (z * d - 1.0).abs() < 1e-15), "{ordering:?}: {z:?}");
+                }
+            }
+        }
     }
 
     #[test]
