@@ -404,3 +404,16 @@ def test_lower_triangle_handed_over_factorises_the_same():
     bad[3] = -1
     with pytest.raises(ValueError, match="row index -1 out of range"):
         _core.LowerCsc(n, K.indptr, bad, K.data)
+
+
+@pytest.mark.parametrize("method", ["ldlt", "minres"])
+def test_uncoupled_parameters_without_constraints(method):
+    """A diagonal M (parameters that nothing couples, no constraint rows; one parameter alone):
+    delta = -b / M and error = 1 / sqrt(M) exactly (the factorisation was refused before)."""
+    for d in ([4.0], [4.0, 9.0, 0.25]):
+        d = np.array(d)
+        b = np.arange(1.0, len(d) + 1)
+        params = [("a", dof) for dof in DOFS[:len(d)]]
+        s = solve_sparse(sp.csr_matrix(np.diag(d)), b, params, method=method, errors="all")
+        np.testing.assert_allclose(s.delta, -b / d, rtol=1e-12)
+        np.testing.assert_allclose(s.errors, 1 / np.sqrt(d), rtol=1e-12)
