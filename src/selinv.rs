@@ -14,7 +14,7 @@
 //! a supernode once its parent is done. Z overwrites L in place, so the memory is that
 //! of the factor plus about one large supernode's dense blocks.
 
-use crate::sparse_factor::Blocks;
+use crate::sparse_factor::{Blocks, Supernodes};
 use crate::sparse_solve::SparseLdlt;
 use faer::linalg::triangular_inverse::invert_unit_lower_triangular;
 use faer::linalg::triangular_solve::solve_unit_upper_triangular_in_place;
@@ -36,33 +36,23 @@ impl SparseLdlt {
         // is about to become the inverse
         self.release_matrix();
         let SymbolicCholeskyRaw::Supernodal(s) = self.symbolic.raw() else { unreachable!() };
-        let ns = s.n_supernodes();
-        let begin: Vec<usize> = s.supernode_begin().to_vec();
-        let end: Vec<usize> = s.supernode_end().to_vec();
-        let cpv: Vec<usize> = s.col_ptr_for_val().to_vec();
-        let mut owner = vec![0usize; self.n];
-        for t in 0..ns {
-            for c in begin[t]..end[t] {
-                owner[c] = t;
-            }
-        }
-        let patterns: Vec<&[usize]> = (0..ns).map(|t| s.supernode(t).pattern()).collect();
-        // the supernodal elimination tree: a supernode's parent owns its first pattern row
-        // (and comes after it in the numbering)
-        let parent: Vec<Option<usize>> = patterns.iter().map(|pat| pat.first().map(|&r| owner[r])).collect();
+        let tree = Supernodes::of(s);
+        let ns = tree.len();
         let mut children: Vec<Vec<usize>> = vec![Vec::new(); ns];
-        for (t, &q) in parent.iter().enumerate() {
+        for (t, &q) in tree.parent.iter().enumerate() {
             if let Some(q) = q {
                 children[q].push(t);
             }
         }
-        let work: Vec<usize> = (0..ns).map(|t| supernode_workspace(end[t] - begin[t], patterns[t].len())).collect();
-        let top = one_at_a_time(&work, &parent, self.par.degree());
-        let vals = &mut self.l_values;
+        let work: Vec<usize> = (0..ns).map(|t| supernode_workspace(tree.width(t), tree.patterns[t].len())).collect();
+        let top = one_at_a_time(&work, &tree.parent, self.par.degree());
         let ctx = Inversion {
-            blocks: Blocks::new(vals),
-            owner: &owner, begin: &begin, end: &end, cpv: &cpv, patterns: &patterns, children: &children,
-            pivots: &self.pivots, par: self.par, failed: std::sync::Mutex::new(None),
+            blocks: Blocks::new(&mut self.l_values),
+            tree: &tree,
+            children: &children,
+            pivots: &self.pivots,
+            par: self.par,
+            failed: std::sync::Mutex::new(None),
         };
         // from the last supernode to the first: every ancestor before its descendants
         let sequential = matches!(self.par, Par::Seq);
@@ -73,7 +63,7 @@ impl SparseLdlt {
             // the rest once its parent is done, the subtrees as tasks (most supernodes are
             // too small for parallel dense kernels: a third of the time on a 34k tracker)
             rayon::scope(|sc| {
-                for t in (0..ns).filter(|&t| !top[t] && parent[t].is_none_or(|q| top[q])) {
+                for t in (0..ns).filter(|&t| !top[t] && tree.parent[t].is_none_or(|q| top[q])) {
                     let ctx = &ctx;
                     sc.spawn(move |sc| ctx.run(sc, t));
                 }
@@ -102,16 +92,7 @@ impl SparseLdlt {
             SymbolicCholeskyRaw::Supernodal(s) => s,
             SymbolicCholeskyRaw::Simplicial(_) => return Err("expected a supernodal factorisation".into()),
         };
-        let ns = s.n_supernodes();
-        let begin = s.supernode_begin();
-        let end = s.supernode_end();
-        let cpv = s.col_ptr_for_val();
-        let mut owner = vec![0usize; self.n];
-        for t in 0..ns {
-            for c in begin[t]..end[t] {
-                owner[c] = t;
-            }
-        }
+        let tree = Supernodes::of(s);
         let inv: Vec<usize> = match self.symbolic.perm() {
             Some(p) => p.arrays().1.to_vec(),
             None => (0..self.n).collect(),
@@ -123,17 +104,17 @@ impl SparseLdlt {
             }
             let (pi, pj) = (inv[i], inv[j]);
             let (r, c) = if pi >= pj { (pi, pj) } else { (pj, pi) };
-            let t = owner[c];
-            let pt = end[t] - begin[t];
-            let pat = s.supernode(t).pattern();
+            let t = tree.owner[c];
+            let pt = tree.width(t);
+            let pat = tree.patterns[t];
             let ld = pt + pat.len();
-            let li = if r < end[t] {
-                Some(r - begin[t])
+            let li = if r < tree.end[t] {
+                Some(r - tree.begin[t])
             } else {
                 pat.binary_search(&r).ok().map(|q| pt + q)
             };
             out.push(match li {
-                Some(li) => self.l_values[cpv[t] + (c - begin[t]) * ld + li],
+                Some(li) => self.l_values[tree.cpv[t] + (c - tree.begin[t]) * ld + li],
                 None => f64::NAN,
             });
         }
@@ -144,8 +125,7 @@ impl SparseLdlt {
 /// The lower triangle of Z_RR (R: the rows of a supernode's pattern) gathered from the
 /// ancestors' columns, already inverted; the columns in parallel for a large R (a
 /// memory-bound copy: a fifth of the selected inversion's time on a 34k tracker).
-#[allow(clippy::too_many_arguments)]
-fn gather_zrr(vals: &Blocks, rows: &[usize], owner: &[usize], begin: &[usize], end: &[usize], cpv: &[usize], patterns: &[&[usize]], rel: &mut Vec<usize>) -> Result<Mat<f64>, String> {
+fn gather_zrr(vals: &Blocks, tree: &Supernodes, rows: &[usize], rel: &mut Vec<usize>) -> Result<Mat<f64>, String> {
     use rayon::prelude::*;
     let r = rows.len();
     let mut zrr = Mat::<f64>::zeros(r, r);
@@ -156,14 +136,14 @@ fn gather_zrr(vals: &Blocks, rows: &[usize], owner: &[usize], begin: &[usize], e
     rel.clear();
     let mut a = 0;
     while a < r {
-        let t = owner[rows[a]];
-        let (t0, pt) = (begin[t], end[t] - begin[t]);
-        let pat_t = patterns[t];
+        let t = tree.owner[rows[a]];
+        let (t0, pt) = (tree.begin[t], tree.width(t));
+        let pat_t = tree.patterns[t];
         let mut b = a;
-        while b < r && rows[b] < end[t] {
+        while b < r && rows[b] < tree.end[t] {
             b += 1;
         }
-        runs.push((a, t0, pt + pat_t.len(), cpv[t], rel.len()));
+        runs.push((a, t0, pt + pat_t.len(), tree.cpv[t], rel.len()));
         rel.extend(rows[a..b].iter().map(|&gi| gi - t0));
         // rows[b..] in t's pattern, by one merge
         let mut q = 0usize;
@@ -228,11 +208,7 @@ fn one_at_a_time(work: &[usize], parent: &[Option<usize>], threads: usize) -> Ve
 /// One selected inversion over the supernodal tree.
 struct Inversion<'a> {
     blocks: Blocks<'a>,
-    owner: &'a [usize],
-    begin: &'a [usize],
-    end: &'a [usize],
-    cpv: &'a [usize],
-    patterns: &'a [&'a [usize]],
+    tree: &'a Supernodes<'a>,
     children: &'a [Vec<usize>],
     pivots: &'a [f64],
     par: Par,
@@ -243,16 +219,17 @@ struct Inversion<'a> {
 impl Inversion<'_> {
     /// Supernode `sn` into Z, its ancestors being done.
     fn invert(&self, sn: usize) {
-        let (j0, p) = (self.begin[sn], self.end[sn] - self.begin[sn]);
-        let rows = self.patterns[sn];
+        let tr = self.tree;
+        let (j0, p) = (tr.begin[sn], tr.width(sn));
+        let rows = tr.patterns[sn];
         let r = rows.len();
         let ld = p + r;
         let mut rel = Vec::new();
-        match gather_zrr(&self.blocks, rows, self.owner, self.begin, self.end, self.cpv, self.patterns, &mut rel) {
+        match gather_zrr(&self.blocks, tr, rows, &mut rel) {
             Ok(zrr) => {
                 // SAFETY: only this task touches sn's block; its descendants, the only
                 // readers, are spawned after it returns
-                let blk = unsafe { self.blocks.get_mut(self.cpv[sn], ld * p) };
+                let blk = unsafe { self.blocks.get_mut(tr.cpv[sn], ld * p) };
                 invert_supernode(blk, ld, p, r, zrr, &self.pivots[j0..j0 + p], self.par);
             }
             Err(e) => {
@@ -343,8 +320,7 @@ pub(crate) fn supernode_workspace(p: usize, r: usize) -> usize {
 #[cfg(test)]
 pub(crate) mod tests {
     use crate::sparse_solve::tests::to_csc;
-    use crate::sparse_factor::Blocks;
-use crate::sparse_solve::SparseLdlt;
+    use crate::sparse_solve::SparseLdlt;
 
     /// dense inverse by Gauss-Jordan with partial pivoting (the independent truth)
     fn dense_inverse(a: &[Vec<f64>]) -> Vec<Vec<f64>> {
@@ -448,15 +424,10 @@ use crate::sparse_solve::SparseLdlt;
         };
         assert!(wide(true) > 0 && wide(false) > 0, "expected supernodes of 16 columns or more, with and without rows below");
         // both ways of the inversion are taken: supernodes one at a time, and subtrees at once
-        let (work, parent) = match f.symbolic.raw() {
-            faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(s) => {
-                let owner = |r: usize| (0..s.n_supernodes()).find(|&t| s.supernode_begin()[t] <= r && r < s.supernode_end()[t]);
-                let t = 0..s.n_supernodes();
-                (t.clone().map(|t| super::supernode_workspace(s.supernode_end()[t] - s.supernode_begin()[t], s.supernode(t).pattern().len())).collect::<Vec<_>>(),
-                 t.map(|t| s.supernode(t).pattern().first().and_then(|&r| owner(r))).collect::<Vec<_>>())
-            }
-            _ => unreachable!(),
-        };
+        let faer::sparse::linalg::cholesky::SymbolicCholeskyRaw::Supernodal(s) = f.symbolic.raw() else { unreachable!() };
+        let tree = crate::sparse_factor::Supernodes::of(s);
+        let work: Vec<usize> = (0..tree.len()).map(|t| super::supernode_workspace(tree.width(t), tree.patterns[t].len())).collect();
+        let parent = tree.parent.clone();
         let top = super::one_at_a_time(&work, &parent, 2);
         let (n_top, n_tree) = (top.iter().filter(|&&t| t).count(), top.iter().filter(|&&t| !t).count());
         assert!(n_top >= 1 && n_tree > n_top, "one at a time {n_top}, in subtrees {n_tree}");

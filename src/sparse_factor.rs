@@ -57,6 +57,42 @@ impl<'a> Blocks<'a> {
     }
 }
 
+/// The supernodal structure as the tree passes read it: each supernode's columns
+/// begin..end, its values' offset cpv, its pattern (rows below its columns, sorted),
+/// the supernode owning each column, and its parent (the owner of its first pattern row,
+/// numbered after it).
+pub(crate) struct Supernodes<'a> {
+    pub(crate) begin: &'a [usize],
+    pub(crate) end: &'a [usize],
+    pub(crate) cpv: &'a [usize],
+    pub(crate) patterns: Vec<&'a [usize]>,
+    pub(crate) owner: Vec<usize>,
+    pub(crate) parent: Vec<Option<usize>>,
+}
+
+impl<'a> Supernodes<'a> {
+    pub(crate) fn of(s: &'a SymbolicSupernodalCholesky<usize>) -> Self {
+        let ns = s.n_supernodes();
+        let (begin, end) = (s.supernode_begin(), s.supernode_end());
+        let mut owner = vec![0usize; s.nrows()];
+        for t in 0..ns {
+            owner[begin[t]..end[t]].fill(t);
+        }
+        let patterns: Vec<&[usize]> = (0..ns).map(|t| s.supernode(t).pattern()).collect();
+        let parent = patterns.iter().map(|pat| pat.first().map(|&r| owner[r])).collect();
+        Supernodes { begin, end, cpv: s.col_ptr_for_val(), patterns, owner, parent }
+    }
+
+    pub(crate) fn len(&self) -> usize {
+        self.patterns.len()
+    }
+
+    /// Columns of supernode t.
+    pub(crate) fn width(&self, t: usize) -> usize {
+        self.end[t] - self.begin[t]
+    }
+}
+
 /// Factorise the permuted matrix, given by its lower triangle in the factor's order (CSC,
 /// rows >= column, unsorted within a column), into `l_values` (zero on entry, faer's
 /// layout). `signs`: the expected pivot signs in the factor's order. Returns the number
@@ -73,34 +109,23 @@ pub(crate) fn factorize(
     delta: f64,
     par: Par,
 ) -> Result<usize, String> {
-    let ns = s.n_supernodes();
-    let n = s.nrows();
-    let begin = s.supernode_begin();
-    let end = s.supernode_end();
-    let mut owner = vec![0usize; n];
-    for t in 0..ns {
-        owner[begin[t]..end[t]].fill(t);
-    }
-    let patterns: Vec<&[usize]> = (0..ns).map(|t| s.supernode(t).pattern()).collect();
+    let tree = Supernodes::of(s);
+    let ns = tree.len();
     // who updates whom: d updates every supernode that owns a row of d's pattern (in
     // increasing d, the order of faer's factorisation)
     let mut updaters: Vec<Vec<usize>> = vec![Vec::new(); ns];
-    for (d, pat) in patterns.iter().enumerate() {
+    for (d, pat) in tree.patterns.iter().enumerate() {
         let mut last = usize::MAX;
         for &r in pat.iter() {
-            if owner[r] != last {
-                last = owner[r];
+            if tree.owner[r] != last {
+                last = tree.owner[r];
                 updaters[last].push(d);
             }
         }
     }
-    let parent: Vec<Option<usize>> = patterns.iter().map(|pat| pat.first().map(|&r| owner[r])).collect();
     let ctx = Factor {
         blocks: Blocks::new(l_values),
-        begin,
-        end,
-        cpv: s.col_ptr_for_val(),
-        patterns: &patterns,
+        tree: &tree,
         updaters: &updaters,
         acp,
         ari,
@@ -120,12 +145,12 @@ pub(crate) fn factorize(
         // a supernode once its children are done: the last child to finish goes on with it
         let pending: Vec<AtomicUsize> = {
             let mut c = vec![0usize; ns];
-            for q in parent.iter().flatten() {
+            for q in tree.parent.iter().flatten() {
                 c[*q] += 1;
             }
             c.into_iter().map(AtomicUsize::new).collect()
         };
-        let (ctx, pending, parent) = (&ctx, &pending, &parent);
+        let (ctx, pending, parent) = (&ctx, &pending, &tree.parent);
         rayon::scope(|sc| {
             for leaf in (0..ns).filter(|&t| pending[t].load(AO::Relaxed) == 0) {
                 sc.spawn(move |_| {
@@ -150,10 +175,7 @@ pub(crate) fn factorize(
 
 struct Factor<'a> {
     blocks: Blocks<'a>,
-    begin: &'a [usize],
-    end: &'a [usize],
-    cpv: &'a [usize],
-    patterns: &'a [&'a [usize]],
+    tree: &'a Supernodes<'a>,
     updaters: &'a [Vec<usize>],
     acp: &'a [usize],
     ari: &'a [usize],
@@ -173,9 +195,10 @@ impl Factor<'_> {
 
     /// Supernode `t`, its descendants being done.
     fn factor(&self, t: usize) {
-        let (s0, s1) = (self.begin[t], self.end[t]);
+        let tr = self.tree;
+        let (s0, s1) = (tr.begin[t], tr.end[t]);
         let p = s1 - s0;
-        let pat = self.patterns[t];
+        let pat = tr.patterns[t];
         let ld = p + pat.len();
         // the local row of a global row of this supernode
         let local = |r: usize| -> Option<usize> {
@@ -187,7 +210,7 @@ impl Factor<'_> {
         };
         // SAFETY: only this task touches t's block; its ancestors, the only readers, start
         // after it is done (`factorize`), and it reads only its descendants' blocks
-        let blk = unsafe { self.blocks.get_mut(self.cpv[t], ld * p) };
+        let blk = unsafe { self.blocks.get_mut(tr.cpv[t], ld * p) };
         let mut ls = MatMut::from_column_major_slice_mut(blk, ld, p);
         for j in s0..s1 {
             for k in self.acp[j]..self.acp[j + 1] {
@@ -199,11 +222,10 @@ impl Factor<'_> {
         }
         let mut pos: Vec<usize> = Vec::new();
         for &d in &self.updaters[t] {
-            let (d0, d1) = (self.begin[d], self.end[d]);
-            let dp = d1 - d0;
-            let dpat = self.patterns[d];
+            let dp = tr.width(d);
+            let dpat = tr.patterns[d];
             // SAFETY: d is a descendant of t, finished before t started
-            let ldv = unsafe { self.blocks.get(self.cpv[d], (dp + dpat.len()) * dp) };
+            let ldv = unsafe { self.blocks.get(tr.cpv[d], (dp + dpat.len()) * dp) };
             let lmat = MatRef::from_column_major_slice(ldv, dp + dpat.len(), dp);
             let a = dpat.partition_point(|&r| r < s0);
             let m = dpat[a..].partition_point(|&r| r < s1);

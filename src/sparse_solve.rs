@@ -164,23 +164,23 @@ fn nd_leading(n: usize, m: usize, lcp: &[usize], lri: &[usize]) -> Result<(Vec<u
             }
             (x, a)
         };
-        // components by size and edges, then the same graph: one ordering each
-        let mut orders: Vec<Option<std::rc::Rc<Vec<usize>>>> = vec![None; members.len()];
-        type Graph = (Vec<ms::idx_t>, Vec<ms::idx_t>);
-        let mut seen: std::collections::HashMap<(usize, usize), Vec<(usize, Graph)>> = Default::default();
-        for (c, mem) in members.iter().enumerate() {
+        // the same graph, one ordering (keyed by the graph itself)
+        let mut orders: Vec<std::rc::Rc<Vec<usize>>> = Vec::with_capacity(members.len());
+        let mut seen: std::collections::HashMap<(Vec<ms::idx_t>, Vec<ms::idx_t>), usize> = Default::default();
+        for mem in &members {
             let g = graph(mem);
-            let reps = seen.entry((mem.len(), g.1.len())).or_default();
-            if let Some((r, _)) = reps.iter().find(|(_, h)| *h == g) {
-                orders[c] = orders[*r].clone();
-            } else {
-                let o = if mem.len() < 3 { (0..mem.len()).collect() } else { metis_node_nd(g.0.clone(), g.1.clone())? };
-                orders[c] = Some(std::rc::Rc::new(o));
-                reps.push((c, g));
-            }
+            let o = match seen.get(&g) {
+                Some(&c) => orders[c].clone(),
+                None => {
+                    let o = if mem.len() < 3 { (0..mem.len()).collect() } else { metis_node_nd(g.0.clone(), g.1.clone())? };
+                    seen.insert(g, orders.len());
+                    std::rc::Rc::new(o)
+                }
+            };
+            orders.push(o);
         }
         drop(seen);
-        members.iter().zip(&orders).flat_map(|(mem, o)| o.as_ref().expect("ordered").iter().map(move |&k| mem[k])).collect()
+        members.iter().zip(&orders).flat_map(|(mem, o)| o.iter().map(move |&k| mem[k])).collect()
     };
     let mut f = order;
     let mut i = vec![0usize; n];
