@@ -41,6 +41,57 @@ pub(crate) fn accumulate_vertex<const D: usize>(
     }
 }
 
+/// (C) of theory 8.2 across the tracks of a vertex: the residuals' mean of track i has,
+/// besides its own terms, -H_i sum_{j != i} C'(i, j) u_j, with the cross covariance of
+/// the vertex-updated states C'(i, j)_sb = L_i,s G_i^T C_p'(i, j) G_j L_j,b^T (G = C_in^-1
+/// F), i.e. -h_a L_i,s z_i with z_i = G_i^T sum_{j != i} C_p'(i, j) G_j xi_j, xi_j =
+/// sum_b L_j,b^T u_j,b (`Scratch::xi`). b takes r - E[r], so per track the map
+/// q_p = sum_a E_a,p (L_i,s(a)^T h_a) with E = V^-1 D is kept and b_p += q_p . z_i once
+/// every xi is known.
+struct Cross<const D: usize> {
+    /// per track: G_i, G_i xi_i, and its (parameter, q_p)
+    g: Vec<crate::kalman::Matd<D>>,
+    gxi: Vec<Vecd<D>>,
+    q: Vec<Vec<(usize, Vecd<D>)>>,
+}
+
+impl<const D: usize> Cross<D> {
+    fn new(spec: &AlignSpec, nt: usize) -> Option<Self> {
+        (spec.gradient == crate::scatterers::Gradient::Marginal && nt > 1).then(|| Cross { g: Vec::new(), gxi: Vec::new(), q: Vec::new() })
+    }
+
+    /// After track i's accumulation (its rows' derivatives in `scratch`).
+    fn track(&mut self, ws: &Workspace<D>, r: &crate::vertex::TrackRef<D>, scratch: &RowDerivs) {
+        let mut q = Vec::new();
+        let (mut g, mut gxi) = (crate::kalman::Matd::<D>::zeros(), Vecd::<D>::zeros());
+        if let (Some((lv, xi)), Some(gi)) = (ws.ms.vertex_curvature(), crate::kalman::spd_solve(&r.cin, &r.f_tot)) {
+            g = gi;
+            gxi = xi.map_or_else(Vecd::<D>::zeros, |xi| gi * xi);
+            for (a, &(sa, la)) in scratch.span.iter().enumerate() {
+                let row = &ws.chain.rows[a];
+                let hl = lv[scratch.site[a] as usize].tr_mul(&row.h) / row.v;
+                q.extend((sa..sa + la).map(|k| (scratch.idx[k as usize] as usize, hl * scratch.for_b(k as usize))));
+            }
+        }
+        self.g.push(g);
+        self.gxi.push(gxi);
+        self.q.push(q);
+    }
+
+    /// b_p += q_p . z_i, with `others(i)` = sum_{j != i} C_p'(i, j) G_j xi_j.
+    fn add(&self, b: &mut [f64], others: impl Fn(usize) -> Vecd<D>) {
+        if self.gxi.iter().all(|v| v.iter().all(|&x| x == 0.0)) {
+            return;
+        }
+        for (i, q) in self.q.iter().enumerate() {
+            let z = self.g[i].tr_mul(&others(i));
+            for (p, qp) in q {
+                b[*p] += qp.dot(&z);
+            }
+        }
+    }
+}
+
 /// Billoir structure, C'_ij = U_i C_v U_j^T + delta_ij P_i (no mass constraint).
 #[allow(clippy::too_many_arguments)]
 fn billoir<const D: usize>(
@@ -63,13 +114,18 @@ fn billoir<const D: usize>(
     //   b += E (p' - p),  with E = D_alpha^T V^-1 D_p and Y = sum_i E_i U_i (params x 3).
     let mut loc: Vec<usize> = Vec::new();
     let mut y: Vec<[f64; 3]> = Vec::new();
+    let mut cross = Cross::new(spec, nt);
     for i in 0..nt {
         let ds = &all_ds[i];
         let (u, p) = &ub[i];
         let delta = p - refs[i].cin;
         let dp = vf.p_new[i] - refs[i].p;
         let cp = crate::vertex::updated_cov(vf, i, i);
+        wss[i].ms.clear_vertex();
         accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, Some((ds, &delta)), Some((&refs[i], &dp, &cp)));
+        if let Some(c) = &mut cross {
+            c.track(&wss[i], &refs[i], scratch);
+        }
         vertex_kinks(det, spec, &refs[i], &dp, acc);
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {
@@ -93,6 +149,12 @@ fn billoir<const D: usize>(
                 }
             }
         }
+    }
+    if let Some(c) = &cross {
+        // sum_{j != i} C'_ij g_j = U_i C_v (sum_j U_j^T g_j - U_i^T g_i)
+        let ug: Vec<nalgebra::Vector3<f64>> = (0..nt).map(|j| ub[j].0.tr_mul(&c.gxi[j])).collect();
+        let tot: nalgebra::Vector3<f64> = ug.iter().sum();
+        c.add(&mut acc.b, |i| ub[i].0 * (cv * (tot - ug[i])));
     }
     let ycv: Vec<[f64; 3]> = y.iter().map(|r| std::array::from_fn(|c| (0..3).map(|a| r[a] * cv[(a, c)]).sum())).collect();
     acc.add_sym(&loc, |l1, l2| -(ycv[l1][0] * y[l2][0] + ycv[l1][1] * y[l2][1] + ycv[l1][2] * y[l2][2]));
@@ -124,12 +186,17 @@ fn dense<const D: usize>(
     // E rows per local parameter: D * nt columns
     let mut e: Vec<Vec<f64>> = Vec::new();
     let ok = true;
+    let mut cross = Cross::new(spec, nt);
     for i in 0..nt {
         let ds = &all_ds[i];
         // (a track without derivatives adds its chi2 only; its hits still enter r')
         let dp = vf.p_new[i] - refs[i].p;
         let cp = crate::vertex::updated_cov(vf, i, i);
+        wss[i].ms.clear_vertex();
         accumulate_track_with(det, spec, &mut wss[i], local, scratch, acc, None, Some((&refs[i], &dp, &cp)));
+        if let Some(c) = &mut cross {
+            c.track(&wss[i], &refs[i], scratch);
+        }
         vertex_kinks(det, spec, &refs[i], &dp, acc);
         for (a, &(sa, la)) in scratch.span.iter().enumerate() {
             if la == 0 {
@@ -151,6 +218,13 @@ fn dense<const D: usize>(
                 acc.b[pidx] += scratch.for_b(k as usize) / va * ds[a].dot(&dp);
             }
         }
+    }
+    if let Some(c) = &cross {
+        // sum_{j != i} C_p'(i, j) g_j = J_i cov (sum_j J_j^T g_j - J_i^T g_i)
+        let js: Vec<nalgebra::DMatrix<f64>> = (0..nt).map(|i| crate::vertex::jacobian::<D>(&vf.theta, i, vf.z0)).collect();
+        let jg: Vec<nalgebra::DVector<f64>> = (0..nt).map(|j| js[j].tr_mul(&nalgebra::DVector::from_column_slice(c.gxi[j].as_slice()))).collect();
+        let tot = jg.iter().fold(nalgebra::DVector::<f64>::zeros(m), |a, v| a + v);
+        c.add(&mut acc.b, |i| Vecd::<D>::from_column_slice((&js[i] * (&vf.cov * (&tot - &jg[i]))).as_slice()));
     }
     if ok {
         let nl = loc.len();

@@ -131,6 +131,24 @@ pub struct Scratch<const D: usize> {
     curv: Vec<f64>,
     /// the moving kinks' part of M (`kink_hessian`)
     pub kh: KinkHessian,
+    /// a track in a vertex: xi = sum_b L_b^T u_b of (C), what carries its curvature
+    /// terms to the other tracks of the vertex (None where it has none)
+    pub xi: Option<Vecd<D>>,
+}
+
+impl<const D: usize> Scratch<D> {
+    /// A track in a vertex, after `gradient_terms` with the marginal gradient: L_s (the
+    /// columns of its reference site, `vertex_columns`) and xi of (C); None otherwise.
+    pub fn vertex_curvature(&self) -> Option<(&[Matd<D>], Option<&Vecd<D>>)> {
+        (!self.lv.is_empty() && self.wv.is_some()).then(|| (&self.lv[..], self.xi.as_ref()))
+    }
+
+    /// Forget the vertex columns and xi of an earlier track.
+    pub fn clear_vertex(&mut self) {
+        self.lv.clear();
+        self.wv = None;
+        self.xi = None;
+    }
 }
 
 /// The transport s -> s+1 as (F, F^-1), None if F is singular.
@@ -757,6 +775,12 @@ fn vertex_ref_at<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, s
 /// of the kinks' part of the state, x_s - F_{s<-ref} x_ref, with the state (the prior
 /// removed: C'_ij = C_ij + C_i0 K C_0j).
 fn kink_part_cov<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool, c00k: &Matd<D>) -> (Matd<D>, Matd<D>) {
+    kink_part_cov_in(ws, sc, s, straight, c00k, true)
+}
+
+/// `kink_part_cov`, with `vertex_c` false the first (C'_ss) the track's own also in a
+/// vertex (what (C) takes, `curvature_terms`).
+fn kink_part_cov_in<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, straight: bool, c00k: &Matd<D>, vertex_c: bool) -> (Matd<D>, Matd<D>) {
     let (sm, k) = (&ws.sm, &ws.sm.prior.k);
     let n = ws.sites.len();
     let c = &sm.c[s];
@@ -776,7 +800,8 @@ fn kink_part_cov<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize, s
     };
     // after the vertex: C' - L W L^T in both
     let wl = w * sc.lv[s].transpose();
-    (cp - sc.lv[s] * wl, fc - vertex_ref_at(ws, sc, s, straight) * wl)
+    let fc = fc - vertex_ref_at(ws, sc, s, straight) * wl;
+    if vertex_c { (cp - sc.lv[s] * wl, fc) } else { (cp, fc) }
 }
 
 /// (B) of 8.2: each measurement's own derivative along T_a, for the sites whose
@@ -853,6 +878,7 @@ fn curvature_terms<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight
     let nr = ch.rows.len();
     sc.curv.clear();
     sc.curv.resize(nr, 0.0);
+    sc.xi = None;
     us.clear();
     us.resize(n, Vecd::<D>::zeros());
     let mut any = false;
@@ -870,7 +896,7 @@ fn curvature_terms<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight
                 continue;
             }
         }
-        let (cp, fc) = kink_part_cov(ws, sc, s, straight, &c00k);
+        let (cp, fc) = kink_part_cov_in(ws, sc, s, straight, &c00k, false);
         let x_k = cp - fc;
         let z = x_k - cp * 0.5;
         // one dual pass of dh/dx: directions 0..4 along the columns of Z = X - C'/2 (the
@@ -919,7 +945,10 @@ fn curvature_terms<const D: usize>(planes: &[Plane], ws: &Workspace<D>, straight
     // the prior removed: C'_sb = C_sb + C_s0 K C_0b, so dx'_s = dx_s + C_ss Pi_s^T K dx_0
     let kd0 = k * dx[0];
     // after the vertex: less L_s W sum_b L_b^T u_b
-    let wlu = sc.wv.map(|w| w * (0..n).fold(Vecd::<D>::zeros(), |acc, b| acc + sc.lv[b].tr_mul(&us[b])));
+    if sc.wv.is_some() {
+        sc.xi = Some((0..n).fold(Vecd::<D>::zeros(), |acc, b| acc + sc.lv[b].tr_mul(&us[b])));
+    }
+    let wlu = sc.wv.map(|w| w * sc.xi.unwrap_or_else(Vecd::<D>::zeros));
     sc.eres.clear();
     sc.eres.resize(nr, 0.0);
     for s in 0..n {
@@ -983,10 +1012,13 @@ fn curvature_near_normal<const D: usize>(pl: &Plane, kind: crate::geometry::Meas
     let y = a * m00 + 2.0 * b * m01 + d * m11;
     // h'' T_a = J^T H_uv (J T_a)
     let row = &ch.rows[ra as usize];
-    let t = match sc.t_row.get(ra as usize) {
+    let mut t = match sc.t_row.get(ra as usize) {
         Some(t) if t[0].is_finite() => *t,
         _ => own_direction(ws, sc, s, ra as usize, straight, c00k),
     };
+    if let Some(w) = &sc.wv {
+        t += sc.lv[s] * (w * sc.lv[s].tr_mul(&row.h));
+    }
     let (jt0, jt1) = (j[0].dot(&t), j[1].dot(&t));
     let q = j[0] * (a * jt0 + b * jt1) + j[1] * (b * jt0 + d * jt1);
     sc.curv[ra as usize] = y;
@@ -1014,9 +1046,8 @@ fn kink_part_times<const D: usize>(ws: &Workspace<D>, sc: &Scratch<D>, s: usize,
     let Some(w) = sc.wv else {
         return cpv * 0.5 - fcv;
     };
-    // after the vertex: C' - L W L^T
     let wlv = w * sc.lv[s].tr_mul(v);
-    (cpv - sc.lv[s] * wlv) * 0.5 - (fcv - vertex_ref_at(ws, sc, s, straight) * wlv)
+    cpv * 0.5 - (fcv - vertex_ref_at(ws, sc, s, straight) * wlv)
 }
 
 /// Whether a plane's measurement is curved in the track state: an R or phi sensor, or

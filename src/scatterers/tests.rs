@@ -672,10 +672,16 @@ fn print_vertex_pulls(what: &str, r: &VertexPulls) {
 
 /// In vertices of 20 tracks of the fit's own model, each expectation of the marginal
 /// gradient against the bias it removes: (A) and (B) equal theirs with the vertex
-/// constraint, module alignables included, and on linear strips (where (C) vanishes)
-/// the marginal gradient is unbiased at the truth.
+/// constraint, module alignables included; on linear strips (where (C) vanishes) the
+/// marginal gradient is unbiased at the truth, and on R and phi sensors (C) with the
+/// vertex (the track's own C' in X, the vertex's L W L^T in X and T, the other tracks'
+/// terms) equals r' D(x_nominal), and the marginal gradient with the vertex is the same
+/// tracks' alone to within the noise (before, +4.3 and +0.8 errors apart along the common
+/// Tz without the vertex's L W L^T in X and without the other tracks).
 #[test]
 fn vertex_marginal_terms_remove_their_biases_in_the_fit_model() {
+    let alone = vertex_pulls_at_truth(3500, 20, 3, true, false, false);
+    print_vertex_pulls("R and phi, the same tracks without their vertices", &alone);
     for strips in [true, false] {
         let r = vertex_pulls_at_truth(3500, 20, 3, true, strips, true);
         print_vertex_pulls(if strips { "strips" } else { "R and phi" }, &r);
@@ -689,6 +695,14 @@ fn vertex_marginal_terms_remove_their_biases_in_the_fit_model() {
         }
         if strips {
             assert!(r.marginal.iter().all(|m| m.abs() < 4.0), "strips: the marginal gradient is biased at the truth: {:?}", r.marginal);
+        } else {
+            assert_eq!(r.tracks, alone.tracks);
+            for k in 0..2 {
+                let name = RPHI_MODES[k];
+                assert!((r.e_c[k] - r.d_c[k]).abs() < 0.1 * r.d_c[k].abs() + 1.5, "{name}: (C) {} against {}", r.e_c[k], r.d_c[k]);
+                assert!(r.marginal[k].abs() < 2.5, "{name}: the marginal gradient is biased at the truth in vertices: {}", r.marginal[k]);
+                assert!((r.marginal[k] - alone.marginal[k]).abs() < 1.0, "{name}: the marginal gradient {} in vertices, {} alone", r.marginal[k], alone.marginal[k]);
+            }
         }
     }
 }
@@ -950,3 +964,4 @@ fn profile_m_is_the_dense_gauss_newton_matrix() {
     assert!(err_separate < 1e-6, "{err_separate}");
     assert!(err_fixed > 1e-5, "{err_fixed}");
 }
+
