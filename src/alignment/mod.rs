@@ -18,7 +18,7 @@ pub mod group;
 mod many;
 mod normal;
 mod track;
-mod vertex;
+pub(crate) mod vertex;
 
 pub use derivative::{derivative, NDOF};
 pub use group::{TrackInfo, TrackOutcome, VertexInfo, VertexOutcome};

@@ -55,8 +55,18 @@ struct Cross<const D: usize> {
     q: Vec<Vec<(usize, Vecd<D>)>>,
 }
 
+#[cfg(test)]
+thread_local! {
+    /// Tests: whether the other tracks' (C) terms are added (`Cross`).
+    pub(crate) static CROSS_TERMS: std::cell::Cell<bool> = const { std::cell::Cell::new(true) };
+}
+
 impl<const D: usize> Cross<D> {
     fn new(spec: &AlignSpec, nt: usize) -> Option<Self> {
+        #[cfg(test)]
+        if !CROSS_TERMS.with(|c| c.get()) {
+            return None;
+        }
         (spec.gradient == crate::scatterers::Gradient::Marginal && nt > 1).then(|| Cross { g: Vec::new(), gxi: Vec::new(), q: Vec::new() })
     }
 

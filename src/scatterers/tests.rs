@@ -707,6 +707,73 @@ fn vertex_marginal_terms_remove_their_biases_in_the_fit_model() {
     }
 }
 
+/// The other tracks' (C) terms in a vertex (`alignment::vertex::Cross`) take
+/// sum_{j != i} C_p'(i, j) G_j xi_j from Billoir's blocks, U_i C_v U_j^T, or (with a mass
+/// constraint) from J_i cov J_j^T: on the same vertex of R and phi tracks both paths give
+/// the same b and M, and the cross terms' part of b, which is not zero.
+#[test]
+fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance() {
+    use crate::alignment::group::{choose_vertex, VertexChoice};
+    use crate::alignment::vertex::CROSS_TERMS;
+    let det = rphi_half(true, false);
+    let cfg = FitConfig::default();
+    let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
+    let mut spec = module_spec(&det, Gradient::Marginal);
+    spec.tracks_from = TracksFrom::BeamLine;
+    // Tx, Ty, Rz: no kink moves (the dense path leaves the vertex out of M's moving-kink part)
+    let nal = det.planes.len() / 2;
+    spec.par_index = (0..nal).map(|a| [3 * a as i32, 3 * a as i32 + 1, -1, -1, -1, 3 * a as i32 + 2]).collect();
+    spec.n_par = 3 * nal;
+    let npar = spec.n_par;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut checked = 0;
+    for _ in 0..20 {
+        let mut wss = Vec::new();
+        for _ in 0..12 {
+            let mut ws = crate::fit::Workspace::<4>::default();
+            if own_model_track(&det, &mut rng, &cfg, [0.02, -0.03, 5.0], false, Some(1.5), true, &mut ws).is_some() {
+                wss.push(ws);
+            }
+        }
+        let (good, pg): (Vec<usize>, Vec<f64>) = (0..wss.len()).map(|i| (i, 1.5)).unzip();
+        let VertexChoice::Accepted(vf, refs) = choose_vertex(&det, &mut wss, &good, &pg, &cfg, &vo) else { continue };
+        assert!(vf.blocks.is_some());
+        let mut dense = vf.clone();
+        dense.blocks = None;
+        let run = |vf: &crate::vertex::VertexFit<4>, cross: bool| {
+            CROSS_TERMS.with(|c| c.set(cross));
+            let (mut acc, mut w) = (Accum::new(npar, nal), wss.clone());
+            let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; npar]);
+            assert!(crate::alignment::accumulate_vertex(&det, &spec, &mut w, &refs, vf, false, &mut scratch, &mut slot, &mut acc));
+            CROSS_TERMS.with(|c| c.set(true));
+            acc.finish();
+            acc
+        };
+        let (bil, den, bil0, den0) = (run(&vf, true), run(&dense, true), run(&vf, false), run(&dense, false));
+        let scale = bil.b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let cross: Vec<f64> = bil.b.iter().zip(&bil0.b).map(|(a, b)| a - b).collect();
+        let cscale = cross.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        // against the whole marginal correction (b of the profile gradient less b)
+        let mut prof = spec.clone();
+        prof.gradient = Gradient::Profile;
+        let (mut acc, mut w) = (Accum::new(npar, nal), wss.clone());
+        let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; npar]);
+        assert!(crate::alignment::accumulate_vertex(&det, &prof, &mut w, &refs, &vf, false, &mut scratch, &mut slot, &mut acc));
+        let escale = acc.b.iter().zip(&bil.b).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(cscale > 1e-2 * escale, "the cross terms vanish: {cscale:e} of the correction's {escale:e}");
+        for p in 0..npar {
+            assert!((bil.b[p] - den.b[p]).abs() <= 1e-9 * scale, "b[{p}]: Billoir {:e}, dense {:e}", bil.b[p], den.b[p]);
+            let dc = den.b[p] - den0.b[p];
+            assert!((cross[p] - dc).abs() <= 1e-7 * cscale, "cross b[{p}]: Billoir {:e}, dense {dc:e}", cross[p]);
+        }
+        let mscale = bil.m.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let md = bil.m.iter().zip(&den.m).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
+        assert!(md <= 1e-9 * mscale, "M: Billoir and dense {md:e} apart of {mscale:e}");
+        checked += 1;
+    }
+    assert!(checked >= 10, "{checked} vertices");
+}
+
 /// The study (cargo test --profile rtest vertex_pulls_study -- --ignored --nocapture):
 /// R and phi sensors in modules, vertices of 20 tracks, 320k tracks, with and without
 /// the vertex; see theory 8.2 on the vertex's (C).
