@@ -41,6 +41,23 @@ pub(crate) fn accumulate_vertex<const D: usize>(
     }
 }
 
+/// The moving kinks' columns of a track's rows (theory 8.1: row a's derivative along a
+/// kink's parameter j gains kappa_a dz_j) projected on its reference state:
+/// `put(parameter, dz_j sum_a (V^-1 kappa)_a dr_a/dp)`, from the kinks `kink_hessian`
+/// formed at the track's own states (none with the fixed gradient).
+fn kink_columns<const D: usize>(ws: &Workspace<D>, ds: &[Vecd<D>], mut put: impl FnMut(usize, Vecd<D>)) {
+    let kh = &ws.ms.kh;
+    for (m, &(_, pi, dv, l)) in kh.moving.iter().enumerate() {
+        let mut s = Vecd::<D>::zeros();
+        for (a, d) in ds.iter().enumerate().take(ws.chain.rows.len()) {
+            s += d * kh.wk(a, m);
+        }
+        for j in 0..l {
+            put(pi[j] as usize, s * dv[j]);
+        }
+    }
+}
+
 /// (C) of theory 8.2 across the tracks of a vertex: the residuals' mean of track i has,
 /// besides its own terms, -H_i sum_{j != i} C'(i, j) u_j, with the cross covariance of
 /// the vertex-updated states C'(i, j)_sb = L_i,s G_i^T C_p'(i, j) G_j L_j,b^T (G = C_in^-1
@@ -159,6 +176,19 @@ fn billoir<const D: usize>(
                 }
             }
         }
+        // the moving kinks' columns K of the rows (theory 8.1) in Y too: kink m adds
+        // dz_j sum_a (V^-1 kappa_m)_a (D_a U_i) to its parameters' rows
+        kink_columns(&wss[i], ds, |pidx, w| {
+            if slot[pidx] < 0 {
+                slot[pidx] = loc.len() as i32;
+                loc.push(pidx);
+                y.push([0.0; 3]);
+            }
+            let yu = u.tr_mul(&w);
+            for c in 0..3 {
+                y[slot[pidx] as usize][c] += yu[c];
+            }
+        });
     }
     if let Some(c) = &cross {
         // sum_{j != i} C'_ij g_j = U_i C_v (sum_j U_j^T g_j - U_i^T g_i)
@@ -227,6 +257,19 @@ fn dense<const D: usize>(
                 }
                 acc.b[pidx] += scratch.for_b(k as usize) / va * ds[a].dot(&dp);
             }
+        }
+        if !local {
+            kink_columns(&wss[i], ds, |pidx, w| {
+                if slot[pidx] < 0 {
+                    slot[pidx] = loc.len() as i32;
+                    loc.push(pidx);
+                    e.push(vec![0.0; D * nt]);
+                }
+                let row = &mut e[slot[pidx] as usize];
+                for c in 0..D {
+                    row[D * i + c] += w[c];
+                }
+            });
         }
     }
     if let Some(c) = &cross {

@@ -262,6 +262,12 @@ impl KinkHessian {
         self.x[s * self.moving.len() + m][i]
     }
 
+    /// (V^-1 kappa_m) at row a.
+    #[inline(always)]
+    pub fn wk(&self, a: usize, m: usize) -> f64 {
+        self.wk[a * self.moving.len() + m]
+    }
+
     /// E_s^T R V^-1 kappa_m over site s's list, zero-padded to NDOF.
     #[inline(always)]
     pub fn x_row(&self, s: usize, m: usize) -> &[f64; NDOF] {

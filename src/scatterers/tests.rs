@@ -720,7 +720,7 @@ fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance
     let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
     let mut spec = module_spec(&det, Gradient::Marginal);
     spec.tracks_from = TracksFrom::BeamLine;
-    // Tx, Ty, Rz: no kink moves (the dense path leaves the vertex out of M's moving-kink part)
+    // Tx, Ty, Rz: no kink moves, so (C) is the whole marginal correction
     let nal = det.planes.len() / 2;
     spec.par_index = (0..nal).map(|a| [3 * a as i32, 3 * a as i32 + 1, -1, -1, -1, 3 * a as i32 + 2]).collect();
     spec.n_par = 3 * nal;
@@ -772,6 +772,77 @@ fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance
         checked += 1;
     }
     assert!(checked >= 10, "{checked} vertices");
+}
+
+/// In a vertex M is the Gauss-Newton matrix of the vertex-constrained profile chi2 with
+/// the moving kinks (theory 8.1 and 6): (D + K)^T V^-1 R' V^-1 (D + K) over all rows of
+/// the vertex's tracks, R' = V - H C H^T' from `vertex::constrained`, by Billoir's blocks
+/// and by the dense covariance (the mass-constraint path), to 1e-9 of its largest entry
+/// (before, the vertex's part left out K: 2e-5 apart).
+#[test]
+fn vertex_m_is_the_gauss_newton_matrix_with_the_moving_kinks() {
+    use crate::alignment::group::{choose_vertex, VertexChoice};
+    let det = rphi_half(true, false);
+    let cfg = FitConfig::default();
+    let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
+    let mut spec = module_spec(&det, Gradient::Profile);
+    spec.tracks_from = TracksFrom::BeamLine;
+    let (npar, nal) = (spec.n_par, det.planes.len() / 2);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    let mut checked = 0;
+    for _ in 0..5 {
+        let mut wss = Vec::new();
+        for _ in 0..6 {
+            let mut ws = crate::fit::Workspace::<4>::default();
+            if own_model_track(&det, &mut rng, &cfg, [0.02, -0.03, 5.0], false, Some(1.5), true, &mut ws).is_some() {
+                wss.push(ws);
+            }
+        }
+        let (good, pg): (Vec<usize>, Vec<f64>) = (0..wss.len()).map(|i| (i, 1.5)).unzip();
+        let VertexChoice::Accepted(vf, refs) = choose_vertex(&det, &mut wss, &good, &pg, &cfg, &vo) else { continue };
+        // the dense reference: (D + K)^T V^-1 R' V^-1 (D + K), R' = V - H C H^T' of the vertex
+        let mut w2 = wss.clone();
+        let (_, hch, offs) = crate::vertex::constrained(&mut w2, &refs, &vf).unwrap();
+        let nr = *offs.last().unwrap();
+        let mut dk = DMatrix::<f64>::zeros(nr, npar);
+        let mut v = vec![0.0; nr];
+        for (i, ws) in w2.iter().enumerate() {
+            let sites = ws.row_sites();
+            for a in 0..ws.chain.rows.len() {
+                v[offs[i] + a] = ws.chain.rows[a].v;
+                let s = sites[a];
+                if let Some((al, d)) = spec.site_derivative(&det, ws.sites[s].plane, ws.sites[s].z, &ws.sm.x[s]).unwrap() {
+                    let c = a - ws.chain.site_rows[s].0 as usize;
+                    for k in 0..NDOF {
+                        let p = spec.par_index[al][k];
+                        if p >= 0 { dk[(offs[i] + a, p as usize)] += d[c][k]; }
+                    }
+                }
+            }
+            for kr in moving_kink_rows(&det.planes, None, &spec, ws).unwrap() {
+                for a in 0..ws.chain.rows.len() {
+                    for j in 0..kr.l {
+                        dk[(offs[i] + a, kr.par[j] as usize)] += kr.kappa[a] * kr.dz[j];
+                    }
+                }
+            }
+        }
+        let r = DMatrix::from_fn(nr, nr, |a, b| (if a == b { v[a] } else { 0.0 } - hch[(a, b)]) / (v[a] * v[b]));
+        let mref = dk.transpose() * r * &dk;
+        for dense in [false, true] {
+            let mut vf2 = vf.clone();
+            if dense { vf2.blocks = None; }
+            let (mut acc, mut w) = (Accum::new(npar, nal), wss.clone());
+            let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; npar]);
+            assert!(crate::alignment::accumulate_vertex(&det, &spec, &mut w, &refs, &vf2, false, &mut scratch, &mut slot, &mut acc));
+            acc.finish();
+            let scale = mref.iter().fold(0.0f64, |m, x| m.max(x.abs()));
+            let md = (0..npar).flat_map(|i| (0..npar).map(move |j| (i, j))).fold(0.0f64, |m, (i, j)| m.max((acc.m[i * npar + j] - mref[(i, j)]).abs()));
+            assert!(md <= 1e-9 * scale, "dense {dense}: M {md:e} from the Gauss-Newton matrix (largest entry {scale:e})");
+        }
+        checked += 1;
+    }
+    assert!(checked >= 3, "{checked} vertices");
 }
 
 /// The study (cargo test --profile rtest vertex_pulls_study -- --ignored --nocapture):
