@@ -847,7 +847,7 @@ fn vertex_m_is_the_gauss_newton_matrix_with_the_moving_kinks() {
 
 /// The study (cargo test --profile rtest vertex_pulls_study -- --ignored --nocapture):
 /// R and phi sensors in modules, vertices of 20 tracks, 320k tracks, with and without
-/// the vertex; see theory 8.2 on the vertex's (C).
+/// the vertex; see theory 8.6 on the vertex's (C).
 #[test]
 #[ignore]
 fn vertex_pulls_study() {
