@@ -258,23 +258,27 @@ fn dense<const D: usize>(
                 acc.b[pidx] += scratch.for_b(k as usize) / va * ds[a].dot(&dp);
             }
         }
-        if !local {
-            kink_columns(&wss[i], ds, |pidx, w| {
-                if slot[pidx] < 0 {
-                    slot[pidx] = loc.len() as i32;
-                    loc.push(pidx);
-                    e.push(vec![0.0; D * nt]);
-                }
-                let row = &mut e[slot[pidx] as usize];
-                for c in 0..D {
-                    row[D * i + c] += w[c];
-                }
-            });
-        }
+        // (the local method forms no moving kinks: nothing to add there)
+        kink_columns(&wss[i], ds, |pidx, w| {
+            if slot[pidx] < 0 {
+                slot[pidx] = loc.len() as i32;
+                loc.push(pidx);
+                e.push(vec![0.0; D * nt]);
+            }
+            let row = &mut e[slot[pidx] as usize];
+            for c in 0..D {
+                row[D * i + c] += w[c];
+            }
+        });
     }
+    // the tracks' Jacobians J_i = dp_i/dtheta, for the cross terms and for C'
+    let js: Vec<nalgebra::DMatrix<f64>> = if cross.is_some() || (!local && !loc.is_empty()) {
+        (0..nt).map(|i| crate::vertex::jacobian::<D>(&vf.theta, i, vf.z0)).collect()
+    } else {
+        Vec::new()
+    };
     if let Some(c) = &cross {
         // sum_{j != i} C_p'(i, j) g_j = J_i cov (sum_j J_j^T g_j - J_i^T g_i)
-        let js: Vec<nalgebra::DMatrix<f64>> = (0..nt).map(|i| crate::vertex::jacobian::<D>(&vf.theta, i, vf.z0)).collect();
         let jg: Vec<nalgebra::DVector<f64>> = (0..nt).map(|j| js[j].tr_mul(&nalgebra::DVector::from_column_slice(c.gxi[j].as_slice()))).collect();
         let tot = jg.iter().fold(nalgebra::DVector::<f64>::zeros(m), |a, v| a + v);
         c.add(&mut acc.b, |i| Vecd::<D>::from_column_slice((&js[i] * (&vf.cov * (&tot - &jg[i]))).as_slice()));
@@ -285,10 +289,9 @@ fn dense<const D: usize>(
             // dense C' (mass constraint couples the tracks' momenta): EJ = sum_i E_i J_i (nl x m)
             let mut ej = nalgebra::DMatrix::<f64>::zeros(nl, m);
             let mut ecin = nalgebra::DMatrix::<f64>::zeros(nl, nl);
-            for i in 0..nt {
-                let ji = crate::vertex::jacobian::<D>(&vf.theta, i, vf.z0);
+            for (i, ji) in js.iter().enumerate() {
                 let ei = nalgebra::DMatrix::<f64>::from_fn(nl, D, |l, c| e[l][D * i + c]);
-                ej += &ei * &ji;
+                ej += &ei * ji;
                 let cin = nalgebra::DMatrix::<f64>::from_fn(D, D, |a, b| refs[i].cin[(a, b)]);
                 ecin += &ei * cin * ei.transpose();
             }

@@ -707,17 +707,51 @@ fn vertex_marginal_terms_remove_their_biases_in_the_fit_model() {
     }
 }
 
+/// A vertex of `rphi_half` for the vertex tests: its tracks (fitted), its fit and references.
+type RphiVertex = (Vec<crate::fit::Workspace<4>>, crate::vertex::VertexFit<4>, Vec<crate::vertex::TrackRef<4>>);
+
+/// `events` candidate vertices of `per_vertex` forward tracks of the fit's own model at
+/// 1.5 GeV through `rphi_half` (bounded R and phi sensors) from one point, those the
+/// vertex selection accepts.
+fn rphi_vertices(det: &Detector, events: usize, per_vertex: usize, seed: u64) -> Vec<RphiVertex> {
+    use crate::alignment::group::{choose_vertex, VertexChoice};
+    let cfg = FitConfig::default();
+    let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    for _ in 0..events {
+        let mut wss = Vec::new();
+        for _ in 0..per_vertex {
+            let mut ws = crate::fit::Workspace::<4>::default();
+            if own_model_track(det, &mut rng, &cfg, [0.02, -0.03, 5.0], false, Some(1.5), true, &mut ws).is_some() {
+                wss.push(ws);
+            }
+        }
+        let (good, pg): (Vec<usize>, Vec<f64>) = (0..wss.len()).map(|i| (i, 1.5)).unzip();
+        if let VertexChoice::Accepted(vf, refs) = choose_vertex(det, &mut wss, &good, &pg, &cfg, &vo) {
+            out.push((wss, vf, refs));
+        }
+    }
+    out
+}
+
+/// A vertex accumulated as kfalign accumulates an accepted one (on copies of its tracks).
+fn vertex_accumulated(det: &Detector, spec: &AlignSpec, nal: usize, wss: &[crate::fit::Workspace<4>], refs: &[crate::vertex::TrackRef<4>], vf: &crate::vertex::VertexFit<4>) -> Accum {
+    let (mut acc, mut w) = (Accum::new(spec.n_par, nal), wss.to_vec());
+    let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; spec.n_par]);
+    assert!(crate::alignment::accumulate_vertex(det, spec, &mut w, refs, vf, false, &mut scratch, &mut slot, &mut acc));
+    acc.finish();
+    acc
+}
+
 /// The other tracks' (C) terms in a vertex (`alignment::vertex::Cross`) take
 /// sum_{j != i} C_p'(i, j) G_j xi_j from Billoir's blocks, U_i C_v U_j^T, or (with a mass
 /// constraint) from J_i cov J_j^T: on the same vertex of R and phi tracks both paths give
 /// the same b and M, and the cross terms' part of b, which is not zero.
 #[test]
 fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance() {
-    use crate::alignment::group::{choose_vertex, VertexChoice};
     use crate::alignment::vertex::CROSS_TERMS;
     let det = rphi_half(true, false);
-    let cfg = FitConfig::default();
-    let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
     let mut spec = module_spec(&det, Gradient::Marginal);
     spec.tracks_from = TracksFrom::BeamLine;
     // Tx, Ty, Rz: no kink moves, so (C) is the whole marginal correction
@@ -725,40 +759,25 @@ fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance
     spec.par_index = (0..nal).map(|a| [3 * a as i32, 3 * a as i32 + 1, -1, -1, -1, 3 * a as i32 + 2]).collect();
     spec.n_par = 3 * nal;
     let npar = spec.n_par;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-    let mut checked = 0;
-    for _ in 0..20 {
-        let mut wss = Vec::new();
-        for _ in 0..12 {
-            let mut ws = crate::fit::Workspace::<4>::default();
-            if own_model_track(&det, &mut rng, &cfg, [0.02, -0.03, 5.0], false, Some(1.5), true, &mut ws).is_some() {
-                wss.push(ws);
-            }
-        }
-        let (good, pg): (Vec<usize>, Vec<f64>) = (0..wss.len()).map(|i| (i, 1.5)).unzip();
-        let VertexChoice::Accepted(vf, refs) = choose_vertex(&det, &mut wss, &good, &pg, &cfg, &vo) else { continue };
+    let vertices = rphi_vertices(&det, 20, 12, 5);
+    for (wss, vf, refs) in &vertices {
         assert!(vf.blocks.is_some());
         let mut dense = vf.clone();
         dense.blocks = None;
         let run = |vf: &crate::vertex::VertexFit<4>, cross: bool| {
             CROSS_TERMS.with(|c| c.set(cross));
-            let (mut acc, mut w) = (Accum::new(npar, nal), wss.clone());
-            let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; npar]);
-            assert!(crate::alignment::accumulate_vertex(&det, &spec, &mut w, &refs, vf, false, &mut scratch, &mut slot, &mut acc));
+            let acc = vertex_accumulated(&det, &spec, nal, wss, refs, vf);
             CROSS_TERMS.with(|c| c.set(true));
-            acc.finish();
             acc
         };
-        let (bil, den, bil0, den0) = (run(&vf, true), run(&dense, true), run(&vf, false), run(&dense, false));
+        let (bil, den, bil0, den0) = (run(vf, true), run(&dense, true), run(vf, false), run(&dense, false));
         let scale = bil.b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let cross: Vec<f64> = bil.b.iter().zip(&bil0.b).map(|(a, b)| a - b).collect();
         let cscale = cross.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         // against the whole marginal correction (b of the profile gradient less b)
         let mut prof = spec.clone();
         prof.gradient = Gradient::Profile;
-        let (mut acc, mut w) = (Accum::new(npar, nal), wss.clone());
-        let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; npar]);
-        assert!(crate::alignment::accumulate_vertex(&det, &prof, &mut w, &refs, &vf, false, &mut scratch, &mut slot, &mut acc));
+        let acc = vertex_accumulated(&det, &prof, nal, wss, refs, vf);
         let escale = acc.b.iter().zip(&bil.b).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
         assert!(cscale > 1e-2 * escale, "the cross terms vanish: {cscale:e} of the correction's {escale:e}");
         for p in 0..npar {
@@ -769,9 +788,8 @@ fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance
         let mscale = bil.m.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         let md = bil.m.iter().zip(&den.m).fold(0.0f64, |m, (a, b)| m.max((a - b).abs()));
         assert!(md <= 1e-9 * mscale, "M: Billoir and dense {md:e} apart of {mscale:e}");
-        checked += 1;
     }
-    assert!(checked >= 10, "{checked} vertices");
+    assert!(vertices.len() >= 10, "{} vertices", vertices.len());
 }
 
 /// In a vertex M is the Gauss-Newton matrix of the vertex-constrained profile chi2 with
@@ -781,28 +799,15 @@ fn vertex_cross_terms_are_the_same_from_billoirs_blocks_and_the_dense_covariance
 /// (before, the vertex's part left out K: 2e-5 apart).
 #[test]
 fn vertex_m_is_the_gauss_newton_matrix_with_the_moving_kinks() {
-    use crate::alignment::group::{choose_vertex, VertexChoice};
     let det = rphi_half(true, false);
-    let cfg = FitConfig::default();
-    let vo = crate::alignment::VertexOptions { fit: crate::vertex::VertexConfig::default(), max_chi2_ndf: 1e9 };
     let mut spec = module_spec(&det, Gradient::Profile);
     spec.tracks_from = TracksFrom::BeamLine;
     let (npar, nal) = (spec.n_par, det.planes.len() / 2);
-    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
-    let mut checked = 0;
-    for _ in 0..5 {
-        let mut wss = Vec::new();
-        for _ in 0..6 {
-            let mut ws = crate::fit::Workspace::<4>::default();
-            if own_model_track(&det, &mut rng, &cfg, [0.02, -0.03, 5.0], false, Some(1.5), true, &mut ws).is_some() {
-                wss.push(ws);
-            }
-        }
-        let (good, pg): (Vec<usize>, Vec<f64>) = (0..wss.len()).map(|i| (i, 1.5)).unzip();
-        let VertexChoice::Accepted(vf, refs) = choose_vertex(&det, &mut wss, &good, &pg, &cfg, &vo) else { continue };
+    let vertices = rphi_vertices(&det, 5, 6, 5);
+    for (wss, vf, refs) in &vertices {
         // the dense reference: (D + K)^T V^-1 R' V^-1 (D + K), R' = V - H C H^T' of the vertex
         let mut w2 = wss.clone();
-        let (_, hch, offs) = crate::vertex::constrained(&mut w2, &refs, &vf).unwrap();
+        let (_, hch, offs) = crate::vertex::constrained(&mut w2, refs, vf).unwrap();
         let nr = *offs.last().unwrap();
         let mut dk = DMatrix::<f64>::zeros(nr, npar);
         let mut v = vec![0.0; nr];
@@ -832,17 +837,13 @@ fn vertex_m_is_the_gauss_newton_matrix_with_the_moving_kinks() {
         for dense in [false, true] {
             let mut vf2 = vf.clone();
             if dense { vf2.blocks = None; }
-            let (mut acc, mut w) = (Accum::new(npar, nal), wss.clone());
-            let (mut scratch, mut slot) = (RowDerivs::default(), vec![-1i32; npar]);
-            assert!(crate::alignment::accumulate_vertex(&det, &spec, &mut w, &refs, &vf2, false, &mut scratch, &mut slot, &mut acc));
-            acc.finish();
+            let acc = vertex_accumulated(&det, &spec, nal, wss, refs, &vf2);
             let scale = mref.iter().fold(0.0f64, |m, x| m.max(x.abs()));
             let md = (0..npar).flat_map(|i| (0..npar).map(move |j| (i, j))).fold(0.0f64, |m, (i, j)| m.max((acc.m[i * npar + j] - mref[(i, j)]).abs()));
             assert!(md <= 1e-9 * scale, "dense {dense}: M {md:e} from the Gauss-Newton matrix (largest entry {scale:e})");
         }
-        checked += 1;
     }
-    assert!(checked >= 3, "{checked} vertices");
+    assert!(vertices.len() >= 3, "{} vertices", vertices.len());
 }
 
 /// The study (cargo test --profile rtest vertex_pulls_study -- --ignored --nocapture):
